@@ -1,0 +1,173 @@
+"""Drive cycles: CSV files ``time_s,speed_kmh`` at 1 Hz from t = 0, validated on load.
+
+A cycle is named by its file stem in ``cycles/`` (``nedc``, ``ftp75``, ``jc08``,
+``wltc_class3b_lmh`` = the paper's WLTP low + medium + high, ``cadc_urban``, ...) or given as
+the path of a user's CSV in the same format.
+
+Example
+-------
+>>> from mhems.cycles import load_cycle
+>>> c = load_cycle("nedc")
+>>> c.n_steps, round(c.distance_km, 3)
+(1180, 11.013)
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mhems.errors import CycleError
+from mhems.params import REPO_ROOT
+
+CYCLES_DIR = Path(os.environ.get("MHEMS_CYCLES_DIR", REPO_ROOT / "cycles"))
+HEADER = ("time_s", "speed_kmh")
+KMH = 1.0 / 3.6  # m/s per km/h
+
+#: Cycles of the paper that are not public: listed, never invented.
+MISSING = {"ehv": "sportive Eindhoven cycle of the paper: a measured trace that was never published"}
+
+#: The paper's five public cycles, in the order of its Fig. 6.
+PAPER_CYCLES = ("nedc", "ftp75", "jc08", "wltc_class3b_lmh", "cadc_urban")
+
+
+@dataclass(frozen=True, eq=False)
+class Cycle:
+    """A validated drive cycle sampled at 1 Hz."""
+
+    name: str
+    path: str
+    time_s: np.ndarray
+    speed_kmh: np.ndarray
+
+    @property
+    def n_steps(self) -> int:
+        """Number of steps (samples - 1)."""
+        return len(self.speed_kmh) - 1
+
+    @property
+    def speed_m_s(self) -> np.ndarray:
+        return self.speed_kmh * KMH
+
+    @functools.cached_property
+    def step_speed_m_s(self) -> np.ndarray:
+        """Step-mean speed v_k = (v(k) + v(k+1)) / 2 [m/s], length n_steps."""
+        v = self.speed_m_s
+        return 0.5 * (v[:-1] + v[1:])
+
+    @functools.cached_property
+    def step_accel_m_s2(self) -> np.ndarray:
+        """Step acceleration a_k = (v(k+1) - v(k)) / dt [m/s^2], length n_steps."""
+        return np.diff(self.speed_m_s) / np.diff(self.time_s)
+
+    @functools.cached_property
+    def sha256(self) -> str:
+        """Hash of the samples (float64 time and speed), independent of CSV formatting."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.time_s, dtype="<f8").tobytes())
+        h.update(np.ascontiguousarray(self.speed_kmh, dtype="<f8").tobytes())
+        return h.hexdigest()
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.time_s[-1])
+
+    @property
+    def distance_km(self) -> float:
+        """Trapezoid distance [km] (equals the sum of step-mean speeds x dt)."""
+        return float(np.sum(self.step_speed_m_s * np.diff(self.time_s)) / 1000.0)
+
+    def stats(self) -> dict[str, float | str]:
+        """duration_s, distance_km, v_max_kmh, v_mean_kmh (distance / duration)."""
+        return {
+            "name": self.name,
+            "duration_s": self.duration_s,
+            "distance_km": round(self.distance_km, 4),
+            "v_max_kmh": round(float(self.speed_kmh.max()), 2),
+            "v_mean_kmh": round(self.distance_km / self.duration_s * 3600.0, 2),
+        }
+
+    def window(self, start: int, stop: int) -> "Cycle":
+        """Samples ``start..stop`` (inclusive) re-based to t = 0, for short test problems."""
+        sl = slice(start, stop + 1)
+        t = self.time_s[sl] - self.time_s[start]
+        return Cycle(f"{self.name}[{start}:{stop}]", self.path, t, self.speed_kmh[sl].copy())
+
+
+def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
+    """Read and validate a cycle CSV.
+
+    Raises
+    ------
+    CycleError
+        Naming the file and line: wrong header, a row that is not two numbers, time not
+        0, 1, 2, ... s, a non-finite or negative speed, fewer than two samples.
+    """
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise CycleError(f"{path}: cannot read cycle: {exc}") from exc
+    lines = text.splitlines()
+    if not lines or tuple(h.strip() for h in lines[0].split(",")) != HEADER:
+        got = lines[0] if lines else "(empty file)"
+        raise CycleError(f"{path}:1: header must be 'time_s,speed_kmh', got {got!r}")
+    times: list[float] = []
+    speeds: list[float] = []
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        parts = line.split(",")
+        if len(parts) != 2:
+            raise CycleError(f"{path}:{n}: expected 2 columns 'time_s,speed_kmh', got {line!r}")
+        try:
+            t, v = float(parts[0]), float(parts[1])
+        except ValueError:
+            raise CycleError(f"{path}:{n}: not a number in {line!r}") from None
+        if not math.isfinite(t) or t != len(times):
+            raise CycleError(f"{path}:{n}: time_s must be {len(times)} (1 Hz from 0), got {parts[0].strip()!r}")
+        if not math.isfinite(v) or v < 0.0:
+            raise CycleError(f"{path}:{n}: speed_kmh must be finite and >= 0, got {parts[1].strip()!r}")
+        times.append(t)
+        speeds.append(v)
+    if len(times) < 2:
+        raise CycleError(f"{path}: a cycle needs at least 2 samples, got {len(times)}")
+    return Cycle(name or path.stem, str(path), np.array(times), np.array(speeds))
+
+
+def available_cycles() -> list[str]:
+    """Names of the cycles shipped in ``cycles/``."""
+    return sorted(p.stem for p in CYCLES_DIR.glob("*.csv"))
+
+
+@functools.lru_cache(maxsize=64)
+def _load_cached(path: str, mtime: float) -> Cycle:
+    return parse_cycle_csv(Path(path))
+
+
+def load_cycle(name_or_path: str | os.PathLike) -> Cycle:
+    """Load a cycle by name (file stem in ``cycles/``) or by the path of a CSV.
+
+    Raises
+    ------
+    CycleError
+        Unknown name (listing the known ones), a missing cycle of the paper, or a bad file.
+    """
+    s = str(name_or_path)
+    p = Path(s)
+    if p.suffix.lower() == ".csv" or os.sep in s or p.exists():
+        if not p.exists():
+            raise CycleError(f"{p}: no such cycle file")
+    else:
+        if s.lower() in MISSING:
+            raise CycleError(f"cycle {s!r} is not available: {MISSING[s.lower()]}; supply it as a CSV path")
+        p = CYCLES_DIR / f"{s}.csv"
+        if not p.exists():
+            raise CycleError(f"unknown cycle {s!r}; known: {', '.join(available_cycles())} (or give a CSV path)")
+    p = p.resolve()
+    return _load_cached(str(p), p.stat().st_mtime)

@@ -1,0 +1,318 @@
+"""The plant: one step of the mechanical hybrid (or its conventional counterpart).
+
+``step(x, u, w, params) -> (x_next, stage_cost_g, infeasible, signals)`` is the single model
+contract of mhems. The DP calls it on whole state x control grids, the plant node and the
+baseline simulation on scalars. It broadcasts like numpy and never raises in its hot path:
+infeasibility is a boolean mask.
+
+State x = (E_r [J], phi_pre [1..3], theta_p [degC]); control u = (phi [1..3], sigma [0..1]);
+exogenous w = (v [m/s], a [m/s^2]) (step-mean speed and step acceleration of the cycle).
+
+Modes (docs/MODEL.md has the full derivation):
+
+* phi = 1, flywheel driving: engine off (Ce open). The rotor drives or brakes the car through
+  the CVT; below the ratio range the transmission clutch Ct slips (launch), a rotor slower than
+  the car can only be charged, through the slipping flywheel clutch Cf (closed form).
+* phi = 2, hybrid driving: engine and rotor both on the primary shaft, engine speed = rotor
+  speed / i_f. The engine drives the car and gives the fraction sigma of its spare torque to
+  the rotor. Braking power also goes to the rotor.
+* phi = 3, engine driving: the engine drives the car on its best operating point (static
+  optimisation of the ratio); the rotor idles (spin loss only). Braking: the rotor recuperates
+  as in mode 1 and the engine idles (Ce open). Conventional car: friction brakes.
+
+Every step reports its power flows; they close the mechanical balance
+``P_e - P_flywheel = P_wheel + P_fd + P_t + P_c + P_spin + P_brake + P_start`` to round-off
+(``P_flywheel`` = dE_r/dt, ``P_wheel`` < 0 when braking), and the heat into the powertrain is
+``P_heat = (P_f - P_e - P_x) + P_t + P_c + P_start - P_a``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from mhems.model import clutch, cvt, engine, flywheel, thermal, vehicle
+from mhems.model.layout import (
+    CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, IF, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
+    RW, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
+    S_PSPIN, S_PSTART, S_PT, S_PW, S_PX, S_RATIO, S_TE, S_WE, S_WF, SIGNALS, STARTEFF, WIDLE,
+    WMAX, WMIN,
+)
+from mhems.params import PlantParams
+
+
+class State(NamedTuple):
+    """Plant state x = (E_r, phi_pre, theta_p)."""
+
+    rotor_energy_j: float
+    mode_prev: int
+    temp_powertrain_c: float
+
+
+@njit(cache=True)
+def _recuperate(p_avail_w, w_out, w_p0, e0, spin_w, mu_t, P):
+    """Take braking power ``p_avail_w`` (> 0, at the CVT output) into the rotor.
+
+    Returns (p_sec_used_w, p_t_w, p_c_w, rotor_gain_j, ratio). Nothing is taken (the clutches
+    open and the friction brakes do the work) when the rotor is faster than the car allows,
+    when the CVT loss would exceed the braking power, or when the rotor is full.
+    """
+    dt = P[DT]
+    cap_j = P[EMAX] - e0 + spin_w * dt  # rotor energy room over the step (spin loss included)
+    if w_out <= 0.0 or p_avail_w <= 0.0 or cap_j <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    if w_p0 > P[RMAX] * w_out:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    if w_p0 >= P[RMIN] * w_out:  # ratio fits: no slip
+        ratio = w_p0 / w_out
+        p_prim = p_avail_w - cvt.loss_w(w_p0, p_avail_w, ratio, mu_t, P)
+        if p_prim <= 0.0:
+            return 0.0, 0.0, 0.0, 0.0, 0.0
+        p_prim = min(p_prim, cap_j / dt)
+        p_sec = min(cvt.output_for_input_w(p_prim, w_p0, ratio, mu_t, P), p_avail_w)
+        return p_sec, p_sec - p_prim, 0.0, p_prim * dt, ratio
+    # rotor slower than the car at the smallest ratio: Cf slips, closed form (clutch.py)
+    ratio = P[RMIN]
+    w_in = ratio * w_out
+    p_prim = p_avail_w - cvt.loss_w(w_in, p_avail_w, ratio, mu_t, P)
+    if p_prim <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    j_p = P[JFLY] * P[IF] * P[IF]  # rotor inertia seen on the primary shaft
+    t, gain, slip_j = clutch.charge_slow_rotor(p_prim / w_in, w_in, w_p0, j_p, cap_j, dt)
+    if t <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    p_prim = t * w_in
+    p_sec = min(cvt.output_for_input_w(p_prim, w_in, ratio, mu_t, P), p_avail_w)
+    return p_sec, p_sec - p_prim, slip_j / dt, gain, ratio
+
+
+@njit(cache=True)
+def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen, s):
+    """One step of the plant for one (x, u, w); fills the signal vector ``s`` (length NSIG).
+
+    Returns (E_r next [J], theta next [degC], stage cost [g], infeasible).
+    """
+    dt = P[DT]
+    for i in range(NSIG):
+        s[i] = 0.0
+    infeasible = False
+    hybrid = P[HYBRID] > 0.5
+    m = int(phi + 0.5)
+    m_pre = int(phi_pre + 0.5)
+    if m < 1 or m > 3 or abs(phi - m) > 1e-9 or m_pre < 1 or m_pre > 3:
+        infeasible = True
+        m = 3
+        m_pre = 3
+    if not hybrid and m != 3:
+        infeasible = True
+        m = 3
+    if sigma < -1e-12 or sigma > 1.0 + 1e-12 or not (e0 >= 0.0) or not (e0 <= P[EMAX] * (1 + 1e-12)):
+        infeasible = True
+    sigma = min(max(sigma, 0.0), 1.0)
+    e0 = min(max(e0, 0.0), P[EMAX]) if hybrid else 0.0
+
+    mu_e = thermal.multiplier(theta0, P[CE1], P[CE2], P)
+    mu_t = thermal.multiplier(theta0, P[CT1], P[CT2], P)
+
+    p_w = vehicle.wheel_power_w(v, a, P)
+    w_out = v / P[RW] * P[IFD]  # CVT secondary speed the car asks for
+    if p_w >= 0.0:
+        p_out = p_w / P[ETAFD]
+    else:
+        p_out = p_w * P[ETAFD]
+
+    w_f0 = flywheel.speed_rad_s(e0, P) if hybrid else 0.0
+    w_p0 = w_f0 / P[IF]
+    spin = flywheel.spin_loss_w(w_f0, P) if hybrid else 0.0
+    spin = min(spin, e0 / dt)  # an idling rotor cannot lose more than it holds
+
+    engine_on = False
+    w_e = 0.0
+    p_e = 0.0
+    p_t = 0.0
+    p_c = 0.0
+    ratio = 0.0
+    p_rotor_in = 0.0  # mechanical energy into the rotor over the step [J], before spin loss
+    p_sec_used = 0.0  # power through Ct at the CVT output, >0 driving, <0 braking
+
+    if m == 1:
+        if p_out > 0.0:
+            ok, p_in, p_t, p_c, ratio = cvt.drive(w_p0, w_out, p_out, mu_t, P)
+            if not ok:
+                infeasible = True
+            p_rotor_in = -p_in * dt
+            p_sec_used = p_out
+        elif p_out < 0.0:
+            p_sec, p_t, p_c, gain, ratio = _recuperate(-p_out, w_out, w_p0, e0, spin, mu_t, P)
+            p_rotor_in = gain
+            p_sec_used = -p_sec
+    elif m == 2:
+        engine_on = True
+        w_e = w_p0
+        if w_e < P[WMIN] * (1 - 1e-12) or w_e > P[WMAX] * (1 + 1e-12):
+            infeasible = True
+        w_e = min(max(w_e, P[WMIN]), P[WMAX])
+        p_cvt_in = 0.0
+        if p_out > 0.0:
+            ok, p_cvt_in, p_t, p_c, ratio = cvt.drive(w_e, w_out, p_out, mu_t, P)
+            if not ok:
+                infeasible = True
+            p_sec_used = p_out
+        else:
+            ratio = P[RMAX] if w_out <= 0.0 else min(max(w_e / w_out, P[RMIN]), P[RMAX])
+            fits = w_out > 0.0 and P[RMIN] * w_out <= w_e <= P[RMAX] * w_out
+            if p_out < 0.0 and fits:  # braking power flows to the primary shaft
+                p_t = cvt.loss_w(w_e, -p_out, ratio, mu_t, P)
+                p_cvt_in = p_out + p_t
+                p_sec_used = p_out
+            else:  # Ct open, the CVT spins with the primary shaft
+                p_t = cvt.loss_w(w_e, 0.0, ratio, mu_t, P)
+                p_cvt_in = p_t
+        t_drive = max(p_cvt_in / w_e, 0.0)
+        t_max = engine.max_torque_nm(w_e, tq_w, tq_t)
+        if t_drive > t_max:
+            infeasible = True
+        t_e = t_drive + sigma * max(t_max - t_drive, 0.0)
+        p_e = t_e * w_e
+        p_rotor_in = (p_e - p_cvt_in) * dt
+    else:  # m == 3
+        engine_on = True
+        if p_out > 0.0:
+            ok, w_e, p_e, p_t, p_c, ratio = engine.best_operating_point(
+                w_out, p_out, mu_t, P, tq_w, tq_t, map_w, map_t, map_f)
+            if not ok:
+                infeasible = True
+            p_sec_used = p_out
+        else:
+            w_e = P[WIDLE]
+            if hybrid and p_out < 0.0:
+                p_sec, p_t, p_c, gain, ratio = _recuperate(-p_out, w_out, w_p0, e0, spin, mu_t, P)
+                p_rotor_in = gain
+                p_sec_used = -p_sec
+
+    # engine start when leaving flywheel driving: paid by the rotor when it can, else by fuel
+    p_start = 0.0
+    p_f_start = 0.0
+    p_e_run = p_e  # engine power for its own operating point (start work excluded)
+    e1 = e0 + p_rotor_in - spin * dt
+    if hybrid and m_pre == 1 and m != 1:
+        p_start = P[ESTART] / dt
+        if e1 >= P[ESTART]:
+            e1 -= P[ESTART]
+        else:
+            p_f_start = p_start / P[STARTEFF]
+            p_e += p_start
+    if e1 < -1e-9 or e1 > P[EMAX] * (1 + 1e-12):
+        infeasible = True
+    e1 = min(max(e1, 0.0), P[EMAX])
+    if not hybrid:
+        e1 = 0.0
+
+    p_f = 0.0
+    if engine_on:
+        p_f = mu_e * (engine.fuel_power_nominal_w(p_e_run, w_e, P, map_w, map_t, map_f) + p_f_start)
+    p_x = thermal.exhaust_w(p_f, w_e, P) if p_f > 0.0 else 0.0
+    p_a = thermal.ambient_w(theta0, P)
+
+    # friction brakes take the braking power the driveline did not
+    p_brake = 0.0
+    p_fd = 0.0
+    if p_w >= 0.0:
+        p_fd = p_out - p_w
+    else:
+        p_wheel_used = p_sec_used / P[ETAFD]  # <= 0
+        p_fd = p_sec_used - p_wheel_used
+        p_brake = p_wheel_used - p_w
+    p_heat = (p_f - p_e - p_x) + p_t + p_c + p_start - p_a
+    theta1 = thermal.next_temp_c(theta0, p_heat, dt, P)
+
+    fuel_g = p_f * dt / P[LHV] * 1000.0
+    penalty = pen[m_pre - 1, m - 1] if hybrid else 0.0
+    if penalty == math.inf:
+        infeasible = True
+    s[S_FUEL] = fuel_g
+    s[S_PEN] = penalty
+    s[S_PW] = p_w
+    s[S_PF] = p_f
+    s[S_PE] = p_e
+    s[S_PT] = p_t
+    s[S_PC] = p_c
+    s[S_PFD] = p_fd
+    s[S_PX] = p_x
+    s[S_PA] = p_a
+    s[S_PHEAT] = p_heat
+    s[S_PSPIN] = spin
+    s[S_PBRAKE] = p_brake
+    s[S_PFLY] = (e1 - e0) / dt
+    s[S_PSTART] = p_start
+    s[S_WE] = w_e
+    s[S_TE] = p_e / w_e if w_e > 0.0 else 0.0
+    s[S_WF] = w_f0
+    s[S_RATIO] = ratio
+    s[S_MUE] = mu_e
+    s[S_MUT] = mu_t
+    return e1, theta1, fuel_g + penalty, infeasible
+
+
+@njit(cache=True)
+def _step_many(e, phi_pre, theta, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen,
+               out_e, out_theta, out_cost, out_inf, out_sig):
+    for i in range(e.shape[0]):
+        e1, t1, c, inf = step_one(e[i], phi_pre[i], theta[i], phi[i], sigma[i], v[i], a[i],
+                                  P, tq_w, tq_t, map_w, map_t, map_f, pen, out_sig[:, i])
+        out_e[i] = e1
+        out_theta[i] = t1
+        out_cost[i] = c
+        out_inf[i] = inf
+
+
+def kernel_args(params: PlantParams) -> tuple:
+    """The packed parameter arrays in the order ``step_one`` takes them after ``a``."""
+    pk = params.packed
+    return (pk.scalars, pk.torque_speed_rad_s, pk.torque_max_nm, pk.map_speed_rad_s,
+            pk.map_torque_nm, pk.map_fuel_w, pk.switch_penalty_g)
+
+
+def step(x, u, w, params: PlantParams):
+    """Advance the plant one time step.
+
+    Parameters
+    ----------
+    x : tuple of array_like
+        ``(rotor_energy_j, mode_prev, temp_powertrain_c)``.
+    u : tuple of array_like
+        ``(mode, sigma)``: mode 1, 2 or 3; sigma in [0, 1] (used in mode 2).
+    w : tuple of array_like
+        ``(speed_m_s, accel_m_s2)``: step-mean speed and acceleration of the cycle.
+    params : PlantParams
+        Plant parameters including the powertrain (``params.with_powertrain``).
+
+    Returns
+    -------
+    x_next : tuple of ndarray
+        ``(rotor_energy_j, mode_prev, temp_powertrain_c)`` after the step (mode_prev = mode).
+    stage_cost_g : ndarray
+        Fuel of the step plus any mode-switch penalty [g].
+    infeasible : ndarray of bool
+        True where the control violates a limit (the state is still advanced, clipped).
+    signals : dict of str to ndarray
+        Every power flow and operating quantity of the step (``mhems.model.SIGNALS``).
+
+    All inputs broadcast against each other; outputs have the broadcast shape.
+    """
+    arrs = np.broadcast_arrays(*(np.asarray(q, dtype=np.float64) for q in (*x, *u, *w)))
+    shape = arrs[0].shape
+    flat = [np.ascontiguousarray(q).ravel() for q in arrs]
+    n = flat[0].shape[0]
+    out_e = np.empty(n)
+    out_t = np.empty(n)
+    out_c = np.empty(n)
+    out_i = np.empty(n, dtype=np.bool_)
+    out_s = np.empty((NSIG, n))
+    _step_many(*flat, *kernel_args(params), out_e, out_t, out_c, out_i, out_s)
+    x_next = (out_e.reshape(shape), np.rint(flat[3]).reshape(shape), out_t.reshape(shape))
+    signals = {name: out_s[k].reshape(shape) for k, name in enumerate(SIGNALS)}
+    return x_next, out_c.reshape(shape), out_i.reshape(shape), signals

@@ -1,0 +1,399 @@
+"""Validated, frozen parameter dataclasses loaded from ``params/*.yaml``.
+
+Every physical parameter of the plant lives in a YAML file with its unit in the key. The
+loader rejects unknown or missing keys, wrong types, out-of-range values and non-monotonic
+tables, naming the file and the dotted key. Nothing in the physics has a hidden default.
+
+Example
+-------
+>>> from mhems.params import load_plant_params
+>>> p = load_plant_params()                       # params/plant.yaml
+>>> p.vehicle.mass_hybrid_kg
+1120.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+import re
+import types
+import typing
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from mhems.errors import ParameterError
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PARAMS_DIR = Path(os.environ.get("MHEMS_PARAMS_DIR", REPO_ROOT / "params"))
+DEFAULT_PLANT_FILE = PARAMS_DIR / "plant.yaml"
+RPM = 2.0 * math.pi / 60.0  # rad/s per rpm
+
+
+def _spec(unit: str = "-", *, gt: float | None = None, ge: float | None = None,
+          lt: float | None = None, le: float | None = None, source: str = "",
+          choices: tuple[str, ...] | None = None, increasing: bool = False) -> Any:
+    """Field with validation metadata (range, choices, monotonic) and its unit."""
+    return field(metadata=dict(unit=unit, gt=gt, ge=ge, lt=lt, le=le, source=source,
+                               choices=choices, increasing=increasing))
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    mass_hybrid_kg: float = _spec("kg", gt=0)
+    flywheel_system_mass_kg: float = _spec("kg", ge=0)
+    rotating_mass_factor: float = _spec("-", ge=1.0, le=2.0)
+    drag_area_m2: float = _spec("m2", ge=0)
+    rolling_coefficient: float = _spec("-", ge=0, lt=1)
+    air_density_kg_m3: float = _spec("kg/m3", gt=0)
+    wheel_radius_m: float = _spec("m", gt=0)
+    gravity_m_s2: float = _spec("m/s2", gt=0)
+    final_drive_ratio: float = _spec("-", gt=0)
+    final_drive_efficiency: float = _spec("-", gt=0, le=1)
+
+
+@dataclass(frozen=True)
+class CvtParams:
+    ratio_min: float = _spec("-", gt=0)
+    ratio_max: float = _spec("-", gt=0)
+    drag_torque_nm: float = _spec("N m", ge=0)
+    load_loss_fraction: float = _spec("-", ge=0, lt=1)
+    ratio_loss_factor: float = _spec("-", ge=0)
+
+
+@dataclass(frozen=True)
+class EngineParams:
+    fuel_model: str = _spec(choices=("willans", "map"))
+    fuel_map_csv: str | None = _spec()
+    displacement_m3: float = _spec("m3", gt=0)
+    willans_efficiency: float = _spec("-", gt=0, le=1)
+    friction_mean_pressure_pa: float = _spec("Pa", ge=0)
+    idle_speed_rpm: float = _spec("rpm", gt=0)
+    min_load_speed_rpm: float = _spec("rpm", gt=0)
+    max_speed_rpm: float = _spec("rpm", gt=0)
+    max_torque_speed_rpm: tuple[float, ...] = _spec("rpm", gt=0, increasing=True)
+    max_torque_nm: tuple[float, ...] = _spec("N m", gt=0)
+    lower_heating_value_j_kg: float = _spec("J/kg", gt=0)
+    fuel_density_kg_l: float = _spec("kg/l", gt=0)
+    inertia_kg_m2: float = _spec("kg m2", ge=0)
+    start_speed_rpm: float = _spec("rpm", ge=0)
+    start_fuel_efficiency: float = _spec("-", gt=0, le=1)
+    operating_point_candidates: int = _spec("-", ge=4, le=256)
+
+    @property
+    def friction_torque_nm(self) -> float:
+        """Willans friction torque p_me0 V_d / (4 pi) of a four-stroke engine [N m]."""
+        return self.friction_mean_pressure_pa * self.displacement_m3 / (4.0 * math.pi)
+
+    @property
+    def start_energy_j(self) -> float:
+        """Engine start energy 0.5 J_e w_start^2 [J]."""
+        return 0.5 * self.inertia_kg_m2 * (self.start_speed_rpm * RPM) ** 2
+
+
+@dataclass(frozen=True)
+class FlywheelParams:
+    energy_max_j: float = _spec("J", gt=0)
+    speed_max_rpm: float = _spec("rpm", gt=0)
+    spin_loss_linear_w_s_rad: float = _spec("W s/rad", ge=0)
+    spin_loss_quadratic_w_s2_rad2: float = _spec("W s2/rad2", ge=0)
+    gear_ratio: float = _spec("-", gt=0)
+
+    @property
+    def inertia_kg_m2(self) -> float:
+        """Rotor inertia from E_max = 0.5 J w_max^2 [kg m2]."""
+        return 2.0 * self.energy_max_j / (self.speed_max_rpm * RPM) ** 2
+
+
+@dataclass(frozen=True)
+class ThermalParams:
+    temp_ambient_c: float = _spec("degC", source="Table I")
+    temp_operating_c: float = _spec("degC", source="Table I")
+    mass_kg: float = _spec("kg", gt=0, source="Table I")
+    area_m2: float = _spec("m2", ge=0, source="Table I")
+    heat_transfer_w_m2k: float = _spec("W/m2K", ge=0, source="Table I")
+    specific_heat_j_kgk: float = _spec("J/kgK", gt=0, source="Table I")
+    heating_coefficient: float = _spec("-", gt=0, le=1, source="Table I")
+    fuel_coeff1_per_kk: float = _spec("1/kK", ge=0, source="Table I")
+    fuel_coeff2_per_kk: float = _spec("1/kK", source="Table I")
+    cvt_coeff1_per_kk: float = _spec("1/kK", ge=0, source="Table I")
+    cvt_coeff2_per_kk: float = _spec("1/kK", source="Table I")
+    exhaust_fraction_base: float = _spec("-", ge=0, lt=1, source="Table I")
+    exhaust_fraction_slope_s_rad: float = _spec("s/rad", ge=0, source="Table I, read as 0.20 s/krad")
+
+    @property
+    def heat_capacity_j_k(self) -> float:
+        """Lumped heat capacity C_p = m_p c_p c_h [J/K]."""
+        return self.mass_kg * self.specific_heat_j_kgk * self.heating_coefficient
+
+
+@dataclass(frozen=True)
+class ModeParams:
+    switch_penalty_g: tuple[tuple[float, ...], ...] = _spec("g", ge=0)
+
+
+@dataclass(frozen=True)
+class SimulationParams:
+    time_step_s: float = _spec("s", gt=0)
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Every parameter of the plant; ``powertrain`` is set by the setting, not the file."""
+
+    vehicle: VehicleParams
+    cvt: CvtParams
+    engine: EngineParams
+    flywheel: FlywheelParams
+    thermal: ThermalParams
+    modes: ModeParams
+    simulation: SimulationParams
+    source: str = ""
+    fuel_map: tuple[tuple[float, ...], tuple[float, ...], tuple[tuple[float, ...], ...]] | None = None
+    powertrain: str = "hybrid"
+
+    def with_powertrain(self, powertrain: str) -> "PlantParams":
+        """Return a copy for the ``hybrid`` or ``conventional`` powertrain."""
+        if powertrain not in POWERTRAINS:
+            raise ParameterError(f"unknown powertrain {powertrain!r}; expected one of {POWERTRAINS}")
+        return dataclasses.replace(self, powertrain=powertrain)
+
+    @property
+    def mass_kg(self) -> float:
+        """Vehicle mass of this powertrain (the conventional car has no flywheel system)."""
+        m = self.vehicle.mass_hybrid_kg
+        return m if self.powertrain == "hybrid" else m - self.vehicle.flywheel_system_mass_kg
+
+    @functools.cached_property
+    def sha256(self) -> str:
+        """Hash of every physical value (file path and powertrain excluded)."""
+        d = dataclasses.asdict(self)
+        d.pop("source")
+        d.pop("powertrain")
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+    @functools.cached_property
+    def packed(self) -> "PackedParams":
+        """Flat arrays for the compiled model kernel (built once per object)."""
+        from mhems.model.layout import pack
+
+        return pack(self)
+
+
+POWERTRAINS = ("hybrid", "conventional")
+SECTIONS: dict[str, type] = {
+    "vehicle": VehicleParams, "cvt": CvtParams, "engine": EngineParams,
+    "flywheel": FlywheelParams, "thermal": ThermalParams, "modes": ModeParams,
+    "simulation": SimulationParams,
+}
+
+
+class PackedParams(typing.NamedTuple):
+    scalars: np.ndarray
+    torque_speed_rad_s: np.ndarray
+    torque_max_nm: np.ndarray
+    map_speed_rad_s: np.ndarray
+    map_torque_nm: np.ndarray
+    map_fuel_w: np.ndarray
+    switch_penalty_g: np.ndarray
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads ``1.6e5`` as a float (YAML 1.2), not as a string."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+][0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."),
+)
+
+
+def read_yaml(path: Path) -> Any:
+    """Parse a YAML file with the float rule above; errors name the file."""
+    try:
+        return yaml.load(path.read_text(), Loader=_Loader)
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot read parameter file: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise ParameterError(f"{path}: not valid YAML: {exc}") from exc
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_value(where: str, meta: dict, value: float) -> None:
+    if not math.isfinite(value) and not (meta["unit"] == "g" and value == math.inf):
+        raise ParameterError(f"{where}: must be finite, got {value!r}")
+    for key, op, word in (("gt", float.__gt__, ">"), ("ge", float.__ge__, ">="),
+                          ("lt", float.__lt__, "<"), ("le", float.__le__, "<=")):
+        bound = meta[key]
+        if bound is not None and not op(float(value), float(bound)):
+            raise ParameterError(f"{where}: must be {word} {bound}, got {value!r}")
+
+
+def _convert(where: str, tp: Any, meta: dict, value: Any) -> Any:
+    """Check one YAML value against its annotation and metadata; return the typed value."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(where, args[0], meta, value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ParameterError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
+        if meta["choices"] and value not in meta["choices"]:
+            raise ParameterError(f"{where}: unknown value {value!r}; expected one of {meta['choices']}")
+        return value
+    if tp is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ParameterError(f"{where}: expected an integer, got {type(value).__name__} {value!r}")
+        _check_value(where, meta, float(value))
+        return value
+    if tp is float:
+        if not _is_number(value):
+            raise ParameterError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+        _check_value(where, meta, float(value))
+        return float(value)
+    if origin is tuple:
+        inner = typing.get_args(tp)[0]
+        if not isinstance(value, list) or not value:
+            raise ParameterError(f"{where}: expected a non-empty list, got {value!r}")
+        out = tuple(_convert(f"{where}[{i}]", inner, {**meta, "increasing": False}, v)
+                    for i, v in enumerate(value))
+        if meta["increasing"] and any(b <= a for a, b in zip(out, out[1:])):
+            raise ParameterError(f"{where}: must be strictly increasing, got {list(out)}")
+        return out
+    raise TypeError(f"no converter for {tp}")  # programming error, not user input
+
+
+def _load_section(path: Path, name: str, cls: type, raw: Any) -> Any:
+    if not isinstance(raw, dict):
+        raise ParameterError(f"{path}: {name}: expected a mapping, got {raw!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(set(raw) - set(names))
+    if unknown:
+        raise ParameterError(f"{path}: {name}.{unknown[0]}: unknown key (known: {', '.join(names)})")
+    missing = [n for n in names if n not in raw]
+    if missing:
+        raise ParameterError(f"{path}: {name}.{missing[0]}: missing key")
+    values = {f.name: _convert(f"{path}: {name}.{f.name}", hints[f.name], dict(f.metadata), raw[f.name])
+              for f in fields(cls)}
+    return cls(**values)
+
+
+def load_fuel_map(path: Path) -> tuple[tuple[float, ...], tuple[float, ...], tuple[tuple[float, ...], ...]]:
+    """Load a tabulated nominal fuel map (CSV, long form on a full rectangular grid).
+
+    Header ``speed_rpm,torque_nm,fuel_power_w``; one row per grid point. Returns the speed
+    axis [rad/s], the torque axis [N m] and the fuel power grid [W] (speed x torque).
+
+    Raises
+    ------
+    ParameterError
+        If the file is missing, malformed, not a full grid, or has negative/non-finite values.
+    """
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise ParameterError(f"{path}: cannot read fuel map: {exc}") from exc
+    if not lines or [h.strip() for h in lines[0].split(",")] != ["speed_rpm", "torque_nm", "fuel_power_w"]:
+        raise ParameterError(f"{path}:1: header must be 'speed_rpm,torque_nm,fuel_power_w'")
+    table: dict[tuple[float, float], float] = {}
+    for n, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        parts = line.split(",")
+        try:
+            s, t, f = (float(p) for p in parts)
+        except ValueError:
+            raise ParameterError(f"{path}:{n}: expected three numbers, got {line!r}") from None
+        if not all(math.isfinite(x) for x in (s, t, f)) or s <= 0 or t < 0 or f < 0:
+            raise ParameterError(f"{path}:{n}: values must be finite, speed > 0, torque and fuel >= 0")
+        table[(s, t)] = f
+    speeds = sorted({k[0] for k in table})
+    torques = sorted({k[1] for k in table})
+    if len(speeds) < 2 or len(torques) < 2 or len(table) != len(speeds) * len(torques):
+        raise ParameterError(f"{path}: fuel map must be a full speed x torque grid with >= 2 points per axis")
+    grid = tuple(tuple(table[(s, t)] for t in torques) for s in speeds)
+    return tuple(s * RPM for s in speeds), tuple(torques), grid
+
+
+def load_plant_params(path: str | os.PathLike | None = None) -> PlantParams:
+    """Load and validate a plant parameter file.
+
+    Parameters
+    ----------
+    path
+        YAML file; ``params/plant.yaml`` of the repository when omitted.
+
+    Returns
+    -------
+    PlantParams
+        Frozen parameters with ``powertrain='hybrid'`` (use ``with_powertrain``).
+
+    Raises
+    ------
+    ParameterError
+        Naming the file and the dotted key of the first problem found.
+    """
+    path = Path(path) if path is not None else DEFAULT_PLANT_FILE
+    raw = read_yaml(path)
+    if not isinstance(raw, dict):
+        raise ParameterError(f"{path}: expected a mapping of sections {list(SECTIONS)}")
+    unknown = sorted(set(raw) - set(SECTIONS))
+    if unknown:
+        raise ParameterError(f"{path}: {unknown[0]}: unknown section (known: {', '.join(SECTIONS)})")
+    missing = [s for s in SECTIONS if s not in raw]
+    if missing:
+        raise ParameterError(f"{path}: {missing[0]}: missing section")
+    sec = {name: _load_section(path, name, cls, raw[name]) for name, cls in SECTIONS.items()}
+    _check_cross(path, sec)
+    fuel_map = None
+    eng: EngineParams = sec["engine"]
+    if eng.fuel_model == "map":
+        if not eng.fuel_map_csv:
+            raise ParameterError(f"{path}: engine.fuel_map_csv: required when engine.fuel_model is 'map'")
+        fuel_map = load_fuel_map((path.parent / eng.fuel_map_csv).resolve())
+    return PlantParams(**sec, source=str(path), fuel_map=fuel_map)
+
+
+def _check_cross(path: Path, s: dict[str, Any]) -> None:
+    """Relations between keys that one field alone cannot check."""
+    cvt: CvtParams = s["cvt"]
+    eng: EngineParams = s["engine"]
+    th: ThermalParams = s["thermal"]
+    if cvt.ratio_max <= cvt.ratio_min:
+        raise ParameterError(f"{path}: cvt.ratio_max: must be > cvt.ratio_min ({cvt.ratio_min})")
+    if not eng.idle_speed_rpm <= eng.min_load_speed_rpm < eng.max_speed_rpm:
+        raise ParameterError(f"{path}: engine.min_load_speed_rpm: need idle <= min_load < max speed")
+    if len(eng.max_torque_nm) != len(eng.max_torque_speed_rpm):
+        raise ParameterError(f"{path}: engine.max_torque_nm: length must equal engine.max_torque_speed_rpm")
+    if eng.max_torque_speed_rpm[0] > eng.min_load_speed_rpm or eng.max_torque_speed_rpm[-1] < eng.max_speed_rpm:
+        raise ParameterError(f"{path}: engine.max_torque_speed_rpm: must cover min_load_speed_rpm..max_speed_rpm")
+    if th.temp_operating_c <= th.temp_ambient_c:
+        raise ParameterError(f"{path}: thermal.temp_operating_c: must be > thermal.temp_ambient_c")
+    w_max = eng.max_speed_rpm * RPM
+    frac = th.exhaust_fraction_base - th.exhaust_fraction_slope_s_rad * w_max
+    if frac <= 0:
+        raise ParameterError(
+            f"{path}: thermal.exhaust_fraction_slope_s_rad: exhaust fraction c_x1 - c_x2 w_e = {frac:.3f} "
+            f"at max engine speed; must stay > 0 (Table I's '20 s/krad' read as 0.02 s/rad fails here)")
+    pen = s["modes"].switch_penalty_g
+    if len(pen) != 3 or any(len(r) != 3 for r in pen):
+        raise ParameterError(f"{path}: modes.switch_penalty_g: must be a 3 x 3 table (rows phi_pre, cols phi)")

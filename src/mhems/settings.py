@@ -1,0 +1,103 @@
+"""Simulation settings of the paper's Table II: powertrain, initial state, mode space."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from mhems.errors import SettingError
+from mhems.model.plant import State
+from mhems.params import PARAMS_DIR, POWERTRAINS, ParameterError, PlantParams, read_yaml
+
+DEFAULT_SETTINGS_FILE = PARAMS_DIR / "settings.yaml"
+_KEYS = ("powertrain", "mode_initial", "rotor_energy_fraction_initial", "temp_initial")
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One row of Table II."""
+
+    name: str
+    powertrain: str
+    mode_initial: int
+    rotor_energy_fraction_initial: float
+    temp_initial: str | float
+
+    @property
+    def modes(self) -> tuple[int, ...]:
+        """Admissible modes: 1..3 for the hybrid, engine driving only for the conventional car."""
+        return (1, 2, 3) if self.powertrain == "hybrid" else (3,)
+
+    @property
+    def cold(self) -> bool:
+        return self.temp_initial != "operating"
+
+    def plant(self, params: PlantParams) -> PlantParams:
+        """``params`` for this setting's powertrain."""
+        return params.with_powertrain(self.powertrain)
+
+    def initial_state(self, params: PlantParams) -> State:
+        """x(0) = (E_r, phi_pre, theta_p) of this setting."""
+        th = params.thermal
+        if self.temp_initial == "ambient":
+            temp = th.temp_ambient_c
+        elif self.temp_initial == "operating":
+            temp = th.temp_operating_c
+        else:
+            temp = float(self.temp_initial)
+        e = self.rotor_energy_fraction_initial * params.flywheel.energy_max_j if self.powertrain == "hybrid" else 0.0
+        return State(e, self.mode_initial, temp)
+
+
+def load_settings(path: str | os.PathLike | None = None) -> dict[str, Setting]:
+    """Load and validate the settings file (default ``params/settings.yaml``).
+
+    Raises
+    ------
+    ParameterError
+        Naming the file and key of a wrong or missing value.
+    """
+    path = Path(path) if path is not None else DEFAULT_SETTINGS_FILE
+    raw = read_yaml(path)
+    if not isinstance(raw, dict) or not raw:
+        raise ParameterError(f"{path}: expected a mapping of setting names")
+    out = {}
+    for name, row in raw.items():
+        where = f"{path}: {name}"
+        if not isinstance(row, dict):
+            raise ParameterError(f"{where}: expected a mapping with keys {_KEYS}")
+        unknown = sorted(set(row) - set(_KEYS))
+        if unknown:
+            raise ParameterError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(_KEYS)})")
+        for k in _KEYS:
+            if k not in row:
+                raise ParameterError(f"{where}.{k}: missing key")
+        if row["powertrain"] not in POWERTRAINS:
+            raise ParameterError(f"{where}.powertrain: unknown value {row['powertrain']!r}; expected one of {POWERTRAINS}")
+        if row["mode_initial"] not in (1, 2, 3) or isinstance(row["mode_initial"], bool):
+            raise ParameterError(f"{where}.mode_initial: must be 1, 2 or 3, got {row['mode_initial']!r}")
+        if row["powertrain"] == "conventional" and row["mode_initial"] != 3:
+            raise ParameterError(f"{where}.mode_initial: the conventional car has mode 3 only")
+        f = row["rotor_energy_fraction_initial"]
+        if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f <= 1.0:
+            raise ParameterError(f"{where}.rotor_energy_fraction_initial: must be a number in [0, 1], got {f!r}")
+        t = row["temp_initial"]
+        if not (t in ("ambient", "operating") or (isinstance(t, (int, float)) and not isinstance(t, bool))):
+            raise ParameterError(f"{where}.temp_initial: 'ambient', 'operating' or degC, got {t!r}")
+        out[str(name)] = Setting(str(name), row["powertrain"], int(row["mode_initial"]), float(f), t)
+    return out
+
+
+def get_setting(name: str, path: str | os.PathLike | None = None) -> Setting:
+    """The setting called ``name``.
+
+    Raises
+    ------
+    SettingError
+        If there is no such setting (the message lists the known ones).
+    """
+    settings = load_settings(path)
+    if name not in settings:
+        raise SettingError(f"unknown setting {name!r}; known: {', '.join(settings)}")
+    return settings[name]

@@ -1,0 +1,101 @@
+"""Forward simulation of the plant over a cycle under any controller.
+
+A controller is a callable ``controller(k, state, speed_m_s, accel_m_s2) -> (mode, sigma)``.
+The rule-based baseline (``mhems.strategy``), a DP policy lookup (``mhems.policy``) and the
+ROS plant node all drive the same ``mhems.model.step``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from mhems.cycles import Cycle
+from mhems.model import SIGNALS, State, step
+from mhems.params import PlantParams
+
+Controller = Callable[[int, State, float, float], tuple[int, float]]
+
+
+@dataclass
+class Trajectory:
+    """States x(0..n), controls u(0..n-1) and every signal of each step."""
+
+    cycle: Cycle
+    rotor_energy_j: np.ndarray
+    mode_prev: np.ndarray
+    temp_powertrain_c: np.ndarray
+    mode: np.ndarray
+    sigma: np.ndarray
+    infeasible: np.ndarray
+    signals: dict[str, np.ndarray] = field(repr=False)
+    temp_operating_c: float = 80.0
+    fuel_density_kg_l: float = 0.749
+
+    @property
+    def fuel_g(self) -> float:
+        return float(np.sum(self.signals["fuel_g"]))
+
+    @property
+    def fuel_l_per_100km(self) -> float:
+        return self.fuel_g / 1000.0 / self.fuel_density_kg_l / self.cycle.distance_km * 100.0
+
+    @property
+    def infeasible_steps(self) -> list[int]:
+        return [int(k) for k in np.flatnonzero(self.infeasible)]
+
+    @property
+    def warmup_s(self) -> float | None:
+        """First time theta_p reaches theta_op [s], None if never."""
+        hit = np.flatnonzero(self.temp_powertrain_c >= self.temp_operating_c - 1e-9)
+        return float(self.cycle.time_s[hit[0]]) if hit.size else None
+
+    def summary(self) -> dict:
+        return {
+            "cycle": self.cycle.name,
+            "fuel_g": round(self.fuel_g, 4),
+            "fuel_l_per_100km": round(self.fuel_l_per_100km, 4),
+            "distance_km": round(self.cycle.distance_km, 4),
+            "warmup_s": self.warmup_s,
+            "infeasible_steps": len(self.infeasible_steps),
+        }
+
+
+def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controller) -> Trajectory:
+    """Run ``controller`` in closed loop with the plant over ``cycle``.
+
+    Parameters
+    ----------
+    cycle, params, x0
+        The cycle, the plant parameters (with the setting's powertrain) and x(0).
+    controller
+        Called once per step with the step index, the state and the cycle's (v, a).
+
+    Returns
+    -------
+    Trajectory
+        Infeasible steps are advanced (clipped) and listed, not hidden.
+    """
+    n = cycle.n_steps
+    v, a = cycle.step_speed_m_s, cycle.step_accel_m_s2
+    e = np.empty(n + 1)
+    pre = np.empty(n + 1, dtype=np.int64)
+    th = np.empty(n + 1)
+    mode = np.empty(n, dtype=np.int64)
+    sigma = np.empty(n)
+    inf = np.zeros(n, dtype=bool)
+    sig = {name: np.empty(n) for name in SIGNALS}
+    e[0], pre[0], th[0] = x0
+    for k in range(n):
+        state = State(float(e[k]), int(pre[k]), float(th[k]))
+        phi, sg = controller(k, state, float(v[k]), float(a[k]))
+        (e1, p1, t1), _, bad, s = step(state, (phi, sg), (v[k], a[k]), params)
+        e[k + 1], pre[k + 1], th[k + 1] = float(e1), int(p1), float(t1)
+        mode[k], sigma[k], inf[k] = phi, sg, bool(bad)
+        for name in SIGNALS:
+            sig[name][k] = s[name]
+    return Trajectory(cycle, e, pre, th, mode, sigma, inf, sig,
+                      temp_operating_c=params.thermal.temp_operating_c,
+                      fuel_density_kg_l=params.engine.fuel_density_kg_l)

@@ -1,0 +1,120 @@
+"""The model step: energy balance to round-off in every mode, clutch charging, feasibility."""
+
+import numpy as np
+import pytest
+
+from mhems.cycles import load_cycle
+from mhems.model import SIGNALS, State, step
+from mhems.simulate import simulate
+from mhems.strategy import RuleBased
+
+
+def mech_residual(s):
+    lhs = s["p_engine_w"] - s["p_flywheel_w"]
+    rhs = (s["p_wheel_w"] + s["p_final_drive_loss_w"] + s["p_cvt_loss_w"] + s["p_clutch_loss_w"]
+           + s["p_spin_loss_w"] + s["p_brake_w"] + s["p_start_w"])
+    return lhs - rhs
+
+
+def heat_residual(s):
+    return s["p_heat_w"] - (s["p_fuel_w"] - s["p_engine_w"] - s["p_exhaust_w"] + s["p_cvt_loss_w"]
+                            + s["p_clutch_loss_w"] + s["p_start_w"] - s["p_ambient_w"])
+
+
+@pytest.mark.parametrize("powertrain", ["hybrid", "conventional"])
+@pytest.mark.parametrize("mode", [1, 2, 3])
+def test_energy_balance_every_step_of_a_cycle(params, powertrain, mode):
+    """Every feasible (state, mode) along a whole NEDC closes its balances to round-off."""
+    p = params.with_powertrain(powertrain)
+    c = load_cycle("nedc")
+    ref = simulate(c, p, State(40e3 if powertrain == "hybrid" else 0.0, 3, 20.0), RuleBased(p))
+    n = c.n_steps
+    sig = np.linspace(0, 1, 5)
+    E = np.repeat(ref.rotor_energy_j[:-1], sig.size)
+    (E1, _, th1), cost, bad, s = step((E, np.repeat(ref.mode_prev[:-1], sig.size), np.repeat(ref.temp_powertrain_c[:-1], sig.size)),
+                                      (mode, np.tile(sig, n)),
+                                      (np.repeat(c.step_speed_m_s, sig.size), np.repeat(c.step_accel_m_s2, sig.size)), p)
+    ok = ~bad
+    if powertrain == "conventional" and mode != 3:
+        assert bad.all()
+        return
+    assert ok.sum() > 0.3 * ok.size
+    scale = np.abs(s["p_wheel_w"]).max()
+    assert np.abs(mech_residual(s)[ok]).max() < 1e-9 * scale
+    assert np.abs(heat_residual(s)[ok]).max() < 1e-9 * scale
+    # state update follows the flows
+    assert np.allclose((E1 - E)[ok], s["p_flywheel_w"][ok], atol=1e-9 * scale)
+    for key in ("p_brake_w", "p_cvt_loss_w", "p_clutch_loss_w", "p_final_drive_loss_w", "p_exhaust_w",
+                "p_spin_loss_w", "fuel_g"):
+        assert s[key][ok].min() >= -1e-9, key
+    assert np.all(cost[ok] == s["fuel_g"][ok])
+
+
+def test_rule_based_run_balances_and_no_infeasible_steps(params):
+    c = load_cycle("nedc")
+    tr = simulate(c, params, State(0.0, 3, 20.0), RuleBased(params))
+    assert tr.infeasible_steps == []
+    assert np.abs(mech_residual(tr.signals)).max() < 1e-8
+    assert set(np.unique(tr.mode)) == {1, 2, 3}
+    assert set(tr.signals) == set(SIGNALS)
+
+
+def test_stationary_flywheel_charged_by_braking_through_slipping_clutch(params):
+    J = params.flywheel.inertia_kg_m2 * params.flywheel.gear_ratio ** 2  # seen on the primary
+    for mode in (1, 3):
+        (E1, _, _), _, bad, s = step((0.0, mode, 80.0), (mode, 0.0), (10.0, -1.0), params)
+        assert not bad and E1 > 0.0
+        assert s["p_clutch_loss_w"] > 0.0 and s["p_brake_w"] > 0.0
+        # closed form: constant clutch torque T from rest over dt = 1 s gains T^2 / (2 J), loses as much in slip
+        w_in = 0.43 * 10.0 / 0.282 * 5.5
+        torque = (s["p_clutch_loss_w"] + s["p_flywheel_w"] + s["p_spin_loss_w"]) / w_in
+        assert E1 == pytest.approx(torque ** 2 / (2 * J), rel=1e-9)
+        assert s["p_clutch_loss_w"] == pytest.approx(float(E1), rel=1e-9)
+        assert abs(mech_residual(s)) < 1e-9
+
+
+def test_infeasible_cases(params):
+    # mode 1 with an empty rotor cannot drive; conventional has mode 3 only; sigma out of range
+    assert step((0.0, 1, 80.0), (1, 0.0), (10.0, 0.5), params)[2]
+    assert step((0.0, 3, 80.0), (1, 0.0), (0.0, 0.0), params.with_powertrain("conventional"))[2]
+    assert step((75e3, 2, 80.0), (2, 1.5), (10.0, 0.5), params)[2]
+    # mode 2 with a rotor below the engine's minimum on-load speed
+    assert step((1e3, 2, 80.0), (2, 0.5), (10.0, 0.5), params)[2]
+    # 80 kW at the wheels is beyond the engine
+    assert step((0.0, 3, 80.0), (3, 0.0), (30.0, 3.0), params)[2]
+    assert not step((75e3, 2, 80.0), (2, 0.5), (10.0, 0.5), params)[2]
+
+
+def test_engine_start_from_rotor_or_fuel(params):
+    (Ea, _, _), _, _, sa = step((75e3, 1, 80.0), (3, 0.0), (0.0, 0.0), params)
+    (Eb, _, _), _, _, sb = step((75e3, 3, 80.0), (3, 0.0), (0.0, 0.0), params)
+    assert float(Eb - Ea) == pytest.approx(params.engine.start_energy_j)
+    assert sa["fuel_g"] == pytest.approx(sb["fuel_g"])
+    (_, _, _), _, _, sc = step((0.0, 1, 80.0), (3, 0.0), (0.0, 0.0), params)  # empty rotor: fuel pays
+    extra_j = (sc["p_fuel_w"] - sb["p_fuel_w"]) * 1.0
+    assert extra_j == pytest.approx(params.engine.start_energy_j / params.engine.start_fuel_efficiency)
+    assert abs(mech_residual(sc)) < 1e-9
+
+
+def test_switch_penalty_table(tmp_path, plant_yaml_text):
+    from mhems.params import load_plant_params
+
+    text = plant_yaml_text.replace("    - [0.0, 0.0, 0.0]\n", "    - [0.0, .inf, 0.5]\n", 1)
+    (tmp_path / "p.yaml").write_text(text)
+    p = load_plant_params(tmp_path / "p.yaml")
+    _, cost, bad, s = step((75e3, 1, 80.0), (np.array([2, 3]), 0.0), (10.0, 0.2), p)
+    assert bad[0] and not bad[1]
+    assert cost[1] == pytest.approx(s["fuel_g"][1] + 0.5)
+
+
+def test_scalar_and_grid_calls_agree(params):
+    c = load_cycle("nedc")
+    k = 60
+    E = np.linspace(0, 150e3, 7)[:, None]
+    th = np.array([20.0, 50.0, 80.0])[None, :]
+    (E1, phi1, th1), cost, bad, _ = step((E, 1, th), (2, 0.4), (c.step_speed_m_s[k], c.step_accel_m_s2[k]), params)
+    assert E1.shape == (7, 3) and phi1.shape == (7, 3)
+    for i in range(7):
+        for j in range(3):
+            (e, _, t), cc, b, _ = step((E[i, 0], 1, th[0, j]), (2, 0.4), (c.step_speed_m_s[k], c.step_accel_m_s2[k]), params)
+            assert (float(e), float(t), bool(b)) == (E1[i, j], th1[i, j], bad[i, j])
