@@ -1,0 +1,123 @@
+# mhems: setup / test / bench / demo.
+#
+#   make setup   .venv with the pinned packages (requirements.lock), the project
+#                installed editable, and ros2_ws built with colcon into .venv
+#                (idempotent: stamp files under .stamps/, a no-op re-run takes ~1 s)
+#   make test    setup, then pytest -m "not bench" tests
+#   make bench   setup, then pytest -m bench -s tests, then every bench/*.py script
+#   make demo    setup, then .venv/bin/mhems demo $(DEMO_ARGS)
+#   make lock    re-resolve requirements.in in a throw-away venv -> requirements.lock
+#   make clean   remove .venv, the colcon build/install/log dirs, stamps, logs, caches
+#
+# Nothing has to be sourced: the interface package is installed into the venv prefix
+# (its libraries land in .venv/lib, which the ros-wheels-bootstrapper .pth puts on
+# LD_LIBRARY_PATH of every .venv/bin/python).
+
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DEFAULT_GOAL := help
+.DELETE_ON_ERROR:
+
+PYTHON ?= python3
+VENV := $(CURDIR)/.venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+STAMPS := $(CURDIR)/.stamps
+WS := $(CURDIR)/ros2_ws
+LOCK := requirements.lock
+CMAKE_FIX := $(CURDIR)/cmake/fix_wheel_exports.cmake
+
+PYTEST_TIMEOUT ?= 300
+BENCH_TIMEOUT ?= 3600
+PYTEST_ARGS ?=
+DEMO_ARGS ?=
+
+# --- environment of every command -------------------------------------------------
+# Fast DDS discovery must never leave the host.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+# rcl writes a log file per rclpy.init: keep them out of ~/.ros (tests use a temp dir).
+export ROS_LOG_DIR ?= $(CURDIR)/.ros_log
+# A bootstrap guard inherited from another venv's python would stop .venv/bin/python
+# from putting its own ROS libraries on LD_LIBRARY_PATH.
+unexport _ROS_WHEELS_BOOTSTRAP_COMPLETE
+export PIP_DISABLE_PIP_VERSION_CHECK := 1
+# This machine's pip config adds local file indexes; drop pip's per-package
+# "Location 'file:...' is ignored" warnings (sed keeps pip's exit status via pipefail).
+PIP_FILTER := sed -u "/^WARNING: Location 'file:/d"
+
+WS_SOURCES := $(shell find $(WS)/src -type f -not -path '*/__pycache__/*' -not -name '*.pyc' 2>/dev/null)
+PKG_INITS := $(wildcard $(CURDIR)/src/*/__init__.py $(CURDIR)/offline/*/__init__.py)
+
+# A venv removed by hand invalidates every stamp.
+ifeq ($(wildcard $(PY)),)
+  $(shell rm -rf $(STAMPS))
+endif
+
+.PHONY: help setup test bench demo lock clean
+
+help:
+	@sed -n '3,11p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# \{0,1\}//'
+
+setup: $(STAMPS)/ros2_ws $(STAMPS)/project
+
+# 1. venv + pinned packages. A changed lock rebuilds the venv from scratch (and so the
+#    workspace, which is installed into it).
+$(STAMPS)/venv: $(LOCK)
+	@echo "== creating $(VENV) from $(LOCK)"
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "need Python 3.11, got " + sys.version'
+	rm -rf $(VENV) $(WS)/build $(WS)/install $(STAMPS)
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q "$$(grep -E '^pip==' $(LOCK))" 2>&1 | $(PIP_FILTER)
+	$(PIP) install -q --no-deps -r $(LOCK) 2>&1 | $(PIP_FILTER)
+	$(PIP) check
+	@mkdir -p $(STAMPS) $(ROS_LOG_DIR)
+	@touch $@
+
+# 2. the project itself, editable (src/mhems, offline/mhems_offline). Re-done when
+#    pyproject.toml changes or a top-level package appears.
+$(STAMPS)/project: $(STAMPS)/venv pyproject.toml $(PKG_INITS)
+	@echo "== pip install -e . (no deps: they are in $(LOCK))"
+	$(PIP) install -q --no-deps --no-build-isolation -e . 2>&1 | $(PIP_FILTER)
+	@touch $@
+
+# 3. ros2_ws with colcon, installed into the venv prefix (merge install).
+#    -DCMAKE_PROJECT_INCLUDE fixes the wheels' broken CMake exports at configure time.
+$(STAMPS)/ros2_ws: $(STAMPS)/venv $(WS_SOURCES) $(CMAKE_FIX) Makefile
+	@echo "== colcon build ros2_ws -> $(VENV)"
+	cd $(WS) && env -u MAKEFLAGS -u MFLAGS -u MAKELEVEL $(VENV)/bin/colcon --log-base log \
+	  build --base-paths src --build-base build --install-base $(VENV) --merge-install \
+	  --event-handlers desktop_notification- status- \
+	  --cmake-args -DCMAKE_BUILD_TYPE=Release -DBUILD_TESTING=OFF \
+	    -DCMAKE_PREFIX_PATH=$(VENV) -DPython3_EXECUTABLE=$(PY) \
+	    -DCMAKE_PROJECT_INCLUDE=$(CMAKE_FIX)
+	cd / && $(PY) -c 'import mhems_interfaces.msg, mhems_interfaces.srv, mhems_ros, rclpy'
+	@touch $@
+
+test: setup
+	$(PY) -m pytest -m "not bench" --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS) tests
+
+# pytest exit code 5 (no bench test collected yet) is not a failure here. Then every
+# bench/*.py script, if that folder exists, is run with the venv python.
+bench: setup
+	@rc=0; $(PY) -m pytest -m bench -s --timeout=$(BENCH_TIMEOUT) $(PYTEST_ARGS) tests || rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make bench: no @pytest.mark.bench test collected"; rc=0; fi; \
+	exit $$rc
+	@shopt -s nullglob; for f in bench/*.py; do echo "== $(PY) $$f"; $(PY) "$$f"; done
+
+demo: setup
+	$(VENV)/bin/mhems demo $(DEMO_ARGS)
+
+# Re-resolve requirements.in from the index in a throw-away venv and write the lock.
+lock:
+	tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
+	$(PYTHON) -m venv "$$tmp/venv"; \
+	"$$tmp/venv/bin/python" -m pip install -q "$$(grep -E '^pip==' requirements.in)" 2>&1 | $(PIP_FILTER); \
+	"$$tmp/venv/bin/python" -m pip install -q -r requirements.in 2>&1 | $(PIP_FILTER); \
+	"$$tmp/venv/bin/python" -m pip check; \
+	"$$tmp/venv/bin/python" scripts/write_lock.py $(LOCK)
+
+clean:
+	rm -rf $(VENV) $(STAMPS) $(WS)/build $(WS)/install $(WS)/log $(CURDIR)/.ros_log \
+	  $(CURDIR)/.pytest_cache
+	find $(CURDIR) -path $(CURDIR)/.git -prune -o \
+	  \( -name __pycache__ -o -name '*.egg-info' \) -type d -print0 | xargs -0 rm -rf

@@ -1,0 +1,13 @@
+# Running statistics of a closed-loop emulation.
+std_msgs/Header header
+uint32 steps                  # steps taken so far
+uint32 n_steps                # steps in the cycle
+float64 rtf                   # achieved real-time factor (sim s per wall s) [-]
+float64 latency_ms_p50        # command latency median [ms]
+float64 latency_ms_p99        # command latency 99th percentile [ms]
+float64 latency_ms_max        # command latency maximum [ms]
+uint32 deadline_misses        # commands that arrived after their deadline
+uint32 fallback_steps         # steps that applied the fallback command
+uint32 policy_swaps           # accepted policy swaps
+float64 fuel_g                # fuel so far [g]
+bool finished                 # true when the cycle has finished

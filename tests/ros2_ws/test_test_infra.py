@@ -1,0 +1,61 @@
+"""The test infrastructure of tests/conftest.py itself (no rclpy needed)."""
+from __future__ import annotations
+
+import fcntl
+import os
+import time
+from pathlib import Path
+
+
+def test_environment_is_local_and_logs_are_temporary():
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    log_dir = Path(os.environ["ROS_LOG_DIR"])
+    assert log_dir.is_dir()
+    assert not str(log_dir).startswith(str(Path.home() / ".ros"))
+
+
+def test_domain_ids_are_in_range(ros_domain_id):
+    assert 0 <= ros_domain_id <= 101
+    assert os.environ["ROS_DOMAIN_ID"] == str(ros_domain_id)
+
+
+_seen: list[int] = []
+
+
+def test_domain_ids_differ_between_tests_a(ros_domain_id):
+    _seen.append(ros_domain_id)
+
+
+def test_domain_ids_differ_between_tests_b(ros_domain_id):
+    _seen.append(ros_domain_id)
+    assert len(set(_seen)) == len(_seen)
+
+
+def _make(shm: Path, base: str, old: bool = True, port: bool = False) -> list[Path]:
+    files = [shm / base, shm / f"{base}_el"]
+    if port:
+        files.append(shm / f"sem.{base}_mutex")
+    for f in files:
+        f.write_bytes(b"x")
+        if old:
+            t = time.time() - 60
+            os.utime(f, (t, t))
+    return files
+
+
+def test_shm_cleaner_removes_only_unlocked_old_segments(tmp_path, fastdds_shm_cleaner):
+    stale = _make(tmp_path, "fastrtps_0123456789abcdef")
+    stale_port = _make(tmp_path, "fastrtps_port7413", port=True)
+    busy = _make(tmp_path, "fastrtps_fedcba9876543210")
+    young = _make(tmp_path, "fastrtps_00000000000000aa", old=False)
+    other = tmp_path / "lttng-ust-wait-6"
+    other.write_bytes(b"x")
+
+    with open(busy[1], "rb") as held:  # a live owner holds the _el lock
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        removed = fastdds_shm_cleaner(tmp_path)
+
+    assert sorted(removed) == sorted(p.name for p in stale + stale_port)
+    assert not any(p.exists() for p in stale + stale_port)
+    assert all(p.exists() for p in busy + young)
+    assert other.exists()
