@@ -1,0 +1,43 @@
+"""MCAP bags of mhems runs, without ROS: write (as rosbag2 does), read, recover, inspect.
+
+>>> from mhems.bag import BagWriter, read_messages, schema_text      # doctest: +SKIP
+>>> with BagWriter("run.mcap", run_config={"policy": "p.npz"}) as bag:
+...     ch = bag.add_topic("/mhems/state", "mhems_interfaces/msg/PlantState")
+...     bag.write(ch, cdr_bytes, log_time_ns=t_ns, publish_time_ns=t_ns)
+>>> for log_ns, pub_ns, msg in read_messages("run.mcap", "/mhems/state"):
+...     print(msg.step, msg.fuel_total_g)
+
+``mhems bag info|export|plot|play|recover`` is :func:`mhems.bag.cli.main`.
+"""
+
+from __future__ import annotations
+
+from mhems.bag.errors import BagError, BagWriteError, SchemaNotFoundError
+from mhems.bag.reader import (
+    BagMessage,
+    RecoveryReport,
+    iter_messages,
+    read_messages,
+    read_metadata,
+    read_summary,
+    recover,
+)
+from mhems.bag.schema import schema_text
+from mhems.bag.writer import BagWriter, available_compressions, qos_profile_dict
+
+__all__ = [
+    "BagError",
+    "BagMessage",
+    "BagWriteError",
+    "BagWriter",
+    "RecoveryReport",
+    "SchemaNotFoundError",
+    "available_compressions",
+    "iter_messages",
+    "qos_profile_dict",
+    "read_messages",
+    "read_metadata",
+    "read_summary",
+    "recover",
+    "schema_text",
+]

@@ -1,0 +1,70 @@
+"""Export one topic of a bag to CSV: one column per scalar field (nested fields as dotted
+names, e.g. ``header.stamp.sec``), plus ``log_time_s`` and ``publish_time_s`` (Unix s)."""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from mhems.bag.errors import BagError
+from mhems.bag.reader import iter_messages
+
+__all__ = ["export_csv", "flatten"]
+
+_SCALARS = (bool, int, float, str)
+
+
+def flatten(msg: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """``(dotted_name, value)`` of every scalar field of a decoded message, in order.
+
+    Array and sequence fields are not scalar and are left out.
+    """
+    for name in getattr(msg, "__slots__", ()):
+        value = getattr(msg, name)
+        key = f"{prefix}{name}"
+        if isinstance(value, _SCALARS):
+            yield key, value
+        elif isinstance(value, (list, tuple, bytes, bytearray)) or hasattr(value, "shape"):
+            continue
+        else:
+            yield from flatten(value, key + ".")
+
+
+def export_csv(path: str | os.PathLike[str], topic: str, out: str | os.PathLike[str]) -> int:
+    """Write ``topic`` of the bag at ``path`` to the CSV file ``out``; returns the row count.
+
+    Booleans are written as 0/1, floats with ``repr`` precision (round-trip exact).
+
+    Raises
+    ------
+    BagError
+        If the bag cannot be read, the topic is not in it or ``out`` cannot be written.
+    """
+    out = Path(out)
+    messages = iter_messages(path, [topic])
+    rows = 0
+    try:
+        with out.open("w", newline="", encoding="utf-8") as f:
+            writer = csv.writer(f)
+            header: list[str] | None = None
+            for m in messages:
+                fields = list(flatten(m.msg))
+                if header is None:
+                    header = ["log_time_s", "publish_time_s", *(k for k, _ in fields)]
+                    writer.writerow(header)
+                writer.writerow(
+                    [
+                        f"{m.log_time_ns / 1e9:.9f}",
+                        f"{m.publish_time_ns / 1e9:.9f}",
+                        *(int(v) if isinstance(v, bool) else v for _, v in fields),
+                    ]
+                )
+                rows += 1
+            if header is None:
+                writer.writerow(["log_time_s", "publish_time_s"])
+    except OSError as exc:
+        raise BagError(f"{out}: cannot write CSV: {exc.strerror}") from None
+    return rows

@@ -1,0 +1,68 @@
+"""PNG of a closed-loop run from the PlantState topic: speed v, mode phi, split sigma,
+rotor energy E_r, powertrain temperature theta_p and cumulative fuel over sim time."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mhems.bag.errors import BagError
+from mhems.bag.reader import iter_messages
+
+__all__ = ["STATE_TOPIC", "plot_run"]
+
+STATE_TOPIC = "/mhems/state"
+
+_PANELS = (
+    ("speed_m_s", "v [m/s]", 1.0),
+    ("mode_applied", "phi [-]", 1.0),
+    ("sigma_applied", "sigma [-]", 1.0),
+    ("rotor_energy_j", "E_r [kJ]", 1e-3),
+    ("temp_powertrain_c", "theta_p [degC]", 1.0),
+    ("fuel_total_g", "fuel [g]", 1.0),
+)
+
+
+def plot_run(path: str | os.PathLike[str], out: str | os.PathLike[str], topic: str = STATE_TOPIC) -> int:
+    """Plot the PlantState messages of a bag to ``out`` (PNG); returns the number plotted.
+
+    The x axis is the sim time ``time_s`` of each message.
+
+    Raises
+    ------
+    BagError
+        If the bag cannot be read, the topic is missing or empty, or ``out`` cannot be
+        written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = ["time_s"] + [p[0] for p in _PANELS]
+    rows = [[float(getattr(m.msg, n)) for n in names] for m in iter_messages(path, [topic])]
+    if not rows:
+        raise BagError(f"{path}: topic {topic} has no messages to plot")
+    data = np.asarray(rows)
+    t = data[:, 0]
+    fig, axes = plt.subplots(len(_PANELS), 1, sharex=True, figsize=(9, 11), constrained_layout=True)
+    for i, (ax, (_name, label, scale)) in enumerate(zip(axes, _PANELS, strict=True)):
+        y = data[:, i + 1] * scale
+        if _name == "mode_applied":
+            ax.step(t, y, where="pre", lw=1.0)
+            ax.set_yticks([1, 2, 3])
+        else:
+            ax.plot(t, y, lw=1.0)
+        ax.set_ylabel(label)
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("sim time [s]")
+    axes[0].set_title(f"{Path(path).name}: {topic} ({len(rows)} messages)")
+    try:
+        fig.savefig(out, dpi=110)
+    except OSError as exc:
+        raise BagError(f"{out}: cannot write PNG: {exc.strerror}") from None
+    finally:
+        plt.close(fig)
+    return len(rows)

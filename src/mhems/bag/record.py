@@ -1,0 +1,68 @@
+"""Command line of the recorder node (``mhems_ros.recorder_node``), for launchers.
+
+Builds the ``--ros-args`` correctly: rcl parses each ``-p name:=value`` as YAML, so a JSON
+object must be passed as a single-quoted YAML string (a bare ``{...}`` is a YAML mapping
+and rcl refuses it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+__all__ = ["recorder_command", "yaml_string"]
+
+
+def yaml_string(text: str) -> str:
+    """``text`` as a single-quoted YAML scalar (for ``-p name:=VALUE``)."""
+    if "\n" in text:
+        raise ValueError("a -p value cannot contain a newline")
+    return "'" + text.replace("'", "''") + "'"
+
+
+def recorder_command(
+    output: str | os.PathLike[str],
+    *,
+    metadata: Mapping[str, Any] | None = None,
+    topics: Sequence[str] | None = None,
+    chunk_size_bytes: int | None = None,
+    compression: str | None = None,
+    flush_period_s: float | None = None,
+    python: str = sys.executable,
+) -> list[str]:
+    """``[python, -m, mhems_ros.recorder_node, --ros-args, -p ..., ...]``.
+
+    Parameters
+    ----------
+    output
+        The ``.mcap`` file to write.
+    metadata
+        Run configuration (stored as the ``mhems_run`` MCAP metadata record; non-string
+        values are stored as JSON).
+    topics, chunk_size_bytes, compression, flush_period_s
+        Recorder parameters; None keeps the node's default.
+
+    Examples
+    --------
+    >>> cmd = recorder_command("bags/run.mcap", metadata={"cycle": "nedc"})
+    >>> cmd[-1]
+    'metadata_json:=\\'{"cycle": "nedc"}\\''
+    """
+    params = [f"output:={yaml_string(os.fspath(output))}"]
+    if topics is not None:
+        params.append("topics:=[" + ", ".join(yaml_string(t) for t in topics) + "]")
+    if chunk_size_bytes is not None:
+        params.append(f"chunk_size_bytes:={int(chunk_size_bytes)}")
+    if compression is not None:
+        params.append(f"compression:={yaml_string(compression)}")
+    if flush_period_s is not None:
+        params.append(f"flush_period_s:={float(flush_period_s)!r}")
+    if metadata is not None:
+        params.append(f"metadata_json:={yaml_string(json.dumps(dict(metadata)))}")
+    cmd = [python, "-m", "mhems_ros.recorder_node", "--ros-args"]
+    for p in params:
+        cmd += ["-p", p]
+    return cmd
