@@ -39,7 +39,10 @@ class Trajectory:
         return float(np.sum(self.signals["fuel_g"]))
 
     @property
-    def fuel_l_per_100km(self) -> float:
+    def fuel_l_per_100km(self) -> float | None:
+        """Volume per distance [l/100 km]; None for a cycle that does not move."""
+        if self.cycle.distance_km <= 0.0:
+            return None
         return self.fuel_g / 1000.0 / self.fuel_density_kg_l / self.cycle.distance_km * 100.0
 
     @property
@@ -56,7 +59,7 @@ class Trajectory:
         return {
             "cycle": self.cycle.name,
             "fuel_g": round(self.fuel_g, 4),
-            "fuel_l_per_100km": round(self.fuel_l_per_100km, 4),
+            "fuel_l_per_100km": None if self.fuel_l_per_100km is None else round(self.fuel_l_per_100km, 4),
             "distance_km": round(self.cycle.distance_km, 4),
             "warmup_s": self.warmup_s,
             "infeasible_steps": len(self.infeasible_steps),

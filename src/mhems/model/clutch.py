@@ -5,7 +5,7 @@ import math
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def charge_slow_rotor(torque_nm, w_fast, w_slow0, inertia, energy_cap_j, dt):
     """Torque-limited charge of a slower rotor through a slipping clutch over ``dt``.
 

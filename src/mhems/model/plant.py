@@ -52,7 +52,7 @@ class State(NamedTuple):
     temp_powertrain_c: float
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _recuperate(p_avail_w, w_out, w_p0, e0, spin_w, mu_t, P):
     """Take braking power ``p_avail_w`` (> 0, at the CVT output) into the rotor.
 
@@ -89,7 +89,7 @@ def _recuperate(p_avail_w, w_out, w_p0, e0, spin_w, mu_t, P):
     return p_sec, p_sec - p_prim, slip_j / dt, gain, ratio
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen, s):
     """One step of the plant for one (x, u, w); fills the signal vector ``s`` (length NSIG).
 
@@ -257,7 +257,7 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
     return e1, theta1, fuel_g + penalty, infeasible
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _step_many(e, phi_pre, theta, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen,
                out_e, out_theta, out_cost, out_inf, out_sig):
     for i in range(e.shape[0]):

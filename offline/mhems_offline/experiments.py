@@ -1,0 +1,412 @@
+"""Reproduction of the paper's Section VI: 4 settings x 5 public cycles, plus without theta.
+
+One DP solve serves both starts of a powertrain (the backward sweep does not depend on
+x(0)): per cycle there are three solves, hybrid with theta (-> hybrid-cold, hybrid-warm),
+conventional with theta (-> conventional-cold, conventional-warm) and the hybrid warm model
+without theta, whose policy is run on the cold plant from the cold start. The solves run in
+parallel processes (one numba thread each when several run at once).
+
+Outputs (``run_paper``): ``results.csv``, ``results.md`` (ours beside the paper's figures),
+``fig6.png`` and ``fig7.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from mhems.cycles import MISSING, PAPER_CYCLES, load_cycle
+from mhems.params import load_plant_params
+from mhems.settings import get_setting
+
+#: The paper's Section VI figures (DESIGN.md sec. 4), shown beside ours.
+PAPER = {
+    "cold_increase_conventional_pct": "5.0 - 12.0 %",
+    "cold_increase_hybrid_pct": "8.9 - 29.4 %",
+    "saving_warm_pct": "20.2 - 40.6 % (urban EHV, JC08, CADC 32.6 - 40.6 %; NEDC, FTP-75, WLTP 20.2 - 24.8 %)",
+    "saving_cold_pct": "14.7 - 31.4 %",
+    "saving_lost_points": "3.5 - 9.2 points",
+    "warmup_hybrid_vs_conventional": "about 30 % longer (NEDC)",
+    "engine_only_s": "about 160 s (NEDC, hybrid cold)",
+    "no_theta_extra_pct": "negligible",
+}
+PAPER_URBAN = ("jc08", "cadc_urban")  # with the missing EHV: the paper's urban cycles
+LABELS = {"nedc": "NEDC", "ftp75": "FTP-75", "jc08": "JC08", "wltc_class3b_lmh": "WLTP l+m+h",
+          "cadc_urban": "CADC urban", "ehv": "EHV"}
+SETTINGS = ("conventional-cold", "conventional-warm", "hybrid-cold", "hybrid-warm")
+
+
+@dataclass
+class Task:
+    cycle: str
+    powertrain: str
+    with_theta: bool
+    settings: tuple[str, ...]
+    cost: float = 0.0
+
+
+@dataclass
+class PaperResult:
+    runs: list[dict[str, Any]]
+    per_cycle: list[dict[str, Any]]
+    overall: dict[str, Any]
+    wall_s: float
+    files: dict[str, str] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"runs": self.runs, "per_cycle": self.per_cycle, "overall": self.overall,
+                "paper": PAPER, "wall_s": round(self.wall_s, 3), "files": self.files}
+
+
+def _tasks(cycles: tuple[str, ...], grids) -> list[Task]:
+    out = []
+    n_e, n_t, n_s = grids.energy_j.size, grids.temp_c.size, grids.sigma.size
+    for c in cycles:
+        n = load_cycle(c).n_steps
+        out.append(Task(c, "hybrid", True, ("hybrid-cold", "hybrid-warm"), n * n_e * n_t * (n_s + 2) * 2))
+        out.append(Task(c, "conventional", True, ("conventional-cold", "conventional-warm"), n * n_t))
+        out.append(Task(c, "hybrid", False, ("hybrid-cold",), n * n_e * (n_s + 2) * 2))
+    return sorted(out, key=lambda t: -t.cost)  # longest first: better load balance
+
+
+def _trace(tr) -> dict[str, list]:
+    return {"t": tr.cycle.time_s[:-1].tolist(), "v_kmh": (tr.cycle.step_speed_m_s * 3.6).tolist(),
+            "mode": tr.mode.tolist(), "sigma": tr.sigma.tolist(),
+            "e_kj": (tr.rotor_energy_j[:-1] / 1000.0).tolist(), "theta_c": tr.temp_powertrain_c[:-1].tolist()}
+
+
+def _worker_init(threads: int) -> None:
+    import numba
+
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+
+
+def _run_task(task: Task, params_path: str | None, grids, store_cache: bool, want_traces: bool) -> list[dict]:
+    """Solve one task; one record per setting (summary + optional NEDC trace)."""
+    from mhems_offline import cache
+    from mhems_offline.problem import DPProblem
+    from mhems_offline.solver import solve
+
+    params = load_plant_params(params_path)
+    cycle = load_cycle(task.cycle)
+    first = DPProblem(cycle, get_setting(task.settings[0]), params, grids, task.with_theta)
+    res0 = solve(first)
+    out = []
+    out_res = []
+    for name in task.settings:
+        res = res0 if name == task.settings[0] else res0.for_setting(get_setting(name))
+        out_res.append(res)
+        rec = res.summary()
+        tr = res.trajectory
+        rec["engine_only_s"] = _first_rotor_traction_s(tr)
+        if store_cache:
+            p = cache.store(res)
+            rec["policy_file"] = str(p)
+            rec["policy_bytes"] = p.stat().st_size
+        if want_traces and task.with_theta and task.cycle == "nedc":
+            rec["trace"] = _trace(tr)
+        out.append(rec)
+    if task.powertrain == "hybrid" and task.with_theta and len(out) == 2:
+        # does the cold start's E_r join the warm start's trajectory? (Fig. 7, Sec. VI-B)
+        e_cold = res0.trajectory.rotor_energy_j
+        e_warm = out_res[-1].trajectory.rotor_energy_j if out_res else None
+        if e_warm is not None:
+            n0 = min(300, e_cold.size - 1)
+            out[0]["e_mean_abs_diff_vs_warm_kj"] = float(np.mean(np.abs(e_cold[n0:] - e_warm[n0:])) / 1000.0)
+    return out
+
+
+def _first_rotor_traction_s(tr) -> float | None:
+    """First time the rotor helps propel the car (mode 1 with traction, or mode 2) [s].
+
+    Mode 1 at standstill is only "engine off" (start-stop), not flywheel driving, so it
+    does not count: this is the end of the paper's "engine driving only" phase (Fig. 7).
+    """
+    m = np.asarray(tr.mode)
+    hit = np.flatnonzero(((m == 1) & (tr.signals["p_wheel_w"] > 0.0)) | (m == 2))
+    return float(tr.cycle.time_s[hit[0]]) if hit.size else None
+
+
+def _pct(a: float | None, b: float | None) -> float | None:
+    """100 (a - b) / b."""
+    if a is None or b is None or not b:
+        return None
+    return 100.0 * (a - b) / b
+
+
+def _saving(conv: float | None, hyb: float | None) -> float | None:
+    """100 (conventional - hybrid) / conventional."""
+    if conv is None or hyb is None or not conv:
+        return None
+    return 100.0 * (conv - hyb) / conv
+
+
+def _derive(runs: list[dict], cycles: tuple[str, ...]) -> tuple[list[dict], dict]:
+    by = {(r["cycle"], r["setting"], r["with_theta"]): r for r in runs}
+    rows = []
+    for c in cycles:
+        f = {s: by.get((c, s, True), {}).get("fuel_g") for s in SETTINGS}
+        nt = by.get((c, "hybrid-cold", False), {})
+        w = {s: by.get((c, s, True), {}).get("warmup_s") for s in SETTINGS}
+        row = {
+            "cycle": c, **{f"fuel_g[{s}]": f[s] for s in SETTINGS},
+            **{f"l_per_100km[{s}]": by.get((c, s, True), {}).get("fuel_l_per_100km") for s in SETTINGS},
+            "cold_increase_conventional_pct": _pct(f["conventional-cold"], f["conventional-warm"]),
+            "cold_increase_hybrid_pct": _pct(f["hybrid-cold"], f["hybrid-warm"]),
+            # fuel saving of the hybrid = (conventional - hybrid) / conventional
+            "saving_warm_pct": _saving(f["conventional-warm"], f["hybrid-warm"]),
+            "saving_cold_pct": _saving(f["conventional-cold"], f["hybrid-cold"]),
+            **{f"warmup_s[{s}]": w[s] for s in ("conventional-cold", "hybrid-cold")},
+            "warmup_hybrid_vs_conventional_pct": _pct(w["hybrid-cold"], w["conventional-cold"]),
+            "engine_only_s": by.get((c, "hybrid-cold", True), {}).get("engine_only_s"),
+            "e_mean_abs_diff_vs_warm_kj": by.get((c, "hybrid-cold", True), {}).get("e_mean_abs_diff_vs_warm_kj"),
+            "n_steps": load_cycle(c).n_steps,
+            "fuel_g[hybrid-cold, no theta]": nt.get("fuel_g"),
+            "no_theta_extra_pct": _pct(nt.get("fuel_g"), f["hybrid-cold"]),
+            "no_theta_extra_vs_dp_pct": _pct(nt.get("fuel_g"), by.get((c, "hybrid-cold", True), {}).get("dp_fuel_g")),
+        }
+        if row["saving_warm_pct"] is not None and row["saving_cold_pct"] is not None:
+            row["saving_lost_points"] = row["saving_warm_pct"] - row["saving_cold_pct"]
+        else:
+            row["saving_lost_points"] = None
+        rows.append(row)
+
+    def rng(key: str, sub: tuple[str, ...] | None = None) -> list[float] | None:
+        v = [r[key] for r in rows if r.get(key) is not None and (sub is None or r["cycle"] in sub)]
+        return [min(v), max(v)] if v else None
+
+    overall = {k: rng(k) for k in ("cold_increase_conventional_pct", "cold_increase_hybrid_pct",
+                                   "saving_warm_pct", "saving_cold_pct", "saving_lost_points",
+                                   "no_theta_extra_pct", "warmup_hybrid_vs_conventional_pct")}
+    overall["saving_warm_pct_urban"] = rng("saving_warm_pct", PAPER_URBAN)
+    overall["saving_warm_pct_other"] = rng("saving_warm_pct", tuple(c for c in cycles if c not in PAPER_URBAN))
+    return rows, overall
+
+
+def _fmt(x: Any, nd: int = 1, unit: str = "") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{x:.{nd}f}{unit}"
+
+
+def _warm(x: float | None, row: dict) -> str:
+    return f"not reached in {row['n_steps']} s" if x is None else f"{x:.0f} s"
+
+
+def _fmt_rng(r: list[float] | None, nd: int = 1, unit: str = " %") -> str:
+    return "-" if r is None else f"{r[0]:.{nd}f} - {r[1]:.{nd}f}{unit}"
+
+
+def write_csv(path: Path, runs: list[dict]) -> None:
+    cols = ["cycle", "setting", "powertrain", "with_theta", "fuel_g", "fuel_l_per_100km", "dp_model", "dp_fuel_g",
+            "forward_minus_dp_pct", "warmup_s", "engine_only_s", "solve_s", "states_per_stage", "controls",
+            "infeasible_steps", "dead_states", "distance_km"]
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for r in runs:
+            w.writerow(["" if r.get(c) is None else r.get(c) for c in cols])
+        for m in MISSING:
+            w.writerow([m] + ["not public"] + [""] * (len(cols) - 2))
+
+
+def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> None:
+    rows, ov = res.per_cycle, res.overall
+    L = ["# Paper reproduction (Section VI)", "",
+         "Fuel from the forward simulation of each DP policy on its plant (the DP's own optimum is in "
+         "results.csv as `dp_fuel_g`). Our plant stands in for the paper's unpublished model [24], so the "
+         "numbers differ; the directions are what must hold (docs/DP.md).", "",
+         "## Fuel per run", "",
+         "| cycle | conv. cold | conv. warm | hybrid cold | hybrid warm | hybrid cold, no theta |",
+         "|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = []
+        for s in SETTINGS:
+            cells.append(f"{_fmt(r[f'fuel_g[{s}]'])} g / {_fmt(r[f'l_per_100km[{s}]'], 2)} l")
+        nt = r["fuel_g[hybrid-cold, no theta]"]
+        cells.append(f"{_fmt(nt)} g")
+        L.append(f"| {LABELS.get(r['cycle'], r['cycle'])} | " + " | ".join(cells) + " |")
+    for m in MISSING:
+        L.append(f"| {LABELS.get(m, m)} | not public | not public | not public | not public | not public |")
+    L += ["", "## Figures beside the paper's", "",
+          "| cycle | cold increase conv. | cold increase hybrid | saving warm | saving cold | saving lost "
+          "| warm-up conv. cold | warm-up hybrid cold | hybrid vs conv. warm-up | first flywheel traction (hybrid cold) "
+          "| no-theta extra fuel |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        L.append(f"| {LABELS.get(r['cycle'], r['cycle'])} | {_fmt(r['cold_increase_conventional_pct'], 1, ' %')} "
+                 f"| {_fmt(r['cold_increase_hybrid_pct'], 1, ' %')} | {_fmt(r['saving_warm_pct'], 1, ' %')} "
+                 f"| {_fmt(r['saving_cold_pct'], 1, ' %')} | {_fmt(r['saving_lost_points'], 1, ' pt')} "
+                 f"| {_warm(r['warmup_s[conventional-cold]'], r)} | {_warm(r['warmup_s[hybrid-cold]'], r)} "
+                 f"| {_fmt(r['warmup_hybrid_vs_conventional_pct'], 0, ' %')} | {_fmt(r['engine_only_s'], 0, ' s')} "
+                 f"| {_fmt(r['no_theta_extra_pct'], 3, ' %')} |")
+    for m in MISSING:
+        L.append(f"| {LABELS.get(m, m)} | " + " | ".join(["not public"] * 10) + " |")
+    L += ["", "| figure | ours | paper |", "|---|---|---|",
+          f"| cold-start fuel increase, conventional | {_fmt_rng(ov['cold_increase_conventional_pct'])} "
+          f"| {PAPER['cold_increase_conventional_pct']} |",
+          f"| cold-start fuel increase, hybrid | {_fmt_rng(ov['cold_increase_hybrid_pct'])} "
+          f"| {PAPER['cold_increase_hybrid_pct']} |",
+          f"| fuel saving, warm start | {_fmt_rng(ov['saving_warm_pct'])} (JC08, CADC "
+          f"{_fmt_rng(ov['saving_warm_pct_urban'])}; others {_fmt_rng(ov['saving_warm_pct_other'])}) "
+          f"| {PAPER['saving_warm_pct']} |",
+          f"| fuel saving, cold start | {_fmt_rng(ov['saving_cold_pct'])} | {PAPER['saving_cold_pct']} |",
+          f"| saving lost by the cold start | {_fmt_rng(ov['saving_lost_points'], 1, ' points')} "
+          f"| {PAPER['saving_lost_points']} |",
+          f"| warm-up time, hybrid vs conventional | {_fmt_rng(ov['warmup_hybrid_vs_conventional_pct'], 0)} "
+          f"longer | {PAPER['warmup_hybrid_vs_conventional']} |"]
+    nedc = next((r for r in rows if r["cycle"] == "nedc"), None)
+    if nedc:
+        L.append(f"| hybrid cold NEDC: engine driving only until (first flywheel traction) "
+                 f"| {_fmt(nedc['engine_only_s'], 0, ' s')} | {PAPER['engine_only_s']} |")
+        L.append(f"| hybrid cold NEDC: E_r joins the warm-start trajectory (mean abs. difference after 300 s) "
+                 f"| {_fmt(nedc['e_mean_abs_diff_vs_warm_kj'], 1, ' kJ')} of 150 kJ | converges (Fig. 7) |")
+    L += [f"| EMS without theta: extra fuel on the cold plant | {_fmt_rng(ov['no_theta_extra_pct'], 3)} "
+          f"| {PAPER['no_theta_extra_pct']} |", "",
+          f"EHV ({MISSING.get('ehv', 'missing')}): not public, not reproduced.", "",
+          f"Wall time of all solves: {res.wall_s:.1f} s.", ""]
+    path.write_text("\n".join(L))
+
+
+def plot_fig6(path: Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [r["cycle"] for r in rows] + list(MISSING)
+    x = np.arange(len(names))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    wd = 0.2
+    for i, s in enumerate(SETTINGS):
+        vals = [r[f"l_per_100km[{s}]"] or 0.0 for r in rows] + [0.0] * len(MISSING)
+        ax1.bar(x + (i - 1.5) * wd, vals, wd, label=s)
+    ax1.set_ylabel("fuel [l/100 km]")
+    ax1.legend(fontsize=8, ncol=2)
+    for i, key, lab in ((0, "saving_warm_pct", "warm start"), (1, "saving_cold_pct", "cold start")):
+        vals = [r[key] or 0.0 for r in rows] + [0.0] * len(MISSING)
+        ax2.bar(x + (i - 0.5) * 0.35, vals, 0.35, label=lab)
+    ax2.set_ylabel("fuel saving of the hybrid [%]")
+    ax2.legend(fontsize=8)
+    for j, m in enumerate(MISSING):
+        for ax in (ax1, ax2):
+            ax.text(len(rows) + j, 0.5 * (ax.get_ylim()[1]), "not public", ha="center", rotation=90, fontsize=8)
+    ax2.set_xticks(x, [LABELS.get(n, n) for n in names])
+    fig.suptitle("Fig. 6: cold-start impact on fuel (top) and on the fuel saving potential (bottom)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_fig7(path: Path, traces: dict[str, dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(5, 1, figsize=(10, 10), sharex=True)
+    keys = (("v_kmh", "v [km/h]"), ("mode", "phi [-]"), ("sigma", "sigma [-]"), ("e_kj", "E_r [kJ]"),
+            ("theta_c", "theta_p [C]"))
+    styles = {"hybrid-cold": "-", "hybrid-warm": "--", "conventional-cold": ":"}
+    for name, tr in traces.items():
+        for ax, (k, lab) in zip(axes, keys):
+            if k == "v_kmh" and name != next(iter(traces)):
+                continue
+            if k in ("e_kj", "sigma", "mode") and name.startswith("conventional") and k != "mode":
+                continue
+            y = np.asarray(tr[k], dtype=float)
+            if k == "sigma":
+                y = np.where(np.asarray(tr["mode"]) == 2, y, np.nan)
+            ax.plot(tr["t"], y, styles.get(name, "-"), lw=1, label=name, drawstyle="steps-post" if k == "mode" else None)
+            ax.set_ylabel(lab)
+    axes[1].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("Fig. 7: NEDC, DP-optimal EMS (sigma shown in mode 2 only)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_path: str | None = None,
+              grids=None, cycles: tuple[str, ...] = PAPER_CYCLES, store_cache: bool = True,
+              progress: Callable[[int, int], None] | None = None) -> PaperResult:
+    """Run the reproduction and write results.csv, results.md, fig6.png, fig7.png into ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir
+        Output directory (created).
+    jobs
+        Parallel solver processes (default: the number of cores). With several, each uses
+        ``cores // jobs`` numba threads; with 1 the solves run here with every thread.
+    params_path, grids
+        Plant parameter YAML and DP grids (defaults: params/plant.yaml, params/dp.yaml).
+    cycles
+        Cycles to run (default the paper's five public ones).
+    store_cache
+        Also store every policy in the policy cache (``mhems_offline.cache``).
+    progress
+        ``progress(tasks_done, tasks_total)``.
+
+    Raises
+    ------
+    CycleError, ParameterError, ProblemError
+        Before any solve starts, for a bad cycle, parameter or grid.
+    """
+    from mhems_offline.problem import DPProblem, load_dp_grids
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    grids = grids if grids is not None else load_dp_grids()
+    params = load_plant_params(params_path)
+    for c in cycles:  # fail before the pool starts
+        cy = load_cycle(c)
+        for s in SETTINGS:
+            DPProblem(cy, get_setting(s), params, grids, True)
+    tasks = _tasks(tuple(cycles), grids)
+    cores = os.cpu_count() or 1
+    jobs = max(1, min(jobs or cores, len(tasks)))
+    t0 = time.perf_counter()
+    runs: list[dict] = []
+    if progress:
+        progress(0, len(tasks))
+    if jobs == 1:
+        for i, t in enumerate(tasks):
+            runs += _run_task(t, params_path, grids, store_cache, True)
+            if progress:
+                progress(i + 1, len(tasks))
+    else:
+        ctx = mp.get_context("spawn")  # numba's thread pool is not fork-safe
+        with ctx.Pool(jobs, initializer=_worker_init, initargs=(max(1, cores // jobs),)) as pool:
+            pending = [pool.apply_async(_run_task, (t, params_path, grids, store_cache, True)) for t in tasks]
+            for i, p in enumerate(pending):
+                runs += p.get()
+                if progress:
+                    progress(i + 1, len(tasks))
+    wall = time.perf_counter() - t0
+    traces = {r["setting"]: r.pop("trace") for r in runs if "trace" in r}
+    order = {c: i for i, c in enumerate(cycles)}
+    runs.sort(key=lambda r: (order[r["cycle"]], not r["with_theta"], SETTINGS.index(r["setting"])))
+    rows, overall = _derive(runs, tuple(cycles))
+    res = PaperResult(runs, rows, overall, wall)
+    files = {"csv": out / "results.csv", "md": out / "results.md", "fig6": out / "fig6.png", "fig7": out / "fig7.png"}
+    write_csv(files["csv"], runs)
+    write_markdown(files["md"], res, tuple(cycles))
+    plot_fig6(files["fig6"], rows)
+    sel = {k: traces[k] for k in ("hybrid-cold", "hybrid-warm", "conventional-cold") if k in traces}
+    if sel:
+        plot_fig7(files["fig7"], sel)
+    else:
+        files.pop("fig7")
+    res.files = {k: str(v) for k, v in files.items()}
+    (out / "results.json").write_text(json.dumps(res.to_json(), indent=2))
+    return res

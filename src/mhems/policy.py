@@ -1,0 +1,443 @@
+"""DP policy files: format, save / load / validate, and the per-step lookup.
+
+A policy is the optimal-control map u*(k, E_r, phi_pre[, theta_p]) of one DP solve
+(``mhems_offline``), stored as indices into a small control table. The EMS node calls
+``Policy.lookup`` on every step, so a lookup is pure Python arithmetic on precomputed
+constants: no file I/O, no numpy call, no allocation beyond the returned tuple.
+
+File format (version 1; docs/DP.md)
+-----------------------------------
+A ZIP archive in numpy ``.npz`` layout (members ``<name>.npy``, LZMA-compressed; readable
+with ``numpy.load(path, allow_pickle=False)``):
+
+==================  ========  =============================================================
+member              dtype     content
+==================  ========  =============================================================
+``metadata``        str (0-d) JSON object, keys below
+``control_map``     uint8     (n_steps, n_E, n_pre, n_theta) with theta, (n_steps, n_E, n_pre)
+                              without; index into the control table, 255 = no feasible control
+``control_mode``    uint8     (n_ctrl,) mode phi of each control (1, 2, 3)
+``control_sigma``   float64   (n_ctrl,) power split sigma of each control
+``energy_axis_j``   float64   (n_E,) rotor-energy grid [J], strictly increasing
+``mode_prev_axis``  uint8     (n_pre,) phi_pre values of the map's third axis
+``temp_axis_c``     float64   (n_theta,) temperature grid [degC] (without theta: [theta_op])
+==================  ========  =============================================================
+
+Metadata keys: ``format`` ("mhems-policy"), ``format_version`` (1), ``setting``,
+``powertrain``, ``with_theta``, ``cycle``, ``cycle_sha256``, ``cycle_n_steps``,
+``params_sha256``, ``params_source``, ``grids``, ``lookup`` ("nearest"), ``solver``,
+``solver_version``, ``created_utc``, ``dp_fuel_g`` and, when the solver ran its forward
+simulation, ``summary`` (its figures).
+
+Lookup rule
+-----------
+Nearest grid point in E_r and in theta_p (a state half-way between two points takes the
+upper one), phi_pre exact, states beyond a grid clamped to its end. A stored 255 ("no
+feasible control at this grid point") returns engine driving (3, 0.0), the one mode that
+needs no stored energy. A step outside 0..n_steps-1 or a phi_pre that is not on the
+map's axis raises ``PolicyError``.
+
+Example
+-------
+>>> from mhems.policy import load_policy                     # doctest: +SKIP
+>>> pol = load_policy("nedc-hybrid-cold.npz", expect_cycle_sha256=cycle.sha256)
+>>> pol.lookup(0, 0.0, 3, 20.0)
+(3, 0.0)
+"""
+
+from __future__ import annotations
+
+import bisect
+import datetime as _dt
+import hashlib
+import io
+import json
+import lzma
+import os
+import zipfile
+import zlib
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from mhems.errors import PolicyError
+
+FORMAT = "mhems-policy"
+FORMAT_VERSION = 1
+NO_CONTROL = 255
+#: Control returned where the map holds NO_CONTROL: engine driving.
+FALLBACK_CONTROL = (3, 0.0)
+_MEMBERS = ("metadata", "control_map", "control_mode", "control_sigma", "energy_axis_j",
+            "mode_prev_axis", "temp_axis_c")
+_REQUIRED_META = ("format", "format_version", "setting", "powertrain", "with_theta", "cycle",
+                  "cycle_sha256", "cycle_n_steps", "params_sha256", "grids", "solver_version",
+                  "created_utc")
+
+
+def _short(h: str | None) -> str:
+    return (h or "?")[:12]
+
+
+class _Axis:
+    """Nearest-index lookup on one grid axis (arithmetic when uniform, else bisection)."""
+
+    __slots__ = ("values", "lo", "step", "imax", "uniform", "mids")
+
+    def __init__(self, values: np.ndarray):
+        v = [float(x) for x in values]
+        self.values = v
+        self.lo = v[0]
+        self.imax = len(v) - 1
+        d = np.diff(values) if len(v) > 1 else np.array([1.0])
+        self.uniform = bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0))
+        self.step = float(d[0])
+        self.mids = [0.5 * (a + b) for a, b in zip(v, v[1:])]
+
+    def nearest(self, x: float) -> int:
+        if self.uniform:
+            r = (x - self.lo) / self.step + 0.5
+            if not r > 0.0:  # also NaN -> 0
+                return 0
+            i = int(r)
+            return i if i < self.imax else self.imax
+        return bisect.bisect_right(self.mids, x)
+
+
+class Policy:
+    """An optimal-control map with its control table, grid axes and metadata.
+
+    Parameters
+    ----------
+    control_map : ndarray of uint8
+        (n_steps, n_E, n_pre, n_theta) with theta, (n_steps, n_E, n_pre) without.
+    control_mode, control_sigma : ndarray
+        The control table: (mode, sigma) of each index.
+    energy_axis_j, mode_prev_axis, temp_axis_c : ndarray
+        Grid axes of the map (``temp_axis_c`` is informative when without theta).
+    metadata : dict
+        See the module docstring; ``with_theta`` must agree with the map's rank.
+    sha256 : str, optional
+        Hash of the file bytes (set by ``load_policy`` and ``save``).
+
+    Raises
+    ------
+    PolicyError
+        If the arrays are inconsistent with each other or with the metadata.
+    """
+
+    def __init__(self, control_map: np.ndarray, control_mode: np.ndarray, control_sigma: np.ndarray,
+                 energy_axis_j: np.ndarray, mode_prev_axis: np.ndarray, temp_axis_c: np.ndarray,
+                 metadata: dict[str, Any], sha256: str | None = None, *, where: str = "policy"):
+        self.control_map = np.ascontiguousarray(control_map)
+        self.control_mode = np.asarray(control_mode, dtype=np.uint8)
+        self.control_sigma = np.asarray(control_sigma, dtype=np.float64)
+        self.energy_axis_j = np.asarray(energy_axis_j, dtype=np.float64)
+        self.mode_prev_axis = np.asarray(mode_prev_axis, dtype=np.uint8)
+        self.temp_axis_c = np.asarray(temp_axis_c, dtype=np.float64)
+        self.metadata = dict(metadata)
+        self._sha256 = sha256
+        _validate(self, where)
+        self.control_map.flags.writeable = False
+        m = self.control_map
+        self._n_steps = int(m.shape[0])
+        self._with_theta = m.ndim == 4
+        st = [s // m.itemsize for s in m.strides]
+        self._s_k, self._s_e, self._s_p = st[0], st[1], st[2]
+        self._s_t = st[3] if self._with_theta else 0
+        self._buf = memoryview(m.reshape(-1))
+        self._e = _Axis(self.energy_axis_j)
+        self._t = _Axis(self.temp_axis_c)
+        pre = [-1] * 4
+        for i, p in enumerate(self.mode_prev_axis):
+            pre[int(p)] = i * self._s_p
+        self._pre_off = tuple(pre)
+        table = [FALLBACK_CONTROL] * 256
+        for i, (md, sg) in enumerate(zip(self.control_mode, self.control_sigma)):
+            table[i] = (int(md), float(sg))
+        self._table = tuple(table)
+
+    # --- identity ------------------------------------------------------------------
+    @property
+    def sha256(self) -> str | None:
+        """SHA-256 of the policy file's bytes (None for a policy never saved or loaded)."""
+        return self._sha256
+
+    @property
+    def with_theta(self) -> bool:
+        return self._with_theta
+
+    @property
+    def n_steps(self) -> int:
+        return self._n_steps
+
+    @property
+    def cycle_name(self) -> str:
+        return str(self.metadata["cycle"])
+
+    @property
+    def cycle_sha256(self) -> str:
+        return str(self.metadata["cycle_sha256"])
+
+    @property
+    def params_sha256(self) -> str:
+        return str(self.metadata["params_sha256"])
+
+    @property
+    def setting(self) -> str:
+        return str(self.metadata["setting"])
+
+    @property
+    def powertrain(self) -> str:
+        return str(self.metadata["powertrain"])
+
+    @property
+    def controls(self) -> list[tuple[int, float]]:
+        return [(int(m), float(s)) for m, s in zip(self.control_mode, self.control_sigma)]
+
+    def __repr__(self) -> str:
+        return (f"Policy(setting={self.setting!r}, cycle={self.cycle_name!r}, with_theta={self.with_theta}, "
+                f"map={self.control_map.shape}, sha256={_short(self._sha256)})")
+
+    # --- the hot path ---------------------------------------------------------------
+    def lookup(self, k: int, rotor_energy_j: float, mode_prev: int, temp_c: float = 80.0) -> tuple[int, float]:
+        """Optimal (mode, sigma) at step ``k`` for the state (E_r, phi_pre, theta_p).
+
+        Nearest grid point in E_r and theta_p (clamped), phi_pre exact; ``temp_c`` is not
+        used by a policy without theta.
+
+        Raises
+        ------
+        PolicyError
+            If ``k`` is outside the map or ``mode_prev`` is not on its phi_pre axis.
+        """
+        if not 0 <= k < self._n_steps:
+            raise PolicyError(f"step {k} is beyond the policy's map (steps 0..{self._n_steps - 1} of cycle "
+                              f"{self.metadata.get('cycle')!r})")
+        try:
+            off = self._pre_off[mode_prev]
+        except (IndexError, TypeError):
+            off = -1
+        if off < 0:
+            raise PolicyError(f"previous mode {mode_prev!r} is not on the policy's phi_pre axis "
+                              f"{[int(p) for p in self.mode_prev_axis]}")
+        # nearest grid index, inlined for the uniform axes (the common case)
+        ea = self._e
+        if ea.uniform:
+            r = (rotor_energy_j - ea.lo) / ea.step + 0.5
+            ie = 0 if not r > 0.0 else (int(r) if r < ea.imax else ea.imax)
+        else:
+            ie = ea.nearest(rotor_energy_j)
+        i = k * self._s_k + ie * self._s_e + off
+        if self._with_theta:
+            ta = self._t
+            if ta.uniform:
+                r = (temp_c - ta.lo) / ta.step + 0.5
+                i += (0 if not r > 0.0 else (int(r) if r < ta.imax else ta.imax)) * self._s_t
+            else:
+                i += ta.nearest(temp_c) * self._s_t
+        return self._table[self._buf[i]]
+
+    def controller(self) -> Callable[[int, Any, float, float], tuple[int, float]]:
+        """A controller for ``mhems.simulate.simulate``: ``(k, state, v, a) -> (mode, sigma)``."""
+        lookup = self.lookup
+
+        def control(k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> tuple[int, float]:
+            return lookup(k, state[0], state[1], state[2])
+
+        return control
+
+    # --- checks and I/O ---------------------------------------------------------------
+    def check(self, expect_cycle_sha256: str | None = None, expect_params_sha256: str | None = None, *,
+              cycle_name: str | None = None, expect_powertrain: str | None = None,
+              where: str = "policy") -> None:
+        """Raise ``PolicyError`` naming the mismatch if the policy is for another problem."""
+        md = self.metadata
+        if expect_cycle_sha256 is not None and md["cycle_sha256"] != expect_cycle_sha256:
+            run = f"{cycle_name!r} (sha256 {_short(expect_cycle_sha256)})" if cycle_name else \
+                f"a cycle with sha256 {_short(expect_cycle_sha256)}"
+            raise PolicyError(f"{where}: policy was solved for cycle {md['cycle']!r} (sha256 "
+                              f"{_short(md['cycle_sha256'])}) but the run uses {run}")
+        if expect_params_sha256 is not None and md["params_sha256"] != expect_params_sha256:
+            raise PolicyError(f"{where}: policy was solved for plant parameters sha256 "
+                              f"{_short(md['params_sha256'])} ({md.get('params_source') or 'unknown file'}) "
+                              f"but the run uses parameters sha256 {_short(expect_params_sha256)}")
+        if expect_powertrain is not None and md["powertrain"] != expect_powertrain:
+            raise PolicyError(f"{where}: policy was solved for the {md['powertrain']} powertrain but the run "
+                              f"uses the {expect_powertrain} powertrain")
+
+    def to_bytes(self) -> bytes:
+        """The policy file's bytes (format version 1)."""
+        arrays = {
+            "metadata": np.array(json.dumps(self.metadata, sort_keys=True)),
+            "control_map": self.control_map, "control_mode": self.control_mode,
+            "control_sigma": self.control_sigma, "energy_axis_j": self.energy_axis_j,
+            "mode_prev_axis": self.mode_prev_axis, "temp_axis_c": self.temp_axis_c,
+        }
+        buf = io.BytesIO()
+        # LZMA: about 2x smaller than numpy's deflate on these maps; zipfile reads it natively.
+        with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_LZMA) as zf:
+            for name in _MEMBERS:
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_LZMA
+                with zf.open(info, "w") as f:
+                    np.lib.format.write_array(f, np.asanyarray(arrays[name]), allow_pickle=False)
+        return buf.getvalue()
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the policy file (atomically: temp file + rename); sets ``sha256``."""
+        path = Path(path)
+        data = self.to_bytes()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise PolicyError(f"{path}: cannot write policy file: {exc}") from exc
+        self._sha256 = hashlib.sha256(data).hexdigest()
+        return path
+
+
+def make_metadata(**fields: Any) -> dict[str, Any]:
+    """Metadata with the format keys and the creation time filled in."""
+    md = {"format": FORMAT, "format_version": FORMAT_VERSION, "lookup": "nearest",
+          "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+    md.update(fields)
+    return md
+
+
+def _validate(p: Policy, where: str) -> None:
+    md = p.metadata
+    missing = [k for k in _REQUIRED_META if k not in md]
+    if missing:
+        raise PolicyError(f"{where}: metadata lacks key {missing[0]!r}")
+    if md["format"] != FORMAT:
+        raise PolicyError(f"{where}: not an mhems policy (format {md['format']!r})")
+    if md["format_version"] != FORMAT_VERSION:
+        raise PolicyError(f"{where}: policy format version {md['format_version']!r}; this mhems reads "
+                          f"version {FORMAT_VERSION} (solve the policy again)")
+    m = p.control_map
+    if m.dtype != np.uint8:
+        raise PolicyError(f"{where}: control_map must be uint8, got {m.dtype}")
+    want_ndim = 4 if md["with_theta"] else 3
+    if m.ndim != want_ndim:
+        raise PolicyError(f"{where}: control_map has {m.ndim} axes; with_theta={md['with_theta']} needs {want_ndim}")
+    for name, a in (("energy_axis_j", p.energy_axis_j), ("temp_axis_c", p.temp_axis_c)):
+        if a.ndim != 1 or a.size < 1 or not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0):
+            raise PolicyError(f"{where}: {name} must be a non-empty, finite, strictly increasing 1-d array")
+    pre = p.mode_prev_axis
+    if pre.ndim != 1 or pre.size < 1 or not set(pre.tolist()) <= {1, 2, 3} or len(set(pre.tolist())) != pre.size:
+        raise PolicyError(f"{where}: mode_prev_axis must list distinct modes of 1, 2, 3, got {pre.tolist()}")
+    nc = p.control_mode.size
+    if p.control_mode.ndim != 1 or p.control_sigma.shape != (nc,) or not 1 <= nc < NO_CONTROL:
+        raise PolicyError(f"{where}: control_mode and control_sigma must be 1-d of equal length in 1..254, "
+                          f"got {p.control_mode.shape} and {p.control_sigma.shape}")
+    if not set(p.control_mode.tolist()) <= {1, 2, 3}:
+        raise PolicyError(f"{where}: control_mode values must be 1, 2 or 3")
+    if not (np.all(np.isfinite(p.control_sigma)) and np.all((p.control_sigma >= 0) & (p.control_sigma <= 1))):
+        raise PolicyError(f"{where}: control_sigma values must lie in [0, 1]")
+    shape = (int(md["cycle_n_steps"]), p.energy_axis_j.size, pre.size)
+    if md["with_theta"]:
+        shape += (p.temp_axis_c.size,)
+    if m.shape != shape:
+        raise PolicyError(f"{where}: control_map has shape {m.shape}, but the axes and the cycle's "
+                          f"{md['cycle_n_steps']} steps need {shape}")
+    if m.size:
+        bad = (m >= nc) & (m != NO_CONTROL)
+        if bad.any():
+            raise PolicyError(f"{where}: control_map holds index {int(m[bad].max())} beyond the {nc} controls")
+
+
+def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
+                expect_params_sha256: str | None = None, *, cycle_name: str | None = None,
+                expect_powertrain: str | None = None) -> Policy:
+    """Read, validate and (optionally) match a policy file.
+
+    Parameters
+    ----------
+    path
+        The ``.npz`` policy file.
+    expect_cycle_sha256, expect_params_sha256
+        When given, the policy must have been solved for this cycle (``Cycle.sha256``) and
+        these plant parameters (``PlantParams.sha256``).
+    cycle_name
+        Name of the run's cycle, used in the mismatch message.
+    expect_powertrain
+        When given, "hybrid" or "conventional".
+
+    Returns
+    -------
+    Policy
+        With ``sha256`` = the hash of the file's bytes.
+
+    Raises
+    ------
+    PolicyError
+        Naming the file and the problem: missing, unreadable, truncated or corrupt, another
+        format version, inconsistent array shapes, another cycle, other parameters.
+    """
+    path = Path(path)
+    where = str(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise PolicyError(f"{where}: no such policy file") from None
+    except OSError as exc:
+        raise PolicyError(f"{where}: cannot read policy file: {exc}") from exc
+    pol = policy_from_bytes(data, where=where)
+    pol.check(expect_cycle_sha256, expect_params_sha256, cycle_name=cycle_name,
+              expect_powertrain=expect_powertrain, where=where)
+    return pol
+
+
+def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
+    """Parse and validate policy file bytes (see ``load_policy``)."""
+    sha = hashlib.sha256(data).hexdigest()
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            names = set(z.files)
+            missing = [n for n in _MEMBERS if n not in names]
+            if missing:
+                raise PolicyError(f"{where}: not a policy file (member {missing[0]!r} missing)")
+            arrays = {n: z[n] for n in _MEMBERS}
+    except PolicyError:
+        raise
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, zlib.error, lzma.LZMAError,
+            NotImplementedError) as exc:
+        raise PolicyError(f"{where}: truncated or corrupt policy file ({type(exc).__name__}: {exc})") from None
+    try:
+        md = json.loads(str(arrays["metadata"][()]))
+    except (ValueError, TypeError, IndexError) as exc:
+        raise PolicyError(f"{where}: metadata is not valid JSON: {exc}") from None
+    if not isinstance(md, dict):
+        raise PolicyError(f"{where}: metadata must be a JSON object")
+    if md.get("format_version", FORMAT_VERSION) != FORMAT_VERSION and "format" in md:
+        raise PolicyError(f"{where}: policy format version {md['format_version']!r}; this mhems reads "
+                          f"version {FORMAT_VERSION} (solve the policy again)")
+    return Policy(arrays["control_map"], arrays["control_mode"], arrays["control_sigma"],
+                  arrays["energy_axis_j"], arrays["mode_prev_axis"], arrays["temp_axis_c"], md, sha,
+                  where=where)
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """Only the metadata of a policy file (no map validation); raises ``PolicyError``."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["metadata"][()]))
+    except FileNotFoundError:
+        raise PolicyError(f"{path}: no such policy file") from None
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, zlib.error, lzma.LZMAError) as exc:
+        raise PolicyError(f"{path}: truncated or corrupt policy file ({type(exc).__name__}: {exc})") from None
+
+
+def save_policy(policy: Policy, path: str | os.PathLike) -> Path:
+    """Write ``policy`` to ``path``; see ``Policy.save``."""
+    return policy.save(path)
+
+
+__all__ = ["FALLBACK_CONTROL", "FORMAT", "FORMAT_VERSION", "NO_CONTROL", "Policy", "PolicyError",
+           "load_policy", "make_metadata", "policy_from_bytes", "read_metadata", "save_policy"]
+

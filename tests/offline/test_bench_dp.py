@@ -1,0 +1,144 @@
+"""DP benchmarks (``make bench``; print figures, assert nothing about time).
+
+Reference problem: hybrid-cold NEDC at the default grids (151 x 3 x 31 states, 23 controls,
+1180 stages). Figures: solve seconds, evaluations per second, peak RSS, numba compile time
+(fresh cache) vs cache load, growth with the E_r and theta grid sizes, and where the time
+goes (model evaluation, interpolation, forward simulation). Each measurement that needs a
+clean process (peak memory, compile) runs in a subprocess.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+pytestmark = pytest.mark.bench
+
+REFERENCE = textwrap.dedent(r"""
+    import json, resource, sys, time
+    t0 = time.perf_counter()
+    import numba
+    from mhems.cycles import load_cycle
+    from mhems.params import load_plant_params
+    from mhems.settings import get_setting
+    from mhems_offline import DPProblem, load_dp_grids, solve
+    from mhems_offline.solver import FULL, MODEL_ONLY, run_backward
+    import_s = time.perf_counter() - t0
+    what = sys.argv[1]
+    prob = DPProblem(load_cycle("nedc"), get_setting("hybrid-cold"), load_plant_params(), load_dp_grids(), True)
+    out = {"import_s": import_s, "threads": numba.get_num_threads()}
+    if what == "compile":
+        t = time.perf_counter()
+        o = run_backward(DPProblem(load_cycle("nedc").window(0, 2), prob.setting, prob.params, prob.grids, True))
+        out["first_call_s"] = time.perf_counter() - t
+        out["compile_s"] = o["compile_s"]
+    elif what == "solve":
+        t = time.perf_counter()
+        res = solve(prob)
+        out["total_s"] = time.perf_counter() - t
+        out.update(res.summary())
+        out["compile_or_load_s"] = res.stats["compile_s"]
+        out["memo_bytes"] = res.stats["memo_bytes"]
+        import io
+        out["policy_bytes"] = len(res.policy.to_bytes())
+        out["map_bytes"] = int(res.policy.control_map.nbytes)
+        out["cost_to_go_bytes"] = int(res.cost_to_go.nbytes)
+    elif what == "breakdown":
+        full = run_backward(prob)
+        model = run_backward(prob, what=MODEL_ONLY)
+        nomemo_window = DPProblem(load_cycle("nedc").window(40, 140), prob.setting, prob.params, prob.grids, True)
+        w_full = run_backward(nomemo_window, memo_mb=0)
+        w_model = run_backward(nomemo_window, memo_mb=0, what=MODEL_ONLY)
+        res = solve(prob)
+        out.update(full_s=full["solve_s"], model_s=model["solve_s"], evaluations=full["evaluations"],
+                   window_full_s=w_full["solve_s"], window_model_s=w_model["solve_s"],
+                   window_evals=w_full["evaluations"], forward_s=res.forward_s)
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(json.dumps(out))
+""")
+
+
+def _run(what: str, env: dict | None = None) -> dict:
+    e = dict(os.environ)
+    e.setdefault("PYTHONPATH", os.pathsep.join(p for p in sys.path if p))
+    if env:
+        e.update(env)
+    r = subprocess.run([sys.executable, "-c", REFERENCE, what], env=e, capture_output=True, text=True, check=True)
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_bench_compile_time(tmp_path):
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    cold = _run("compile", env)  # empty cache: compiles the kernel and the plant
+    warm = _run("compile", env)  # same cache: loads
+    print(f"\nnumba kernel: first call with an empty cache {cold['compile_s']:.1f} s "
+          f"(import {cold['import_s']:.1f} s); from the cache {warm['compile_s']:.2f} s "
+          f"(import {warm['import_s']:.1f} s)")
+
+
+def test_bench_reference_solve():
+    d = _run("solve")
+    nominal = d["stages"] * d["evaluations_per_stage"]
+    print(f"\nhybrid-cold NEDC, default grids, {d['threads']} numba threads:\n"
+          f"  solve_s {d['solve_s']:.2f} s (+ {d['forward_s']:.2f} s forward simulation, kernel load "
+          f"{d['compile_or_load_s']:.2f} s)\n"
+          f"  states/stage {d['states_per_stage']}, controls {d['controls']}, evaluations/stage "
+          f"{d['evaluations_per_stage']} (phi_pre 2 and 3 merged)\n"
+          f"  model calls made {d['model_evaluations']:,} of {nominal:,} (transition memo: {d['memo_slots']} "
+          f"repeated (v, a), {d['memo_bytes'] / 2**20:.0f} MiB)\n"
+          f"  evaluations/s: {nominal / d['solve_s'] / 1e6:.1f} M (state x control per s), "
+          f"{d['model_evaluations'] / d['solve_s'] / 1e6:.2f} M model calls/s\n"
+          f"  peak RSS {d['peak_rss_mb']:.0f} MiB (cost-to-go {d['cost_to_go_bytes'] / 2**20:.0f} MiB)\n"
+          f"  DP {d['dp_fuel_g']:.3f} g, forward {d['fuel_g']:.3f} g ({d['forward_minus_dp_pct']:+.3f} %), "
+          f"infeasible steps {d['infeasible_steps']}\n"
+          f"  policy file {d['policy_bytes']:,} bytes (map {d['map_bytes']:,} bytes uncompressed)")
+
+
+def test_bench_breakdown():
+    d = _run("breakdown")
+    interp = d["full_s"] - d["model_s"]
+    w_interp = d["window_full_s"] - d["window_model_s"]
+    print(f"\nwhere the time goes (hybrid-cold NEDC, default grids):\n"
+          f"  model evaluation (+ memo reads) {d['model_s']:.2f} s, interpolation + argmin {interp:.2f} s, "
+          f"forward simulation {d['forward_s']:.2f} s (total backward {d['full_s']:.2f} s)\n"
+          f"  per call, NEDC[40:140] without memo: model {d['window_model_s'] / d['window_evals'] * 1e9:.0f} ns, "
+          f"interpolation + argmin {w_interp / d['window_evals'] * 1e9:.0f} ns (wall, all threads)")
+
+
+def test_bench_grid_scaling(params, nedc, default_grids):
+    """Time per stage vs grid size (NEDC[40:140], no memo so every stage evaluates)."""
+    from mhems.settings import get_setting
+    from mhems_offline.problem import DPProblem
+    from mhems_offline.solver import run_backward
+
+    cyc = nedc.window(40, 140)
+    rows = []
+    for de in (5000.0, 2000.0, 1000.0):
+        for dt in (10.0, 4.0, 2.0):
+            g = default_grids.with_steps(de, dt)
+            prob = DPProblem(cyc, get_setting("hybrid-cold"), params, g, True)
+            o = run_backward(prob, memo_mb=0)
+            rows.append((g.energy_j.size, g.temp_c.size, prob.states_per_stage, o["solve_s"] / cyc.n_steps,
+                         o["solve_s"] / o["evaluations"]))
+    print("\n  n_E  n_theta  states/stage  ms/stage  ns/evaluation   (NEDC[40:140], 23 controls, no memo)")
+    for ne, nt, s, t, pe in rows:
+        print(f"  {ne:4d}  {nt:7d}  {s:12d}  {t * 1e3:8.2f}  {pe * 1e9:13.0f}")
+    ne, nt, s, t, _ = rows[-1]
+    print(f"  reference grid at this rate: {t * nedc.n_steps:.1f} s for 1180 stages without the memo")
+
+
+def test_bench_paper(tmp_path):
+    from mhems_offline.cli import paper_main
+
+    t = time.perf_counter()
+    rc = paper_main(["--out", str(tmp_path), "--no-cache"])
+    wall = time.perf_counter() - t
+    assert rc == 0
+    print(f"\nmhems paper (5 cycles x 4 settings + 5 without theta = 15 solves, default grids): {wall:.1f} s")
+    print((tmp_path / "results.md").read_text())
