@@ -2,6 +2,8 @@
 
 1. Baselines: NEDC forward simulation for both powertrains, cold and warm start
    (conventional: engine driving; hybrid: the rule-based strategy of ``mhems.strategy``).
+2. The DP-optimal hybrid-cold policy (solved once, then cached by content hash under
+   ``.cache/policies``), its fuel beside the baselines.
 """
 
 from __future__ import annotations
@@ -27,6 +29,25 @@ def baseline_table(cycle: str, params_file: str | None) -> dict[str, dict]:
     return runs
 
 
+def optimal_policy(cycle: str, params_file: str | None, runs: dict[str, dict]) -> tuple[str, dict]:
+    from mhems_offline.cache import get_or_solve
+
+    path, dp = get_or_solve(cycle, "hybrid-cold", params_file, with_theta=True)
+    conv = runs["conventional-cold"]["fuel_g"]
+    rule = runs["hybrid-cold"]["fuel_g"]
+    how = "from cache" if dp.get("cached") else f"solved in {dp['solve_s']:.1f} s"
+    print(f"\n== DP-optimal EMS, hybrid cold start on {cycle} ({how}; policy {path})")
+    print(f"{'strategy':<34}{'fuel_g':>9}{'l/100km':>9}{'vs conventional':>17}")
+    for name, fuel, l100 in (("conventional, engine driving", conv, runs["conventional-cold"]["fuel_l_per_100km"]),
+                             ("hybrid, rule-based", rule, runs["hybrid-cold"]["fuel_l_per_100km"]),
+                             ("hybrid, DP policy (forward sim.)", dp["fuel_g"], dp["fuel_l_per_100km"])):
+        print(f"{name:<34}{fuel:>9.1f}{l100:>9.3f}{(fuel / conv - 1) * 100:>+16.1f}%")
+    print(f"(DP optimum {dp['dp_fuel_g']:.1f} g; the lookup snaps states to the grid: "
+          f"{dp['forward_minus_dp_pct']:+.2f} %)")
+    return str(path), dp
+
+
 def run_demo(args: argparse.Namespace) -> int:
-    baseline_table(args.cycle, args.params)
+    runs = baseline_table(args.cycle, args.params)
+    optimal_policy(args.cycle, args.params, runs)
     return 0
