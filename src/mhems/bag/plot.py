@@ -50,11 +50,16 @@ def plot_run(path: str | os.PathLike[str], out: str | os.PathLike[str], topic: s
     fig, axes = plt.subplots(len(_PANELS), 1, sharex=True, figsize=(9, 11), constrained_layout=True)
     for i, (ax, (_name, label, scale)) in enumerate(zip(axes, _PANELS, strict=True)):
         y = data[:, i + 1] * scale
+        if _name in ("mode_applied", "sigma_applied") and len(t) > 1:
+            # the first message is the initial state: no step has been applied yet
+            tt, y = t[1:], y[1:]
+        else:
+            tt = t
         if _name == "mode_applied":
-            ax.step(t, y, where="pre", lw=1.0)
+            ax.step(tt, y, where="pre", lw=1.0)
             ax.set_yticks([1, 2, 3])
         else:
-            ax.plot(t, y, lw=1.0)
+            ax.plot(tt, y, lw=1.0)
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("sim time [s]")

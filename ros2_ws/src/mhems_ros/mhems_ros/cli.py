@@ -1,0 +1,133 @@
+"""``mhems emulate`` and ``mhems policy``: the ROS 2 side of the ``mhems`` command line.
+
+``mhems.cli`` (which never imports rclpy) execs ``python -m mhems_ros.cli <argv>`` for them.
+
+    mhems emulate --cycle NAME --setting SETTING --policy FILE --clock lockstep|realtime
+                  [--rtf X] [--params FILE] [--json] [--domain-id N]
+                  [--record FILE | --no-record] [--replay BAG]
+    mhems policy load --policy FILE [--domain-id N] [--timeout S]
+
+Exit codes: 0 ok, 1 a node failed or the run did not finish (``emulate``) / the policy was
+refused (``policy load``), 2 bad input (one line on stderr naming it), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any, Sequence
+
+from mhems.errors import MhemsError
+
+_ROLES = ("player", "plant", "ems", "recorder")
+
+
+def _node_param(text: str) -> tuple[str, str, Any]:
+    """``NODE.NAME=VALUE`` (VALUE parsed as YAML, as ``-p`` would) for ``--set``."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    node, dot, name = key.partition(".")
+    if not sep or not dot or not name or node not in _ROLES:
+        raise argparse.ArgumentTypeError(
+            f"expected NODE.NAME=VALUE with NODE one of {', '.join(_ROLES)}, got {text!r}")
+    try:
+        parsed = yaml.safe_load(value) if value else ""
+    except yaml.YAMLError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: value is not valid YAML: {exc}") from None
+    return node, name, parsed
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mhems", description="closed-loop emulation over ROS 2")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    e = sub.add_parser("emulate", help="run player, plant and EMS as ROS 2 nodes over a cycle",
+                       description="Run the cycle player, the plant simulator and the EMS controller as "
+                                   "separate ROS 2 processes over a cycle and print the summary.")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--cycle", help="cycle name (cycles/) or CSV path")
+    src.add_argument("--replay", metavar="BAG", help="take the reference from a recorded MCAP bag")
+    e.add_argument("--setting", required=True, help="setting of params/settings.yaml, e.g. hybrid-cold")
+    e.add_argument("--policy", required=True, help="policy file (mhems solve)")
+    e.add_argument("--clock", required=True, choices=("lockstep", "realtime"))
+    e.add_argument("--rtf", type=float, help="real-time factor for --clock realtime (default: params/nodes.yaml)")
+    e.add_argument("--params", help="plant parameter YAML (default params/plant.yaml)")
+    e.add_argument("--nodes-params", dest="nodes_file", help="node defaults YAML (default params/nodes.yaml)")
+    e.add_argument("--json", action="store_true", help="print the summary as JSON")
+    e.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the run (default: the environment's)")
+    rec = e.add_mutually_exclusive_group()
+    rec.add_argument("--record", metavar="FILE", help="record the run to this MCAP file "
+                                                      "(default: bags/<timestamp>_<cycle>_<setting>.mcap)")
+    rec.add_argument("--no-record", action="store_true", help="do not record")
+    e.add_argument("--timeout", type=float, dest="timeout_s", help="give up after this many seconds")
+    e.add_argument("--log-dir", help="keep the node logs here (default: a temporary dir, kept on failure)")
+    e.add_argument("--log-level", choices=("debug", "info", "warn", "error", "fatal"),
+                   help="ROS log level of the nodes")
+    e.add_argument("--set", dest="node_params", action="append", default=[], type=_node_param,
+                   metavar="NODE.NAME=VALUE", help="extra ROS parameter of a node, e.g. ems.delay_ms=20 "
+                                                   "or plant.command_timeout_s=0.5 (repeatable)")
+    e.set_defaults(func=_cmd_emulate)
+    p = sub.add_parser("policy", help="policy of a running emulation")
+    psub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    pl = psub.add_parser("load", help="validate a policy file and swap it in at the next step")
+    pl.add_argument("--policy", required=True, help="policy file")
+    pl.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the emulation")
+    pl.add_argument("--timeout", type=float, default=10.0, help="wait this long for the EMS [s]")
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=_cmd_policy_load)
+    return ap
+
+
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from mhems_ros.launcher import EmulationRequest, Launcher, format_summary
+
+    node_params: dict[str, dict[str, Any]] = {}
+    for node, name, value in args.node_params:
+        node_params.setdefault(node, {})[name] = value
+    req = EmulationRequest(
+        setting=args.setting, policy=args.policy, clock=args.clock, cycle=args.cycle, replay=args.replay,
+        rtf=args.rtf, params=args.params, nodes_file=args.nodes_file, domain_id=args.domain_id,
+        record=args.record, no_record=args.no_record, timeout_s=args.timeout_s, log_dir=args.log_dir,
+        log_level=args.log_level,
+        node_params=node_params)
+    launcher = Launcher(req)  # validates: raises MhemsError (exit 2)
+    summary = launcher.run()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+    return int(summary["exit_code"])
+
+
+def _cmd_policy_load(args: argparse.Namespace) -> int:
+    from mhems_ros.policy_client import request_policy_load
+
+    r = request_policy_load(args.policy, domain_id=args.domain_id, timeout_s=args.timeout)
+    if args.json:
+        print(json.dumps(r.__dict__, indent=2))
+    elif r.success:
+        print(f"policy {r.path} (sha256 {r.policy_sha256[:12]}) accepted: takes effect at step {r.effective_step}")
+    else:
+        print(f"policy {r.path} refused: {r.message}", file=sys.stderr)
+    return 0 if r.success else 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except MhemsError as exc:
+        print(f"mhems {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"mhems {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

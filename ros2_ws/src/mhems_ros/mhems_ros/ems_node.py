@@ -1,0 +1,419 @@
+"""EMS controller node: answers each plant state with the DP policy's command.
+
+Subscribes to ``/mhems/state`` (x(k)); publishes ``EmsCommand`` (step k, mode, sigma) on
+``/mhems/command`` from ``Policy.lookup(k, E_r, phi_pre, theta_p)`` (with or without theta,
+as the policy was solved). When several states are queued (a slow EMS in real time) only
+the newest is answered: a command for a state the plant has left behind is useless.
+
+Validation. At start the policy (``policy_path``) is loaded with the run's plant-parameter
+hash (``params_file``), the powertrain of ``setting`` and, when known, the cycle hash
+(``cycle`` or ``cycle_sha256``; else the hash carried by the first ``/mhems/reference``).
+A mismatch ends the node with exit code 2 and a message naming it.
+
+Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPolicy``) or
+a new value of the ``policy_path`` parameter: the file is validated against the run
+(same cycle and parameter hashes, readable, right format version, same powertrain) in the
+service/parameter thread; a good one replaces the running policy at the next step
+boundary (the ``effective_step`` of the reply), which is logged with the step index and
+published as ``PolicyEvent`` on ``/mhems/policy_events``; a bad one is refused with its
+reason (reply / ``SetParametersResult`` / a refused ``PolicyEvent``) and the old policy
+keeps running. If two files arrive before one boundary, the later wins and the earlier is
+reported as superseded.
+
+``delay_ms`` (test parameter) sleeps that long before each command is published, to
+provoke deadline misses.
+
+Run on its own: ``python -m mhems_ros.ems_node --ros-args -p policy_path:=FILE
+-p setting:=hybrid-cold`` (or the console script ``mhems_ems``).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from mhems.cycles import load_cycle
+from mhems.errors import MhemsError, PolicyError
+from mhems.params import load_plant_params
+from mhems.policy import Policy, load_policy
+from mhems.settings import get_setting
+from builtin_interfaces.msg import Time
+from rclpy.serialization import deserialize_message
+
+from mhems_interfaces.msg import DriveReference, EmsCommand, PlantState, PolicyEvent
+from mhems_interfaces.srv import LoadPolicy
+from mhems_ros import topics as T
+
+
+class EmsNode(Node):
+    """The EMS controller. Construct, then :meth:`run`; raises MhemsError (PolicyError
+    for a policy that does not fit the run) or ParameterException on a bad configuration."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(T.NODE_EMS, **kwargs)
+        self._ready = False
+        self._lock = threading.Lock()
+        d = T.descriptor
+        self.declare_parameter("nodes_file", "", d(
+            "node defaults YAML (empty: params/nodes.yaml)", T.P_STR, read_only=True))
+        self.cfg = cfg = T.load_node_config(self.get_parameter("nodes_file").value)
+        self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._post_set)
+        self.declare_parameter("policy_path", "", d(
+            "policy file (mhems solve); a new value is validated and swapped in at a step boundary",
+            T.P_STR))
+        self.declare_parameter("setting", "", d(
+            "the run's setting (its powertrain must match the policy's); empty: the policy's",
+            T.P_STR, read_only=True))
+        self.declare_parameter("params_file", "", d(
+            "plant parameter YAML the run uses (empty: params/plant.yaml)", T.P_STR, read_only=True))
+        self.declare_parameter("cycle", "", d(
+            "cycle name or CSV the run plays (empty: learn the hash from the first reference)",
+            T.P_STR, read_only=True))
+        self.declare_parameter("cycle_sha256", "", d(
+            "sha256 of the run's cycle samples (alternative to cycle)", T.P_STR, read_only=True))
+        self.declare_parameter("delay_ms", 0.0, d(
+            "test: sleep this long before publishing each command [ms]", T.P_DOUBLE, lo=0.0, hi=60000.0))
+        self.declare_parameter("wait_for_nodes", "", d(
+            "comma-separated nodes (e.g. the recorder) that must subscribe to the command and policy "
+            "event topics before the EMS answers", T.P_STR, read_only=True))
+        self.declare_parameter("start_timeout_s", cfg.start_timeout_s, d(
+            "give up waiting for wait_for_nodes after this [s]", T.P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
+        self.declare_parameter("exit_when_done", False, d(
+            "exit when the plant reports the cycle done (else stay until SIGINT)", T.P_BOOL))
+
+        g = self.get_parameter
+        params = load_plant_params(g("params_file").value or None)
+        self.params_sha256 = params.sha256
+        setting_name = g("setting").value
+        self.powertrain = get_setting(setting_name).powertrain if setting_name else None
+        self.setting_name = setting_name or None
+        self.cycle_name: str | None = None
+        self.cycle_sha256: str | None = g("cycle_sha256").value or None
+        if g("cycle").value:
+            c = load_cycle(g("cycle").value)
+            if self.cycle_sha256 and self.cycle_sha256 != c.sha256:
+                raise PolicyError(f"cycle {c.name!r} has sha256 {c.sha256[:12]} but cycle_sha256 is "
+                                  f"{self.cycle_sha256[:12]}")
+            self.cycle_name, self.cycle_sha256 = c.name, c.sha256
+        path = g("policy_path").value
+        if not path:
+            raise PolicyError("policy_path: no policy file given")
+        self.policy = self._validate(path)
+        if self.powertrain is None:
+            self.powertrain = self.policy.powertrain
+        self.policy_path = str(Path(path).resolve())
+        self.delay_s = float(g("delay_ms").value) / 1000.0
+        self.exit_when_done = bool(g("exit_when_done").value)
+        self.wait_for_nodes = T.node_list(g("wait_for_nodes").value)
+
+        self._pub_cmd = None  # created once the plant's state publisher is matched (see run)
+        self._pub_events = self.create_publisher(PolicyEvent, T.TOPIC_POLICY_EVENTS,
+                                                 T.latched_qos(cfg.qos_event_depth))
+        self._ref_sub = self.create_subscription(DriveReference, T.TOPIC_REFERENCE, self._on_reference,
+                                                 T.reference_qos(cfg))
+        self._srv = self.create_service(LoadPolicy, T.SERVICE_LOAD_POLICY, self._on_load_policy)
+        self._group = T.PolledGroup()
+        self._sub_state = None
+        self._poller: T.Poller | None = None
+        self._reference_seen = threading.Event()
+        self._fatal: str | None = None
+        self._pending: tuple[Policy, str] | None = None
+        self._param_policy: tuple[Policy, str] | None = None
+        self._last_step = -1
+        self._stamp = PolicyEvent().header.stamp  # sim time of the last state answered
+        self.swaps = 0
+        self.commands = 0
+        self._cmd = EmsCommand()
+        codec = T.FlatCodec(PlantState)
+        problem = codec.verify()
+        if problem:
+            self.get_logger().warning(f"PlantState fast CDR disabled ({problem}); using rclpy deserialization")
+        self._codec = None if problem else codec
+        self._slots = [codec.slot(n) for n in ("step", "rotor_energy_j", "mode_prev", "temp_powertrain_c", "done",
+                                                 "header.sec", "header.nanosec")]
+        self._ready = True
+        self.get_logger().info(
+            f"EMS ready: policy {self.policy_path} (sha256 {self.policy.sha256[:12]}, setting "
+            f"{self.policy.setting}, {'with' if self.policy.with_theta else 'without'} theta, cycle "
+            f"{self.policy.cycle_name})")
+
+    # --- validation ---------------------------------------------------------------------
+    def _validate(self, path: str) -> Policy:
+        """Load ``path`` and check it against the run; raises PolicyError naming the mismatch."""
+        pol = load_policy(path, expect_cycle_sha256=self.cycle_sha256,
+                          expect_params_sha256=self.params_sha256, cycle_name=self.cycle_name,
+                          expect_powertrain=self.powertrain)
+        if self.setting_name and pol.setting != self.setting_name:
+            self.get_logger().warning(
+                f"{path}: policy solved for setting {pol.setting!r}, the run uses {self.setting_name!r} "
+                f"(same powertrain and cycle: allowed, e.g. a warm policy on a cold start)")
+        return pol
+
+    def _on_reference(self, msg: DriveReference) -> None:
+        if self._reference_seen.is_set():
+            return
+        if self.cycle_sha256 is None:
+            try:
+                self.policy.check(msg.cycle_sha256, cycle_name=msg.cycle_name,
+                                  where=self.policy_path)
+            except PolicyError as exc:
+                self._fatal = str(exc)  # the cycle stays unknown: no command is ever sent
+            else:
+                with self._lock:
+                    self.cycle_name, self.cycle_sha256 = msg.cycle_name, msg.cycle_sha256
+        elif msg.cycle_sha256 == self.cycle_sha256:
+            if self.cycle_name is None:
+                self.cycle_name = msg.cycle_name
+        else:
+            self._fatal = (f"the player plays cycle {msg.cycle_name!r} (sha256 {msg.cycle_sha256[:12]}) but "
+                           f"the EMS was configured for {self.cycle_name or 'a cycle'} (sha256 "
+                           f"{self.cycle_sha256[:12]})")
+        self._reference_seen.set()
+        if self._poller is not None:
+            self._poller.wake()
+
+    # --- swaps ----------------------------------------------------------------------------
+    def _event(self, step: int, path: str, sha: str, accepted: bool, reason: str) -> None:
+        ev = PolicyEvent()
+        ev.header.stamp = self._stamp
+        ev.step = max(step, 0)
+        ev.path = path
+        ev.policy_sha256 = sha or ""
+        ev.accepted = accepted
+        ev.reason = reason
+        self._pub_events.publish(ev)
+
+    def _schedule(self, pol: Policy, path: str) -> int:
+        """Make ``pol`` pending for the next step boundary; returns that step."""
+        with self._lock:
+            old = self._pending
+            self._pending = (pol, path)
+            eff = self._last_step + 1
+        if old is not None:
+            self._event(eff, old[1], old[0].sha256, False, f"superseded by {path} before step {eff}")
+        return eff
+
+    def _refuse(self, path: str, reason: str) -> None:
+        with self._lock:
+            step = self._last_step + 1
+        self.get_logger().error(f"policy {path} refused (the running policy stays): {reason}")
+        self._event(step, path, _file_sha(path), False, reason)
+
+    def _on_load_policy(self, req: LoadPolicy.Request, resp: LoadPolicy.Response) -> LoadPolicy.Response:
+        path = str(Path(req.path).expanduser().resolve()) if req.path else ""
+        try:
+            if not path:
+                raise PolicyError("empty path")
+            pol = self._validate(path)
+        except PolicyError as exc:
+            self._refuse(path or req.path, str(exc))
+            resp.success = False
+            resp.message = str(exc)
+            resp.policy_sha256 = _file_sha(path) if path else ""
+            with self._lock:
+                resp.effective_step = self._last_step + 1
+            return resp
+        eff = self._schedule(pol, path)
+        self.get_logger().info(f"policy {path} (sha256 {pol.sha256[:12]}) validated; takes effect at step {eff}")
+        resp.success = True
+        resp.message = f"validated; takes effect at step {eff}"
+        resp.policy_sha256 = pol.sha256
+        resp.effective_step = eff
+        return resp
+
+    def _on_set(self, params: list[Parameter]) -> Any:
+        for p in params:
+            if p.name == "policy_path" and self._ready:
+                path = str(Path(p.value).expanduser().resolve()) if p.value else ""
+                try:
+                    if not path:
+                        raise PolicyError("policy_path: empty path")
+                    self._param_policy = (self._validate(path), path)
+                except PolicyError as exc:
+                    self._refuse(path or p.value, str(exc))
+                    return T.reject(str(exc))
+            elif p.name == "use_sim_time":
+                pass
+        return T.accept()
+
+    def _post_set(self, params: list[Parameter]) -> None:
+        if not self._ready:
+            return
+        for p in params:
+            if p.name == "policy_path" and self._param_policy is not None:
+                pol, path = self._param_policy
+                self._param_policy = None
+                eff = self._schedule(pol, path)
+                self.get_logger().info(
+                    f"policy {path} (sha256 {pol.sha256[:12]}) validated; takes effect at step {eff}")
+            elif p.name == "delay_ms":
+                self.delay_s = float(p.value) / 1000.0
+            elif p.name == "exit_when_done":
+                self.exit_when_done = bool(p.value)
+
+    # --- the loop -----------------------------------------------------------------------
+    def _wait_for_start(self) -> bool:
+        """Handshake with the plant, so that neither side's first message waits for DDS
+        heartbeats: (1) our state subscription has matched a plant, (2) only then the
+        command publisher appears (the plant waits for it), (3) it has matched the plant's
+        subscription, (4) the ``wait_for_nodes`` subscribe to our topics."""
+        timeout = float(self.get_parameter("start_timeout_s").value)
+        log = self.get_logger()
+        t0 = time.monotonic()
+        while self._sub_state.get_publisher_count() < 1:  # no timeout: a plant may come later
+            if self._fatal:
+                return True
+            if not self.context.ok():
+                raise ExternalShutdownException()
+            time.sleep(0.01)
+            if time.monotonic() - t0 > 10.0:
+                t0 = time.monotonic()
+                log.info(f"waiting for a plant on {T.TOPIC_STATE}")
+        self._pub_cmd = self.create_publisher(EmsCommand, T.TOPIC_COMMAND, T.command_qos(self.cfg))
+        if not T.wait_until(lambda: self._pub_cmd.get_subscription_count() >= 1, timeout, context=self.context):
+            log.fatal(f"the plant never subscribed to {T.TOPIC_COMMAND}")
+            return False
+        if not self.wait_for_nodes:
+            return True
+        topics = (T.TOPIC_COMMAND, T.TOPIC_POLICY_EVENTS)
+        ok = T.wait_until(lambda: not T.missing_subscribers(self, topics, self.wait_for_nodes),
+                          timeout, context=self.context)
+        if not ok:
+            log.fatal("still missing: " + "; ".join(T.missing_subscribers(self, topics, self.wait_for_nodes)))
+        return ok
+
+    def run(self) -> int:
+        """Serve commands until SIGINT (or the end of the cycle with exit_when_done)."""
+        spinner = T.BackgroundSpinner(self).start()
+        try:
+            # raw: the state is decoded by FlatCodec (1-3 us) instead of the generated class
+            self._sub_state = T.polled_subscription(self, PlantState, T.TOPIC_STATE, T.state_qos(self.cfg),
+                                                    self._group, raw=True)
+            self._poller = T.Poller(self, [self._sub_state])
+            if not self._wait_for_start():
+                return T.EXIT_PEERS
+            return self._loop(spinner)
+        finally:
+            spinner.stop()
+            if self._poller is not None:
+                self._poller.destroy()
+
+    def _loop(self, spinner: T.BackgroundSpinner) -> int:
+        poller = self._poller
+        sub = self._sub_state
+        pub = self._pub_cmd
+        cmd = self._cmd
+        held: Any = None  # newest state not answered yet (waiting for the cycle check)
+        done_logged = False
+        while True:
+            if self._fatal:
+                self.get_logger().fatal(f"refusing the policy: {self._fatal}")
+                return T.EXIT_CONFIG
+            if self._ref_sub is not None and self._reference_seen.is_set():
+                self.destroy_subscription(self._ref_sub)  # checked once; spare the wake-ups
+                self._ref_sub = None
+            ready = poller.wait(0.5)
+            if spinner.error is not None:
+                raise spinner.error
+            if not ready[0]:
+                if held is None:
+                    continue
+            else:
+                msgs = poller.take_all(sub)
+                if msgs:
+                    held = msgs[-1]
+                if held is None:
+                    continue
+            if self.cycle_sha256 is None:
+                continue  # answer nothing before the cycle is known to match the policy
+            k, e_r, mode_prev, temp_c, done, sec, nanosec = self._fields(held)
+            held = None
+            if done:
+                if not done_logged:
+                    done_logged = True
+                    self.get_logger().info(
+                        f"cycle finished at step {k}: {self.commands} commands, {self.swaps} policy swaps")
+                if self.exit_when_done:
+                    return 0
+                continue
+            with self._lock:
+                pending, self._pending = self._pending, None
+                self._last_step = k
+            stamp = self._stamp = Time(sec=sec, nanosec=nanosec)
+            if pending is not None:
+                self.policy, self.policy_path = pending
+                self.swaps += 1
+                self.get_logger().info(
+                    f"policy swapped at step {k}: {self.policy_path} (sha256 {self.policy.sha256[:12]})")
+                self._event(k, self.policy_path, self.policy.sha256, True, "ok")
+            t0 = time.perf_counter()
+            try:
+                mode, sigma = self.policy.lookup(k, e_r, mode_prev, temp_c)
+            except PolicyError as exc:
+                self.get_logger().error(f"step {k}: no command: {exc}", throttle_duration_sec=5.0)
+                continue
+            compute_ms = (time.perf_counter() - t0) * 1e3
+            if self.delay_s > 0.0:
+                time.sleep(self.delay_s)
+            cmd.header.stamp = stamp
+            cmd.step = k
+            cmd.mode = mode
+            cmd.sigma = sigma
+            cmd.policy_sha256 = self.policy.sha256
+            cmd.compute_time_ms = compute_ms
+            pub.publish(cmd)
+            self.commands += 1
+
+
+    def _fields(self, raw: bytes) -> tuple:
+        """(k, E_r, phi_pre, theta_p, done, stamp sec, stamp nanosec) of a raw PlantState."""
+        t = self._codec.decode(raw) if self._codec is not None else None
+        if t is not None:
+            return tuple(t[i] for i in self._slots)
+        m = deserialize_message(raw, PlantState)
+        return (m.step, m.rotor_energy_j, m.mode_prev, m.temp_powertrain_c, m.done, m.header.stamp.sec,
+                m.header.stamp.nanosec)
+
+
+def _file_sha(path: str) -> str:
+    import hashlib
+
+    try:
+        with open(path, "rb") as f:
+            return hashlib.sha256(f.read()).hexdigest()
+    except OSError:
+        return ""
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``mhems_ems`` / ``python -m mhems_ros.ems_node``."""
+    T.die_with_parent()
+    code = 0
+    try:
+        with T.ros_init(args=args):
+            try:
+                node = EmsNode()
+            except (MhemsError, ParameterException) as exc:
+                rclpy.logging.get_logger(T.NODE_EMS).fatal(f"refusing to start: {exc}")
+                return T.EXIT_CONFIG
+            try:
+                code = node.run()
+            finally:
+                node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,584 @@
+"""Plant simulator node: integrates the plant (``mhems.model.step``) with the EMS commands.
+
+Holds x = (E_r, phi_pre, theta_p) and the fuel so far, starting from the setting's initial
+state. For each step k it publishes ``PlantState`` x(k) (with the power flows of the step
+k-1 -> k) on ``/mhems/state`` and ``/clock`` = t_k, waits for the ``EmsCommand`` of step k
+on ``/mhems/command``, takes the step with the reference (v_k, a_k) of ``/mhems/reference``
+and repeats. ``EmulationStats`` go to ``/mhems/stats`` every ``stats_period_s`` and at the
+end (finished = true, latched).
+
+Clock modes (``clock_mode``):
+
+* ``lockstep``: each step waits for the command of exactly that step (matched on the step
+  index), as fast as the nodes allow. After ``command_timeout_s`` -- or at once while no
+  live EMS publisher is matched (liveliness lost, e.g. the EMS was killed) -- the fallback
+  is applied and counted as a deadline miss.
+* ``realtime``: the step k -> k+1 is taken at wall tick k+1 of a schedule with period
+  dt / rtf. The command of step k must arrive within ``deadline_fraction`` of the period
+  after tick k; otherwise it is a deadline miss and the fallback is applied.
+
+Fallback (``fallback``): ``hold-last`` = the last applied command if ``step`` finds it
+feasible for the current state, else engine driving (3, 0); ``engine`` = (3, 0).
+
+Run on its own: ``python -m mhems_ros.plant_node --ros-args -p setting:=hybrid-cold
+-p clock_mode:=lockstep`` (or the console script ``mhems_plant``).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from typing import Any
+
+import rclpy
+from rclpy.duration import Duration
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+
+import numpy as np
+
+from mhems.errors import MhemsError
+from mhems.model import SIGNALS, State
+from mhems.model.layout import NSIG
+from mhems.model.plant import kernel_args, step_one
+from mhems.params import PlantParams, load_plant_params
+from mhems.settings import get_setting
+from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent
+from mhems_ros import topics as T
+
+#: Model signals published under the same name in PlantState (fuel_g -> fuel_step_g;
+#: penalty_g is a DP cost, not a physical flow, and is not published).
+SIGNAL_FIELDS = tuple(s for s in SIGNALS if s not in ("fuel_g", "penalty_g"))
+_missing = [s for s in SIGNAL_FIELDS if s not in PlantState.get_fields_and_field_types()]
+assert not _missing, f"PlantState lacks model signals {_missing}"
+_SIGNAL_SLOTS = tuple((name, SIGNALS.index(name)) for name in SIGNAL_FIELDS)
+_FUEL_SLOT = SIGNALS.index("fuel_g")
+#: PlantState fields in the order _publish_state computes them
+_STATE_FIELDS = ("header.sec", "header.nanosec", "step", "n_steps", "time_s", "rotor_energy_j", "mode_prev",
+                 "temp_powertrain_c", "fuel_total_g", "done", "mode_applied", "sigma_applied", "fallback",
+                 "infeasible", "fuel_step_g", "speed_m_s", "accel_m_s2", *SIGNAL_FIELDS)
+_ZERO_STEP = [0, 0.0, False, False, 0.0, 0.0, 0.0] + [0.0] * len(SIGNAL_FIELDS)
+assert set(_STATE_FIELDS) - {"header.sec", "header.nanosec"} | {"header"} == set(
+    PlantState.get_fields_and_field_types()), "PlantState fields changed: update _STATE_FIELDS"
+
+
+class ScalarPlant:
+    """``mhems.model.step`` for one (x, u, w), without its array handling.
+
+    ``step`` broadcasts its inputs into arrays and runs the compiled per-element kernel
+    ``mhems.model.plant.step_one`` on each element; here that kernel is called directly
+    on the scalars, with one reused signal buffer: the same model and arithmetic (the
+    lockstep test checks the fuel against ``mhems.simulate.simulate``, which uses
+    ``step``), at about a tenth of the cost per call (5-40 us instead of 40-150 us).
+    """
+
+    def __init__(self, params: PlantParams) -> None:
+        self._args = kernel_args(params)
+        self.signals = np.zeros(NSIG)
+        # The first call loads the compiled kernel from numba's cache and sets up its
+        # typing context: ~0.4 s, which must not land inside the stepping loop.
+        self(State(0.0, 3, params.thermal.temp_ambient_c), (3, 0.0), 0.0, 0.0)
+
+    def __call__(self, x: State, u: tuple[int, float], v: float, a: float) -> tuple[State, bool]:
+        """x(k+1) and the infeasible flag; the step's signals are left in ``self.signals``."""
+        e1, t1, _cost, bad = step_one(float(x[0]), float(x[1]), float(x[2]), float(u[0]), float(u[1]),
+                                      v, a, *self._args, self.signals)
+        return State(e1, int(round(float(u[0]))), t1), bool(bad)
+
+_SLICE_S = 0.1  # longest single wait, so liveliness and shutdown are looked at often
+
+
+class _Reference:
+    __slots__ = ("step", "n_steps", "time_s", "speed_m_s", "accel_m_s2", "last")
+
+    def __init__(self, msg: Any) -> None:
+        self.step = int(msg.step)
+        self.n_steps = int(msg.n_steps)
+        self.time_s = float(msg.time_s)
+        self.speed_m_s = float(msg.speed_m_s)
+        self.accel_m_s2 = float(msg.accel_m_s2)
+        self.last = bool(msg.last)
+
+
+class PlantNode(Node):
+    """The plant simulator. Construct, then :meth:`run`; raises MhemsError or
+    ParameterException on a bad configuration."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(T.NODE_PLANT, **kwargs)
+        self._ready = False
+        self.declare_parameter("nodes_file", "", T.descriptor(
+            "node defaults YAML (empty: params/nodes.yaml)", T.P_STR, read_only=True))
+        cfg = T.load_node_config(self.get_parameter("nodes_file").value)
+        self.cfg = cfg
+        self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._post_set)
+        d = T.descriptor
+        self.declare_parameter("setting", "hybrid-cold", d(
+            "simulation setting of params/settings.yaml (powertrain and x(0))", T.P_STR, read_only=True))
+        self.declare_parameter("params_file", "", d(
+            "plant parameter YAML (empty: params/plant.yaml)", T.P_STR, read_only=True))
+        self.declare_parameter("clock_mode", "lockstep", d(
+            "lockstep | realtime", T.P_STR, read_only=True, choices=T.CLOCK_MODES))
+        self.declare_parameter("rtf", cfg.realtime_rtf, d(
+            "realtime: real-time factor, cycle s per wall s", T.P_DOUBLE, lo=1e-3, hi=1e6))
+        self.declare_parameter("deadline_fraction", cfg.realtime_deadline_fraction, d(
+            "realtime: the command must arrive within this fraction of the period", T.P_DOUBLE, lo=0.01, hi=1.0))
+        self.declare_parameter("command_timeout_s", cfg.lockstep_command_timeout_s, d(
+            "lockstep: wait at most this long for a command, then apply the fallback [s]",
+            T.P_DOUBLE, lo=1e-3, hi=3600.0))
+        self.declare_parameter("fallback", cfg.fallback_rule, d(
+            "fallback rule: hold-last | engine", T.P_STR, choices=T.FALLBACK_RULES))
+        self.declare_parameter("stats_period_s", cfg.stats_period_s, d(
+            "EmulationStats period [wall s]", T.P_DOUBLE, lo=1e-3, hi=3600.0))
+        every = cfg.clock_lockstep_every_steps if self.get_parameter("clock_mode").value == "lockstep" \
+            else cfg.clock_realtime_every_steps
+        self.declare_parameter("clock_publish_every_steps", every, d(
+            "/clock once per this many steps (and always at the last one); default by clock_mode "
+            "from params/nodes.yaml; at most half the player's lookahead", T.P_INT, lo=1, hi=1000000))
+        self.declare_parameter("start_timeout_s", cfg.start_timeout_s, d(
+            "give up waiting for EMS, reference and wait_for_nodes after this [s]",
+            T.P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
+        self.declare_parameter("wait_for_nodes", "", d(
+            "comma-separated nodes (e.g. the recorder) that must subscribe to every topic of the run "
+            "before step 0", T.P_STR, read_only=True))
+        self.declare_parameter("exit_when_done", False, d(
+            "exit after the cycle (else stay until SIGINT)", T.P_BOOL))
+
+        g = self.get_parameter
+        self.setting = get_setting(g("setting").value)
+        self.params = self.setting.plant(load_plant_params(g("params_file").value or None))
+        self.x0 = self.setting.initial_state(self.params)
+        self._step = ScalarPlant(self.params)
+        self.dt_s = self.params.simulation.time_step_s
+        self.clock_mode = g("clock_mode").value
+        self.wait_for_nodes = T.node_list(g("wait_for_nodes").value)
+        self.start_timeout_s = float(g("start_timeout_s").value)
+        self._read_runtime_params()
+
+        self._pub_state = self.create_publisher(PlantState, T.TOPIC_STATE, T.state_qos(cfg))
+        self._pub_clock = self.create_publisher(Clock, T.TOPIC_CLOCK, T.clock_qos())
+        self._pub_stats = self.create_publisher(EmulationStats, T.TOPIC_STATS, T.latched_qos(1))
+        group = T.PolledGroup()
+        self._sub_cmd = T.polled_subscription(
+            self, EmsCommand, T.TOPIC_COMMAND, T.command_qos(cfg), group,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+        self._sub_ref = T.polled_subscription(
+            self, DriveReference, T.TOPIC_REFERENCE, T.reference_qos(cfg), group)
+        # liveliness of the EMS command publishers (and the usual incompatible-QoS warning),
+        # taken by the hot loop's Poller, not by an executor (see topics.Poller)
+        self._ems_alive = 0
+        self._ems_seen = False
+        handlers = SubscriptionEventCallbacks(liveliness=self._on_liveliness).create_event_handlers(
+            group, self._sub_cmd.handle, T.TOPIC_COMMAND)
+        self._swaps = 0
+        self._swap_lock = threading.Lock()
+        self.create_subscription(PolicyEvent, T.TOPIC_POLICY_EVENTS, self._on_policy_event,
+                                 T.latched_qos(cfg.qos_event_depth))
+        self._poller = T.Poller(self, [self._sub_cmd, self._sub_ref], handlers)
+
+        # run state
+        self._refs: dict[int, _Reference] = {}
+        self._cycle: tuple[str, str] | None = None  # (name, sha256) of the reference
+        self.n_steps = 0
+        self._cmds: dict[int, tuple[int, float, float]] = {}  # step -> (mode, sigma, arrival)
+        self._pub_time: dict[int, float] = {}
+        self._latency_ms: list[float] = []
+        self._last_cmd: tuple[int, float] | None = None
+        self.k = 0
+        self.x = self.x0
+        self.fuel_g = 0.0
+        self.deadline_misses = 0
+        self.fallback_steps = 0
+        self.stale_commands = 0
+        self.reference_stalls = 0
+        self.overruns = 0
+        self._t_start = 0.0
+        self._t0_sim = 0.0
+        self._t_end: float | None = None
+        self._next_stats = 0.0
+        self._state_msg = PlantState()
+        codec = T.FlatCodec(PlantState)
+        problem = codec.verify()
+        if problem:
+            self.get_logger().warning(f"PlantState fast CDR disabled ({problem}); using rclpy serialization")
+        self._codec = None if problem else codec
+        self._codec_slots = [codec.slot(n) for n in _STATE_FIELDS]
+        self._clock_msg = Clock()
+        self._ready = True
+        self.get_logger().info(
+            f"plant ready: setting {self.setting.name} ({self.params.powertrain}), x0 = {tuple(self.x0)}, "
+            f"clock {self.clock_mode}, params sha256 {self.params.sha256[:12]}")
+
+    # --- parameters -------------------------------------------------------------------
+    def _on_set(self, params: list[Parameter]) -> Any:
+        for p in params:
+            if p.name == "fallback":
+                reason = T.check_choice("fallback", p.value, T.FALLBACK_RULES)
+                if reason:
+                    return T.reject(reason)
+            elif p.name == "clock_mode":
+                reason = T.check_choice("clock_mode", p.value, T.CLOCK_MODES)
+                if reason:
+                    return T.reject(reason)
+            elif p.name == "use_sim_time" and p.value and self._ready:
+                return T.reject("use_sim_time: the plant is the /clock source and runs on wall time")
+        return T.accept()
+
+    def _post_set(self, params: list[Parameter]) -> None:
+        if self._ready:
+            old_rtf = self.rtf
+            self._read_runtime_params()
+            if self.rtf != old_rtf:
+                self._rtf_changed = True
+            self.get_logger().info("parameters updated: " + ", ".join(f"{p.name}={p.value}" for p in params))
+
+    def _read_runtime_params(self) -> None:
+        """Cache the parameters the loop uses (the loop never reads parameters itself)."""
+        g = self.get_parameter
+        self.rtf = float(g("rtf").value)
+        self.deadline_fraction = float(g("deadline_fraction").value)
+        self.command_timeout_s = float(g("command_timeout_s").value)
+        self.fallback = T.FallbackRule(g("fallback").value)
+        self.stats_period_s = float(g("stats_period_s").value)
+        self.clock_every = int(g("clock_publish_every_steps").value)
+        self.exit_when_done = bool(g("exit_when_done").value)
+        self._rtf_changed = False
+
+    def _on_liveliness(self, info: Any) -> None:
+        self._ems_alive = int(info.alive_count)
+        if info.alive_count > 0:
+            self._ems_seen = True
+        elif info.alive_count_change < 0:
+            self.get_logger().warning("EMS command publisher lost (liveliness); falling back without waiting")
+
+    def _on_policy_event(self, msg: PolicyEvent) -> None:
+        if msg.accepted:
+            with self._swap_lock:
+                self._swaps += 1
+
+    # --- messages ---------------------------------------------------------------------
+    def _drain(self, ready: list[bool]) -> None:
+        now = time.perf_counter()
+        if ready[0]:
+            for c in self._poller.take_all(self._sub_cmd):
+                k = int(c.step)
+                if k < self.k or k in self._cmds:
+                    self.stale_commands += 1
+                    if k in self._pub_time and k not in self._cmds:
+                        self._latency_ms.append((now - self._pub_time[k]) * 1e3)
+                    continue
+                self._cmds[k] = (int(c.mode), float(c.sigma), now)
+                t_pub = self._pub_time.get(k)
+                if t_pub is not None and k > 0:  # step 0: start handshake, not counted
+                    self._latency_ms.append((now - t_pub) * 1e3)
+        if ready[1]:
+            for m in self._poller.take_all(self._sub_ref):
+                if self._cycle is None:
+                    self._cycle = (m.cycle_name, m.cycle_sha256)
+                    self.n_steps = int(m.n_steps)
+                elif m.cycle_sha256 != self._cycle[1]:
+                    self.get_logger().error(
+                        f"ignoring reference of cycle {m.cycle_name} ({m.cycle_sha256[:12]}): the run "
+                        f"plays {self._cycle[0]} ({self._cycle[1][:12]})", throttle_duration_sec=5.0)
+                    continue
+                if int(m.step) >= self.k:
+                    self._refs[int(m.step)] = _Reference(m)
+
+    def _publish_state(self, signals: list[float] | None, u: tuple[int, float] | None, fb: bool,
+                       infeasible: bool, fuel_step_g: float, ref: _Reference | None) -> None:
+        k = self.k
+        t = self._t0_sim + k * self.dt_s
+        sec = math.floor(t)
+        x = self.x
+        vals = [int(sec), int(round((t - sec) * 1e9)) % 1_000_000_000, k, self.n_steps, t, x.rotor_energy_j,
+                x.mode_prev, x.temp_powertrain_c, self.fuel_g, k >= self.n_steps]
+        if signals is None:  # x(0): no step taken yet
+            vals += _ZERO_STEP
+        else:
+            vals += [u[0], u[1], fb, infeasible, fuel_step_g, ref.speed_m_s, ref.accel_m_s2]
+            vals += [signals[i] for _name, i in _SIGNAL_SLOTS]
+        codec = self._codec
+        if codec is not None:
+            cv = codec.values
+            for slot, v in zip(self._codec_slots, vals):
+                cv[slot] = v
+            data: Any = codec.encode()
+        else:
+            data = self._state_msg
+            for name, v in zip(_STATE_FIELDS, vals):
+                if "." in name:
+                    setattr(data.header.stamp, name.split(".", 1)[1], v)
+                else:
+                    setattr(data, name, v)
+        self._pub_time[k] = time.perf_counter()
+        self._pub_state.publish(data)
+        if k % self.clock_every == 0 or k >= self.n_steps:
+            T.stamp(self._clock_msg.clock, t)
+            self._pub_clock.publish(self._clock_msg)
+
+    def _stats(self, finished: bool) -> EmulationStats:
+        s = EmulationStats()
+        now = time.perf_counter()
+        end = self._t_end if self._t_end is not None else now
+        T.stamp(s.header.stamp, self._t0_sim + self.k * self.dt_s)
+        s.steps = self.k
+        s.n_steps = self.n_steps
+        wall = end - self._t_start
+        s.rtf = self.k * self.dt_s / wall if wall > 0 and self.k else 0.0
+        lat = sorted(self._latency_ms)
+        s.latency_ms_p50 = T.percentile(lat, 50)
+        s.latency_ms_p99 = T.percentile(lat, 99)
+        s.latency_ms_max = lat[-1] if lat else 0.0
+        s.deadline_misses = self.deadline_misses
+        s.fallback_steps = self.fallback_steps
+        with self._swap_lock:
+            s.policy_swaps = self._swaps
+        s.fuel_g = self.fuel_g
+        s.finished = finished
+        return s
+
+    def _maybe_stats(self) -> None:
+        now = time.perf_counter()
+        if now >= self._next_stats:
+            self._next_stats = now + self.stats_period_s
+            self._pub_stats.publish(self._stats(False))
+
+    # --- the step -----------------------------------------------------------------------
+    def _fallback_command(self, ref: _Reference) -> tuple[int, float]:
+        if self.fallback is T.FallbackRule.HOLD_LAST and self._last_cmd is not None:
+            _, bad = self._step(self.x, self._last_cmd, ref.speed_m_s, ref.accel_m_s2)
+            if not bad:
+                return self._last_cmd
+        return T.ENGINE_COMMAND
+
+    def _advance(self, cmd: tuple[int, float] | None, ref: _Reference) -> None:
+        """Take step k with ``cmd`` (None: fallback), publish x(k+1)."""
+        fb = cmd is None
+        if fb:
+            cmd = self._fallback_command(ref)
+            self.fallback_steps += 1
+        x1, bad = self._step(self.x, cmd, ref.speed_m_s, ref.accel_m_s2)
+        sig = self._step.signals.tolist()
+        fuel = sig[_FUEL_SLOT]
+        self.fuel_g += fuel
+        self.x = x1
+        self._last_cmd = cmd
+        self._cmds.pop(self.k, None)
+        self._pub_time.pop(self.k - 8, None)
+        self._refs.pop(self.k, None)
+        self.k += 1
+        if self.k >= self.n_steps:
+            self._t_end = time.perf_counter()
+        self._publish_state(sig, cmd, fb, bad, fuel, ref)
+
+    def _reference(self, k: int) -> _Reference:
+        """The reference of step k, waiting for it if the player is behind."""
+        ref = self._refs.get(k)
+        if ref is not None:
+            return ref
+        self.reference_stalls += 1
+        warned = False
+        t0 = time.monotonic()
+        while k not in self._refs:
+            self._drain(self._poller.wait(_SLICE_S))
+            if not warned and time.monotonic() - t0 > 1.0:
+                warned = True
+                self.get_logger().warning(f"waiting for the reference of step {k} (is the player alive?)")
+        return self._refs[k]
+
+    def _ems_lost(self) -> bool:
+        """True while no live EMS is there to wait for."""
+        if self._ems_seen and self._ems_alive == 0:
+            return True
+        return self._sub_cmd.get_publisher_count() == 0
+
+    # --- start ------------------------------------------------------------------------
+    def _wait_for_start(self) -> bool:
+        deadline = time.monotonic() + self.start_timeout_s
+        need_subs = 1 + len(self.wait_for_nodes)
+        next_hello = 0.0
+        last_missing: tuple = ()
+        while True:
+            self._drain(self._poller.wait(0.02))
+            if 0 not in self._refs and self._sub_ref.get_publisher_count() >= 1 \
+                    and time.monotonic() >= next_hello:
+                # "ready for the reference": our reader has matched the player's writer, so
+                # nothing the player sends from now on can be dropped for want of a match
+                # (which would cost a DDS heartbeat period, 3 s). Cycles start at t = 0.
+                next_hello = time.monotonic() + 0.05
+                T.stamp(self._clock_msg.clock, 0.0)
+                self._pub_clock.publish(self._clock_msg)
+            missing = []
+            if 0 not in self._refs:
+                missing.append(f"the reference of step 0 on {T.TOPIC_REFERENCE} (player)")
+            if self._sub_cmd.get_publisher_count() < 1:
+                missing.append(f"a publisher on {T.TOPIC_COMMAND} (EMS)")
+            if self._pub_state.get_subscription_count() < need_subs:
+                missing.append(f"{need_subs} subscriptions on {T.TOPIC_STATE} (EMS + wait_for_nodes)")
+            # A recorder subscribes to a topic once it has seen its publisher, so its reader
+            # is matched to that publisher from the start: seeing its subscription on every
+            # topic of the run means nothing of step 0 on will be missed.
+            missing += T.missing_subscribers(self, T.RUN_TOPICS, self.wait_for_nodes)
+            if tuple(missing) != last_missing:  # --ros-args --log-level mhems_plant:=debug
+                last_missing = tuple(missing)
+                self.get_logger().debug("start: waiting for " + ("; ".join(missing) or "nothing"))
+            if not missing:
+                return True
+            if time.monotonic() > deadline:
+                self.get_logger().fatal("peers did not show up; still missing: " + "; ".join(missing))
+                return False
+
+    # --- loops ------------------------------------------------------------------------
+    def run(self) -> int:
+        """Wait for the peers, run the cycle, report; returns the exit code."""
+        spinner = T.BackgroundSpinner(self).start()
+        try:
+            if not self._wait_for_start():
+                return T.EXIT_PEERS
+            name, sha = self._cycle
+            self._t0_sim = self._refs[0].time_s
+            self.get_logger().info(
+                f"start: cycle {name} ({sha[:12]}), {self.n_steps} steps, clock {self.clock_mode}"
+                + (f" at rtf {self.rtf:g}" if self.clock_mode == "realtime" else ""))
+            self._publish_state(None, None, False, False, 0.0, None)
+            self._handshake()
+            self._t_start = time.perf_counter()
+            self._pub_stats.publish(self._stats(False))  # "started" (steps = 0)
+            self._next_stats = self._t_start + self.stats_period_s
+            if self.clock_mode == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+            final = self._stats(True)
+            self._pub_stats.publish(final)
+            self.get_logger().info(
+                f"cycle finished: {final.steps} steps, fuel {final.fuel_g:.6f} g, rtf {final.rtf:.1f}, "
+                f"latency p50/p99/max {final.latency_ms_p50:.3f}/{final.latency_ms_p99:.3f}/"
+                f"{final.latency_ms_max:.3f} ms, deadline misses {final.deadline_misses}, fallback steps "
+                f"{final.fallback_steps}, policy swaps {final.policy_swaps}, stale commands "
+                f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}")
+            self._pub_stats.wait_for_all_acked(Duration(seconds=2.0))
+            self._pub_state.wait_for_all_acked(Duration(seconds=2.0))
+            if self.exit_when_done:
+                return 0
+            while True:  # stay (answering parameter calls) until SIGINT
+                self._poller.wait(1.0)
+                if spinner.error is not None:
+                    raise spinner.error
+        finally:
+            spinner.stop()
+            self._poller.destroy()
+
+    def _handshake(self) -> None:
+        """Wait for the command of step 0 (as long as for the peers at start).
+
+        It ends the start handshake: the EMS may still be matching the player (it checks
+        the cycle on the first reference) or a late DDS endpoint, so neither its latency
+        nor this wait counts in the statistics, and the real-time schedule starts here.
+        """
+        deadline = time.perf_counter() + self.start_timeout_s
+        while 0 not in self._cmds and time.perf_counter() < deadline:
+            if self._ems_seen and self._ems_alive == 0:
+                break
+            self._drain(self._poller.wait(min(_SLICE_S, max(0.0, deadline - time.perf_counter()))))
+        if 0 not in self._cmds:
+            self.get_logger().warning(f"no command for step 0 within {self.start_timeout_s:g} s; going on")
+
+    def _run_lockstep(self) -> None:
+        n = self.n_steps
+        while self.k < n:
+            k = self.k
+            cmd = None
+            if k not in self._cmds:
+                deadline = time.perf_counter() + self.command_timeout_s
+                while k not in self._cmds:
+                    if self._ems_seen and self._ems_alive == 0:
+                        break  # liveliness lost: nobody to wait for
+                    remaining = deadline - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    ready = self._poller.wait(min(remaining, _SLICE_S))
+                    if ready[0] or ready[1]:
+                        self._drain(ready)
+                    elif self._sub_cmd.get_publisher_count() == 0:
+                        break
+                if k not in self._cmds:
+                    self.deadline_misses += 1
+                    if self.deadline_misses <= 5 or self.deadline_misses % 100 == 0:
+                        self.get_logger().warning(
+                            f"step {k}: no command ({'EMS lost' if self._ems_lost() else 'timeout'}); "
+                            f"fallback ({self.deadline_misses} misses so far)")
+            c = self._cmds.get(k)
+            if c is not None:
+                cmd = (c[0], c[1])
+            self._advance(cmd, self._reference(k))
+            self._maybe_stats()
+
+    def _run_realtime(self) -> None:
+        n = self.n_steps
+        period = self.dt_s / self.rtf
+        base_t, base_k = self._t_start, 0  # tick k happens at base_t + (k - base_k) period
+        while self.k < n:
+            k = self.k
+            if self._rtf_changed:
+                self._rtf_changed = False
+                period = self.dt_s / self.rtf
+                base_t, base_k = self._pub_time[k], k
+                self.get_logger().info(f"rtf now {self.rtf:g} (period {period * 1e3:.3f} ms) from step {k}")
+            tick_k = base_t + (k - base_k) * period
+            deadline = tick_k + self.deadline_fraction * period
+            tick_next = tick_k + period
+            while True:
+                remaining = tick_next - time.perf_counter()
+                if remaining <= 0:
+                    break
+                self._drain(self._poller.wait(min(remaining, _SLICE_S)))
+            # one more non-blocking look, for a command that came with the tick
+            self._drain(self._poller.wait(0.0))
+            c = self._cmds.get(k)
+            cmd = None
+            if c is not None and c[2] <= deadline:
+                cmd = (c[0], c[1])
+            else:
+                self.deadline_misses += 1
+                if self.deadline_misses <= 5 or self.deadline_misses % 100 == 0:
+                    self.get_logger().warning(
+                        f"step {k}: command {'late' if c else 'missing'} at the deadline; fallback "
+                        f"({self.deadline_misses} misses so far)")
+            self._advance(cmd, self._reference(k))
+            late = time.perf_counter() - tick_next
+            if late > period:  # fell more than a period behind: re-base rather than burst
+                self.overruns += 1
+                base_t, base_k = self._pub_time[self.k], self.k
+            self._maybe_stats()
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``mhems_plant`` / ``python -m mhems_ros.plant_node``."""
+    T.die_with_parent()
+    code = 0
+    try:
+        with T.ros_init(args=args):
+            try:
+                node = PlantNode()
+            except (MhemsError, ParameterException) as exc:
+                rclpy.logging.get_logger(T.NODE_PLANT).fatal(f"refusing to start: {exc}")
+                return T.EXIT_CONFIG
+            try:
+                code = node.run()
+            finally:
+                node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,30 @@
+from setuptools import find_packages, setup
+
+package_name = "mhems_ros"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="mhems developers",
+    maintainer_email="mhems@example.com",
+    description="ROS 2 nodes of the mhems flywheel-hybrid EMS emulation.",
+    license="Apache-2.0",
+    entry_points={
+        # Node executables are added here by the node authors, e.g.
+        # "plant_node = mhems_ros.plant_node:main",
+        "console_scripts": [
+            "recorder_node = mhems_ros.recorder_node:main",
+            "bag_player_node = mhems_ros.bag_player_node:main",
+            "cycle_player_node = mhems_ros.cycle_player_node:main",
+            "plant_node = mhems_ros.plant_node:main",
+            "ems_node = mhems_ros.ems_node:main",
+        ],
+    },
+)

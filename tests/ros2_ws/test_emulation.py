@@ -1,0 +1,368 @@
+"""Closed-loop emulation over ROS 2: player, plant and EMS as separate processes.
+
+Every run goes through ``mhems emulate`` (the launcher) with real DP policies
+(``mhems_offline``, coarse grids) on the first 200 s of NEDC, written to a CSV of its own.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from emulation_helpers import (
+    REPO, StatsWatcher, child_env, finish, read_topic, run_emulate, solve_policy, start_emulate,
+    write_cycle_window,
+)
+
+pytestmark = pytest.mark.ros
+
+REL_TOL = 1e-9
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> dict:
+    """Short cycle, its policies (hybrid cold with and without theta, conventional cold),
+    a policy of another cycle, a corrupt file, and a parameter file with other values."""
+    d = tmp_path_factory.mktemp("emulation")
+    cyc = write_cycle_window(d, "nedc", 200)
+    other = write_cycle_window(d, "nedc", 120, stem="nedc120")
+    out = {"dir": d, "cycle": cyc}
+    for key, setting, theta in (("hc_theta", "hybrid-cold", True), ("hc_notheta", "hybrid-cold", False),
+                                ("cc", "conventional-cold", True)):
+        out[key] = solve_policy(cyc, setting, theta, d / f"{key}.npz")
+    out["other_cycle"] = solve_policy(other, "hybrid-cold", True, d / "other_cycle.npz")
+    corrupt = d / "corrupt.npz"
+    corrupt.write_bytes(out["hc_theta"].read_bytes()[:300])
+    out["corrupt"] = corrupt
+    plant = (REPO / "params" / "plant.yaml").read_text()
+    assert "gravity_m_s2: 9.81" in plant
+    other_params = d / "plant_other.yaml"
+    other_params.write_text(plant.replace("gravity_m_s2: 9.81", "gravity_m_s2: 9.80"))
+    out["other_params"] = other_params
+    return out
+
+
+def _offline_fuel(cycle: Path, setting: str, controller) -> float:
+    from mhems.cycles import load_cycle
+    from mhems.params import load_plant_params
+    from mhems.settings import get_setting
+    from mhems.simulate import simulate
+
+    s = get_setting(setting)
+    p = s.plant(load_plant_params())
+    return simulate(load_cycle(cycle), p, s.initial_state(p), controller).fuel_g
+
+
+def _children(proc: subprocess.Popen) -> list:
+    import psutil
+
+    try:
+        return psutil.Process(proc.pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _assert_gone(procs: list, timeout_s: float = 5.0) -> None:
+    import psutil
+
+    gone, alive = psutil.wait_procs(procs, timeout=timeout_s)
+    assert not alive, f"processes left running: {[(p.pid, p.cmdline()) for p in alive]}"
+
+
+def _wait_for_child(proc: subprocess.Popen, module: str, timeout_s: float = 60.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for c in _children(proc):
+            try:
+                if module in " ".join(c.cmdline()):
+                    return c
+            except Exception:  # noqa: BLE001 - exited meanwhile
+                continue
+        time.sleep(0.1)
+    raise AssertionError(f"no {module} child of the launcher")
+
+
+# --- lockstep: closed loop == offline forward simulation --------------------------------
+@pytest.mark.parametrize("key, setting", [("hc_theta", "hybrid-cold"), ("hc_notheta", "hybrid-cold"),
+                                          ("cc", "conventional-cold")])
+def test_lockstep_fuel_equals_offline_simulation(work, ros_domain_id, key, setting):
+    from mhems.policy import load_policy
+
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", setting, "--policy",
+                                str(work[key]), "--clock", "lockstep", "--no-record"], ros_domain_id)
+    assert code == 0, log
+    assert s["finished"] and s["steps"] == s["n_steps"] == 200
+    offline = _offline_fuel(work["cycle"], setting, load_policy(work[key]).controller())
+    assert s["offline_fuel_g"] == pytest.approx(offline, rel=1e-12)
+    assert abs(s["fuel_g"] - offline) / offline < REL_TOL, (s["fuel_g"], offline)
+    assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0
+    assert s["policy_sha256"] == load_policy(work[key]).sha256
+    assert set(s["exit_status"].values()) == {0}, s["exit_status"]
+    assert s["latency_ms_p50"] > 0 and s["rtf"] > 0
+
+
+def test_recorded_run_replays_to_the_same_fuel(work, ros_domain_id, tmp_path):
+    """Record a lockstep run, check the bag against the policy, replay the bag's reference."""
+    from mhems.bag.reader import read_metadata
+    from mhems.policy import load_policy
+
+    pol = load_policy(work["hc_theta"])
+    bag = tmp_path / "run.mcap"
+    common = ["--setting", "hybrid-cold", "--policy", str(work["hc_theta"]), "--clock", "lockstep"]
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), *common, "--record", str(bag)], ros_domain_id)
+    assert code == 0, log
+    assert s["record"] == str(bag) and bag.exists()
+    states = {m.step: m for m in read_topic(bag, "/mhems/state")}
+    commands = read_topic(bag, "/mhems/command")
+    refs = read_topic(bag, "/mhems/reference")
+    assert sorted(states) == list(range(201)), "every state from step 0 is recorded"
+    assert [c.step for c in commands] == list(range(200))
+    assert [r.step for r in refs] == list(range(200)) and refs[-1].last
+    for c in commands:  # the EMS sent exactly the policy's command for the recorded state
+        x = states[c.step]
+        assert (c.mode, c.sigma) == pol.lookup(c.step, x.rotor_energy_j, x.mode_prev, x.temp_powertrain_c)
+        assert c.policy_sha256 == pol.sha256
+    assert states[200].done and states[200].fuel_total_g == s["fuel_g"]
+    clock_s = {c.clock.sec for c in read_topic(bag, "/clock")}  # lockstep: every 8 steps and the end
+    assert set(range(0, 201, 8)) | {200} <= clock_s <= set(range(201))
+    stats = read_topic(bag, "/mhems/stats")
+    assert stats[-1].finished and stats[-1].steps == 200
+    run = read_metadata(bag)["mhems_run"]
+    assert run["cycle_sha256"] == refs[0].cycle_sha256 and run["policy_sha256"] == pol.sha256
+    assert run["setting"] == "hybrid-cold" and "params_sha256" in run
+
+    code, r, log = run_emulate(["--replay", str(bag), *common, "--no-record"], ros_domain_id)
+    assert code == 0, log
+    assert r["cycle"] == s["cycle"] and r["cycle_sha256"] == s["cycle_sha256"]
+    assert r["fuel_g"] == s["fuel_g"], "replaying the run's own bag reproduces its fuel exactly"
+    assert abs(r["offline_fuel_g"] - s["offline_fuel_g"]) / s["offline_fuel_g"] < REL_TOL
+
+
+# --- refusals -------------------------------------------------------------------------------
+def _run_node(module: str, params: list[str], domain_id: int, timeout_s: float = 60.0):
+    args = [sys.executable, "-m", module, "--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    return subprocess.run(args, capture_output=True, text=True, timeout=timeout_s, env=child_env(domain_id))
+
+
+def test_ems_refuses_a_policy_of_another_cycle_or_parameter_set(work, ros_domain_id):
+    p = _run_node("mhems_ros.ems_node", [f"policy_path:={work['other_cycle']}", f"cycle:={work['cycle']}",
+                                         "setting:=hybrid-cold"], ros_domain_id)
+    assert p.returncode == 2, p.stderr
+    assert "solved for cycle 'nedc120'" in p.stderr and "'nedc200'" in p.stderr
+    p = _run_node("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", f"params_file:={work['other_params']}",
+                                         "setting:=hybrid-cold"], ros_domain_id)
+    assert p.returncode == 2, p.stderr
+    assert "plant parameters sha256" in p.stderr
+    p = _run_node("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", "setting:=conventional-cold"],
+                  ros_domain_id)
+    assert p.returncode == 2 and "hybrid powertrain" in p.stderr, p.stderr
+
+
+def test_emulate_refuses_a_mismatched_policy_before_starting_nodes(work, ros_domain_id):
+    code, s, log = run_emulate(["--cycle", "nedc", "--setting", "hybrid-cold", "--policy", str(work["hc_theta"]),
+                                "--clock", "lockstep", "--no-record"], ros_domain_id, timeout_s=60)
+    assert code == 2 and s is None
+    assert "mhems emulate: error:" in log and "solved for cycle 'nedc200'" in log and "'nedc'" in log
+
+
+def test_replay_of_a_bag_without_reference_is_refused(work, ros_domain_id, tmp_path):
+    from rclpy.serialization import serialize_message
+    from rosgraph_msgs.msg import Clock
+
+    from mhems.bag.writer import BagWriter
+
+    bag = tmp_path / "clock_only.mcap"
+    with BagWriter(bag) as w:
+        ch = w.add_topic("/clock", "rosgraph_msgs/msg/Clock")
+        w.write(ch, serialize_message(Clock()), 1, 1)
+    p = _run_node("mhems_ros.cycle_player_node", [f"replay_bag:={bag}"], ros_domain_id)
+    assert p.returncode == 2
+    assert "/mhems/reference" in p.stderr and "not in the bag" in p.stderr, p.stderr
+    code, s, log = run_emulate(["--replay", str(bag), "--setting", "hybrid-cold", "--policy",
+                                str(work["hc_theta"]), "--clock", "lockstep", "--no-record"], ros_domain_id)
+    assert code == 2 and "not in the bag" in log
+
+
+def test_plant_refuses_bad_parameters_at_start(ros_domain_id):
+    p = _run_node("mhems_ros.plant_node", ["clock_mode:=sometimes"], ros_domain_id)
+    assert p.returncode == 2 and "clock_mode" in p.stderr and "sometimes" in p.stderr, p.stderr
+    script = Path(sys.prefix) / "lib" / "mhems_ros" / "plant_node"  # the console script (colcon layout)
+    assert script.exists(), f"console script {script} not installed"
+    p = subprocess.run([str(script), "--ros-args", "-p", "fallback:=pray"], capture_output=True, text=True,
+                       timeout=60, env=child_env(ros_domain_id))
+    assert p.returncode == 2 and "fallback" in p.stderr and "pray" in p.stderr, p.stderr
+    p = _run_node("mhems_ros.plant_node", ["rtf:=-1.0"], ros_domain_id)
+    assert p.returncode == 2 and "rtf" in p.stderr, p.stderr
+    p = _run_node("mhems_ros.plant_node", ["setting:=hybrid-lukewarm"], ros_domain_id)
+    assert p.returncode == 2 and "unknown setting 'hybrid-lukewarm'" in p.stderr, p.stderr
+
+
+# --- runtime policy swap ------------------------------------------------------------------------
+def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
+    """Service and parameter: a corrupt and a mismatched file are refused (the running policy
+    stays), a good one takes effect at the step the service named; the bag shows it."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from mhems.policy import load_policy
+    from mhems_ros.policy_client import request_policy_load
+
+    old, new = load_policy(work["hc_theta"]), load_policy(work["hc_notheta"])
+    bag = tmp_path / "swap.mcap"
+    proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
+                          str(work["hc_theta"]), "--clock", "lockstep", "--record", str(bag),
+                          "--set", "ems.delay_ms=30"], ros_domain_id)
+    try:
+        node = ros_node("swap_test")
+        watch = StatsWatcher(node)
+        watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
+        # 1. corrupt file through the service: refused, with the reason
+        r = request_policy_load(work["corrupt"], domain_id=ros_domain_id)
+        assert not r.success and "corrupt" in r.message
+        # 2. the good file through the `mhems policy load` command line
+        p = subprocess.run([sys.executable, "-m", "mhems.cli", "policy", "load", "--policy", str(work["hc_notheta"]),
+                            "--domain-id", str(ros_domain_id), "--timeout", "30"], capture_output=True, text=True,
+                           timeout=60, env=child_env(ros_domain_id))
+        assert p.returncode == 0, p.stderr
+        assert "takes effect at step" in p.stdout
+        eff = int(p.stdout.rsplit("step", 1)[1].strip())
+        # 3. a policy of another cycle through the parameter: rejected with the reason
+        client = AsyncParameterClient(node, "/mhems_ems")
+        assert client.wait_for_services(timeout_sec=10.0)
+        fut = client.set_parameters([Parameter("policy_path", value=str(work["other_cycle"]))])
+        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        res = fut.result().results[0]
+        assert not res.successful and "solved for cycle 'nedc120'" in res.reason
+        fut = client.set_parameters([Parameter("delay_ms", value=-5.0)])  # out of range
+        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        assert not fut.result().results[0].successful
+        fut = client.set_parameters([Parameter("delay_ms", value=0.0)])  # finish quickly
+        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        assert fut.result().results[0].successful
+        plant = AsyncParameterClient(node, "/mhems_plant")
+        assert plant.wait_for_services(timeout_sec=10.0)
+        fut = plant.set_parameters([Parameter("fallback", value="coin-toss")])
+        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        res = fut.result().results[0]
+        assert not res.successful and "coin-toss" in res.reason
+    finally:
+        code, s, log = finish(proc)
+    assert code == 0, log
+    assert s["policy_swaps"] == 1 and s["finished"]
+    assert 5 <= eff < 200, f"swap must happen mid-run, got step {eff}"
+    states = {m.step: m for m in read_topic(bag, "/mhems/state")}
+    for c in read_topic(bag, "/mhems/command"):
+        pol = new if c.step >= eff else old
+        x = states[c.step]
+        assert c.policy_sha256 == pol.sha256, c.step
+        assert (c.mode, c.sigma) == pol.lookup(c.step, x.rotor_energy_j, x.mode_prev, x.temp_powertrain_c)
+    events = read_topic(bag, "/mhems/policy_events")
+    accepted = [e for e in events if e.accepted]
+    refused = [e for e in events if not e.accepted]
+    assert [(e.step, e.policy_sha256) for e in accepted] == [(eff, new.sha256)]
+    assert any("corrupt" in e.reason for e in refused) and any("nedc120" in e.reason for e in refused)
+
+    # the closed loop equals the offline simulation of the switched controller
+    def switched(k, x, v, a):
+        return (new if k >= eff else old).lookup(k, x[0], x[1], x[2])
+
+    offline = _offline_fuel(work["cycle"], "hybrid-cold", switched)
+    assert abs(s["fuel_g"] - offline) / offline < REL_TOL
+
+
+# --- real time ----------------------------------------------------------------------------------
+def test_realtime_at_high_rtf_reports_statistics(work, ros_domain_id):
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
+                                str(work["hc_theta"]), "--clock", "realtime", "--rtf", "50", "--no-record"],
+                               ros_domain_id)
+    assert code == 0, log
+    assert s["finished"] and s["steps"] == 200
+    assert 25.0 < s["rtf"] <= 51.0, s["rtf"]  # paced by the wall clock, not as fast as possible
+    assert 0 < s["latency_ms_p50"] <= s["latency_ms_p99"] <= s["latency_ms_max"]
+    assert s["fallback_steps"] == s["deadline_misses"] < 200
+    print(f"\nrealtime rtf 50 on 200 s: rtf {s['rtf']:.1f}, latency p50/p99 {s['latency_ms_p50']:.2f}/"
+          f"{s['latency_ms_p99']:.2f} ms, deadline misses {s['deadline_misses']}")
+
+
+def test_realtime_slow_ems_misses_deadlines_without_hanging(work, ros_domain_id):
+    t0 = time.monotonic()
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
+                                str(work["hc_theta"]), "--clock", "realtime", "--rtf", "50", "--no-record",
+                                "--set", "ems.delay_ms=45"], ros_domain_id)
+    assert code == 0, log
+    assert s["finished"] and s["steps"] == 200
+    assert s["deadline_misses"] > 100 and s["fallback_steps"] == s["deadline_misses"]
+    assert time.monotonic() - t0 < 60
+    assert s["fuel_g"] != s["offline_fuel_g"]
+
+
+# --- failures -----------------------------------------------------------------------------------
+def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ros_node):
+    proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
+                          str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=15"],
+                         ros_domain_id)
+    from mhems_ros.launcher import _shm_names, stale_shm
+
+    kids = []
+    shm_before = _shm_names()
+    try:
+        watch = StatsWatcher(ros_node("kill_test"))
+        ems = _wait_for_child(proc, "mhems_ros.ems_node")
+        watch.wait_for(lambda m: m.steps >= 10, 90.0, proc)
+        kids = _children(proc)
+        ems.kill()  # SIGKILL: no goodbye to DDS
+    finally:
+        code, s, log = finish(proc)
+    assert code == 1, log
+    assert s["finished"] and s["steps"] == 200, "the plant keeps stepping on the fallback"
+    assert s["exit_status"]["mhems_ems"] == -signal.SIGKILL
+    assert "mhems_ems" in s["failed_nodes"]
+    assert s["fallback_steps"] > 0 and s["deadline_misses"] >= s["fallback_steps"] - 1
+    assert s["exit_status"]["mhems_plant"] == 0 and s["exit_status"]["mhems_player"] == 0
+    _assert_gone(kids)
+    left = [p.name for p in stale_shm(_shm_names() - shm_before)]
+    assert not left, f"Fast DDS segments of killed nodes left in /dev/shm: {left}"
+
+
+def test_sigkill_of_the_launcher_leaves_no_node_running(work, ros_domain_id, ros_node):
+    proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
+                          str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=20"],
+                         ros_domain_id)
+    try:
+        watch = StatsWatcher(ros_node("sigkill_test"))
+        watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
+        kids = _children(proc)
+        assert len(kids) >= 3
+        proc.kill()  # the launcher cannot clean up: the nodes get SIGINT from the kernel (PDEATHSIG)
+    finally:
+        proc.communicate(timeout=30)
+    _assert_gone(kids, timeout_s=15.0)
+
+
+def test_sigint_to_the_launcher_stops_everything(work, ros_domain_id, ros_node):
+    proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
+                          str(work["hc_theta"]), "--clock", "lockstep", "--set", "ems.delay_ms=20",
+                          "--record", str(work["dir"] / "interrupted.mcap")], ros_domain_id)
+    kids = []
+    try:
+        watch = StatsWatcher(ros_node("sigint_test"))
+        watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
+        kids = _children(proc)
+        assert len(kids) >= 4
+        os.kill(proc.pid, signal.SIGINT)
+    finally:
+        code, s, log = finish(proc)
+    assert code == 130, log
+    assert s["outcome"] == "interrupted by SIGINT" and not s["finished"]
+    assert set(s["exit_status"].values()) == {0}, s["exit_status"]  # every node stopped cleanly on SIGINT
+    _assert_gone(kids)
+    from mhems.bag.reader import read_summary
+
+    assert read_summary(work["dir"] / "interrupted.mcap").message_count > 0  # the recorder closed its file
