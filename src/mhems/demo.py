@@ -4,11 +4,16 @@
    (conventional: engine driving; hybrid: the rule-based strategy of ``mhems.strategy``).
 2. The DP-optimal hybrid-cold policy (solved once, then cached by content hash under
    ``.cache/policies``), its fuel beside the baselines.
+3. That policy run in lockstep through the three ROS 2 node processes (cycle player, plant,
+   EMS), recorded to ``bags/``, its summary beside the offline optimum.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
+import sys
 
 from mhems.cli import baseline
 
@@ -47,7 +52,36 @@ def optimal_policy(cycle: str, params_file: str | None, runs: dict[str, dict]) -
     return str(path), dp
 
 
+def closed_loop(cycle: str, params_file: str | None, policy: str, dp: dict) -> int:
+    cmd = [sys.executable, "-m", "mhems_ros.cli", "emulate", "--cycle", cycle, "--setting", "hybrid-cold",
+           "--policy", policy, "--clock", "lockstep", "--json"]
+    if params_file:
+        cmd += ["--params", params_file]
+    print(f"\n== Closed loop over ROS 2 (lockstep, 3 node processes): {' '.join(cmd[2:])}", flush=True)
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        out = json.loads(proc.stdout)
+    except json.JSONDecodeError:
+        print(proc.stdout, file=sys.stderr)
+        print(f"mhems demo: the emulation failed (exit {proc.returncode})", file=sys.stderr)
+        return proc.returncode or 1
+    rows = (("DP optimum J_0(x0)", f"{dp['dp_fuel_g']:.4f} g"),
+            ("offline forward simulation", f"{out['offline_fuel_g']:.4f} g"),
+            ("closed loop over ROS 2", f"{out['fuel_g']:.4f} g (rel. diff {out['fuel_rel_diff']:.1e})"),
+            ("steps", f"{out['steps']} of {out['n_steps']}"),
+            ("loop time / real-time factor", f"{out['loop_time_s']:.2f} s / {out['rtf']:.0f}x"),
+            ("command latency p50 / p99", f"{out['latency_ms_p50']:.2f} / {out['latency_ms_p99']:.2f} ms"),
+            ("deadline misses / fallback steps", f"{out['deadline_misses']} / {out['fallback_steps']}"),
+            ("recording", str(out.get("record"))))
+    for name, val in rows:
+        print(f"{name:<34}{val}")
+    if out.get("record"):
+        print(f"(inspect it: .venv/bin/mhems bag info {out['record']}; "
+              f".venv/bin/mhems bag plot {out['record']} --out run.png)")
+    return proc.returncode
+
+
 def run_demo(args: argparse.Namespace) -> int:
     runs = baseline_table(args.cycle, args.params)
-    optimal_policy(args.cycle, args.params, runs)
-    return 0
+    policy, dp = optimal_policy(args.cycle, args.params, runs)
+    return closed_loop(args.cycle, args.params, policy, dp)
