@@ -207,7 +207,10 @@ def test_plant_refuses_bad_parameters_at_start(ros_domain_id):
 # --- runtime policy swap ------------------------------------------------------------------------
 def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
     """Service and parameter: a corrupt and a mismatched file are refused (the running policy
-    stays), a good one takes effect at the step the service named; the bag shows it."""
+    stays), a good one takes effect at the step the service named; the bag shows it.
+
+    The service/parameter timeouts are generous: under load a DDS reply sent before the
+    server's reply writer has matched a new client waits for the next heartbeat (3 s)."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
 
@@ -218,13 +221,13 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
     bag = tmp_path / "swap.mcap"
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--record", str(bag),
-                          "--set", "ems.delay_ms=30"], ros_domain_id)
+                          "--set", "ems.delay_ms=60"], ros_domain_id)
     try:
         node = ros_node("swap_test")
         watch = StatsWatcher(node)
         watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
         # 1. corrupt file through the service: refused, with the reason
-        r = request_policy_load(work["corrupt"], domain_id=ros_domain_id)
+        r = request_policy_load(work["corrupt"], domain_id=ros_domain_id, timeout_s=30.0)
         assert not r.success and "corrupt" in r.message
         # 2. the good file through the `mhems policy load` command line
         p = subprocess.run([sys.executable, "-m", "mhems.cli", "policy", "load", "--policy", str(work["hc_notheta"]),
@@ -235,21 +238,21 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
         eff = int(p.stdout.rsplit("step", 1)[1].strip())
         # 3. a policy of another cycle through the parameter: rejected with the reason
         client = AsyncParameterClient(node, "/mhems_ems")
-        assert client.wait_for_services(timeout_sec=10.0)
+        assert client.wait_for_services(timeout_sec=30.0)
         fut = client.set_parameters([Parameter("policy_path", value=str(work["other_cycle"]))])
-        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        watch.executor.spin_until_future_complete(fut, timeout_sec=30.0)
         res = fut.result().results[0]
         assert not res.successful and "solved for cycle 'nedc120'" in res.reason
         fut = client.set_parameters([Parameter("delay_ms", value=-5.0)])  # out of range
-        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        watch.executor.spin_until_future_complete(fut, timeout_sec=30.0)
         assert not fut.result().results[0].successful
         fut = client.set_parameters([Parameter("delay_ms", value=0.0)])  # finish quickly
-        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        watch.executor.spin_until_future_complete(fut, timeout_sec=30.0)
         assert fut.result().results[0].successful
         plant = AsyncParameterClient(node, "/mhems_plant")
-        assert plant.wait_for_services(timeout_sec=10.0)
+        assert plant.wait_for_services(timeout_sec=30.0)
         fut = plant.set_parameters([Parameter("fallback", value="coin-toss")])
-        watch.executor.spin_until_future_complete(fut, timeout_sec=10.0)
+        watch.executor.spin_until_future_complete(fut, timeout_sec=30.0)
         res = fut.result().results[0]
         assert not res.successful and "coin-toss" in res.reason
     finally:

@@ -189,6 +189,7 @@ class CyclePlayerNode(Node):
                     self.get_logger().fatal("still missing: " + "; ".join(
                         T.missing_subscribers(self, [T.TOPIC_REFERENCE], self.wait_for_nodes)))
                     return T.EXIT_PEERS
+            T.freeze_gc()
             s = self.series
             times = s.time_s
             end = s.end_time_s - 1e-9

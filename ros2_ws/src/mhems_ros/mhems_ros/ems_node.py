@@ -302,6 +302,7 @@ class EmsNode(Node):
             self._poller = T.Poller(self, [self._sub_state])
             if not self._wait_for_start():
                 return T.EXIT_PEERS
+            T.freeze_gc()
             return self._loop(spinner)
         finally:
             spinner.stop()

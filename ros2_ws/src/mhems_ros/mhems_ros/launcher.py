@@ -308,15 +308,16 @@ class Launcher:
         from mhems_ros import topics as T
 
         r = self.req
-        common = {"nodes_file": self.cfg.source}
+        params_file = str(Path(self.params.source).resolve())  # the nodes may run elsewhere
+        common = {"nodes_file": str(Path(self.cfg.source).resolve())}
         wait = T.NODE_RECORDER if self.record_path else ""
         out = {
             "ems": {**common, "policy_path": self.policy_path, "setting": self.setting.name,
-                    "params_file": self.params.source, "cycle_sha256": self.series.cycle_sha256,
+                    "params_file": params_file, "cycle_sha256": self.series.cycle_sha256,
                     "use_sim_time": True},
             "player": {**common, "use_sim_time": True,
                        **({"replay_bag": str(Path(r.replay).resolve())} if r.replay else {"cycle": self.cycle_arg})},
-            "plant": {**common, "setting": self.setting.name, "params_file": self.params.source,
+            "plant": {**common, "setting": self.setting.name, "params_file": params_file,
                       "clock_mode": r.clock, "wait_for_nodes": wait,
                       **({"rtf": float(r.rtf)} if r.rtf is not None else {})},
         }

@@ -442,6 +442,7 @@ class PlantNode(Node):
         try:
             if not self._wait_for_start():
                 return T.EXIT_PEERS
+            T.freeze_gc()
             name, sha = self._cycle
             self._t0_sim = self._refs[0].time_s
             self.get_logger().info(

@@ -580,6 +580,19 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGINT)
 
 
+def freeze_gc() -> None:
+    """Collect once, then move every object alive into the collector's permanent generation.
+
+    After start-up (rclpy, numpy, numba: ~10^6 objects) a full collection pauses a node
+    for 60-120 ms -- several real-time periods at rtf 100. Frozen, the later collections
+    only scan what the loop itself allocates.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def stamp(t_msg: Any, t_s: float) -> None:
     """Set a ``builtin_interfaces/Time`` (e.g. ``header.stamp``) to sim time ``t_s`` [s]."""
     sec = math.floor(t_s)
