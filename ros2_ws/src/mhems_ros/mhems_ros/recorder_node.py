@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rclpy.callback_groups import CallbackGroup
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -52,7 +51,7 @@ from rclpy.qos import (
 )
 
 from mhems.bag.errors import BagError
-from mhems_ros.topics import NODE_RECORDER, die_with_parent
+from mhems_ros.topics import NODE_RECORDER, PolledGroup, die_with_parent
 from mhems.bag.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
     DEFAULT_TOPICS,
@@ -75,19 +74,6 @@ IGNORED_TOPICS = ("/rosout", "/parameter_events")
 
 # how often the node's services (parameters) are served between takes [s]
 SERVICE_PERIOD_S = 0.05
-
-
-class _PolledGroup(CallbackGroup):
-    """Callback group no executor executes: the recorder takes these messages itself."""
-
-    def can_execute(self, entity: Any) -> bool:
-        return False
-
-    def beginning_execution(self, entity: Any) -> bool:
-        return False
-
-    def ending_execution(self, entity: Any) -> None:
-        pass
 
 
 def _never_called(_msg: Any) -> None:
@@ -198,7 +184,7 @@ class RecorderNode(Node):
             raise RecorderConfigError(f"parameter 'output': {exc}") from None
         self._recording: dict[str, Any] = {}  # topic -> subscription (None: cannot record)
         self._polled: list[tuple[Any, int]] = []  # (subscription, channel id)
-        self._group = _PolledGroup()
+        self._group = PolledGroup()
         self._waitset: Any = None
         self._pending = False
         self.discovery_period_s = p["discovery_period_s"]
