@@ -135,12 +135,27 @@ def test_recorded_run_replays_to_the_same_fuel(work, ros_domain_id, tmp_path):
     run = read_metadata(bag)["mhems_run"]
     assert run["cycle_sha256"] == refs[0].cycle_sha256 and run["policy_sha256"] == pol.sha256
     assert run["setting"] == "hybrid-cold" and "params_sha256" in run
+    # a second, independent reader: rosbags opens the single .mcap as a ROS 2 bag
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/mhems/state"]
+        rb_states = [reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages(connections=conns)]
+    assert sorted(m.step for m in rb_states) == list(range(201)), "rosbags sees every step's state"
+    assert max(rb_states, key=lambda m: m.step).fuel_total_g == s["fuel_g"]
 
     code, r, log = run_emulate(["--replay", str(bag), *common, "--no-record"], ros_domain_id)
     assert code == 0, log
     assert r["cycle"] == s["cycle"] and r["cycle_sha256"] == s["cycle_sha256"]
     assert r["fuel_g"] == s["fuel_g"], "replaying the run's own bag reproduces its fuel exactly"
     assert abs(r["offline_fuel_g"] - s["offline_fuel_g"]) / s["offline_fuel_g"] < REL_TOL
+
+    other = ["--setting", "hybrid-cold", "--policy", str(work["hc_notheta"]), "--clock", "lockstep"]
+    code, o, log = run_emulate(["--replay", str(bag), *other, "--no-record"], ros_domain_id)
+    assert code == 0, log
+    assert o["cycle_sha256"] == s["cycle_sha256"] and o["policy_sha256"] != s["policy_sha256"]
+    assert o["fuel_g"] != s["fuel_g"], "another policy on the same recorded drive changes the fuel"
+    assert abs(o["fuel_g"] - o["offline_fuel_g"]) / o["offline_fuel_g"] < REL_TOL
 
 
 # --- refusals -------------------------------------------------------------------------------
