@@ -100,19 +100,24 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
         s[i] = 0.0
     infeasible = False
     hybrid = P[HYBRID] > 0.5
-    m = int(phi + 0.5)
-    m_pre = int(phi_pre + 0.5)
-    if m < 1 or m > 3 or abs(phi - m) > 1e-9 or m_pre < 1 or m_pre > 3:
+    # comparisons written so that NaN inputs are flagged, never cast or propagated
+    phi_ok = phi >= 0.5 and phi <= 3.5
+    pre_ok = phi_pre >= 0.5 and phi_pre <= 3.5
+    m = int(phi + 0.5) if phi_ok else 3
+    m_pre = int(phi_pre + 0.5) if pre_ok else 3
+    if not (phi_ok and pre_ok) or abs(phi - m) > 1e-9:
         infeasible = True
         m = 3
         m_pre = 3
     if not hybrid and m != 3:
         infeasible = True
         m = 3
-    if sigma < -1e-12 or sigma > 1.0 + 1e-12 or not (e0 >= 0.0) or not (e0 <= P[EMAX] * (1 + 1e-12)):
+    if not (sigma >= -1e-12 and sigma <= 1.0 + 1e-12) or not (e0 >= 0.0) or not (e0 <= P[EMAX] * (1 + 1e-12)):
         infeasible = True
-    sigma = min(max(sigma, 0.0), 1.0)
-    e0 = min(max(e0, 0.0), P[EMAX]) if hybrid else 0.0
+    sigma = min(max(sigma, 0.0), 1.0) if sigma == sigma else 0.0
+    if not (math.isfinite(v) and math.isfinite(a) and math.isfinite(theta0)):
+        infeasible = True
+    e0 = min(max(e0, 0.0), P[EMAX]) if hybrid and e0 == e0 else 0.0
 
     mu_e = thermal.multiplier(theta0, P[CE1], P[CE2], P)
     mu_t = thermal.multiplier(theta0, P[CT1], P[CT2], P)

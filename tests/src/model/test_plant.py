@@ -118,3 +118,14 @@ def test_scalar_and_grid_calls_agree(params):
         for j in range(3):
             (e, _, t), cc, b, _ = step((E[i, 0], 1, th[0, j]), (2, 0.4), (c.step_speed_m_s[k], c.step_accel_m_s2[k]), params)
             assert (float(e), float(t), bool(b)) == (E1[i, j], th1[i, j], bad[i, j])
+
+
+def test_nan_inputs_are_flagged_not_propagated(params):
+    nan = float("nan")
+    for x, u in (((75e3, 2, 80.0), (2, nan)), ((75e3, 2, 80.0), (nan, 0.0)), ((nan, 2, 80.0), (3, 0.0)),
+                 ((75e3, nan, 80.0), (3, 0.0))):
+        (E1, _, th1), cost, bad, s = step(x, u, (10.0, 0.5), params)
+        assert bad, (x, u)
+        assert np.isfinite(E1) and np.isfinite(th1) and np.isfinite(cost), (x, u)
+    assert step((75e3, 2, 80.0), (3, 0.0), (nan, 0.5), params)[2]
+    assert step((75e3, 2, nan), (3, 0.0), (10.0, 0.5), params)[2]

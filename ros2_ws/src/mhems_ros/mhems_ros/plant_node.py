@@ -196,6 +196,7 @@ class PlantNode(Node):
         self.fuel_g = 0.0
         self.deadline_misses = 0
         self.fallback_steps = 0
+        self.invalid_commands = 0  # commands with a mode outside 1..3 or sigma outside [0, 1] / NaN
         self.stale_commands = 0
         self.reference_stalls = 0
         self.overruns = 0
@@ -360,6 +361,12 @@ class PlantNode(Node):
 
     def _advance(self, cmd: tuple[int, float] | None, ref: _Reference) -> None:
         """Take step k with ``cmd`` (None: fallback), publish x(k+1)."""
+        if cmd is not None and not (cmd[0] in (1, 2, 3) and 0.0 <= cmd[1] <= 1.0):  # NaN fails too
+            self.invalid_commands += 1
+            self.get_logger().error(
+                f"step {self.k}: invalid command on {T.TOPIC_COMMAND} (mode {cmd[0]}, sigma {cmd[1]}): "
+                f"applying the fallback ({self.invalid_commands} invalid so far)")
+            cmd = None
         fb = cmd is None
         if fb:
             cmd = self._fallback_command(ref)
