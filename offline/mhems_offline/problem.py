@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -27,7 +27,7 @@ import numpy as np
 from mhems.cycles import Cycle
 from mhems.errors import ParameterError
 from mhems.model.plant import State
-from mhems.params import PARAMS_DIR, PlantParams, read_yaml
+from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_section, read_yaml
 from mhems.settings import Setting
 from mhems_offline.errors import ProblemError
 
@@ -36,24 +36,19 @@ DEFAULT_DP_FILE = PARAMS_DIR / "dp.yaml"
 NO_CONTROL = 255
 
 
-def _spec(unit: str, *, gt: float | None = None, ge: float | None = None,
-          le: float | None = None) -> Any:
-    return field(metadata=dict(unit=unit, gt=gt, ge=ge, le=le))
-
-
 @dataclass(frozen=True)
 class GridParams:
     """The ``grids`` section of ``params/dp.yaml``: range and step of each axis."""
 
-    rotor_energy_min_j: float = _spec("J", ge=0.0)
-    rotor_energy_max_j: float = _spec("J", ge=0.0)
-    rotor_energy_step_j: float = _spec("J", gt=0.0)
-    temp_min_c: float = _spec("degC")
-    temp_max_c: float = _spec("degC")
-    temp_step_k: float = _spec("K", gt=0.0)
-    sigma_min: float = _spec("-", ge=0.0, le=1.0)
-    sigma_max: float = _spec("-", ge=0.0, le=1.0)
-    sigma_step: float = _spec("-", gt=0.0)
+    rotor_energy_min_j: float = field_spec("J", ge=0.0)
+    rotor_energy_max_j: float = field_spec("J", ge=0.0)
+    rotor_energy_step_j: float = field_spec("J", gt=0.0)
+    temp_min_c: float = field_spec("degC")
+    temp_max_c: float = field_spec("degC")
+    temp_step_k: float = field_spec("K", gt=0.0)
+    sigma_min: float = field_spec("-", ge=0.0, le=1.0)
+    sigma_max: float = field_spec("-", ge=0.0, le=1.0)
+    sigma_step: float = field_spec("-", gt=0.0)
 
 
 def _uniform_axis(where: str, lo: float, hi: float, step: float) -> np.ndarray:
@@ -153,20 +148,6 @@ class DPGrids:
                 "sigma": self.axis_dict(self.sigma)}
 
 
-def _check_number(where: str, meta: dict, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ParameterError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ParameterError(f"{where}: must be finite, got {value!r}")
-    for key, ok, word in (("gt", lambda x, b: x > b, ">"), ("ge", lambda x, b: x >= b, ">="),
-                          ("le", lambda x, b: x <= b, "<=")):
-        b = meta[key]
-        if b is not None and not ok(value, b):
-            raise ParameterError(f"{where}: must be {word} {b}, got {value!r}")
-    return value
-
-
 def load_dp_grids(path: str | os.PathLike | None = None) -> DPGrids:
     """Load and validate the DP grids (default ``params/dp.yaml``).
 
@@ -180,19 +161,7 @@ def load_dp_grids(path: str | os.PathLike | None = None) -> DPGrids:
     if not isinstance(raw, dict) or set(raw) != {"grids"}:
         got = sorted(raw) if isinstance(raw, dict) else raw
         raise ParameterError(f"{path}: expected exactly one section 'grids', got {got!r}")
-    sec = raw["grids"]
-    if not isinstance(sec, dict):
-        raise ParameterError(f"{path}: grids: expected a mapping, got {sec!r}")
-    names = [f.name for f in fields(GridParams)]
-    unknown = sorted(set(sec) - set(names))
-    if unknown:
-        raise ParameterError(f"{path}: grids.{unknown[0]}: unknown key (known: {', '.join(names)})")
-    missing = [n for n in names if n not in sec]
-    if missing:
-        raise ParameterError(f"{path}: grids.{missing[0]}: missing key")
-    vals = {f.name: _check_number(f"{path}: grids.{f.name}", dict(f.metadata), sec[f.name])
-            for f in fields(GridParams)}
-    g = GridParams(**vals)
+    g = load_section(path, "grids", GridParams, raw["grids"])
     return DPGrids(
         _uniform_axis(f"{path}: grids.rotor_energy_step_j", g.rotor_energy_min_j, g.rotor_energy_max_j,
                       g.rotor_energy_step_j),

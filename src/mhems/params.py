@@ -38,7 +38,7 @@ DEFAULT_PLANT_FILE = PARAMS_DIR / "plant.yaml"
 RPM = 2.0 * math.pi / 60.0  # rad/s per rpm
 
 
-def _spec(unit: str = "-", *, gt: float | None = None, ge: float | None = None,
+def field_spec(unit: str = "-", *, gt: float | None = None, ge: float | None = None,
           lt: float | None = None, le: float | None = None, source: str = "",
           choices: tuple[str, ...] | None = None, increasing: bool = False) -> Any:
     """Field with validation metadata (range, choices, monotonic) and its unit."""
@@ -48,45 +48,45 @@ def _spec(unit: str = "-", *, gt: float | None = None, ge: float | None = None,
 
 @dataclass(frozen=True)
 class VehicleParams:
-    mass_hybrid_kg: float = _spec("kg", gt=0)
-    flywheel_system_mass_kg: float = _spec("kg", ge=0)
-    rotating_mass_factor: float = _spec("-", ge=1.0, le=2.0)
-    drag_area_m2: float = _spec("m2", ge=0)
-    rolling_coefficient: float = _spec("-", ge=0, lt=1)
-    air_density_kg_m3: float = _spec("kg/m3", gt=0)
-    wheel_radius_m: float = _spec("m", gt=0)
-    gravity_m_s2: float = _spec("m/s2", gt=0)
-    final_drive_ratio: float = _spec("-", gt=0)
-    final_drive_efficiency: float = _spec("-", gt=0, le=1)
+    mass_hybrid_kg: float = field_spec("kg", gt=0)
+    flywheel_system_mass_kg: float = field_spec("kg", ge=0)
+    rotating_mass_factor: float = field_spec("-", ge=1.0, le=2.0)
+    drag_area_m2: float = field_spec("m2", ge=0)
+    rolling_coefficient: float = field_spec("-", ge=0, lt=1)
+    air_density_kg_m3: float = field_spec("kg/m3", gt=0)
+    wheel_radius_m: float = field_spec("m", gt=0)
+    gravity_m_s2: float = field_spec("m/s2", gt=0)
+    final_drive_ratio: float = field_spec("-", gt=0)
+    final_drive_efficiency: float = field_spec("-", gt=0, le=1)
 
 
 @dataclass(frozen=True)
 class CvtParams:
-    ratio_min: float = _spec("-", gt=0)
-    ratio_max: float = _spec("-", gt=0)
-    drag_torque_nm: float = _spec("N m", ge=0)
-    load_loss_fraction: float = _spec("-", ge=0, lt=1)
-    ratio_loss_factor: float = _spec("-", ge=0)
+    ratio_min: float = field_spec("-", gt=0)
+    ratio_max: float = field_spec("-", gt=0)
+    drag_torque_nm: float = field_spec("N m", ge=0)
+    load_loss_fraction: float = field_spec("-", ge=0, lt=1)
+    ratio_loss_factor: float = field_spec("-", ge=0)
 
 
 @dataclass(frozen=True)
 class EngineParams:
-    fuel_model: str = _spec(choices=("willans", "map"))
-    fuel_map_csv: str | None = _spec()
-    displacement_m3: float = _spec("m3", gt=0)
-    willans_efficiency: float = _spec("-", gt=0, le=1)
-    friction_mean_pressure_pa: float = _spec("Pa", ge=0)
-    idle_speed_rpm: float = _spec("rpm", gt=0)
-    min_load_speed_rpm: float = _spec("rpm", gt=0)
-    max_speed_rpm: float = _spec("rpm", gt=0)
-    max_torque_speed_rpm: tuple[float, ...] = _spec("rpm", gt=0, increasing=True)
-    max_torque_nm: tuple[float, ...] = _spec("N m", gt=0)
-    lower_heating_value_j_kg: float = _spec("J/kg", gt=0)
-    fuel_density_kg_l: float = _spec("kg/l", gt=0)
-    inertia_kg_m2: float = _spec("kg m2", ge=0)
-    start_speed_rpm: float = _spec("rpm", ge=0)
-    start_fuel_efficiency: float = _spec("-", gt=0, le=1)
-    operating_point_candidates: int = _spec("-", ge=4, le=256)
+    fuel_model: str = field_spec(choices=("willans", "map"))
+    fuel_map_csv: str | None = field_spec()
+    displacement_m3: float = field_spec("m3", gt=0)
+    willans_efficiency: float = field_spec("-", gt=0, le=1)
+    friction_mean_pressure_pa: float = field_spec("Pa", ge=0)
+    idle_speed_rpm: float = field_spec("rpm", gt=0)
+    min_load_speed_rpm: float = field_spec("rpm", gt=0)
+    max_speed_rpm: float = field_spec("rpm", gt=0)
+    max_torque_speed_rpm: tuple[float, ...] = field_spec("rpm", gt=0, increasing=True)
+    max_torque_nm: tuple[float, ...] = field_spec("N m", gt=0)
+    lower_heating_value_j_kg: float = field_spec("J/kg", gt=0)
+    fuel_density_kg_l: float = field_spec("kg/l", gt=0)
+    inertia_kg_m2: float = field_spec("kg m2", ge=0)
+    start_speed_rpm: float = field_spec("rpm", ge=0)
+    start_fuel_efficiency: float = field_spec("-", gt=0, le=1)
+    operating_point_candidates: int = field_spec("-", ge=4, le=256)
 
     @property
     def friction_torque_nm(self) -> float:
@@ -101,11 +101,11 @@ class EngineParams:
 
 @dataclass(frozen=True)
 class FlywheelParams:
-    energy_max_j: float = _spec("J", gt=0)
-    speed_max_rpm: float = _spec("rpm", gt=0)
-    spin_loss_linear_w_s_rad: float = _spec("W s/rad", ge=0)
-    spin_loss_quadratic_w_s2_rad2: float = _spec("W s2/rad2", ge=0)
-    gear_ratio: float = _spec("-", gt=0)
+    energy_max_j: float = field_spec("J", gt=0)
+    speed_max_rpm: float = field_spec("rpm", gt=0)
+    spin_loss_linear_w_s_rad: float = field_spec("W s/rad", ge=0)
+    spin_loss_quadratic_w_s2_rad2: float = field_spec("W s2/rad2", ge=0)
+    gear_ratio: float = field_spec("-", gt=0)
 
     @property
     def inertia_kg_m2(self) -> float:
@@ -115,19 +115,19 @@ class FlywheelParams:
 
 @dataclass(frozen=True)
 class ThermalParams:
-    temp_ambient_c: float = _spec("degC", source="Table I")
-    temp_operating_c: float = _spec("degC", source="Table I")
-    mass_kg: float = _spec("kg", gt=0, source="Table I")
-    area_m2: float = _spec("m2", ge=0, source="Table I")
-    heat_transfer_w_m2k: float = _spec("W/m2K", ge=0, source="Table I")
-    specific_heat_j_kgk: float = _spec("J/kgK", gt=0, source="Table I")
-    heating_coefficient: float = _spec("-", gt=0, le=1, source="Table I")
-    fuel_coeff1_per_kk: float = _spec("1/kK", ge=0, source="Table I")
-    fuel_coeff2_per_kk: float = _spec("1/kK", source="Table I")
-    cvt_coeff1_per_kk: float = _spec("1/kK", ge=0, source="Table I")
-    cvt_coeff2_per_kk: float = _spec("1/kK", source="Table I")
-    exhaust_fraction_base: float = _spec("-", ge=0, lt=1, source="Table I")
-    exhaust_fraction_slope_s_rad: float = _spec("s/rad", ge=0, source="Table I, read as 0.20 s/krad")
+    temp_ambient_c: float = field_spec("degC", source="Table I")
+    temp_operating_c: float = field_spec("degC", source="Table I")
+    mass_kg: float = field_spec("kg", gt=0, source="Table I")
+    area_m2: float = field_spec("m2", ge=0, source="Table I")
+    heat_transfer_w_m2k: float = field_spec("W/m2K", ge=0, source="Table I")
+    specific_heat_j_kgk: float = field_spec("J/kgK", gt=0, source="Table I")
+    heating_coefficient: float = field_spec("-", gt=0, le=1, source="Table I")
+    fuel_coeff1_per_kk: float = field_spec("1/kK", ge=0, source="Table I")
+    fuel_coeff2_per_kk: float = field_spec("1/kK", source="Table I")
+    cvt_coeff1_per_kk: float = field_spec("1/kK", ge=0, source="Table I")
+    cvt_coeff2_per_kk: float = field_spec("1/kK", source="Table I")
+    exhaust_fraction_base: float = field_spec("-", ge=0, lt=1, source="Table I")
+    exhaust_fraction_slope_s_rad: float = field_spec("s/rad", ge=0, source="Table I, read as 0.20 s/krad")
 
     @property
     def heat_capacity_j_k(self) -> float:
@@ -137,12 +137,12 @@ class ThermalParams:
 
 @dataclass(frozen=True)
 class ModeParams:
-    switch_penalty_g: tuple[tuple[float, ...], ...] = _spec("g", ge=0)
+    switch_penalty_g: tuple[tuple[float, ...], ...] = field_spec("g", ge=0)
 
 
 @dataclass(frozen=True)
 class SimulationParams:
-    time_step_s: float = _spec("s", gt=0)
+    time_step_s: float = field_spec("s", gt=0)
 
 
 @dataclass(frozen=True)
@@ -245,14 +245,14 @@ def _check_value(where: str, meta: dict, value: float) -> None:
             raise ParameterError(f"{where}: must be {word} {bound}, got {value!r}")
 
 
-def _convert(where: str, tp: Any, meta: dict, value: Any) -> Any:
+def check_value(where: str, tp: Any, meta: dict, value: Any) -> Any:
     """Check one YAML value against its annotation and metadata; return the typed value."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None:
             return None
-        return _convert(where, args[0], meta, value)
+        return check_value(where, args[0], meta, value)
     if tp is str:
         if not isinstance(value, str):
             raise ParameterError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
@@ -273,7 +273,7 @@ def _convert(where: str, tp: Any, meta: dict, value: Any) -> Any:
         inner = typing.get_args(tp)[0]
         if not isinstance(value, list) or not value:
             raise ParameterError(f"{where}: expected a non-empty list, got {value!r}")
-        out = tuple(_convert(f"{where}[{i}]", inner, {**meta, "increasing": False}, v)
+        out = tuple(check_value(f"{where}[{i}]", inner, {**meta, "increasing": False}, v)
                     for i, v in enumerate(value))
         if meta["increasing"] and any(b <= a for a, b in zip(out, out[1:])):
             raise ParameterError(f"{where}: must be strictly increasing, got {list(out)}")
@@ -281,7 +281,7 @@ def _convert(where: str, tp: Any, meta: dict, value: Any) -> Any:
     raise TypeError(f"no converter for {tp}")  # programming error, not user input
 
 
-def _load_section(path: Path, name: str, cls: type, raw: Any) -> Any:
+def load_section(path: Path, name: str, cls: type, raw: Any) -> Any:
     if not isinstance(raw, dict):
         raise ParameterError(f"{path}: {name}: expected a mapping, got {raw!r}")
     hints = typing.get_type_hints(cls)
@@ -292,7 +292,7 @@ def _load_section(path: Path, name: str, cls: type, raw: Any) -> Any:
     missing = [n for n in names if n not in raw]
     if missing:
         raise ParameterError(f"{path}: {name}.{missing[0]}: missing key")
-    values = {f.name: _convert(f"{path}: {name}.{f.name}", hints[f.name], dict(f.metadata), raw[f.name])
+    values = {f.name: check_value(f"{path}: {name}.{f.name}", hints[f.name], dict(f.metadata), raw[f.name])
               for f in fields(cls)}
     return cls(**values)
 
@@ -362,7 +362,7 @@ def load_plant_params(path: str | os.PathLike | None = None) -> PlantParams:
     missing = [s for s in SECTIONS if s not in raw]
     if missing:
         raise ParameterError(f"{path}: {missing[0]}: missing section")
-    sec = {name: _load_section(path, name, cls, raw[name]) for name, cls in SECTIONS.items()}
+    sec = {name: load_section(path, name, cls, raw[name]) for name, cls in SECTIONS.items()}
     _check_cross(path, sec)
     fuel_map = None
     eng: EngineParams = sec["engine"]

@@ -26,7 +26,8 @@ import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field, fields
+import typing
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -46,7 +47,7 @@ from rcl_interfaces.msg import (
 from rclpy.duration import Duration
 
 from mhems.errors import ParameterError
-from mhems.params import PARAMS_DIR, read_yaml
+from mhems.params import PARAMS_DIR, check_value, field_spec, read_yaml
 
 # --- names --------------------------------------------------------------------------
 TOPIC_REFERENCE = "/mhems/reference"
@@ -95,31 +96,26 @@ ENGINE_COMMAND = (3, 0.0)
 
 
 # --- params/nodes.yaml --------------------------------------------------------------
-def _spec(kind: type, *, gt: float | None = None, ge: float | None = None,
-          le: float | None = None, choices: tuple[str, ...] | None = None) -> Any:
-    return field(metadata=dict(kind=kind, gt=gt, ge=ge, le=le, choices=choices))
-
-
 @dataclass(frozen=True)
 class NodeConfig:
     """The validated contents of ``params/nodes.yaml`` (keys ``section.name``)."""
 
-    lockstep_command_timeout_s: float = _spec(float, gt=0.0, le=3600.0)
-    realtime_rtf: float = _spec(float, gt=0.0, le=1e6)
-    realtime_deadline_fraction: float = _spec(float, gt=0.0, le=1.0)
-    fallback_rule: str = _spec(str, choices=FALLBACK_RULES)
-    start_timeout_s: float = _spec(float, gt=0.0, le=3600.0)
-    qos_reference_depth: int = _spec(int, ge=2, le=100000)
-    qos_state_depth: int = _spec(int, ge=1, le=100000)
-    qos_command_depth: int = _spec(int, ge=1, le=100000)
-    qos_event_depth: int = _spec(int, ge=1, le=100000)
-    player_lookahead_steps: int = _spec(int, ge=1, le=100000)
-    stats_period_s: float = _spec(float, gt=0.0, le=3600.0)
-    clock_lockstep_every_steps: int = _spec(int, ge=1, le=1000000)
-    clock_realtime_every_steps: int = _spec(int, ge=1, le=1000000)
-    ems_liveliness_lease_s: float = _spec(float, gt=0.0, le=3600.0)
-    launcher_grace_s: float = _spec(float, gt=0.0, le=600.0)
-    launcher_recorder_grace_s: float = _spec(float, gt=0.0, le=600.0)
+    lockstep_command_timeout_s: float = field_spec(gt=0.0, le=3600.0)
+    realtime_rtf: float = field_spec(gt=0.0, le=1e6)
+    realtime_deadline_fraction: float = field_spec(gt=0.0, le=1.0)
+    fallback_rule: str = field_spec(choices=FALLBACK_RULES)
+    start_timeout_s: float = field_spec(gt=0.0, le=3600.0)
+    qos_reference_depth: int = field_spec(ge=2, le=100000)
+    qos_state_depth: int = field_spec(ge=1, le=100000)
+    qos_command_depth: int = field_spec(ge=1, le=100000)
+    qos_event_depth: int = field_spec(ge=1, le=100000)
+    player_lookahead_steps: int = field_spec(ge=1, le=100000)
+    stats_period_s: float = field_spec(gt=0.0, le=3600.0)
+    clock_lockstep_every_steps: int = field_spec(ge=1, le=1000000)
+    clock_realtime_every_steps: int = field_spec(ge=1, le=1000000)
+    ems_liveliness_lease_s: float = field_spec(gt=0.0, le=3600.0)
+    launcher_grace_s: float = field_spec(gt=0.0, le=600.0)
+    launcher_recorder_grace_s: float = field_spec(gt=0.0, le=600.0)
     source: str = ""
 
 
@@ -143,6 +139,7 @@ def load_node_config(path: str | os.PathLike | None = None) -> NodeConfig:
     if unknown:
         raise ParameterError(f"{path}: {unknown[0]}: unknown section (known: {', '.join(_SECTIONS)})")
     values: dict[str, Any] = {}
+    hints = typing.get_type_hints(NodeConfig)
     for f in fields(NodeConfig):
         if f.name == "source":
             continue
@@ -158,7 +155,7 @@ def load_node_config(path: str | os.PathLike | None = None) -> NodeConfig:
             raise ParameterError(f"{path}: {section}.{extra[0]}: unknown key (known: {', '.join(known)})")
         if key not in sec:
             raise ParameterError(f"{where}: missing key")
-        values[f.name] = _check(where, dict(f.metadata), sec[key])
+        values[f.name] = check_value(where, hints[f.name], dict(f.metadata), sec[key])
     cfg = NodeConfig(**values, source=str(path))
     if cfg.qos_reference_depth <= cfg.player_lookahead_steps:
         raise ParameterError(
@@ -172,28 +169,6 @@ def load_node_config(path: str | os.PathLike | None = None) -> NodeConfig:
                 f"({cfg.player_lookahead_steps // 2}): the player tops its references up on /clock, "
                 f"got {every}")
     return cfg
-
-
-def _check(where: str, meta: dict, value: Any) -> Any:
-    kind = meta["kind"]
-    if kind is str:
-        if not isinstance(value, str):
-            raise ParameterError(f"{where}: expected a string, got {value!r}")
-        if meta["choices"] and value not in meta["choices"]:
-            raise ParameterError(f"{where}: unknown value {value!r}; expected one of {meta['choices']}")
-        return value
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ParameterError(f"{where}: expected a number, got {value!r}")
-    if kind is int and not isinstance(value, int):
-        raise ParameterError(f"{where}: expected an integer, got {value!r}")
-    if not math.isfinite(value):
-        raise ParameterError(f"{where}: must be finite, got {value!r}")
-    for key, ok, word in (("gt", lambda a, b: a > b, ">"), ("ge", lambda a, b: a >= b, ">="),
-                          ("le", lambda a, b: a <= b, "<=")):
-        bound = meta[key]
-        if bound is not None and not ok(value, bound):
-            raise ParameterError(f"{where}: must be {word} {bound}, got {value!r}")
-    return kind(value)
 
 
 # --- QoS ----------------------------------------------------------------------------
