@@ -50,8 +50,8 @@ class DPResult(OptimizeResult):
     infeasible_steps : list of int
         Steps of the forward simulation where the looked-up control was infeasible.
     stats : dict
-        ``compile_s`` (kernel compile or cache load, not in ``solve_s``), ``memo_slots``,
-        ``memo_bytes``, ``evaluations`` (model calls actually made).
+        ``compile_s`` (kernel compile or cache load, not in ``solve_s``), ``evaluations``
+        ((state, control) pairs evaluated).
     warmup_s : float or None
         First time theta_p reaches theta_op in the forward simulation.
     problem : DPProblem
@@ -167,7 +167,7 @@ class DPResult(OptimizeResult):
             "forward_minus_dp_pct": r(None if gap is None or not self.dp_fuel_g else 100.0 * gap / self.dp_fuel_g, 5),
             "distance_km": round(p.cycle.distance_km, 4), "solve_s": round(self.solve_s, 4),
             "forward_s": round(self.forward_s, 4), "compile_s": round(self.stats.get("compile_s", 0.0), 4),
-            "model_evaluations": self.stats.get("evaluations"), "memo_slots": self.stats.get("memo_slots"),
+            "model_evaluations": self.stats.get("evaluations"),
             "states_per_stage": int(self.states_per_stage),
             "evaluations_per_stage": int(self.evaluations_per_stage), "controls": int(self.controls),
             "stages": p.n_steps, "infeasible_steps": len(self.infeasible_steps),

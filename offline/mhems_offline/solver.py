@@ -1,4 +1,4 @@
-"""Deterministic DP, backward over the cycle, on the plant kernel ``mhems.model.plant.step_one``.
+"""Deterministic DP, backward over the cycle, on the plant model of ``mhems.model.plant``.
 
 Recursion (paper eq. 6, no final-state constraint, J_N = 0):
 
@@ -11,22 +11,23 @@ counted per stage (``DPResult.dead_states_per_stage``).
 
 The whole backward sweep runs in one compiled function (``parallel=True``: the states of a
 stage are shared out over the cores with ``prange``); Python only sees blocks of stages
-(for the progress bar). The physics is ``step_one`` itself, called per (state, control):
-there is no second copy of the model here.
+(for the progress bar). The physics is the model's: ``plant.step_controls`` evaluates all
+controls of a state with the pieces ``step_one`` is built from, bit for bit the same
+results (tests/src/model/test_plant.py); there is no second copy of the model here.
 
-Work saved:
+Work saved, none of it changing a result (tests/offline/test_bruteforce.py):
 * phi_pre values that behave identically (``DPProblem.mode_prev_classes``: with the default
   switch-penalty table, phi_pre = 2 and 3 give the same step; only leaving mode 1 costs an
   engine start) are evaluated once: 2 evaluations per (E_r, theta, u) instead of 3.
-* Stages with the same (v, a) share their transitions: a bounded memo stores them the first
-  time (``memo_slots``; NEDC: 179 distinct (v, a) in 1180 stages).
-* ``step_one`` gets the parameter arrays as views without a reference count (``_f64_ptr``):
-  numba's atomic reference counting around the kernel's inner calls otherwise dominates.
+* What the controls of a state share is computed once per state (each mode's power flows
+  up to sigma), what the states of a stage share once per stage (the road load, mode 3's
+  engine operating point per temperature), what the grid shares once per solve (rotor and
+  temperature terms).
+* No reference counting in the kernel or the model (``_nrt=False``, mhems.model.jit).
 * Interpolation weights snap to 0/1 within 1e-12 of a grid point, so an exact landing on a
   grid point never mixes in a neighbour (which could be +inf).
 
-None of these changes a result (tests/offline/test_bruteforce.py). docs/DP.md has the
-figures.
+docs/DP.md has the figures.
 """
 
 from __future__ import annotations
@@ -35,13 +36,12 @@ import math
 import time
 from typing import Callable
 
+import numba
 import numpy as np
-from numba import carray, njit, prange
-from numba.core import types as nbtypes
-from numba.extending import intrinsic
+from numba import get_thread_id, njit, prange
 
-from mhems.model.layout import NSIG
-from mhems.model.plant import kernel_args, step_one
+from mhems.model.layout import EMAX, HYBRID
+from mhems.model.plant import kernel_args, rotor_terms, stage_terms, step_controls, temp_terms
 from mhems_offline.errors import SolverError
 from mhems_offline.problem import NO_CONTROL, DPProblem
 
@@ -55,31 +55,21 @@ FULL, MODEL_ONLY = 0, 1
 _SNAP = 1e-12
 
 
-@intrinsic
-def _f64_ptr(typingctx, addr):
-    """An integer address as a float64 pointer (for ``carray`` views without a refcount)."""
-    sig = nbtypes.CPointer(nbtypes.float64)(addr)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(nbtypes.CPointer(nbtypes.float64)))
-
-    return sig, codegen
-
-
 @njit(cache=True, inline="always")
 def _locate(axis, x, uniform, step):
-    """(lo, hi, frac) of ``x`` on ``axis`` for linear interpolation, clamped to the ends."""
+    """(lo, hi, frac) of ``x`` on ``axis`` for linear interpolation, clamped to the ends.
+
+    ``frac`` within 1e-12 of a grid point snaps to it (lo == hi, frac 0).
+    """
     n = axis.shape[0]
-    if n == 1 or x <= axis[0]:
+    if x <= axis[0]:  # also every x when n == 1
         return 0, 0, 0.0
     if x >= axis[n - 1]:
         return n - 1, n - 1, 0.0
     if uniform:
         # division, not multiplication by 1/step: an exact grid value gives an exact index
         r = (x - axis[0]) / step
-        lo = int(r)
-        if lo > n - 2:
-            lo = n - 2
+        lo = min(int(r), n - 2)
         f = r - lo
     else:
         lo, hi = 0, n - 1
@@ -112,80 +102,52 @@ def _interp(J, ip, e, t, E, e_uni, de, T, t_uni, dtk):
             + fe * ((1.0 - ft) * J[i1, ip, j0] + ft * J[i1, ip, j1]))
 
 
-@njit(parallel=True, cache=True)
-def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk,
-              cls_rep, cls_of_pre, c_phi, c_sig, c_idx, J, U, dead, scratch, raw,
-              slot_of_k, memo, filled, what):
+@njit(parallel=True, cache=True, _nrt=False)
+def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, spin, mu_e, mu_t, p_a,
+              cls_rep, cls_of_pre, counts, c_mode, c_sig, c_idx, has_mode, P, tq_w, tq_t, map_w, map_t, map_f,
+              pen, J, U, dead, op, bufs, dead_s, what):
     """Stages k_hi-1 down to k_lo: fill J[k], U[k], dead[k] from J[k+1].
 
     J : (n+1, nE, 3, nT) float64, U : (n, nE, 3, nT) uint8; the phi_pre axis is indexed
     by phi_pre - 1 (rows of phi_pre values that are not states stay +inf / NO_CONTROL).
+    ``e0, w_p0, spin`` are the ``rotor_terms`` of the energy grid, ``mu_e, mu_t, p_a`` the
+    ``temp_terms`` of the temperature grid; ``op`` (nT, 6), ``bufs`` (threads, classes x
+    controls, 3) and ``dead_s`` (states) are work arrays.
 
-    ``raw`` holds the addresses and sizes of the packed parameter arrays (``_raw_params``):
-    ``step_one`` gets views of them without a reference count, because the atomic
-    increments and decrements numba emits around its inner calls cost more than the
-    physics on this machine and make the cores fight over one cache line.
-
-    Transition memo: stages with the same (v, a) have the same transitions (``step_one`` is
-    a pure function of its inputs), so for the stages with ``slot_of_k[k] >= 0`` the
-    (E_r', theta', cost) of every (state, phi_pre class, control) is stored in
-    ``memo[slot]`` the first time and read back the next times (+inf cost = infeasible).
+    Compiled without reference counting (``_nrt=False``, as the model): the kernel
+    allocates nothing, and the atomic increments and decrements numba would emit around
+    every call that passes an array make the two cores fight over a cache line (measured:
+    5 times slower).
     """
     nE = E.shape[0]
     nT = T.shape[0]
-    nC = c_phi.shape[0]
+    nC = c_mode.shape[0]
     nK = cls_rep.shape[0]
     nS = nE * nT
-    P = carray(_f64_ptr(raw[0]), (raw[1],))
-    tq_w = carray(_f64_ptr(raw[2]), (raw[3],))
-    tq_t = carray(_f64_ptr(raw[4]), (raw[3],))
-    map_w = carray(_f64_ptr(raw[5]), (raw[6],))
-    map_t = carray(_f64_ptr(raw[7]), (raw[8],))
-    map_f = carray(_f64_ptr(raw[9]), (raw[6], raw[8]))
-    pen = carray(_f64_ptr(raw[10]), (3, 3))
-    S = carray(_f64_ptr(scratch), (nS, NSIG))
-    counts = np.zeros(nK, dtype=np.int64)
-    for p in range(3):
-        if cls_of_pre[p] >= 0:
-            counts[cls_of_pre[p]] += 1
-    dead_s = np.zeros(nS, dtype=np.int64)
+    hybrid = P[HYBRID] > 0.5
     for k in range(k_hi - 1, k_lo - 1, -1):
-        v = v_arr[k]
-        a = a_arr[k]
+        p_w, w_out, p_out = stage_terms(v_arr[k], a_arr[k], mu_t, P, tq_w, tq_t, map_w, map_t, map_f, op)
         Jn = J[k + 1]
         Jk = J[k]
         Uk = U[k]
-        slot = slot_of_k[k]
-        use = slot >= 0 and filled[slot] != 0  # read the memo
-        keep = slot >= 0 and filled[slot] == 0  # evaluate and write the memo
-        ms = max(slot, 0)
         for si in prange(nS):
-            s = S[si]
             ie = si // nT
             it = si - ie * nT
-            e = E[ie]
-            th = T[it]
+            buf = bufs[get_thread_id()]
+            step_controls(buf, e0[ie], T[it], hybrid, mu_e[it], mu_t[it], p_a[it], w_p0[ie], spin[ie],
+                          p_w, w_out, p_out, op[it, 0] > 0.5, op[it, 1], op[it, 2], op[it, 3], op[it, 4],
+                          cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen)
             nd = 0
             for c in range(nK):
                 best = math.inf
                 bu = NO_CONTROL
                 for j in range(nC):
-                    if use:
-                        e1 = memo[ms, si, c, j, 0]
-                        t1 = memo[ms, si, c, j, 1]
-                        g = memo[ms, si, c, j, 2]
-                        bad = g == math.inf
-                    else:
-                        e1, t1, g, bad = step_one(e, cls_rep[c], th, c_phi[j], c_sig[j], v, a,
-                                                  P, tq_w, tq_t, map_w, map_t, map_f, pen, s)
-                        if keep:
-                            memo[ms, si, c, j, 0] = e1
-                            memo[ms, si, c, j, 1] = t1
-                            memo[ms, si, c, j, 2] = math.inf if bad else g
-                    if bad:
+                    r = c * nC + j
+                    g = buf[r, 2]
+                    if g == math.inf:
                         continue
                     if what == 0:
-                        cost = g + _interp(Jn, c_idx[j], e1, t1, E, e_uni, de, T, t_uni, dtk)
+                        cost = g + _interp(Jn, c_idx[j], buf[r, 0], buf[r, 1], E, e_uni, de, T, t_uni, dtk)
                     else:
                         cost = g
                     if cost < best:
@@ -198,44 +160,10 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk,
                         Jk[ie, p, it] = best
                         Uk[ie, p, it] = bu
             dead_s[si] = nd
-        dead[k] = dead_s.sum()
-        if keep:
-            filled[slot] = 1
-
-
-def memo_slots(problem: DPProblem, memo_mb: float) -> tuple[np.ndarray, int, int]:
-    """Stage -> memo slot (-1: none) for the (v, a) that repeat, most frequent first.
-
-    Returns (slot_of_k, n_slots, model evaluations saved). ``memo_mb`` bounds the memo.
-    """
-    v = problem.cycle.step_speed_m_s
-    a = problem.cycle.step_accel_m_s2
-    n = v.size
-    slot_of_k = np.full(n, -1, dtype=np.int64)
-    per_slot = problem.evaluations_per_stage * 3 * 8
-    cap = int(memo_mb * 2**20 // per_slot) if per_slot else 0
-    if cap <= 0 or n < 2:
-        return slot_of_k, 0, 0
-    # exact equality of the inputs: identical inputs give identical outputs
-    _, inv, cnt = np.unique(np.stack([v, a], axis=1), axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    rep = [int(u) for u in np.argsort(-cnt, kind="stable") if cnt[u] > 1][:cap]
-    saved = 0
-    for i, u in enumerate(rep):
-        slot_of_k[inv == u] = i
-        saved += int(cnt[u]) - 1
-    return slot_of_k, len(rep), saved
-
-
-def _raw_params(kargs: tuple) -> tuple[np.ndarray, tuple]:
-    """(int64 array of addresses and sizes, the contiguous arrays to keep alive)."""
-    P, tq_w, tq_t, map_w, map_t, map_f, pen = (np.ascontiguousarray(x, dtype=np.float64) for x in kargs)
-    if tq_t.shape != tq_w.shape or map_f.shape != (map_w.size, map_t.size) or pen.shape != (3, 3):
-        raise SolverError("packed parameter arrays have inconsistent shapes")
-    raw = np.array([P.ctypes.data, P.size, tq_w.ctypes.data, tq_w.size, tq_t.ctypes.data,
-                    map_w.ctypes.data, map_w.size, map_t.ctypes.data, map_t.size, map_f.ctypes.data,
-                    pen.ctypes.data], dtype=np.int64)
-    return raw, (P, tq_w, tq_t, map_w, map_t, map_f, pen)
+        nd = 0
+        for si in range(nS):  # a plain loop: dead_s.sum() would become a parallel reduction that allocates
+            nd += dead_s[si]
+        dead[k] = nd
 
 
 def _uniform_step(axis: np.ndarray) -> tuple[bool, float]:
@@ -252,27 +180,39 @@ def kernel_inputs(problem: DPProblem) -> dict:
     e_uni, de = _uniform_step(E)
     t_uni, dtk = _uniform_step(T)
     classes = problem.mode_prev_classes
-    cls_rep = np.array([float(c[0]) for c in classes])
+    cls_rep = np.array([c[0] for c in classes], dtype=np.int64)
     cls_of_pre = np.full(3, -1, dtype=np.int64)
     for i, c in enumerate(classes):
         for p in c:
             cls_of_pre[p - 1] = i
+    counts = np.array([len(c) for c in classes], dtype=np.int64)
+    kargs = tuple(np.ascontiguousarray(x, dtype=np.float64) for x in kernel_args(problem.plant))
+    P = kargs[0]
+    hybrid = problem.hybrid
+    # rotor terms of the energy grid (E_r clipped to [0, E_max] as step_one does), and
+    # temperature terms of the temperature grid
+    e0 = np.array([min(max(float(e), 0.0), float(P[EMAX])) if hybrid else 0.0 for e in E])
+    rotor = [e0, np.empty(E.size), np.empty(E.size)]
+    for i, e in enumerate(e0):
+        _w_f0, rotor[1][i], rotor[2][i] = rotor_terms(e, hybrid, P)
+    temp = np.array([temp_terms(float(t), P) for t in T]).reshape(T.size, 3).T.copy()
     ctrl = problem.controls
+    c_mode = np.array([m for m, _ in ctrl], dtype=np.int64)
+    c_sig = np.array([s for _, s in ctrl], dtype=np.float64)
+    if not (np.isin(c_mode, (1, 2, 3)).all() and ((c_sig >= 0.0) & (c_sig <= 1.0)).all()):
+        raise SolverError(f"controls outside modes 1..3 / sigma [0, 1]: {ctrl}")
+    # modes 1 and 2 are infeasible on the conventional car (step_one): never evaluated
+    has_mode = np.array([bool((c_mode == m).any()) and (m == 3 or problem.hybrid) for m in (1, 2, 3)])
     return dict(
         v=np.ascontiguousarray(problem.cycle.step_speed_m_s, dtype=np.float64),
         a=np.ascontiguousarray(problem.cycle.step_accel_m_s2, dtype=np.float64),
         E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, cls_rep=cls_rep, cls_of_pre=cls_of_pre,
-        c_phi=np.array([float(m) for m, _ in ctrl]), c_sig=np.array([s for _, s in ctrl]),
-        c_idx=np.array([m - 1 for m, _ in ctrl], dtype=np.int64),
-        kargs=kernel_args(problem.plant),
+        c_mode=c_mode, c_sig=c_sig, c_idx=c_mode - 1, has_mode=has_mode,
+        kargs=kargs, rotor=tuple(rotor), temp=tuple(temp), counts=counts,
     )
 
 
-#: Default bound of the transition memo [MiB] (``solve(memo_mb=...)``).
-DEFAULT_MEMO_MB = 1024.0
-
-
-def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, memo_mb: float = DEFAULT_MEMO_MB,
+def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64,
                  progress: Callable[[int, int], None] | None = None) -> dict:
     """Backward sweep.
 
@@ -280,7 +220,7 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, memo_
     -------
     dict
         ``J``, ``U``, ``dead``, ``solve_s``, ``compile_s`` (kernel compile or cache load,
-        not in ``solve_s``), ``memo_slots``, ``evaluations`` (model calls actually made).
+        not in ``solve_s``), ``evaluations`` ((state, control) pairs evaluated).
     """
     ki = kernel_inputs(problem)
     n = problem.n_steps
@@ -289,15 +229,12 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, memo_
     J[n] = 0.0
     U = np.full((n, nE, 3, nT), NO_CONTROL, dtype=np.uint8)
     dead = np.zeros(n, dtype=np.int64)
-    raw, keep = _raw_params(ki["kargs"])
-    scratch = np.empty((nE * nT, NSIG))
-    slot_of_k, n_slots, saved = memo_slots(problem, memo_mb)
-    nK, nC = ki["cls_rep"].size, ki["c_phi"].size
-    memo = np.empty((max(n_slots, 1), nE * nT if n_slots else 1, nK, nC, 3))
-    filled = np.zeros(max(n_slots, 1), dtype=np.uint8)
-    args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], ki["cls_rep"],
-            ki["cls_of_pre"], ki["c_phi"], ki["c_sig"], ki["c_idx"], J, U, dead, scratch.ctypes.data, raw,
-            slot_of_k, memo, filled, what)
+    n_buf = max(numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
+    work = (np.zeros((nT, 6)), np.empty((n_buf, ki["cls_rep"].size * ki["c_mode"].size, 3)),
+            np.zeros(nE * nT, dtype=np.int64))
+    args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
+            *ki["temp"], ki["cls_rep"], ki["cls_of_pre"], ki["counts"], ki["c_mode"], ki["c_sig"], ki["c_idx"],
+            ki["has_mode"], *ki["kargs"], J, U, dead, *work, what)
     # an empty sweep compiles the kernel (or loads it from numba's cache) outside the timing
     tc = time.perf_counter()
     _backward(n, n, *args)
@@ -313,10 +250,8 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, memo_
         if progress is not None:
             progress(n - k_hi, n)
     elapsed = time.perf_counter() - t0
-    del keep, scratch  # alive until here: the kernel reads them through raw addresses
-    return {"J": J, "U": U, "dead": dead, "solve_s": elapsed, "compile_s": compile_s, "memo_slots": n_slots,
-            "memo_bytes": memo.nbytes if n_slots else 0,
-            "evaluations": (n - saved) * problem.evaluations_per_stage}
+    return {"J": J, "U": U, "dead": dead, "solve_s": elapsed, "compile_s": compile_s,
+            "evaluations": n * problem.evaluations_per_stage}
 
 
 def interpolate_cost_to_go(problem: DPProblem, J0: np.ndarray, x) -> float:
@@ -328,7 +263,7 @@ def interpolate_cost_to_go(problem: DPProblem, J0: np.ndarray, x) -> float:
 
 
 def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = None,
-          simulate_forward: bool = True, memo_mb: float = DEFAULT_MEMO_MB) -> "DPResult":
+          simulate_forward: bool = True) -> "DPResult":
     """Solve the DP of ``problem`` backward over its cycle, then simulate its policy forward.
 
     Parameters
@@ -339,9 +274,6 @@ def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = N
         ``progress(stages_done, stages_total)``, called after each block of stages.
     simulate_forward : bool
         Run the policy on the setting's plant from x(0) (``DPResult.trajectory``).
-    memo_mb : float
-        Memory bound of the transition memo for repeated (v, a) [MiB]; 0 disables it.
-        The memo changes the run time only, never a result.
 
     Returns
     -------
@@ -357,7 +289,7 @@ def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = N
 
     if problem.n_steps < 1:
         raise SolverError(f"cycle {problem.cycle.name!r} has no steps")
-    out = run_backward(problem, progress=progress, memo_mb=memo_mb)
+    out = run_backward(problem, progress=progress)
     return DPResult.from_solution(problem, out["J"], out["U"], out["dead"], out["solve_s"],
                                   simulate_forward=simulate_forward,
-                                  stats={k: out[k] for k in ("compile_s", "memo_slots", "memo_bytes", "evaluations")})
+                                  stats={k: out[k] for k in ("compile_s", "evaluations")})

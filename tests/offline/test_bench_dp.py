@@ -44,7 +44,6 @@ REFERENCE = textwrap.dedent(r"""
         out["total_s"] = time.perf_counter() - t
         out.update(res.summary())
         out["compile_or_load_s"] = res.stats["compile_s"]
-        out["memo_bytes"] = res.stats["memo_bytes"]
         import io
         out["policy_bytes"] = len(res.policy.to_bytes())
         out["map_bytes"] = int(res.policy.control_map.nbytes)
@@ -52,13 +51,12 @@ REFERENCE = textwrap.dedent(r"""
     elif what == "breakdown":
         full = run_backward(prob)
         model = run_backward(prob, what=MODEL_ONLY)
-        nomemo_window = DPProblem(load_cycle("nedc").window(40, 140), prob.setting, prob.params, prob.grids, True)
-        w_full = run_backward(nomemo_window, memo_mb=0)
-        w_model = run_backward(nomemo_window, memo_mb=0, what=MODEL_ONLY)
+        numba.set_num_threads(1)
+        full1 = run_backward(prob)
+        model1 = run_backward(prob, what=MODEL_ONLY)
         res = solve(prob)
         out.update(full_s=full["solve_s"], model_s=model["solve_s"], evaluations=full["evaluations"],
-                   window_full_s=w_full["solve_s"], window_model_s=w_model["solve_s"],
-                   window_evals=w_full["evaluations"], forward_s=res.forward_s)
+                   full1_s=full1["solve_s"], model1_s=model1["solve_s"], forward_s=res.forward_s)
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps(out))
 """)
@@ -86,14 +84,12 @@ def test_bench_reference_solve():
     d = _run("solve")
     nominal = d["stages"] * d["evaluations_per_stage"]
     print(f"\nhybrid-cold NEDC, default grids, {d['threads']} numba threads:\n"
-          f"  solve_s {d['solve_s']:.2f} s (+ {d['forward_s']:.2f} s forward simulation, kernel load "
+          f"  solve_s {d['solve_s']:.2f} s = {d['solve_s'] / 3.0:.2f} x the 3 s goal "
+          f"(+ {d['forward_s']:.2f} s forward simulation, kernel load "
           f"{d['compile_or_load_s']:.2f} s)\n"
           f"  states/stage {d['states_per_stage']}, controls {d['controls']}, evaluations/stage "
           f"{d['evaluations_per_stage']} (phi_pre 2 and 3 merged)\n"
-          f"  model calls made {d['model_evaluations']:,} of {nominal:,} (transition memo: {d['memo_slots']} "
-          f"repeated (v, a), {d['memo_bytes'] / 2**20:.0f} MiB)\n"
-          f"  evaluations/s: {nominal / d['solve_s'] / 1e6:.1f} M (state x control per s), "
-          f"{d['model_evaluations'] / d['solve_s'] / 1e6:.2f} M model calls/s\n"
+          f"  evaluations/s: {nominal / d['solve_s'] / 1e6:.1f} M (state x control per s)\n"
           f"  peak RSS {d['peak_rss_mb']:.0f} MiB (cost-to-go {d['cost_to_go_bytes'] / 2**20:.0f} MiB)\n"
           f"  DP {d['dp_fuel_g']:.3f} g, forward {d['fuel_g']:.3f} g ({d['forward_minus_dp_pct']:+.3f} %), "
           f"infeasible steps {d['infeasible_steps']}\n"
@@ -102,17 +98,16 @@ def test_bench_reference_solve():
 
 def test_bench_breakdown():
     d = _run("breakdown")
-    interp = d["full_s"] - d["model_s"]
-    w_interp = d["window_full_s"] - d["window_model_s"]
-    print(f"\nwhere the time goes (hybrid-cold NEDC, default grids):\n"
-          f"  model evaluation (+ memo reads) {d['model_s']:.2f} s, interpolation + argmin {interp:.2f} s, "
-          f"forward simulation {d['forward_s']:.2f} s (total backward {d['full_s']:.2f} s)\n"
-          f"  per call, NEDC[40:140] without memo: model {d['window_model_s'] / d['window_evals'] * 1e9:.0f} ns, "
-          f"interpolation + argmin {w_interp / d['window_evals'] * 1e9:.0f} ns (wall, all threads)")
+    n = d["evaluations"]
+    print(f"\nwhere the time goes (hybrid-cold NEDC, default grids, {n:,} (state, control) pairs):")
+    for label, full, model in (("2 threads", d["full_s"], d["model_s"]), ("1 thread", d["full1_s"], d["model1_s"])):
+        print(f"  {label}: model {model:.2f} s ({model / n * 1e9:.1f} ns a pair), interpolation + argmin "
+              f"{full - model:.2f} s ({(full - model) / n * 1e9:.1f} ns), total backward {full:.2f} s")
+    print(f"  threads speed-up {d['full1_s'] / d['full_s']:.2f}x; forward simulation {d['forward_s']:.2f} s")
 
 
 def test_bench_grid_scaling(params, nedc, default_grids):
-    """Time per stage vs grid size (NEDC[40:140], no memo so every stage evaluates)."""
+    """Time per stage vs grid size (NEDC[40:140])."""
     from mhems.settings import get_setting
     from mhems_offline.problem import DPProblem
     from mhems_offline.solver import run_backward
@@ -123,14 +118,14 @@ def test_bench_grid_scaling(params, nedc, default_grids):
         for dt in (10.0, 4.0, 2.0):
             g = default_grids.with_steps(de, dt)
             prob = DPProblem(cyc, get_setting("hybrid-cold"), params, g, True)
-            o = run_backward(prob, memo_mb=0)
+            o = run_backward(prob)
             rows.append((g.energy_j.size, g.temp_c.size, prob.states_per_stage, o["solve_s"] / cyc.n_steps,
                          o["solve_s"] / o["evaluations"]))
-    print("\n  n_E  n_theta  states/stage  ms/stage  ns/evaluation   (NEDC[40:140], 23 controls, no memo)")
+    print("\n  n_E  n_theta  states/stage  ms/stage  ns/evaluation   (NEDC[40:140], 23 controls)")
     for ne, nt, s, t, pe in rows:
         print(f"  {ne:4d}  {nt:7d}  {s:12d}  {t * 1e3:8.2f}  {pe * 1e9:13.0f}")
     ne, nt, s, t, _ = rows[-1]
-    print(f"  reference grid at this rate: {t * nedc.n_steps:.1f} s for 1180 stages without the memo")
+    print(f"  reference grid at this rate: {t * nedc.n_steps:.1f} s for 1180 stages")
 
 
 def test_bench_paper(tmp_path):
@@ -140,5 +135,6 @@ def test_bench_paper(tmp_path):
     rc = paper_main(["--out", str(tmp_path), "--no-cache"])
     wall = time.perf_counter() - t
     assert rc == 0
-    print(f"\nmhems paper (5 cycles x 4 settings + 5 without theta = 15 solves, default grids): {wall:.1f} s")
+    print(f"\nmhems paper (5 cycles x 4 settings + 5 without theta = 15 solves, default grids): {wall:.1f} s "
+          f"= {wall / 60.0:.2f} x the 60 s goal")
     print((tmp_path / "results.md").read_text())

@@ -91,24 +91,13 @@ def test_dp_equals_exhaustive_search(params, nedc, name, setting, window, with_t
     grids = DPGrids(e_axis, t_reached if with_theta else np.array([20.0, 80.0]), SIGMA)
     prob = DPProblem(cycle, setting, params, grids, with_theta)
     assert prob.controls == tuple(controls)
-    res = solve(prob, memo_mb=0)
+    res = solve(prob)
     assert res.success, res.message
     np.testing.assert_allclose(res.dp_fuel_g, best, rtol=1e-12, atol=1e-12)
     if with_theta:
         # the policy's forward simulation stays on grid points: it reproduces the optimum
         np.testing.assert_allclose(res.forward_cost_g, best, rtol=1e-12, atol=1e-12)
         assert res.infeasible_steps == []
-
-
-def test_memo_changes_nothing(params, nedc, coarse_grids):
-    """Repeated (v, a) reuse the stored transitions: identical J and U with and without."""
-    cycle = nedc.window(0, 40)  # standstill and 15 km/h cruise repeat
-    prob = DPProblem(cycle, get_setting("hybrid-cold"), params, coarse_grids, True)
-    a = solve(prob, memo_mb=0, simulate_forward=False)
-    b = solve(prob, simulate_forward=False)
-    assert b.stats["memo_slots"] > 0 and b.stats["evaluations"] < a.stats["evaluations"]
-    np.testing.assert_array_equal(a.cost_to_go, b.cost_to_go)
-    np.testing.assert_array_equal(a.control_map, b.control_map)
 
 
 def _lin(axis, x):
@@ -163,7 +152,7 @@ def reference_dp(prob: DPProblem):
 def test_solver_matches_python_reference(params, nedc, setting):
     grids = DPGrids.from_steps(50_000.0, 30.0, 0.5)  # 4 x 3 states, 5 controls
     prob = DPProblem(nedc.window(20, 24), get_setting(setting), params, grids, True)
-    res = solve(prob, memo_mb=0, simulate_forward=False)
+    res = solve(prob, simulate_forward=False)
     J, U = reference_dp(prob)
     rows = [p - 1 for p in prob.mode_prev_axis]
     np.testing.assert_allclose(res.cost_to_go[:, :, rows], J[:, :, rows], rtol=1e-12, atol=1e-12)

@@ -2,10 +2,11 @@
 
 import math
 
-from numba import njit
+from mhems.model.jit import model_kernel
 
 
-@njit(cache=True, error_model="numpy")
+
+@model_kernel
 def charge_slow_rotor(torque_nm, w_fast, w_slow0, inertia, energy_cap_j, dt):
     """Torque-limited charge of a slower rotor through a slipping clutch over ``dt``.
 

@@ -2,24 +2,23 @@
 
 import math
 
-from numba import njit
-
+from mhems.model.jit import model_kernel
 from mhems.model.layout import KI, KTAU, RMAX, RMIN, TAU0
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def loss_factor(ratio: float, P) -> float:
     """Ratio factor 1 + k_i |ln i| of the loss map [-]."""
     return 1.0 + P[KI] * abs(math.log(ratio))
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def loss_w(w_in_rad_s: float, p_out_abs_w: float, ratio: float, mu_t: float, P) -> float:
     """CVT loss [W] at input speed, output power magnitude and reduction ratio."""
     return mu_t * (P[TAU0] * w_in_rad_s + P[KTAU] * p_out_abs_w) * loss_factor(ratio, P)
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def output_for_input_w(p_in_w: float, w_in_rad_s: float, ratio: float, mu_t: float, P) -> float:
     """Output power P_out >= 0 that leaves ``p_in_w`` at the input after the loss (inverse map).
 
@@ -30,7 +29,7 @@ def output_for_input_w(p_in_w: float, w_in_rad_s: float, ratio: float, mu_t: flo
     return (p_in_w + mu_t * P[TAU0] * w_in_rad_s * c) / (1.0 - mu_t * P[KTAU] * c)
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def drive(w_in_rad_s: float, w_out_rad_s: float, p_out_w: float, mu_t: float, P):
     """Drive the car from an input shaft at a given speed (power flows input -> output).
 

@@ -2,13 +2,12 @@
 
 import math
 
-from numba import njit
-
 from mhems.model import cvt
+from mhems.model.jit import model_inline, model_kernel
 from mhems.model.layout import NCAND, RMIN, TFRIC, USEMAP, WE, WMAX, WMIN
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def max_torque_nm(w_rad_s: float, tq_w, tq_t) -> float:
     """Full-load torque [N m], linear between the table's points."""
     n = tq_w.shape[0]
@@ -21,7 +20,7 @@ def max_torque_nm(w_rad_s: float, tq_w, tq_t) -> float:
     return tq_t[n - 1]
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def _interp_index(axis, x):
     n = axis.shape[0]
     if x <= axis[0]:
@@ -38,7 +37,7 @@ def _interp_index(axis, x):
     return lo, (x - axis[lo]) / (axis[lo + 1] - axis[lo])
 
 
-@njit(cache=True, error_model="numpy")
+@model_inline
 def fuel_power_nominal_w(p_e_w: float, w_rad_s: float, P, map_w, map_t, map_f) -> float:
     """Fuel power at operating temperature [W] for engine power ``p_e_w`` at speed ``w_rad_s``.
 
@@ -57,7 +56,7 @@ def fuel_power_nominal_w(p_e_w: float, w_rad_s: float, P, map_w, map_t, map_f) -
     return (p_e_w + P[TFRIC] * w_rad_s) / P[WE]
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def _drive_cost(w, w_out, p_out, mu_t, P, tq_w, tq_t, map_w, map_t, map_f):
     ok, p_in, p_t, p_c, ratio = cvt.drive(w, w_out, p_out, mu_t, P)
     if not ok:
@@ -68,7 +67,7 @@ def _drive_cost(w, w_out, p_out, mu_t, P, tq_w, tq_t, map_w, map_t, map_f):
     return fuel_power_nominal_w(p_in, w, P, map_w, map_t, map_f), p_in, p_t, p_c, ratio, margin
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def best_operating_point(w_out, p_out, mu_t, P, tq_w, tq_t, map_w, map_t, map_f):
     """Engine speed that drives the car at least fuel (static optimisation, engine mode).
 

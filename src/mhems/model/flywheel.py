@@ -2,18 +2,17 @@
 
 import math
 
-from numba import njit
-
+from mhems.model.jit import model_kernel
 from mhems.model.layout import C1, C2, JFLY
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def speed_rad_s(energy_j: float, P) -> float:
     """Rotor speed [rad/s] of kinetic energy ``energy_j`` (E = 0.5 J w^2)."""
     return math.sqrt(2.0 * max(energy_j, 0.0) / P[JFLY])
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def spin_loss_w(w_rad_s: float, P) -> float:
     """Bearing and air losses of the rotor [W]."""
     return P[C1] * w_rad_s + P[C2] * w_rad_s * w_rad_s

@@ -32,9 +32,9 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
 from mhems.model import clutch, cvt, engine, flywheel, thermal, vehicle
+from mhems.model.jit import model_inline, model_kernel
 from mhems.model.layout import (
     CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, IF, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
     RW, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
@@ -52,7 +52,7 @@ class State(NamedTuple):
     temp_powertrain_c: float
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def _recuperate(p_avail_w, w_out, w_p0, e0, spin_w, mu_t, P):
     """Take braking power ``p_avail_w`` (> 0, at the CVT output) into the rotor.
 
@@ -89,13 +89,185 @@ def _recuperate(p_avail_w, w_out, w_p0, e0, spin_w, mu_t, P):
     return p_sec, p_sec - p_prim, slip_j / dt, gain, ratio
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
+def road_load(v, a, P):
+    """(P_wheel, w_out, P_out) of a step: wheel power [W], the CVT secondary speed the car
+    asks for [rad/s] and the power at the CVT output [W] (final-drive loss included)."""
+    p_w = vehicle.wheel_power_w(v, a, P)
+    w_out = v / P[RW] * P[IFD]
+    if p_w >= 0.0:
+        p_out = p_w / P[ETAFD]
+    else:
+        p_out = p_w * P[ETAFD]
+    return p_w, w_out, p_out
+
+
+@model_kernel
+def temp_terms(theta0, P):
+    """(mu_e, mu_t, P_ambient) at the powertrain temperature ``theta0``."""
+    mu_e = thermal.multiplier(theta0, P[CE1], P[CE2], P)
+    mu_t = thermal.multiplier(theta0, P[CT1], P[CT2], P)
+    return mu_e, mu_t, thermal.ambient_w(theta0, P)
+
+
+@model_kernel
+def rotor_terms(e0, hybrid, P):
+    """(rotor speed, its speed on the primary shaft, spin loss [W]) at rotor energy ``e0``."""
+    w_f0 = flywheel.speed_rad_s(e0, P) if hybrid else 0.0
+    w_p0 = w_f0 / P[IF]
+    spin = flywheel.spin_loss_w(w_f0, P) if hybrid else 0.0
+    spin = min(spin, e0 / P[DT])  # an idling rotor cannot lose more than it holds
+    return w_f0, w_p0, spin
+
+
+@model_kernel
+def mode1(e0, w_p0, spin, w_out, p_out, mu_t, P):
+    """Flywheel driving (engine off). Returns (ok, P_t, P_c, ratio, rotor energy in [J],
+    power through Ct at the CVT output [W])."""
+    ok = True
+    p_t = 0.0
+    p_c = 0.0
+    ratio = 0.0
+    p_rotor_in = 0.0
+    p_sec_used = 0.0
+    if p_out > 0.0:
+        ok, p_in, p_t, p_c, ratio = cvt.drive(w_p0, w_out, p_out, mu_t, P)
+        p_rotor_in = -p_in * P[DT]
+        p_sec_used = p_out
+    elif p_out < 0.0:
+        p_sec, p_t, p_c, gain, ratio = _recuperate(-p_out, w_out, w_p0, e0, spin, mu_t, P)
+        p_rotor_in = gain
+        p_sec_used = -p_sec
+    return ok, p_t, p_c, ratio, p_rotor_in, p_sec_used
+
+
+@model_kernel
+def mode2_drive(w_p0, w_out, p_out, mu_t, P, tq_w, tq_t):
+    """Hybrid driving up to the choice of sigma (everything sigma does not change).
+
+    Returns (ok, w_e, P_cvt_in, P_t, P_c, ratio, P_sec_used, T_drive, T_spare): the engine
+    torque is T_drive + sigma T_spare (``mode2_engine``).
+    """
+    ok = True
+    w_e = w_p0
+    if w_e < P[WMIN] * (1 - 1e-12) or w_e > P[WMAX] * (1 + 1e-12):
+        ok = False
+    w_e = min(max(w_e, P[WMIN]), P[WMAX])
+    p_cvt_in = 0.0
+    p_t = 0.0
+    p_c = 0.0
+    ratio = 0.0
+    p_sec_used = 0.0
+    if p_out > 0.0:
+        drive_ok, p_cvt_in, p_t, p_c, ratio = cvt.drive(w_e, w_out, p_out, mu_t, P)
+        if not drive_ok:
+            ok = False
+        p_sec_used = p_out
+    else:
+        ratio = P[RMAX] if w_out <= 0.0 else min(max(w_e / w_out, P[RMIN]), P[RMAX])
+        fits = w_out > 0.0 and P[RMIN] * w_out <= w_e <= P[RMAX] * w_out
+        if p_out < 0.0 and fits:  # braking power flows to the primary shaft
+            p_t = cvt.loss_w(w_e, -p_out, ratio, mu_t, P)
+            p_cvt_in = p_out + p_t
+            p_sec_used = p_out
+        else:  # Ct open, the CVT spins with the primary shaft
+            p_t = cvt.loss_w(w_e, 0.0, ratio, mu_t, P)
+            p_cvt_in = p_t
+    t_drive = max(p_cvt_in / w_e, 0.0)
+    t_max = engine.max_torque_nm(w_e, tq_w, tq_t)
+    if t_drive > t_max:
+        ok = False
+    return ok, w_e, p_cvt_in, p_t, p_c, ratio, p_sec_used, t_drive, max(t_max - t_drive, 0.0)
+
+
+@model_inline
+def mode2_engine(sigma, w_e, p_cvt_in, t_drive, t_spare, P):
+    """(P_e [W], rotor energy in [J]) of hybrid driving with the fraction ``sigma`` of the
+    spare torque going to the rotor."""
+    t_e = t_drive + sigma * t_spare
+    p_e = t_e * w_e
+    return p_e, (p_e - p_cvt_in) * P[DT]
+
+
+@model_kernel
+def mode3_coast(e0, w_p0, spin, w_out, p_out, mu_t, hybrid, P):
+    """Engine mode when the car does not ask for traction (P_out <= 0): the engine idles, the
+    rotor recuperates (hybrid). Returns (w_e, P_t, P_c, ratio, rotor energy in, P_sec_used).
+    With P_out > 0 the engine drives on ``engine.best_operating_point`` instead."""
+    p_t = 0.0
+    p_c = 0.0
+    ratio = 0.0
+    p_rotor_in = 0.0
+    p_sec_used = 0.0
+    if hybrid and p_out < 0.0:
+        p_sec, p_t, p_c, gain, ratio = _recuperate(-p_out, w_out, w_p0, e0, spin, mu_t, P)
+        p_rotor_in = gain
+        p_sec_used = -p_sec
+    return P[WIDLE], p_t, p_c, ratio, p_rotor_in, p_sec_used
+
+
+@model_inline
+def finish(e0, theta0, m, m_pre, hybrid, engine_on, w_e, p_e, p_t, p_c, p_rotor_in, p_sec_used, spin,
+           mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen):
+    """What every mode shares after its power flows: the engine start, the rotor energy and
+    its limits, fuel, heat, temperature, friction brakes and the switch penalty.
+
+    Returns (E_r next, theta next, fuel [g], penalty [g], infeasible, P_e (start work
+    included), P_f, P_x, P_heat, P_brake, P_fd, P_start).
+    """
+    dt = P[DT]
+    bad = False
+    # engine start when leaving flywheel driving: paid by the rotor when it can, else by fuel
+    p_start = 0.0
+    p_f_start = 0.0
+    p_e_run = p_e  # engine power for its own operating point (start work excluded)
+    e1 = e0 + p_rotor_in - spin * dt
+    if hybrid and m_pre == 1 and m != 1:
+        p_start = P[ESTART] / dt
+        if e1 >= P[ESTART]:
+            e1 -= P[ESTART]
+        else:
+            p_f_start = p_start / P[STARTEFF]
+            p_e += p_start
+    if e1 < -1e-9 or e1 > P[EMAX] * (1 + 1e-12):
+        bad = True
+    e1 = min(max(e1, 0.0), P[EMAX])
+    if not hybrid:
+        e1 = 0.0
+
+    p_f = 0.0
+    if engine_on:
+        p_f = mu_e * (engine.fuel_power_nominal_w(p_e_run, w_e, P, map_w, map_t, map_f) + p_f_start)
+    p_x = thermal.exhaust_w(p_f, w_e, P) if p_f > 0.0 else 0.0
+
+    # friction brakes take the braking power the driveline did not
+    p_brake = 0.0
+    p_fd = 0.0
+    if p_w >= 0.0:
+        p_fd = p_out - p_w
+    else:
+        p_wheel_used = p_sec_used / P[ETAFD]  # <= 0
+        p_fd = p_sec_used - p_wheel_used
+        p_brake = p_wheel_used - p_w
+    p_heat = (p_f - p_e - p_x) + p_t + p_c + p_start - p_a
+    theta1 = thermal.next_temp_c(theta0, p_heat, dt, P)
+
+    fuel_g = p_f * dt / P[LHV] * 1000.0
+    penalty = pen[m_pre - 1, m - 1] if hybrid else 0.0
+    if penalty == math.inf:
+        bad = True
+    return e1, theta1, fuel_g, penalty, bad, p_e, p_f, p_x, p_heat, p_brake, p_fd, p_start
+
+
+@model_kernel
 def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen, s):
     """One step of the plant for one (x, u, w); fills the signal vector ``s`` (length NSIG).
 
     Returns (E_r next [J], theta next [degC], stage cost [g], infeasible).
+
+    Built from the pieces above (``road_load``, ``temp_terms``, ``rotor_terms``, one body per
+    mode, ``finish``); the DP solver calls the same pieces in another loop order.
     """
-    dt = P[DT]
     for i in range(NSIG):
         s[i] = 0.0
     infeasible = False
@@ -119,124 +291,34 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
         infeasible = True
     e0 = min(max(e0, 0.0), P[EMAX]) if hybrid and e0 == e0 else 0.0
 
-    mu_e = thermal.multiplier(theta0, P[CE1], P[CE2], P)
-    mu_t = thermal.multiplier(theta0, P[CT1], P[CT2], P)
+    mu_e, mu_t, p_a = temp_terms(theta0, P)
+    p_w, w_out, p_out = road_load(v, a, P)
+    w_f0, w_p0, spin = rotor_terms(e0, hybrid, P)
 
-    p_w = vehicle.wheel_power_w(v, a, P)
-    w_out = v / P[RW] * P[IFD]  # CVT secondary speed the car asks for
-    if p_w >= 0.0:
-        p_out = p_w / P[ETAFD]
-    else:
-        p_out = p_w * P[ETAFD]
-
-    w_f0 = flywheel.speed_rad_s(e0, P) if hybrid else 0.0
-    w_p0 = w_f0 / P[IF]
-    spin = flywheel.spin_loss_w(w_f0, P) if hybrid else 0.0
-    spin = min(spin, e0 / dt)  # an idling rotor cannot lose more than it holds
-
-    engine_on = False
+    ok = True
+    engine_on = m != 1
     w_e = 0.0
     p_e = 0.0
-    p_t = 0.0
-    p_c = 0.0
-    ratio = 0.0
-    p_rotor_in = 0.0  # mechanical energy into the rotor over the step [J], before spin loss
-    p_sec_used = 0.0  # power through Ct at the CVT output, >0 driving, <0 braking
-
     if m == 1:
-        if p_out > 0.0:
-            ok, p_in, p_t, p_c, ratio = cvt.drive(w_p0, w_out, p_out, mu_t, P)
-            if not ok:
-                infeasible = True
-            p_rotor_in = -p_in * dt
-            p_sec_used = p_out
-        elif p_out < 0.0:
-            p_sec, p_t, p_c, gain, ratio = _recuperate(-p_out, w_out, w_p0, e0, spin, mu_t, P)
-            p_rotor_in = gain
-            p_sec_used = -p_sec
+        ok, p_t, p_c, ratio, p_rotor_in, p_sec_used = mode1(e0, w_p0, spin, w_out, p_out, mu_t, P)
     elif m == 2:
-        engine_on = True
-        w_e = w_p0
-        if w_e < P[WMIN] * (1 - 1e-12) or w_e > P[WMAX] * (1 + 1e-12):
-            infeasible = True
-        w_e = min(max(w_e, P[WMIN]), P[WMAX])
-        p_cvt_in = 0.0
-        if p_out > 0.0:
-            ok, p_cvt_in, p_t, p_c, ratio = cvt.drive(w_e, w_out, p_out, mu_t, P)
-            if not ok:
-                infeasible = True
-            p_sec_used = p_out
-        else:
-            ratio = P[RMAX] if w_out <= 0.0 else min(max(w_e / w_out, P[RMIN]), P[RMAX])
-            fits = w_out > 0.0 and P[RMIN] * w_out <= w_e <= P[RMAX] * w_out
-            if p_out < 0.0 and fits:  # braking power flows to the primary shaft
-                p_t = cvt.loss_w(w_e, -p_out, ratio, mu_t, P)
-                p_cvt_in = p_out + p_t
-                p_sec_used = p_out
-            else:  # Ct open, the CVT spins with the primary shaft
-                p_t = cvt.loss_w(w_e, 0.0, ratio, mu_t, P)
-                p_cvt_in = p_t
-        t_drive = max(p_cvt_in / w_e, 0.0)
-        t_max = engine.max_torque_nm(w_e, tq_w, tq_t)
-        if t_drive > t_max:
-            infeasible = True
-        t_e = t_drive + sigma * max(t_max - t_drive, 0.0)
-        p_e = t_e * w_e
-        p_rotor_in = (p_e - p_cvt_in) * dt
-    else:  # m == 3
-        engine_on = True
-        if p_out > 0.0:
-            ok, w_e, p_e, p_t, p_c, ratio = engine.best_operating_point(
-                w_out, p_out, mu_t, P, tq_w, tq_t, map_w, map_t, map_f)
-            if not ok:
-                infeasible = True
-            p_sec_used = p_out
-        else:
-            w_e = P[WIDLE]
-            if hybrid and p_out < 0.0:
-                p_sec, p_t, p_c, gain, ratio = _recuperate(-p_out, w_out, w_p0, e0, spin, mu_t, P)
-                p_rotor_in = gain
-                p_sec_used = -p_sec
-
-    # engine start when leaving flywheel driving: paid by the rotor when it can, else by fuel
-    p_start = 0.0
-    p_f_start = 0.0
-    p_e_run = p_e  # engine power for its own operating point (start work excluded)
-    e1 = e0 + p_rotor_in - spin * dt
-    if hybrid and m_pre == 1 and m != 1:
-        p_start = P[ESTART] / dt
-        if e1 >= P[ESTART]:
-            e1 -= P[ESTART]
-        else:
-            p_f_start = p_start / P[STARTEFF]
-            p_e += p_start
-    if e1 < -1e-9 or e1 > P[EMAX] * (1 + 1e-12):
+        ok, w_e, p_cvt_in, p_t, p_c, ratio, p_sec_used, t_drive, t_spare = mode2_drive(
+            w_p0, w_out, p_out, mu_t, P, tq_w, tq_t)
+        p_e, p_rotor_in = mode2_engine(sigma, w_e, p_cvt_in, t_drive, t_spare, P)
+    elif p_out > 0.0:  # m == 3, traction
+        ok, w_e, p_e, p_t, p_c, ratio = engine.best_operating_point(
+            w_out, p_out, mu_t, P, tq_w, tq_t, map_w, map_t, map_f)
+        p_rotor_in = 0.0
+        p_sec_used = p_out
+    else:  # m == 3, idle or recuperation
+        w_e, p_t, p_c, ratio, p_rotor_in, p_sec_used = mode3_coast(e0, w_p0, spin, w_out, p_out, mu_t, hybrid, P)
+    if not ok:
         infeasible = True
-    e1 = min(max(e1, 0.0), P[EMAX])
-    if not hybrid:
-        e1 = 0.0
 
-    p_f = 0.0
-    if engine_on:
-        p_f = mu_e * (engine.fuel_power_nominal_w(p_e_run, w_e, P, map_w, map_t, map_f) + p_f_start)
-    p_x = thermal.exhaust_w(p_f, w_e, P) if p_f > 0.0 else 0.0
-    p_a = thermal.ambient_w(theta0, P)
-
-    # friction brakes take the braking power the driveline did not
-    p_brake = 0.0
-    p_fd = 0.0
-    if p_w >= 0.0:
-        p_fd = p_out - p_w
-    else:
-        p_wheel_used = p_sec_used / P[ETAFD]  # <= 0
-        p_fd = p_sec_used - p_wheel_used
-        p_brake = p_wheel_used - p_w
-    p_heat = (p_f - p_e - p_x) + p_t + p_c + p_start - p_a
-    theta1 = thermal.next_temp_c(theta0, p_heat, dt, P)
-
-    fuel_g = p_f * dt / P[LHV] * 1000.0
-    penalty = pen[m_pre - 1, m - 1] if hybrid else 0.0
-    if penalty == math.inf:
+    e1, theta1, fuel_g, penalty, bad, p_e, p_f, p_x, p_heat, p_brake, p_fd, p_start = finish(
+        e0, theta0, m, m_pre, hybrid, engine_on, w_e, p_e, p_t, p_c, p_rotor_in, p_sec_used, spin,
+        mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)
+    if bad:
         infeasible = True
     s[S_FUEL] = fuel_g
     s[S_PEN] = penalty
@@ -251,7 +333,7 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
     s[S_PHEAT] = p_heat
     s[S_PSPIN] = spin
     s[S_PBRAKE] = p_brake
-    s[S_PFLY] = (e1 - e0) / dt
+    s[S_PFLY] = (e1 - e0) / P[DT]
     s[S_PSTART] = p_start
     s[S_WE] = w_e
     s[S_TE] = p_e / w_e if w_e > 0.0 else 0.0
@@ -262,7 +344,99 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
     return e1, theta1, fuel_g + penalty, infeasible
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
+def step_controls(buf, e0, theta0, hybrid, mu_e, mu_t, p_a, w_p0, spin, p_w, w_out, p_out,
+                  op_ok, op_w_e, op_p_e, op_p_t, op_p_c, cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen):
+    """``step_one`` for every (phi_pre class, control) of one state at once (the DP's entry).
+
+    ``buf[c * nC + j]`` gets (E_r', theta', stage cost) of phi_pre = ``cls_rep[c]`` and
+    control (``c_mode[j]``, ``c_sig[j]``); the cost is +inf where ``step_one`` reports the
+    control infeasible. The state (``e0`` already clipped to [0, E_max], ``theta0``) comes
+    with its ``temp_terms`` and ``rotor_terms``, the stage with its ``stage_terms``
+    (``op_*``: mode 3's operating point at this temperature, used when P_out > 0).
+    ``has_mode[m - 1]`` is False for modes no control uses (and modes 1, 2 on the
+    conventional car, which ``step_one`` rejects).
+
+    Same pieces and the same arithmetic as ``step_one``, so the results are bit-identical
+    (tests/src/model/test_plant.py); only the loop order differs: each mode's body is
+    evaluated once per state, and per control only what depends on sigma and phi_pre.
+    """
+    nC = c_mode.shape[0]
+    # mode 1
+    ok1 = False
+    pt1 = pc1 = rin1 = ps1 = 0.0
+    if has_mode[0]:
+        ok1, pt1, pc1, _r, rin1, ps1 = mode1(e0, w_p0, spin, w_out, p_out, mu_t, P)
+    # mode 2, up to sigma
+    ok2 = False
+    we2 = pin2 = pt2 = pc2 = ps2 = td2 = tsp2 = 0.0
+    if has_mode[1]:
+        ok2, we2, pin2, pt2, pc2, _r, ps2, td2, tsp2 = mode2_drive(w_p0, w_out, p_out, mu_t, P, tq_w, tq_t)
+    # mode 3
+    ok3 = has_mode[2]
+    we3 = pe3 = pt3 = pc3 = rin3 = ps3 = 0.0
+    if ok3:
+        if p_out > 0.0:
+            ok3 = op_ok
+            we3, pe3, pt3, pc3 = op_w_e, op_p_e, op_p_t, op_p_c
+            ps3 = p_out
+        else:
+            we3, pt3, pc3, _r, rin3, ps3 = mode3_coast(e0, w_p0, spin, w_out, p_out, mu_t, hybrid, P)
+    for c in range(cls_rep.shape[0]):
+        m_pre = cls_rep[c]
+        for j in range(nC):
+            m = c_mode[j]
+            r = c * nC + j
+            buf[r, 2] = math.inf
+            if m == 1:
+                if not ok1:
+                    continue
+                e1, t1, fuel, penalty, bad, _pe, _pf, _px, _ph, _pb, _pfd, _ps = finish(
+                    e0, theta0, 1, m_pre, hybrid, False, 0.0, 0.0, pt1, pc1, rin1, ps1, spin,
+                    mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)
+            elif m == 2:
+                if not ok2:
+                    continue
+                pe, rin = mode2_engine(c_sig[j], we2, pin2, td2, tsp2, P)
+                e1, t1, fuel, penalty, bad, _pe, _pf, _px, _ph, _pb, _pfd, _ps = finish(
+                    e0, theta0, 2, m_pre, hybrid, True, we2, pe, pt2, pc2, rin, ps2, spin,
+                    mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)
+            else:
+                if not ok3:
+                    continue
+                e1, t1, fuel, penalty, bad, _pe, _pf, _px, _ph, _pb, _pfd, _ps = finish(
+                    e0, theta0, 3, m_pre, hybrid, True, we3, pe3, pt3, pc3, rin3, ps3, spin,
+                    mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)
+            if bad:
+                continue
+            buf[r, 0] = e1
+            buf[r, 1] = t1
+            buf[r, 2] = fuel + penalty
+
+
+@model_kernel
+def stage_terms(v, a, mu_t_of, P, tq_w, tq_t, map_w, map_t, map_f, op):
+    """``road_load`` of a stage and, when it asks for traction, mode 3's engine operating
+    point per temperature (it depends on the stage and mu_t only, not on the rotor):
+    ``op[it]`` = (ok, w_e, P_e, P_t, P_c, ratio) at ``mu_t_of[it]``.
+
+    Returns (P_wheel, w_out, P_out) as ``road_load``.
+    """
+    p_w, w_out, p_out = road_load(v, a, P)
+    if p_out > 0.0:
+        for it in range(mu_t_of.shape[0]):
+            ok, w_e, p_e, p_t, p_c, ratio = engine.best_operating_point(
+                w_out, p_out, mu_t_of[it], P, tq_w, tq_t, map_w, map_t, map_f)
+            op[it, 0] = 1.0 if ok else 0.0
+            op[it, 1] = w_e
+            op[it, 2] = p_e
+            op[it, 3] = p_t
+            op[it, 4] = p_c
+            op[it, 5] = ratio
+    return p_w, w_out, p_out
+
+
+@model_kernel
 def _step_many(e, phi_pre, theta, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen,
                out_e, out_theta, out_cost, out_inf, out_sig):
     for i in range(e.shape[0]):

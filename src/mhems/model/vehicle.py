@@ -1,11 +1,10 @@
 """Vehicle road load at the wheels."""
 
-from numba import njit
-
+from mhems.model.jit import model_kernel
 from mhems.model.layout import CDA, CR, G, MASS, RHO, ROT
 
 
-@njit(cache=True, error_model="numpy")
+@model_kernel
 def wheel_power_w(v_m_s: float, a_m_s2: float, P) -> float:
     """Power demanded at the wheels [W] at step-mean speed ``v_m_s`` and acceleration ``a_m_s2``.
 

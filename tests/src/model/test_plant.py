@@ -129,3 +129,72 @@ def test_nan_inputs_are_flagged_not_propagated(params):
         assert np.isfinite(E1) and np.isfinite(th1) and np.isfinite(cost), (x, u)
     assert step((75e3, 2, 80.0), (3, 0.0), (nan, 0.5), params)[2]
     assert step((75e3, 2, nan), (3, 0.0), (10.0, 0.5), params)[2]
+
+
+def _step_controls_grid(plant, cycle, ks, E, T, pres, controls):
+    """``step_controls`` of every (stage, E, theta) as an array (stage, E, theta, pre, control, 3)."""
+    from mhems.model.layout import EMAX
+    from mhems.model.plant import kernel_args, rotor_terms, stage_terms, step_controls, temp_terms
+
+    P, tq_w, tq_t, map_w, map_t, map_f, pen = kernel_args(plant)
+    hybrid = plant.powertrain == "hybrid"
+    c_mode = np.array([m for m, _ in controls], dtype=np.int64)
+    c_sig = np.array([s for _, s in controls], dtype=np.float64)
+    has_mode = np.array([(c_mode == m).any() and (m == 3 or hybrid) for m in (1, 2, 3)])
+    cls = np.array(pres, dtype=np.int64)
+    temp = [temp_terms(t, P) for t in T]
+    mu_t = np.array([q[1] for q in temp])
+    op = np.zeros((T.size, 6))
+    buf = np.empty((cls.size * c_mode.size, 3))
+    out = np.empty((len(ks), E.size, T.size, cls.size, c_mode.size, 3))
+    for a, k in enumerate(ks):
+        p_w, w_out, p_out = stage_terms(cycle.step_speed_m_s[k], cycle.step_accel_m_s2[k], mu_t, P,
+                                        tq_w, tq_t, map_w, map_t, map_f, op)
+        for i, e in enumerate(E):
+            e0 = min(max(e, 0.0), P[EMAX]) if hybrid else 0.0
+            _, w_p0, spin = rotor_terms(e0, hybrid, P)
+            for j, t in enumerate(T):
+                step_controls(buf, e0, t, hybrid, *temp[j], w_p0, spin, p_w, w_out, p_out, op[j, 0] > 0.5,
+                              op[j, 1], op[j, 2], op[j, 3], op[j, 4], cls, c_mode, c_sig, has_mode,
+                              P, tq_w, tq_t, map_w, map_t, map_f, pen)
+                out[a, i, j] = buf.reshape(cls.size, c_mode.size, 3)
+    return out
+
+
+@pytest.mark.parametrize("powertrain", ["hybrid", "conventional"])
+@pytest.mark.parametrize("penalties", ["none", "some forbidden"])
+def test_step_controls_equals_step_one(params, powertrain, penalties):
+    """The DP's entry (all controls of a state at once) gives exactly what ``step`` gives.
+
+    Bit for bit, over stages of two cycles (standstill, traction at every load, braking),
+    rotor energies from empty to full, cold to warm, every phi_pre and 23 controls.
+    """
+    import dataclasses
+
+    from mhems.params import ModeParams
+
+    p = params.with_powertrain(powertrain)
+    if penalties != "none":
+        p = dataclasses.replace(p, modes=ModeParams(switch_penalty_g=((0.0, 0.3, float("inf")),
+                                                                      (0.0, 0.0, 0.2), (0.1, 0.0, 0.0))))
+    E = np.array([0.0, 500.0, 3000.0, 17_500.0, 40_000.0, 75_000.0, 120_000.0, 149_000.0, 150_000.0])
+    T = np.array([20.0, 21.3, 35.0, 60.0, 79.0, 80.0])
+    controls = [(1, 0.0)] + [(2, s / 20) for s in range(21)] + [(3, 0.0)]
+    pres = [1, 2, 3]
+    for cname, stride in (("nedc", 7), ("ftp75", 13)):
+        c = load_cycle(cname)
+        ks = np.arange(0, c.n_steps, stride)
+        got = _step_controls_grid(p, c, ks, E, T, pres, controls)
+        # the same with step, broadcast over (stage, E, theta, phi_pre, control)
+        sh = (ks.size, E.size, T.size, len(pres), len(controls))
+        kk, ee, tt, pp, jj = np.meshgrid(ks, E, T, pres, np.arange(len(controls)), indexing="ij")
+        mode = np.array([m for m, _ in controls], dtype=float)[jj]
+        sig = np.array([s for _, s in controls])[jj]
+        (e1, _, t1), g, bad, _ = step((ee, pp, tt), (mode, sig), (c.step_speed_m_s[kk], c.step_accel_m_s2[kk]), p)
+        assert e1.shape == sh
+        np.testing.assert_array_equal(np.isinf(got[..., 2]), bad, err_msg=cname)
+        assert bad.any() and (~bad).any()
+        ok = ~bad
+        np.testing.assert_array_equal(got[..., 0][ok], e1[ok], err_msg=cname)
+        np.testing.assert_array_equal(got[..., 1][ok], t1[ok], err_msg=cname)
+        np.testing.assert_array_equal(got[..., 2][ok], g[ok], err_msg=cname)
