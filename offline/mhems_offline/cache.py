@@ -1,8 +1,8 @@
 """Policy cache: solved policies stored by content hash under ``.cache/policies/``.
 
 The key is the SHA-256 of (cycle sha256, plant-parameter sha256, setting and its initial
-state, with_theta, grids, solver version): a changed cycle file, parameter value, grid or
-solver gives a new key, never a stale policy. The directory (repository root
+state, with_theta, grids, solver version, model source digest): a changed cycle file,
+parameter value, grid, solver or model source gives a new key, never a stale policy. The directory (repository root
 ``.cache/policies``, ignored by git) can be moved with ``MHEMS_CACHE_DIR``.
 
 Example
@@ -39,12 +39,14 @@ def cache_dir() -> Path:
 
 def cache_key(problem: DPProblem) -> str:
     """Content hash of everything that determines the policy and its metadata figures."""
+    from mhems.model.jit import model_source_sha256
     from mhems_offline.solver import SOLVER_VERSION
 
     ident = {
         "cycle_sha256": problem.cycle.sha256, "params_sha256": problem.plant.sha256,
         "setting": dataclasses.asdict(problem.setting), "with_theta": problem.with_theta,
         "grids": problem.grids.to_dict(), "solver_version": SOLVER_VERSION,
+        "model_sha256": model_source_sha256(),  # an edited model must not reuse old policies
     }
     return hashlib.sha256(json.dumps(ident, sort_keys=True).encode()).hexdigest()
 

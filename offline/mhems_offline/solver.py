@@ -40,10 +40,13 @@ import numba
 import numpy as np
 from numba import get_thread_id, njit, prange
 
+from mhems.model.jit import register_dependent
 from mhems.model.layout import EMAX, HYBRID
 from mhems.model.plant import kernel_args, rotor_terms, stage_terms, step_controls, temp_terms
 from mhems_offline.errors import SolverError
 from mhems_offline.problem import NO_CONTROL, DPProblem
+
+register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
 
 #: Bumped whenever a change to the solver can change its results (part of cache keys).
 SOLVER_VERSION = "1.0.0"
@@ -230,7 +233,9 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64,
     U = np.full((n, nE, 3, nT), NO_CONTROL, dtype=np.uint8)
     dead = np.zeros(n, dtype=np.int64)
     n_buf = max(numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
-    work = (np.zeros((nT, 6)), np.empty((n_buf, ki["cls_rep"].size * ki["c_mode"].size, 3)),
+    # one scratch buffer per thread, 16 rows (384 bytes) longer than needed so that no
+    # cache line holds the rows of two threads (false sharing)
+    work = (np.zeros((nT, 6)), np.empty((n_buf, ki["cls_rep"].size * ki["c_mode"].size + 16, 3)),
             np.zeros(nE * nT, dtype=np.int64))
     args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
             *ki["temp"], ki["cls_rep"], ki["cls_of_pre"], ki["counts"], ki["c_mode"], ki["c_sig"], ki["c_idx"],
