@@ -192,18 +192,12 @@ def mode2_engine(sigma, w_e, p_cvt_in, t_drive, t_spare, P):
 @model_kernel
 def mode3_coast(e0, w_p0, spin, w_out, p_out, mu_t, hybrid, P):
     """Engine mode when the car does not ask for traction (P_out <= 0): the engine idles, the
-    rotor recuperates (hybrid). Returns (w_e, P_t, P_c, ratio, rotor energy in, P_sec_used).
-    With P_out > 0 the engine drives on ``engine.best_operating_point`` instead."""
-    p_t = 0.0
-    p_c = 0.0
-    ratio = 0.0
-    p_rotor_in = 0.0
-    p_sec_used = 0.0
+    rotor recuperates as in mode 1 (hybrid). Returns (w_e, P_t, P_c, ratio, rotor energy
+    in, P_sec_used). With P_out > 0 the engine drives on ``engine.best_operating_point``."""
     if hybrid and p_out < 0.0:
-        p_sec, p_t, p_c, gain, ratio = _recuperate(-p_out, w_out, w_p0, e0, spin, mu_t, P)
-        p_rotor_in = gain
-        p_sec_used = -p_sec
-    return P[WIDLE], p_t, p_c, ratio, p_rotor_in, p_sec_used
+        _ok, p_t, p_c, ratio, p_rotor_in, p_sec_used = mode1(e0, w_p0, spin, w_out, p_out, mu_t, P)
+        return P[WIDLE], p_t, p_c, ratio, p_rotor_in, p_sec_used
+    return P[WIDLE], 0.0, 0.0, 0.0, 0.0, 0.0
 
 
 @model_inline
@@ -346,7 +340,8 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
 
 @model_kernel
 def step_controls(buf, e0, theta0, hybrid, mu_e, mu_t, p_a, w_p0, spin, p_w, w_out, p_out,
-                  op_ok, op_w_e, op_p_e, op_p_t, op_p_c, cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen):
+                  op_ok, op_w_e, op_p_e, op_p_t, op_p_c, cls_rep, c_mode, c_sig, has_mode,
+                  P, tq_w, tq_t, map_w, map_t, map_f, pen):
     """``step_one`` for every (phi_pre class, control) of one state at once (the DP's entry).
 
     ``buf[c * nC + j]`` gets (E_r', theta', stage cost) of phi_pre = ``cls_rep[c]`` and
@@ -391,22 +386,18 @@ def step_controls(buf, e0, theta0, hybrid, mu_e, mu_t, p_a, w_p0, spin, p_w, w_o
             if m == 1:
                 if not ok1:
                     continue
-                e1, t1, fuel, penalty, bad, _pe, _pf, _px, _ph, _pb, _pfd, _ps = finish(
-                    e0, theta0, 1, m_pre, hybrid, False, 0.0, 0.0, pt1, pc1, rin1, ps1, spin,
-                    mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)
+                on, w_e, p_e, p_t, p_c, rin, ps = False, 0.0, 0.0, pt1, pc1, rin1, ps1
             elif m == 2:
                 if not ok2:
                     continue
-                pe, rin = mode2_engine(c_sig[j], we2, pin2, td2, tsp2, P)
-                e1, t1, fuel, penalty, bad, _pe, _pf, _px, _ph, _pb, _pfd, _ps = finish(
-                    e0, theta0, 2, m_pre, hybrid, True, we2, pe, pt2, pc2, rin, ps2, spin,
-                    mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)
+                p_e, rin = mode2_engine(c_sig[j], we2, pin2, td2, tsp2, P)
+                on, w_e, p_t, p_c, ps = True, we2, pt2, pc2, ps2
             else:
                 if not ok3:
                     continue
-                e1, t1, fuel, penalty, bad, _pe, _pf, _px, _ph, _pb, _pfd, _ps = finish(
-                    e0, theta0, 3, m_pre, hybrid, True, we3, pe3, pt3, pc3, rin3, ps3, spin,
-                    mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)
+                on, w_e, p_e, p_t, p_c, rin, ps = True, we3, pe3, pt3, pc3, rin3, ps3
+            e1, t1, fuel, penalty, bad = finish(e0, theta0, m, m_pre, hybrid, on, w_e, p_e, p_t, p_c, rin, ps, spin,
+                                                mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)[:5]
             if bad:
                 continue
             buf[r, 0] = e1
