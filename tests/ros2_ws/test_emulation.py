@@ -349,6 +349,59 @@ def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ro
     assert not left, f"Fast DDS segments of killed nodes left in /dev/shm: {left}"
 
 
+def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domain_id, ros_node, spawn_peer):
+    """NaN sigma, a mode outside 1..3 and sigma > 1 on /mhems/command (the test is the EMS):
+    the plant logs each with its step, applies the fallback instead, keeps every state finite
+    and runs to the end of the cycle."""
+    import math
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    from mhems_interfaces.msg import EmsCommand, PlantState
+    from mhems_ros import topics as T
+
+    cfg = T.load_node_config()
+    node = ros_node("test_ems")
+    bad = {3: (2, math.nan), 4: (7, 0.0), 5: (2, 1.5)}  # step -> (mode, sigma)
+    states: dict[int, object] = {}
+    pub = node.create_publisher(EmsCommand, T.TOPIC_COMMAND, T.command_qos(cfg))
+
+    def on_state(m) -> None:
+        states[int(m.step)] = m
+        if not m.done:
+            mode, sigma = bad.get(int(m.step), (3, 0.0))
+            pub.publish(EmsCommand(step=m.step, mode=mode, sigma=sigma))
+
+    node.create_subscription(PlantState, T.TOPIC_STATE, on_state, T.state_qos(cfg))
+    ex = SingleThreadedExecutor(context=node.context)
+    ex.add_node(node)
+    env = child_env(ros_domain_id)
+    common = ["-p", "exit_when_done:=true", "-p", "start_timeout_s:=30.0"]
+    spawn_peer([sys.executable, "-m", "mhems_ros.cycle_player_node", "--ros-args", "-p", f"cycle:={work['cycle']}",
+                *common], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    plant = spawn_peer([sys.executable, "-m", "mhems_ros.plant_node", "--ros-args", "-p", "setting:=hybrid-cold",
+                        "-p", "clock_mode:=lockstep", *common], env=env, stdout=subprocess.PIPE,
+                       stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 90.0
+    while plant.poll() is None and time.monotonic() < deadline:
+        ex.spin_once(timeout_sec=0.05)
+    for _ in range(20):  # the last states in flight
+        ex.spin_once(timeout_sec=0.05)
+    assert plant.poll() is not None, "plant did not finish the cycle"
+    log = plant.stdout.read()
+    assert plant.returncode == 0, log
+    n = max(states)
+    assert states[n].done and n == states[n].n_steps == 200, (n, log[-2000:])
+    for k, (mode, sigma) in bad.items():
+        assert f"step {k}: invalid command on {T.TOPIC_COMMAND} (mode {mode}, sigma {sigma})" in log, log
+        after = states[k + 1]  # the state after step k reports what step k applied
+        assert after.fallback and after.mode_applied in (1, 2, 3) and 0.0 <= after.sigma_applied <= 1.0
+    good = [states[k] for k in range(1, n + 1) if k - 1 not in bad]
+    assert not any(m.fallback for m in good), "valid commands are applied as sent"
+    for m in states.values():
+        assert all(math.isfinite(getattr(m, f)) for f in ("rotor_energy_j", "temp_powertrain_c", "fuel_total_g"))
+
+
 def test_sigkill_of_the_launcher_leaves_no_node_running(work, ros_domain_id, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=20"],
