@@ -119,8 +119,8 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
 
     Compiled without reference counting (``_nrt=False``, as the model): the kernel
     allocates nothing, and the atomic increments and decrements numba would emit around
-    every call that passes an array make the two cores fight over a cache line (measured:
-    5 times slower).
+    every call that passes an array make the two cores fight over a cache line (measured on
+    NEDC: the model evaluation 4 times slower, 5.9 s against 1.4 s).
     """
     nE = E.shape[0]
     nT = T.shape[0]
@@ -190,7 +190,9 @@ def kernel_inputs(problem: DPProblem) -> dict:
             cls_of_pre[p - 1] = i
     counts = np.array([len(c) for c in classes], dtype=np.int64)
     kargs = tuple(np.ascontiguousarray(x, dtype=np.float64) for x in kernel_args(problem.plant))
-    P = kargs[0]
+    P, tq_w, tq_t, map_w, map_t, map_f, pen = kargs
+    if tq_t.shape != tq_w.shape or map_f.shape != (map_w.size, map_t.size) or pen.shape != (3, 3):
+        raise SolverError("packed parameter arrays have inconsistent shapes")  # the kernel does not bounds-check
     hybrid = problem.hybrid
     # rotor terms of the energy grid (E_r clipped to [0, E_max] as step_one does), and
     # temperature terms of the temperature grid
