@@ -41,8 +41,7 @@ import numpy as np
 from numba import get_thread_id, njit, prange
 
 from mhems.model.jit import register_dependent
-from mhems.model.layout import EMAX, HYBRID
-from mhems.model.plant import kernel_args, rotor_terms, stage_terms, step_controls, temp_terms
+from mhems.model.plant import control_table, grid_terms, kernel_args, stage_terms, step_controls
 from mhems_offline.errors import SolverError
 from mhems_offline.problem import NO_CONTROL, DPProblem
 
@@ -113,8 +112,8 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
 
     J : (n+1, nE, 3, nT) float64, U : (n, nE, 3, nT) uint8; the phi_pre axis is indexed
     by phi_pre - 1 (rows of phi_pre values that are not states stay +inf / NO_CONTROL).
-    ``e0, w_p0, spin`` are the ``rotor_terms`` of the energy grid, ``mu_e, mu_t, p_a`` the
-    ``temp_terms`` of the temperature grid; ``op`` (nT, 6), ``bufs`` (threads, classes x
+    ``e0, w_p0, spin`` and ``mu_e, mu_t, p_a`` are ``plant.grid_terms`` of the grids,
+    ``c_mode, c_sig, has_mode`` a ``plant.control_table``; ``op`` (nT, 5), ``bufs`` (threads, classes x
     controls, 3) and ``dead_s`` (states) are work arrays.
 
     Compiled without reference counting (``_nrt=False``, as the model): the kernel
@@ -127,7 +126,6 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
     nC = c_mode.shape[0]
     nK = cls_rep.shape[0]
     nS = nE * nT
-    hybrid = P[HYBRID] > 0.5
     for k in range(k_hi - 1, k_lo - 1, -1):
         p_w, w_out, p_out = stage_terms(v_arr[k], a_arr[k], mu_t, P, tq_w, tq_t, map_w, map_t, map_f, op)
         Jn = J[k + 1]
@@ -137,9 +135,8 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
             ie = si // nT
             it = si - ie * nT
             buf = bufs[get_thread_id()]
-            step_controls(buf, e0[ie], T[it], hybrid, mu_e[it], mu_t[it], p_a[it], w_p0[ie], spin[ie],
-                          p_w, w_out, p_out, op[it, 0] > 0.5, op[it, 1], op[it, 2], op[it, 3], op[it, 4],
-                          cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen)
+            step_controls(buf, e0[ie], T[it], mu_e[it], mu_t[it], p_a[it], w_p0[ie], spin[ie], p_w, w_out, p_out,
+                          op[it], cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen)
             nd = 0
             for c in range(nK):
                 best = math.inf
@@ -190,30 +187,20 @@ def kernel_inputs(problem: DPProblem) -> dict:
             cls_of_pre[p - 1] = i
     counts = np.array([len(c) for c in classes], dtype=np.int64)
     kargs = tuple(np.ascontiguousarray(x, dtype=np.float64) for x in kernel_args(problem.plant))
-    P, tq_w, tq_t, map_w, map_t, map_f, pen = kargs
+    _P, tq_w, tq_t, map_w, map_t, map_f, pen = kargs
     if tq_t.shape != tq_w.shape or map_f.shape != (map_w.size, map_t.size) or pen.shape != (3, 3):
         raise SolverError("packed parameter arrays have inconsistent shapes")  # the kernel does not bounds-check
-    hybrid = problem.hybrid
-    # rotor terms of the energy grid (E_r clipped to [0, E_max] as step_one does), and
-    # temperature terms of the temperature grid
-    e0 = np.array([min(max(float(e), 0.0), float(P[EMAX])) if hybrid else 0.0 for e in E])
-    rotor = [e0, np.empty(E.size), np.empty(E.size)]
-    for i, e in enumerate(e0):
-        _w_f0, rotor[1][i], rotor[2][i] = rotor_terms(e, hybrid, P)
-    temp = np.array([temp_terms(float(t), P) for t in T]).reshape(T.size, 3).T.copy()
+    rotor, temp = grid_terms(E, T, kargs)
     ctrl = problem.controls
-    c_mode = np.array([m for m, _ in ctrl], dtype=np.int64)
-    c_sig = np.array([s for _, s in ctrl], dtype=np.float64)
+    c_mode, c_sig, has_mode = control_table(ctrl, problem.hybrid)
     if not (np.isin(c_mode, (1, 2, 3)).all() and ((c_sig >= 0.0) & (c_sig <= 1.0)).all()):
         raise SolverError(f"controls outside modes 1..3 / sigma [0, 1]: {ctrl}")
-    # modes 1 and 2 are infeasible on the conventional car (step_one): never evaluated
-    has_mode = np.array([bool((c_mode == m).any()) and (m == 3 or problem.hybrid) for m in (1, 2, 3)])
     return dict(
         v=np.ascontiguousarray(problem.cycle.step_speed_m_s, dtype=np.float64),
         a=np.ascontiguousarray(problem.cycle.step_accel_m_s2, dtype=np.float64),
         E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, cls_rep=cls_rep, cls_of_pre=cls_of_pre,
         c_mode=c_mode, c_sig=c_sig, c_idx=c_mode - 1, has_mode=has_mode,
-        kargs=kargs, rotor=tuple(rotor), temp=tuple(temp), counts=counts,
+        kargs=kargs, rotor=rotor, temp=temp, counts=counts,
     )
 
 
@@ -237,7 +224,7 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64,
     n_buf = max(numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
     # one scratch buffer per thread, 16 rows (384 bytes) longer than needed so that no
     # cache line holds the rows of two threads (false sharing)
-    work = (np.zeros((nT, 6)), np.empty((n_buf, ki["cls_rep"].size * ki["c_mode"].size + 16, 3)),
+    work = (np.zeros((nT, 5)), np.empty((n_buf, ki["cls_rep"].size * ki["c_mode"].size + 16, 3)),
             np.zeros(nE * nT, dtype=np.int64))
     args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
             *ki["temp"], ki["cls_rep"], ki["cls_of_pre"], ki["counts"], ki["c_mode"], ki["c_sig"], ki["c_idx"],

@@ -58,8 +58,7 @@ class ModelCacheLocator(caching._CacheLocator):
 
     def __init__(self, inner: caching._CacheLocator):
         self._inner = inner
-        self._py_file = inner._py_file
-        self._lineno = inner._lineno
+        self._py_file = inner._py_file  # numba reads it in its error messages
 
     def ensure_cache_path(self):
         self._inner.ensure_cache_path()

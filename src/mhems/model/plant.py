@@ -339,24 +339,23 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
 
 
 @model_kernel
-def step_controls(buf, e0, theta0, hybrid, mu_e, mu_t, p_a, w_p0, spin, p_w, w_out, p_out,
-                  op_ok, op_w_e, op_p_e, op_p_t, op_p_c, cls_rep, c_mode, c_sig, has_mode,
-                  P, tq_w, tq_t, map_w, map_t, map_f, pen):
+def step_controls(buf, e0, theta0, mu_e, mu_t, p_a, w_p0, spin, p_w, w_out, p_out, op,
+                  cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen):
     """``step_one`` for every (phi_pre class, control) of one state at once (the DP's entry).
 
     ``buf[c * nC + j]`` gets (E_r', theta', stage cost) of phi_pre = ``cls_rep[c]`` and
     control (``c_mode[j]``, ``c_sig[j]``); the cost is +inf where ``step_one`` reports the
     control infeasible. The state (``e0`` already clipped to [0, E_max], ``theta0``) comes
-    with its ``temp_terms`` and ``rotor_terms``, the stage with its ``stage_terms``
-    (``op_*``: mode 3's operating point at this temperature, used when P_out > 0).
-    ``has_mode[m - 1]`` is False for modes no control uses (and modes 1, 2 on the
-    conventional car, which ``step_one`` rejects).
+    with its ``temp_terms`` and ``rotor_terms`` (``grid_terms``), the stage with its
+    ``stage_terms`` (``op``: the row of mode 3's operating point at this temperature, used
+    when P_out > 0); ``c_mode, c_sig, has_mode`` are a ``control_table``.
 
     Same pieces and the same arithmetic as ``step_one``, so the results are bit-identical
     (tests/src/model/test_plant.py); only the loop order differs: each mode's body is
     evaluated once per state, and per control only what depends on sigma and phi_pre.
     """
     nC = c_mode.shape[0]
+    hybrid = P[HYBRID] > 0.5
     # mode 1
     ok1 = False
     pt1 = pc1 = rin1 = ps1 = 0.0
@@ -372,8 +371,8 @@ def step_controls(buf, e0, theta0, hybrid, mu_e, mu_t, p_a, w_p0, spin, p_w, w_o
     we3 = pe3 = pt3 = pc3 = rin3 = ps3 = 0.0
     if ok3:
         if p_out > 0.0:
-            ok3 = op_ok
-            we3, pe3, pt3, pc3 = op_w_e, op_p_e, op_p_t, op_p_c
+            ok3 = op[0] > 0.5
+            we3, pe3, pt3, pc3 = op[1], op[2], op[3], op[4]
             ps3 = p_out
         else:
             we3, pt3, pc3, _r, rin3, ps3 = mode3_coast(e0, w_p0, spin, w_out, p_out, mu_t, hybrid, P)
@@ -409,21 +408,20 @@ def step_controls(buf, e0, theta0, hybrid, mu_e, mu_t, p_a, w_p0, spin, p_w, w_o
 def stage_terms(v, a, mu_t_of, P, tq_w, tq_t, map_w, map_t, map_f, op):
     """``road_load`` of a stage and, when it asks for traction, mode 3's engine operating
     point per temperature (it depends on the stage and mu_t only, not on the rotor):
-    ``op[it]`` = (ok, w_e, P_e, P_t, P_c, ratio) at ``mu_t_of[it]``.
+    ``op[it]`` = (ok, w_e, P_e, P_t, P_c) at ``mu_t_of[it]`` (``op`` of shape (n_theta, 5)).
 
     Returns (P_wheel, w_out, P_out) as ``road_load``.
     """
     p_w, w_out, p_out = road_load(v, a, P)
     if p_out > 0.0:
         for it in range(mu_t_of.shape[0]):
-            ok, w_e, p_e, p_t, p_c, ratio = engine.best_operating_point(
+            ok, w_e, p_e, p_t, p_c, _ratio = engine.best_operating_point(
                 w_out, p_out, mu_t_of[it], P, tq_w, tq_t, map_w, map_t, map_f)
             op[it, 0] = 1.0 if ok else 0.0
             op[it, 1] = w_e
             op[it, 2] = p_e
             op[it, 3] = p_t
             op[it, 4] = p_c
-            op[it, 5] = ratio
     return p_w, w_out, p_out
 
 
@@ -444,6 +442,31 @@ def kernel_args(params: PlantParams) -> tuple:
     pk = params.packed
     return (pk.scalars, pk.torque_speed_rad_s, pk.torque_max_nm, pk.map_speed_rad_s,
             pk.map_torque_nm, pk.map_fuel_w, pk.switch_penalty_g)
+
+
+def grid_terms(energy_j, temp_c, kargs: tuple) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+    """The state-grid inputs of ``step_controls``: ``(e0, w_p0, spin)`` per grid energy (E_r
+    clipped to [0, E_max] as ``step_one`` does) and ``(mu_e, mu_t, p_a)`` per grid
+    temperature. ``kargs`` is ``kernel_args(params)``."""
+    P = kargs[0]
+    hybrid = bool(P[HYBRID] > 0.5)
+    rotor = np.empty((3, len(energy_j)))
+    for i, e in enumerate(energy_j):
+        e0 = min(max(float(e), 0.0), float(P[EMAX])) if hybrid else 0.0
+        rotor[0, i] = e0
+        _w_f0, rotor[1, i], rotor[2, i] = rotor_terms(e0, hybrid, P)
+    temp = np.array([temp_terms(float(t), P) for t in temp_c]).reshape(len(temp_c), 3).T.copy()
+    return tuple(rotor), tuple(temp)
+
+
+def control_table(controls, hybrid: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(c_mode, c_sig, has_mode)`` of ``step_controls`` for controls ``[(phi, sigma), ...]``:
+    ``has_mode[m - 1]`` is False for a mode no control uses, and for modes 1 and 2 on the
+    conventional car (``step_one`` rejects them)."""
+    c_mode = np.array([m for m, _ in controls], dtype=np.int64)
+    c_sig = np.array([s for _, s in controls], dtype=np.float64)
+    has_mode = np.array([bool((c_mode == m).any()) and (m == 3 or hybrid) for m in (1, 2, 3)])
+    return c_mode, c_sig, has_mode
 
 
 def step(x, u, w, params: PlantParams):

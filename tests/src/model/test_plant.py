@@ -133,30 +133,23 @@ def test_nan_inputs_are_flagged_not_propagated(params):
 
 def _step_controls_grid(plant, cycle, ks, E, T, pres, controls):
     """``step_controls`` of every (stage, E, theta) as an array (stage, E, theta, pre, control, 3)."""
-    from mhems.model.layout import EMAX
-    from mhems.model.plant import kernel_args, rotor_terms, stage_terms, step_controls, temp_terms
+    from mhems.model.plant import control_table, grid_terms, kernel_args, stage_terms, step_controls
 
-    P, tq_w, tq_t, map_w, map_t, map_f, pen = kernel_args(plant)
-    hybrid = plant.powertrain == "hybrid"
-    c_mode = np.array([m for m, _ in controls], dtype=np.int64)
-    c_sig = np.array([s for _, s in controls], dtype=np.float64)
-    has_mode = np.array([(c_mode == m).any() and (m == 3 or hybrid) for m in (1, 2, 3)])
+    kargs = kernel_args(plant)
+    P, tq_w, tq_t, map_w, map_t, map_f, pen = kargs
+    (e0, w_p0, spin), (mu_e, mu_t, p_a) = grid_terms(E, T, kargs)
+    c_mode, c_sig, has_mode = control_table(controls, plant.powertrain == "hybrid")
     cls = np.array(pres, dtype=np.int64)
-    temp = [temp_terms(t, P) for t in T]
-    mu_t = np.array([q[1] for q in temp])
-    op = np.zeros((T.size, 6))
+    op = np.zeros((T.size, 5))
     buf = np.empty((cls.size * c_mode.size, 3))
     out = np.empty((len(ks), E.size, T.size, cls.size, c_mode.size, 3))
     for a, k in enumerate(ks):
         p_w, w_out, p_out = stage_terms(cycle.step_speed_m_s[k], cycle.step_accel_m_s2[k], mu_t, P,
                                         tq_w, tq_t, map_w, map_t, map_f, op)
-        for i, e in enumerate(E):
-            e0 = min(max(e, 0.0), P[EMAX]) if hybrid else 0.0
-            _, w_p0, spin = rotor_terms(e0, hybrid, P)
-            for j, t in enumerate(T):
-                step_controls(buf, e0, t, hybrid, *temp[j], w_p0, spin, p_w, w_out, p_out, op[j, 0] > 0.5,
-                              op[j, 1], op[j, 2], op[j, 3], op[j, 4], cls, c_mode, c_sig, has_mode,
-                              P, tq_w, tq_t, map_w, map_t, map_f, pen)
+        for i in range(E.size):
+            for j in range(T.size):
+                step_controls(buf, e0[i], T[j], mu_e[j], mu_t[j], p_a[j], w_p0[i], spin[i], p_w, w_out, p_out,
+                              op[j], cls, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen)
                 out[a, i, j] = buf.reshape(cls.size, c_mode.size, 3)
     return out
 
