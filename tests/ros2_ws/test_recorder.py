@@ -251,9 +251,29 @@ def test_unwritable_output_fails_at_start(spawn_peer, tmp_path: Path, ros_domain
         assert not Path(target).exists()
 
 
+def _spin_until(executor, cond, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        executor.spin_once(timeout_sec=0.02)
+
+
+def _bag_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mhems.bag.cli", *args], env=_env(),
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=60)
+
+
 def test_player_replays_a_bag(ros_node, ros_context, spawn_peer, tmp_path: Path) -> None:
-    """Record, then play the bag back at 4x with /clock, and receive every message."""
+    """Record, then play the bag back at 0.5x with /clock, pause and resume it on the way,
+    and receive every message.
+
+    The player starts paused and is resumed once our reader has matched its writer: a
+    volatile reader drops what a writer sent before the reader's side of the discovery
+    matched (the writer may see the reader first), which lost the first 43 messages once.
+    """
     from mhems_interfaces.msg import PlantState
+    from mhems_interfaces.srv import SetPaused
+    from mhems_ros.bag_player_node import SET_PAUSED_SERVICE
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
@@ -265,31 +285,70 @@ def test_player_replays_a_bag(ros_node, ros_context, spawn_peer, tmp_path: Path)
     _wait_matched([pub_state, pub_ref], proc)
     _publish(pub_state, pub_ref, n, period_s=0.01)
     assert _stop(proc) == 0
-    assert len(list(read_messages(out, STATE_TOPIC))) == n
+    recorded = [log for log, _, _ in read_messages(out, STATE_TOPIC)]
+    assert len(recorded) == n
     node.destroy_publisher(pub_state)
     node.destroy_publisher(pub_ref)
 
     listener = ros_node("bag_test_listener")
     got: list = []
     clocks: list = []
-    listener.create_subscription(PlantState, STATE_TOPIC, got.append,
-                                 QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    sub = listener.create_subscription(PlantState, STATE_TOPIC, got.append,
+                                       QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
     listener.create_subscription(Clock, "/clock", clocks.append, 100)
     player = spawn_peer(
-        [sys.executable, "-m", "mhems.bag.cli", "play", str(out), "--rate", "4", "--topics", STATE_TOPIC, "--clock"],
+        [sys.executable, "-m", "mhems.bag.cli", "play", str(out), "--rate", "0.5", "--topics", STATE_TOPIC, "--clock",
+         "--start-paused"],
         env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(listener)
-    deadline = time.monotonic() + 30
-    while (len(got) < n or player.poll() is None) and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.05)
+    _spin_until(executor, lambda: sub.get_publisher_count() >= 1 and clocks, 30, "the player's writer and /clock")
+    stamp = lambda c: c.clock.sec * 10**9 + c.clock.nanosec  # noqa: E731
+
+    def spin_for(s: float) -> None:
+        t_end = time.monotonic() + s
+        while time.monotonic() < t_end:
+            executor.spin_once(timeout_sec=0.01)
+
+    def hold_still() -> None:
+        """While paused nothing is published and the bag time stands still."""
+        spin_for(0.2)  # take what was sent before the pause
+        n_got, n_clocks = len(got), len(clocks)
+        spin_for(0.4)
+        held = {stamp(c) for c in clocks[n_clocks:]}
+        assert len(got) == n_got and len(held) == 1, (n_got, len(got), sorted(held)[:3])
+
+    hold_still()  # started paused: /clock at the first message
+    assert got == [] and stamp(clocks[-1]) == recorded[0]
+
+    r = _bag_cli("resume", "--timeout", "20")
+    assert r.returncode == 0 and "bag player playing, 0 messages published" in r.stdout, r.stdout + r.stderr
+
+    # pause in the middle, from this process
+    client = listener.create_client(SetPaused, SET_PAUSED_SERVICE)
+    _spin_until(executor, lambda: len(got) >= 5, 30, "the first messages")
+
+    def call(paused: bool):
+        future = client.call_async(SetPaused.Request(paused=paused))
+        _spin_until(executor, future.done, 10, f"set_paused({paused})")
+        return future.result()
+
+    r = call(True)
+    assert r.paused and 5 <= r.published < n, r
+    _spin_until(executor, lambda: len(got) >= r.published, 10, "the messages sent before the pause")
+    hold_still()
+    assert len(got) == r.published
+    assert call(False).paused is False
+    _spin_until(executor, lambda: len(got) >= n and player.poll() is not None, 30, f"{n} messages and the player's exit")
     for _ in range(10):
         executor.spin_once(timeout_sec=0.02)
     assert player.wait(timeout=10) == 0, player.stderr.read()
     assert [m.step for m in got] == list(range(n))
-    assert clocks, "no /clock published"
-    recorded = [log for log, _, _ in read_messages(out, STATE_TOPIC)]
     stamps = [c.clock.sec * 10**9 + c.clock.nanosec for c in clocks]
-    assert recorded[0] <= max(stamps) and min(stamps) <= recorded[-1] + 1e9
+    assert stamps == sorted(stamps) and recorded[0] == stamps[0] and stamps[-1] <= recorded[-1] + 1e9
     executor.shutdown()
+
+    # with no player running, pause names what it looked for
+    r = _bag_cli("pause", "--timeout", "1")
+    assert r.returncode == 2 and "no bag player" in r.stderr and "set_paused" in r.stderr, r.stderr

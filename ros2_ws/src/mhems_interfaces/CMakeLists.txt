@@ -18,6 +18,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/EmulationStats.msg"
   "msg/PolicyEvent.msg"
   "srv/LoadPolicy.srv"
+  "srv/SetPaused.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

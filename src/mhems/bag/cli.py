@@ -48,6 +48,13 @@ def build_parser(prog: str = "mhems bag") -> argparse.ArgumentParser:
     p.add_argument("--loop", action="store_true", help="start again at the end")
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
     p.add_argument("--clock", action="store_true", help="publish /clock from the log times")
+    p.add_argument("--start-paused", action="store_true",
+                   help="hold before the first message until `mhems bag resume`")
+
+    for name, hlp in (("pause", "pause a running `mhems bag play`"), ("resume", "resume a paused `mhems bag play`")):
+        p = sub.add_parser(name, help=hlp)
+        p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the player (default: the environment's)")
+        p.add_argument("--timeout", type=float, default=10.0, help="wait this long for the player [s]")
 
     p = sub.add_parser("recover", help="salvage the complete chunks of a truncated bag")
     p.add_argument("file", type=Path)
@@ -55,14 +62,17 @@ def build_parser(prog: str = "mhems bag") -> argparse.ArgumentParser:
     return parser
 
 
-def player_command(file: Path, rate: float, loop: bool, topics: Sequence[str] | None, clock: bool) -> list[str]:
+def player_command(file: Path, rate: float, loop: bool, topics: Sequence[str] | None, clock: bool,
+                   start_paused: bool = False) -> list[str]:
     """Command line of the bag player node for these options."""
+    flag = lambda b: "true" if b else "false"  # noqa: E731
     cmd = [
         sys.executable, "-m", "mhems_ros.bag_player_node", "--ros-args",
         "-p", f"bag:={file}",
         "-p", f"rate:={float(rate)!r}",
-        "-p", f"loop:={'true' if loop else 'false'}",
-        "-p", f"publish_clock:={'true' if clock else 'false'}",
+        "-p", f"loop:={flag(loop)}",
+        "-p", f"publish_clock:={flag(clock)}",
+        "-p", f"start_paused:={flag(start_paused)}",
     ]
     if topics:
         cmd += ["-p", "topics:=[" + ",".join(json.dumps(t) for t in topics) + "]"]
@@ -85,7 +95,8 @@ def _play(args: argparse.Namespace) -> int:
     env = os.environ.copy()
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     proc = subprocess.Popen(
-        player_command(args.file.resolve(), args.rate, args.loop, args.topics, args.clock), env=env
+        player_command(args.file.resolve(), args.rate, args.loop, args.topics, args.clock, args.start_paused),
+        env=env,
     )
 
     def forward(signum: int, _frame: object) -> None:
@@ -100,6 +111,14 @@ def _play(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
+
+
+def _set_paused(args: argparse.Namespace) -> int:
+    """``mhems bag pause|resume``: the service call runs in ``mhems_ros.cli`` (rclpy)."""
+    cmd = [sys.executable, "-m", "mhems_ros.cli", "bag", args.command, "--timeout", repr(args.timeout)]
+    if args.domain_id is not None:
+        cmd += ["--domain-id", str(args.domain_id)]
+    return subprocess.call(cmd)
 
 
 def _default_recovered(path: Path) -> Path:
@@ -131,6 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"plotted {n} messages of {args.topic} to {args.out}")
         elif args.command == "play":
             return _play(args)
+        elif args.command in ("pause", "resume"):
+            return _set_paused(args)
         elif args.command == "recover":
             from mhems.bag.reader import recover
 

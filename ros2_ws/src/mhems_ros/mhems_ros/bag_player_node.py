@@ -7,6 +7,14 @@ log times (the bag's own ``/clock`` topic is then not replayed) at ``clock_rate_
 before every message, so nodes with ``use_sim_time`` follow the replay. The publishers use
 the recorded offered QoS (reliability, durability, depth) where the bag has it.
 
+With ``start_paused`` the node holds before the first message until the service
+``/mhems_bag_player/set_paused`` (``mhems_interfaces/srv/SetPaused``, ``mhems bag resume``)
+resumes it; the same service pauses it again at any time. While paused the bag time stands
+still (``/clock`` goes on repeating it). Start paused when every message must arrive:
+a publisher that sees a subscriber does not mean that subscriber's reader has already
+matched the publisher (DDS discovery is two-sided), and a volatile reader drops what was
+sent before its side matched. The consumer knows when it has matched; the player cannot.
+
 Run::
 
     python -m mhems_ros.bag_player_node --ros-args -p bag:=bags/run.mcap -p rate:=2.0
@@ -25,7 +33,7 @@ from builtin_interfaces.msg import Time
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, ParameterType
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -33,9 +41,11 @@ from rosgraph_msgs.msg import Clock
 
 from mhems.bag.errors import BagError
 from mhems.bag.reader import iter_messages, read_summary
+from mhems_interfaces.srv import SetPaused
 
 NODE_NAME = "mhems_bag_player"
 CLOCK_TOPIC = "/clock"
+SET_PAUSED_SERVICE = f"/{NODE_NAME}/set_paused"
 
 
 class PlayerConfigError(ValueError):
@@ -86,6 +96,9 @@ class BagPlayerNode(Node):
         self.publish_clock = p["publish_clock"]
         self.clock_period_s = 1.0 / p["clock_rate_hz"]
         self.wait_for_subscribers_s = p["wait_for_subscribers_s"]
+        self.paused = p["start_paused"]
+        self._paused_at: float | None = None  # monotonic time of the pause, once playing
+        self._wall_t0: float | None = None  # monotonic time that bag time bag_t0 maps to
         try:
             summary = read_summary(self.bag)
         except BagError as exc:
@@ -110,9 +123,14 @@ class BagPlayerNode(Node):
             self._outputs[topic] = self.create_publisher(cls, topic, recorded_qos(info["offered_qos_profiles"]))
         self._clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, 10) if self.publish_clock else None
         self.published = 0
+        self.create_service(SetPaused, SET_PAUSED_SERVICE, self._on_set_paused)
+        # the node is spun only here, from play()'s waits: service calls run between messages
+        self._executor = SingleThreadedExecutor(context=self.context)
+        self._executor.add_node(self)
         self.get_logger().info(
             f"playing {self.bag} ({', '.join(wanted) or 'no topics'}) at rate {self.rate}"
             f"{', loop' if self.loop else ''}{', publishing /clock' if self.publish_clock else ''}"
+            f"{f', paused until {SET_PAUSED_SERVICE} resumes it' if self.paused else ''}"
         )
 
     def _declare_and_read(self) -> dict[str, Any]:
@@ -131,6 +149,10 @@ class BagPlayerNode(Node):
             "clock_rate_hz", 40.0, desc(ParameterType.PARAMETER_DOUBLE, "/clock rate while waiting [Hz]", floating_point_range=positive)
         )
         self.declare_parameter(
+            "start_paused", False,
+            desc(ParameterType.PARAMETER_BOOL, f"hold before the first message until {SET_PAUSED_SERVICE} resumes"),
+        )
+        self.declare_parameter(
             "wait_for_subscribers_s", 2.0,
             desc(ParameterType.PARAMETER_DOUBLE, "wait up to this long for every topic to have a subscriber [s]",
                  floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)]),
@@ -147,42 +169,76 @@ class BagPlayerNode(Node):
             "publish_clock": bool(get("publish_clock")),
             "clock_rate_hz": float(get("clock_rate_hz")),
             "wait_for_subscribers_s": float(get("wait_for_subscribers_s")),
+            "start_paused": bool(get("start_paused")),
         }
+
+    def _on_set_paused(self, request: SetPaused.Request, response: SetPaused.Response) -> SetPaused.Response:
+        want = bool(request.paused)
+        if want != self.paused:
+            now = time.monotonic()
+            if want:
+                self._paused_at = now
+            elif self._paused_at is not None:
+                if self._wall_t0 is not None:
+                    self._wall_t0 += now - self._paused_at  # the bag time stood still meanwhile
+                self._paused_at = None
+            self.paused = want
+            self.get_logger().info(f"{'paused' if want else 'resumed'} after {self.published} messages")
+        response.paused = self.paused
+        response.published = self.published
+        return response
+
+    def _idle(self, seconds: float) -> None:
+        """Wait up to ``seconds``, answering service calls meanwhile."""
+        self._executor.spin_once(timeout_sec=max(seconds, 0.0))
 
     def _wait_for_subscribers(self) -> None:
         deadline = time.monotonic() + self.wait_for_subscribers_s
         while rclpy.ok(context=self.context) and time.monotonic() < deadline:
             if all(pub.get_subscription_count() > 0 for pub in self._outputs.values()):
                 return
-            time.sleep(0.02)
+            self._idle(0.02)
+        if self.wait_for_subscribers_s > 0 and rclpy.ok(context=self.context):
+            lonely = [t for t, pub in self._outputs.items() if pub.get_subscription_count() == 0]
+            if lonely:
+                self.get_logger().warning(
+                    f"no subscriber after {self.wait_for_subscribers_s:g} s on {', '.join(lonely)}: playing anyway")
 
-    def _sleep_until(self, wall_deadline: float, bag_t0_ns: int, wall_t0: float) -> bool:
-        """Sleep until the monotonic time ``wall_deadline`` (publishing /clock meanwhile);
+    def _bag_now_ns(self, bag_t0_ns: int) -> int:
+        """The bag time now: it stands still while paused."""
+        assert self._wall_t0 is not None
+        now = self._paused_at if self._paused_at is not None else time.monotonic()
+        return bag_t0_ns + int((now - self._wall_t0) * self.rate * 1e9)
+
+    def _sleep_until(self, bag_t0_ns: int, due_ns: int) -> bool:
+        """Wait until the bag time ``due_ns`` (of a pass that started at ``bag_t0_ns``),
+        publishing /clock (never beyond ``due_ns``) and answering service calls meanwhile;
         False if the context was shut down."""
+        offset_s = (due_ns - bag_t0_ns) / 1e9 / self.rate
+        assert self._wall_t0 is not None
+        period_s = self.clock_period_s if self._clock_pub else 0.1
         while True:
             if not rclpy.ok(context=self.context):
                 return False
-            now = time.monotonic()
-            remaining = wall_deadline - now
-            if remaining <= 0:
+            remaining = self._wall_t0 + offset_s - time.monotonic()
+            if not self.paused and remaining <= 0:
                 return True
-            step = min(remaining, self.clock_period_s if self._clock_pub else 0.1)
-            time.sleep(step)
+            self._idle(period_s if self.paused else min(remaining, period_s))
             if self._clock_pub is not None:
-                t_ns = bag_t0_ns + int((time.monotonic() - wall_t0) * self.rate * 1e9)
-                self._clock_pub.publish(Clock(clock=_time_msg(t_ns)))
+                self._clock_pub.publish(Clock(clock=_time_msg(min(self._bag_now_ns(bag_t0_ns), due_ns))))
 
     def play(self) -> int:
         """Publish the bag (again and again with ``loop``); returns the messages published."""
         self._wait_for_subscribers()
         while rclpy.ok(context=self.context):
-            wall_t0 = time.monotonic()
+            self._wall_t0 = time.monotonic()
+            if self.paused:
+                self._paused_at = self._wall_t0
             bag_t0_ns: int | None = None
             for m in iter_messages(self.bag, self.topics, decode=False):
                 if bag_t0_ns is None:
                     bag_t0_ns = m.log_time_ns
-                due = wall_t0 + (m.log_time_ns - bag_t0_ns) / 1e9 / self.rate
-                if not self._sleep_until(due, bag_t0_ns, wall_t0):
+                if not self._sleep_until(bag_t0_ns, m.log_time_ns):
                     return self.published
                 if self._clock_pub is not None:
                     self._clock_pub.publish(Clock(clock=_time_msg(m.log_time_ns)))
@@ -191,6 +247,7 @@ class BagPlayerNode(Node):
             if not self.loop or bag_t0_ns is None:
                 break
         self._flush_publishers()
+        self._executor.shutdown(timeout_sec=1.0)
         return self.published
 
     def _flush_publishers(self, timeout_s: float = 2.0) -> None:

@@ -77,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--timeout", type=float, default=10.0, help="wait this long for the EMS [s]")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=_cmd_policy_load)
+    b = sub.add_parser("bag", help="control a running bag player (mhems bag play)")
+    bsub = b.add_subparsers(dest="action", required=True, metavar="ACTION")
+    for action in ("pause", "resume"):
+        ba = bsub.add_parser(action, help=f"{action} the bag player")
+        ba.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the player")
+        ba.add_argument("--timeout", type=float, default=10.0, help="wait this long for the player [s]")
+        ba.set_defaults(func=_cmd_bag_set_paused)
     return ap
 
 
@@ -112,6 +119,18 @@ def _cmd_policy_load(args: argparse.Namespace) -> int:
     else:
         print(f"policy {r.path} refused: {r.message}", file=sys.stderr)
     return 0 if r.success else 1
+
+
+def _cmd_bag_set_paused(args: argparse.Namespace) -> int:
+    from mhems_interfaces.srv import SetPaused
+    from mhems_ros.bag_player_node import SET_PAUSED_SERVICE
+    from mhems_ros.service_client import call_service
+
+    r = call_service(SetPaused, SET_PAUSED_SERVICE, SetPaused.Request(paused=args.action == "pause"),
+                     node_name="mhems_bag_client", server="bag player (mhems bag play)",
+                     domain_id=args.domain_id, timeout_s=args.timeout)
+    print(f"bag player {'paused' if r.paused else 'playing'}, {r.published} messages published")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,60 @@
+"""One service call from a short-lived client process (``mhems policy load``,
+``mhems bag pause`` / ``resume``): its own context on the caller's ROS domain."""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+from mhems.errors import MhemsError
+
+
+class ServiceClientError(MhemsError):
+    """No server answered (service not found, timeout)."""
+
+
+def call_service(srv_type: Any, name: str, request: Any, *, node_name: str, server: str,
+                 domain_id: int | None = None, timeout_s: float = 10.0) -> Any:
+    """Call service ``name`` once and return its response.
+
+    ``server`` names what should be answering, for the error message (e.g. "running
+    emulation"). ``domain_id`` defaults to ``ROS_DOMAIN_ID`` (0 if unset).
+
+    Raises
+    ------
+    ServiceClientError
+        If the service is not available, or does not answer, within ``timeout_s``.
+    """
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if domain_id is None:
+        domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = rclpy.create_node(node_name, context=ctx, start_parameter_services=False)
+        client = node.create_client(srv_type, name)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        if not client.wait_for_service(timeout_sec=timeout_s):
+            raise ServiceClientError(
+                f"no {server} on ROS domain {domain_id}: service {name} not available after {timeout_s:g} s")
+        future = client.call_async(request)
+        deadline = time.monotonic() + timeout_s
+        while not future.done():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise ServiceClientError(f"{name} did not answer within {timeout_s:g} s")
+            executor.spin_once(timeout_sec=min(remaining, 0.1))
+        response = future.result()
+        executor.shutdown(timeout_sec=1.0)
+        return response
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+__all__ = ["ServiceClientError", "call_service"]
