@@ -1,11 +1,14 @@
-"""``mhems emulate`` and ``mhems policy``: the ROS 2 side of the ``mhems`` command line.
+"""``mhems emulate``, ``mhems policy`` and ``mhems bag pause|resume``: the ROS 2 side of the
+``mhems`` command line.
 
-``mhems.cli`` (which never imports rclpy) execs ``python -m mhems_ros.cli <argv>`` for them.
+``mhems.cli`` and ``mhems.bag.cli`` (which never import rclpy) run
+``python -m mhems_ros.cli <argv>`` for them.
 
     mhems emulate --cycle NAME --setting SETTING --policy FILE --clock lockstep|realtime
                   [--rtf X] [--params FILE] [--json] [--domain-id N]
                   [--record FILE | --no-record] [--replay BAG]
     mhems policy load --policy FILE [--domain-id N] [--timeout S]
+    mhems bag pause|resume [--domain-id N] [--timeout S]   (here: bag pause|resume)
 
 Exit codes: 0 ok, 1 a node failed or the run did not finish (``emulate``) / the policy was
 refused (``policy load``), 2 bad input (one line on stderr naming it), 130 interrupted.
