@@ -186,15 +186,9 @@ def kernel_inputs(problem: DPProblem) -> dict:
         for p in c:
             cls_of_pre[p - 1] = i
     counts = np.array([len(c) for c in classes], dtype=np.int64)
-    kargs = tuple(np.ascontiguousarray(x, dtype=np.float64) for x in kernel_args(problem.plant))
-    _P, tq_w, tq_t, map_w, map_t, map_f, pen = kargs
-    if tq_t.shape != tq_w.shape or map_f.shape != (map_w.size, map_t.size) or pen.shape != (3, 3):
-        raise SolverError("packed parameter arrays have inconsistent shapes")  # the kernel does not bounds-check
+    kargs = kernel_args(problem.plant)  # float64, contiguous, shapes checked (layout.pack)
     rotor, temp = grid_terms(E, T, kargs)
-    ctrl = problem.controls
-    c_mode, c_sig, has_mode = control_table(ctrl, problem.hybrid)
-    if not (np.isin(c_mode, (1, 2, 3)).all() and ((c_sig >= 0.0) & (c_sig <= 1.0)).all()):
-        raise SolverError(f"controls outside modes 1..3 / sigma [0, 1]: {ctrl}")
+    c_mode, c_sig, has_mode = control_table(problem.controls, problem.hybrid)  # valid by construction (DPProblem)
     return dict(
         v=np.ascontiguousarray(problem.cycle.step_speed_m_s, dtype=np.float64),
         a=np.ascontiguousarray(problem.cycle.step_accel_m_s2, dtype=np.float64),
@@ -221,7 +215,7 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64,
     J[n] = 0.0
     U = np.full((n, nE, 3, nT), NO_CONTROL, dtype=np.uint8)
     dead = np.zeros(n, dtype=np.int64)
-    n_buf = max(numba.config.NUMBA_NUM_THREADS, numba.get_num_threads())
+    n_buf = numba.config.NUMBA_NUM_THREADS  # get_thread_id() < NUMBA_NUM_THREADS, whatever set_num_threads says
     # one scratch buffer per thread, 16 rows (384 bytes) longer than needed so that no
     # cache line holds the rows of two threads (false sharing)
     work = (np.zeros((nT, 5)), np.empty((n_buf, ki["cls_rep"].size * ki["c_mode"].size + 16, 3)),

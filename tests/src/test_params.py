@@ -87,3 +87,20 @@ def test_bad_settings(tmp_path):
         load_settings(p)
     with pytest.raises(Exception, match="unknown setting 'tepid'"):
         get_setting("tepid")
+
+
+@pytest.mark.parametrize(
+    ("section", "field", "value", "match"),
+    [
+        ("engine", "max_torque_nm", (100.0, 120.0), "max_torque_nm: length"),
+        ("modes", "switch_penalty_g", ((0.0, 0.0), (0.0, 0.0)), "3 x 3"),
+    ],
+)
+def test_packing_refuses_inconsistent_shapes_built_in_code(params, section, field, value, match):
+    """The compiled model indexes the packed arrays without bounds checks: a PlantParams made
+    with dataclasses.replace (not through the loader) is checked when it is packed."""
+    import dataclasses
+
+    bad = dataclasses.replace(params, **{section: dataclasses.replace(getattr(params, section), **{field: value})})
+    with pytest.raises(ParameterError, match=match):
+        bad.packed

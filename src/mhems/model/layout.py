@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from mhems.errors import ParameterError
 from mhems.params import RPM, PackedParams, PlantParams
 
 SCALARS = (
@@ -63,12 +64,20 @@ def pack(p: PlantParams) -> PackedParams:
     else:  # unused placeholders of the right rank
         ms, mt, mf = np.zeros(2), np.zeros(2), np.zeros((2, 2))
     pen = np.asarray(p.modes.switch_penalty_g, dtype=np.float64)
-    for a in (scalars, ms, mt, mf, pen):
+    tq_w = np.asarray(e.max_torque_speed_rpm, dtype=np.float64) * RPM
+    tq_t = np.asarray(e.max_torque_nm, dtype=np.float64)
+    # the compiled kernels index these without bounds checks: the shapes must agree. The
+    # loader checks them too, but a PlantParams built in code (dataclasses.replace) is not loaded
+    if tq_t.shape != tq_w.shape or tq_w.ndim != 1:
+        raise ParameterError("engine.max_torque_nm: length must equal engine.max_torque_speed_rpm")
+    if mf.shape != (ms.size, mt.size) or ms.ndim != 1 or mt.ndim != 1:
+        raise ParameterError("engine fuel map: must be a full speed x torque grid")
+    if pen.shape != (3, 3):
+        raise ParameterError("modes.switch_penalty_g: must be a 3 x 3 table (rows phi_pre, cols phi)")
+    for a in (scalars, ms, mt, mf, pen, tq_w, tq_t):
         a.flags.writeable = False
     assert all(math.isfinite(x) for x in scalars)
     return PackedParams(
-        scalars=scalars,
-        torque_speed_rad_s=np.asarray(e.max_torque_speed_rpm, dtype=np.float64) * RPM,
-        torque_max_nm=np.asarray(e.max_torque_nm, dtype=np.float64),
+        scalars=scalars, torque_speed_rad_s=tq_w, torque_max_nm=tq_t,
         map_speed_rad_s=ms, map_torque_nm=mt, map_fuel_w=mf, switch_penalty_g=pen,
     )
