@@ -96,9 +96,9 @@ class BagPlayerNode(Node):
         self.publish_clock = p["publish_clock"]
         self.clock_period_s = 1.0 / p["clock_rate_hz"]
         self.wait_for_subscribers_s = p["wait_for_subscribers_s"]
-        self.paused = p["start_paused"]
-        self._paused_at: float | None = None  # monotonic time of the pause, once playing
-        self._wall_t0: float | None = None  # monotonic time that bag time bag_t0 maps to
+        # monotonic time of the pause (None: playing), and the one the pass's first message maps to
+        self._paused_at: float | None = time.monotonic() if p["start_paused"] else None
+        self._wall_t0: float | None = None
         try:
             summary = read_summary(self.bag)
         except BagError as exc:
@@ -172,17 +172,20 @@ class BagPlayerNode(Node):
             "start_paused": bool(get("start_paused")),
         }
 
+    @property
+    def paused(self) -> bool:
+        return self._paused_at is not None
+
     def _on_set_paused(self, request: SetPaused.Request, response: SetPaused.Response) -> SetPaused.Response:
         want = bool(request.paused)
         if want != self.paused:
             now = time.monotonic()
             if want:
                 self._paused_at = now
-            elif self._paused_at is not None:
+            else:
                 if self._wall_t0 is not None:
                     self._wall_t0 += now - self._paused_at  # the bag time stood still meanwhile
                 self._paused_at = None
-            self.paused = want
             self.get_logger().info(f"{'paused' if want else 'resumed'} after {self.published} messages")
         response.paused = self.paused
         response.published = self.published
@@ -232,7 +235,7 @@ class BagPlayerNode(Node):
         self._wait_for_subscribers()
         while rclpy.ok(context=self.context):
             self._wall_t0 = time.monotonic()
-            if self.paused:
+            if self.paused:  # the pause counts from the start of this pass
                 self._paused_at = self._wall_t0
             bag_t0_ns: int | None = None
             for m in iter_messages(self.bag, self.topics, decode=False):
