@@ -18,7 +18,11 @@ from typing import Sequence
 from mhems.errors import MhemsError
 
 ROS_COMMANDS = ("emulate", "policy")
-OFFLINE_COMMANDS = {"solve": "solve_main", "paper": "paper_main"}
+#: Subcommands of the offline package: name -> "module:function" (the function takes argv).
+OFFLINE_COMMANDS = {
+    "solve": "mhems_offline.cli:solve_main",
+    "paper": "mhems_offline.cli:paper_main",
+}
 
 
 def _cmd_cycles(args: argparse.Namespace) -> int:
@@ -105,9 +109,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     try:
         if argv and argv[0] in OFFLINE_COMMANDS:
-            import mhems_offline.cli as offline_cli
+            import importlib
 
-            return getattr(offline_cli, OFFLINE_COMMANDS[argv[0]])(argv[1:])
+            module, func = OFFLINE_COMMANDS[argv[0]].split(":")
+            return getattr(importlib.import_module(module), func)(argv[1:])
         if argv and argv[0] == "bag":
             from mhems.bag.cli import main as bag_main
 

@@ -334,43 +334,110 @@ def load_fuel_map(path: Path) -> tuple[tuple[float, ...], tuple[float, ...], tup
     return tuple(s * RPM for s in speeds), tuple(torques), grid
 
 
-def load_plant_params(path: str | os.PathLike | None = None) -> PlantParams:
-    """Load and validate a plant parameter file.
+ParamsPaths = typing.Union[str, os.PathLike, typing.Sequence[typing.Union[str, os.PathLike]], None]
+
+#: Top-level key of an overlay file that documents where its values came from (not a parameter).
+PROVENANCE_KEY = "provenance"
+
+
+def _merge_overlay(base: dict, raw: Any, path: Path, origin: dict[str, Path]) -> None:
+    """Merge an overlay's ``section: {key: value}`` into ``base`` (later wins), checking names."""
+    if not isinstance(raw, dict):
+        raise ParameterError(f"{path}: expected a mapping of sections {list(SECTIONS)}")
+    for name, sec in raw.items():
+        if name == PROVENANCE_KEY:
+            continue
+        if name not in SECTIONS:
+            raise ParameterError(f"{path}: {name}: unknown section (known: {', '.join(SECTIONS)})")
+        if not isinstance(sec, dict):
+            raise ParameterError(f"{path}: {name}: expected a mapping, got {type(sec).__name__}")
+        known = [f.name for f in fields(SECTIONS[name])]
+        for key, value in sec.items():
+            if key not in known:
+                raise ParameterError(f"{path}: {name}.{key}: unknown key (known: {', '.join(known)})")
+            base.setdefault(name, {})[key] = value
+            origin[f"{name}.{key}"] = path
+
+
+def apply_overrides(raw: dict, overrides: typing.Mapping[str, Any], where: str = "override") -> None:
+    """Set dotted keys (``flywheel.energy_max_j``) of a raw parameter mapping in place.
+
+    Raises
+    ------
+    ParameterError
+        Naming the dotted key if its section or key does not exist.
+    """
+    for dotted, value in overrides.items():
+        name, _, key = str(dotted).partition(".")
+        if name not in SECTIONS:
+            raise ParameterError(f"{where}: {dotted}: unknown section {name!r} (known: {', '.join(SECTIONS)})")
+        known = [f.name for f in fields(SECTIONS[name])]
+        if key not in known:
+            raise ParameterError(f"{where}: {dotted}: unknown key (known in {name}: {', '.join(known)})")
+        raw.setdefault(name, {})[key] = value
+
+
+def load_plant_params(path: ParamsPaths = None, *,
+                      overrides: typing.Mapping[str, Any] | None = None) -> PlantParams:
+    """Load and validate a plant parameter file, optionally with overlays and overrides.
 
     Parameters
     ----------
     path
-        YAML file; ``params/plant.yaml`` of the repository when omitted.
+        YAML file; ``params/plant.yaml`` of the repository when omitted. A sequence of
+        files is a complete file followed by overlays (only the keys they change, plus an
+        optional ``provenance`` block that is not a parameter); later files win.
+    overrides
+        Dotted keys -> values applied after every file (``{"flywheel.energy_max_j": 3e5}``).
 
     Returns
     -------
     PlantParams
-        Frozen parameters with ``powertrain='hybrid'`` (use ``with_powertrain``).
+        Frozen parameters with ``powertrain='hybrid'`` (use ``with_powertrain``). The merged
+        result is validated as one file would be.
 
     Raises
     ------
     ParameterError
         Naming the file and the dotted key of the first problem found.
     """
-    path = Path(path) if path is not None else DEFAULT_PLANT_FILE
-    raw = read_yaml(path)
+    if path is None:
+        paths = [DEFAULT_PLANT_FILE]
+    elif isinstance(path, (str, os.PathLike)):
+        paths = [Path(path)]
+    else:
+        paths = [Path(p) for p in path] or [DEFAULT_PLANT_FILE]
+    first = paths[0]
+    raw = read_yaml(first)
     if not isinstance(raw, dict):
-        raise ParameterError(f"{path}: expected a mapping of sections {list(SECTIONS)}")
+        raise ParameterError(f"{first}: expected a mapping of sections {list(SECTIONS)}")
     unknown = sorted(set(raw) - set(SECTIONS))
     if unknown:
-        raise ParameterError(f"{path}: {unknown[0]}: unknown section (known: {', '.join(SECTIONS)})")
+        raise ParameterError(f"{first}: {unknown[0]}: unknown section (known: {', '.join(SECTIONS)})")
     missing = [s for s in SECTIONS if s not in raw]
     if missing:
-        raise ParameterError(f"{path}: {missing[0]}: missing section")
-    sec = {name: load_section(path, name, cls, raw[name]) for name, cls in SECTIONS.items()}
-    _check_cross(path, sec)
+        hint = " (an overlay goes after a complete file: --params plant.yaml --params overlay.yaml)" \
+            if PROVENANCE_KEY in raw or len(raw) < len(SECTIONS) else ""
+        raise ParameterError(f"{first}: {missing[0]}: missing section{hint}")
+    raw = {name: dict(sec) if isinstance(sec, dict) else sec for name, sec in raw.items()}
+    origin: dict[str, Path] = {}
+    for p in paths[1:]:
+        _merge_overlay(raw, read_yaml(p), p, origin)
+    label = " + ".join(str(p) for p in paths)
+    if overrides:
+        apply_overrides(raw, overrides)
+        label += " + overrides"
+    where = Path(label)
+    sec = {name: load_section(where, name, cls, raw[name]) for name, cls in SECTIONS.items()}
+    _check_cross(where, sec)
     fuel_map = None
     eng: EngineParams = sec["engine"]
     if eng.fuel_model == "map":
         if not eng.fuel_map_csv:
-            raise ParameterError(f"{path}: engine.fuel_map_csv: required when engine.fuel_model is 'map'")
-        fuel_map = load_fuel_map((path.parent / eng.fuel_map_csv).resolve())
-    return PlantParams(**sec, source=str(path), fuel_map=fuel_map)
+            raise ParameterError(f"{label}: engine.fuel_map_csv: required when engine.fuel_model is 'map'")
+        base_dir = origin.get("engine.fuel_map_csv", first).parent  # relative to the file that set it
+        fuel_map = load_fuel_map((base_dir / eng.fuel_map_csv).resolve())
+    return PlantParams(**sec, source=label, fuel_map=fuel_map)
 
 
 def _check_cross(path: Path, s: dict[str, Any]) -> None:
