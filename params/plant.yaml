@@ -33,7 +33,14 @@ engine:
   fuel_density_kg_l: 0.749          # gasoline, assumed (DESIGN 3.2)
   inertia_kg_m2: 0.15               # J_e, for the start energy 0.5 J_e w_start^2, assumed (DESIGN 3.2)
   start_speed_rpm: 1000.0           # assumed (DESIGN 3.2)
-  start_fuel_efficiency: 0.40       # fuel -> start work when the rotor cannot pay it, assumed
+  start_fuel_efficiency: 0.40       # fuel -> start work of a starter motor (restart_source: starter), assumed
+  # Who restarts the engine when it leaves mode 1. flywheel: the rotor, through Ce (paper
+  # Sec. VI.B: "the initially stationary flywheel restricts the hybrid powertrain with the
+  # cold start conditions to engine driving"); mode 1 is then allowed only while the rotor
+  # holds the start work plus restart_margin_j, at the start and at the end of the step.
+  # starter: a starter motor, paid by fuel (start work / start_fuel_efficiency); mode 1 at any E_r.
+  restart_source: flywheel          # flywheel | starter; DESIGN 3.2
+  restart_margin_j: 1000.0          # reserve above the start work (0.82 kJ), assumed
   operating_point_candidates: 24    # engine speeds tried by the static operating-point search
 flywheel:
   energy_max_j: 150000.0            # paper Sec. III: 150 kJ flywheel system

@@ -101,7 +101,11 @@ def solve_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-theta", action="store_true",
                     help="solve the warm model without the temperature state; run its policy on the real plant")
     _grid_args(ap)
-    ap.add_argument("--out", required=True, metavar="FILE", help="policy file to write (.npz)")
+    ap.add_argument("--lookup", choices=("lookahead", "nearest"), default="lookahead",
+                    help="how the forward simulation picks controls: the feasible control of least stage cost + "
+                         "cost-to-go at the actual state (default), or the control map at the nearest grid point")
+    ap.add_argument("--out", required=True, metavar="FILE",
+                    help="policy file to write (.npz); an existing file is kept when the solve fails")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON")
     return ap
 
@@ -121,22 +125,32 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
 
         problem = DPProblem(load_cycle(args.cycle), get_setting(args.setting), load_plant_params(args.params),
                             _grids(args), not args.no_theta)
-        res = solve(problem, progress=Progress(f"solve {problem.cycle.name} {problem.setting.name}"))
-        path = res.policy.save(args.out)
+        res = solve(problem, progress=Progress(f"solve {problem.cycle.name} {problem.setting.name}"),
+                    lookup=args.lookup)
+        good = bool(res.success and res.feasible)
         out = res.summary()
-        out.update(policy_file=str(path), policy_bytes=os.path.getsize(path), policy_sha256=res.policy.sha256)
+        path = None
+        if good:  # a failed or infeasible solve never replaces a good policy already at --out
+            path = res.policy.save(args.out)
+            out.update(policy_file=str(path), policy_bytes=os.path.getsize(path), policy_sha256=res.policy.sha256)
+        else:
+            out.update(policy_file=None, policy_bytes=None, policy_sha256=None,
+                       policy_not_written=f"{args.out} not written: the solve "
+                                          f"{'failed' if not res.success else 'is infeasible'}")
         if args.json:
             print(json.dumps(out, indent=2))
         else:
             w = out["warmup_s"]
+            dp = out['dp_fuel_g']
             print(f"{out['cycle']} {out['setting']}{'' if problem.with_theta else ' (no theta)'}: "
                   f"{out['fuel_g']:.2f} g = {out['fuel_l_per_100km']:.3f} l/100 km (DP optimum "
-                  f"{out['dp_fuel_g']:.2f} g), solve {out['solve_s']:.2f} s, {out['states_per_stage']} states x "
-                  f"{out['controls']} controls per stage, infeasible steps {out['infeasible_steps']}, warm-up "
-                  f"{'never' if w is None else f'{w:.0f} s'}; policy {path} ({out['policy_bytes']} bytes)")
-            if not res.success:
-                print(f"warning: {res.message}", file=sys.stderr)
-        return 0 if res.success else 1
+                  f"{'-' if dp is None else f'{dp:.2f}'} g), solve {out['solve_s']:.2f} s, "
+                  f"{out['states_per_stage']} states x {out['controls']} controls per stage, infeasible steps "
+                  f"{out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}; "
+                  + (f"policy {path} ({out['policy_bytes']} bytes)" if path else out["policy_not_written"]))
+        if not good:
+            print(f"mhems solve: {'FAILED' if not res.success else 'INFEASIBLE'}: {res.message}", file=sys.stderr)
+        return 0 if good else 1
 
     return _guard(run)
 
@@ -148,6 +162,11 @@ def paper_parser() -> argparse.ArgumentParser:
     ap.add_argument("--jobs", type=int, default=None, metavar="N", help="parallel processes (default: cores)")
     ap.add_argument("--cycles", metavar="A,B,...", help="subset of the paper's cycles (default: all five)")
     ap.add_argument("--no-cache", action="store_true", help="do not store the policies in the policy cache")
+    ap.add_argument("--allow-infeasible", action="store_true",
+                    help="exit 0 even if a run of the table has an infeasible step (it is still marked)")
+    ap.add_argument("--error-levels", type=int, default=1, metavar="N",
+                    help="refinements per cycle for the discretisation error of each figure (hybrid cold and warm, "
+                         "and without theta, on grids with E and theta steps halved N times; 0: none; default 1)")
     _grid_args(ap)
     return ap
 
@@ -168,24 +187,92 @@ def paper_main(argv: Sequence[str] | None = None) -> int:
             load_cycle(c)
         if args.jobs is not None and args.jobs < 1:
             raise ParameterError(f"--jobs: must be >= 1, got {args.jobs}")
+        if args.error_levels < 0:
+            raise ParameterError(f"--error-levels: must be >= 0, got {args.error_levels}")
         res = run_paper(args.out, jobs=args.jobs, params_path=args.params, grids=_grids(args), cycles=cycles,
-                        store_cache=not args.no_cache, progress=Progress("paper solves"))
+                        store_cache=not args.no_cache, progress=Progress("paper solves"),
+                        error_levels=args.error_levels)
         if args.json:
             print(json.dumps(res.to_json(), indent=2))
         else:
             print(open(res.files["md"]).read())
             print(f"wrote {', '.join(res.files.values())}")
+        bad = res.infeasible_runs()
+        if bad:
+            print(f"mhems paper: {len(bad)} run(s) with infeasible steps: {', '.join(bad)}"
+                  f"{' (allowed by --allow-infeasible)' if args.allow_infeasible else ''}", file=sys.stderr)
+            if not args.allow_infeasible:
+                return 1
+        return 0
+
+    return _guard(run)
+
+
+def converge_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mhems converge",
+                                 description="Grid convergence of the DP: solves on grids with the E and theta "
+                                             "steps halved per level; observed order, Richardson extrapolation "
+                                             "and an error estimate per level.")
+    ap.add_argument("--cycle", required=True, help="cycle name (cycles/) or CSV path")
+    ap.add_argument("--setting", required=True, help="a Table II setting")
+    ap.add_argument("--no-theta", action="store_true", help="the warm model without the temperature state")
+    ap.add_argument("--levels", type=int, default=3, metavar="N", help="number of grids (default 3)")
+    _grid_args(ap)
+    ap.add_argument("--json", action="store_true", help="print the table as JSON")
+    return ap
+
+
+def converge_main(argv: Sequence[str] | None = None) -> int:
+    """``mhems converge ...``; exit 1 if a level is infeasible or fails."""
+    args = _parse(converge_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
+
+    def run() -> int:
+        from mhems.cycles import load_cycle
+        from mhems.errors import ParameterError
+        from mhems.params import load_plant_params
+        from mhems.settings import get_setting
+        from mhems_offline.converge import run_converge
+        from mhems_offline.problem import DPProblem
+
+        if not 1 <= args.levels <= 8:
+            raise ParameterError(f"--levels: must be 1..8, got {args.levels}")
+        problem = DPProblem(load_cycle(args.cycle), get_setting(args.setting), load_plant_params(args.params),
+                            _grids(args), not args.no_theta)
+        res = run_converge(problem, args.levels, progress=Progress("converge levels"))
+        out = res.to_json()
+        if args.json:
+            print(json.dumps(out, indent=2))
+        else:
+            print(f"{out['cycle']} {out['setting']}{'' if out['with_theta'] else ' (no theta)'}")
+            print(f"{'level':>5} {'E step J':>9} {'th step K':>9} {'states':>8} {'J0 g':>10} {'fuel g':>10} "
+                  f"{'+- g':>8} {'vs ext %':>9} {'infeas':>6} {'solve s':>8}")
+            for lv in out["levels"]:
+                f = lambda x, n: "-" if x is None else f"{x:.{n}f}"  # noqa: E731
+                print(f"{lv['level']:>5} {f(lv['energy_step_j'], 0):>9} {f(lv['temp_step_k'], 2):>9} "
+                      f"{lv['states_per_stage']:>8} {f(lv['dp_fuel_g'], 3):>10} {f(lv['fuel_g'], 3):>10} "
+                      f"{f(lv['fuel_error_g'], 3):>8} {f(lv['fuel_minus_extrapolated_pct'], 3):>9} "
+                      f"{lv['infeasible_steps']:>6} {lv['solve_s']:>8.2f}")
+            fu, dp = out["fuel_g"], out["dp_fuel_g"]
+            print(f"forward fuel: observed order {fu['observed_order']}, extrapolated {fu['extrapolated']} g"
+                  f"{' (' + fu['note'] + ')' if fu['note'] else ''}")
+            print(f"DP optimum J0: observed order {dp['observed_order']}, extrapolated {dp['extrapolated']} g"
+                  f"{' (' + dp['note'] + ')' if dp['note'] else ''}")
+        if out["infeasible"] or not out["success"]:
+            print("mhems converge: a level is infeasible or has no finite optimum", file=sys.stderr)
+            return 1
         return 0
 
     return _guard(run)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m mhems_offline.cli solve|paper ...`` (the same as ``mhems solve|paper``)."""
+    """``python -m mhems_offline.cli solve|paper|converge ...`` (the same as ``mhems ...``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = {"solve": solve_main, "paper": paper_main}
+    commands = {"solve": solve_main, "paper": paper_main, "converge": converge_main}
     if not argv or argv[0] not in commands:
-        print("usage: python -m mhems_offline.cli {solve,paper} ...", file=sys.stderr)
+        print("usage: python -m mhems_offline.cli {solve,paper,converge} ...", file=sys.stderr)
         return 2
     return commands[argv[0]](argv[1:])
 

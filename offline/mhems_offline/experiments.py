@@ -52,6 +52,8 @@ class Task:
     with_theta: bool
     settings: tuple[str, ...]
     cost: float = 0.0
+    grids: Any = None  # the task's own grids (a coarser level of the error estimate), else the run's
+    level: int = 0     # 0: the table's grids; l > 0: E and theta steps 2^l times coarser
 
 
 @dataclass
@@ -61,20 +63,43 @@ class PaperResult:
     overall: dict[str, Any]
     wall_s: float
     files: dict[str, str] = field(default_factory=dict)
+    error_runs: list[dict[str, Any]] = field(default_factory=list)  # the coarser grids' runs
+    grids_note: str = ""
 
     def to_json(self) -> dict[str, Any]:
         return {"runs": self.runs, "per_cycle": self.per_cycle, "overall": self.overall,
-                "paper": PAPER, "wall_s": round(self.wall_s, 3), "files": self.files}
+                "paper": PAPER, "wall_s": round(self.wall_s, 3), "files": self.files,
+                "infeasible_runs": self.infeasible_runs(), "feasible": not self.infeasible_runs()}
+
+    def infeasible_runs(self) -> list[str]:
+        """The table's runs with a step where no control was feasible ("cycle setting[, no theta]")."""
+        return [f"{r['cycle']} {r['setting']}{'' if r['with_theta'] else ', no theta'}"
+                for r in self.runs if r.get("infeasible_steps")]
 
 
-def _tasks(cycles: tuple[str, ...], grids) -> list[Task]:
+def error_grids(grids, levels: int) -> list:
+    """Grids with the E and theta steps 2, 4, ... times coarser (as many of ``levels`` as divide
+    the ranges), for the discretisation error of the table's figures."""
     out = []
-    n_e, n_t, n_s = grids.energy_j.size, grids.temp_c.size, grids.sigma.size
-    for c in cycles:
-        n = load_cycle(c).n_steps
-        out.append(Task(c, "hybrid", True, ("hybrid-cold", "hybrid-warm"), n * n_e * n_t * (n_s + 2) * 2))
-        out.append(Task(c, "conventional", True, ("conventional-cold", "conventional-warm"), n * n_t))
-        out.append(Task(c, "hybrid", False, ("hybrid-cold",), n * n_e * (n_s + 2) * 2))
+    for lv in range(1, levels + 1):
+        f = float(2 ** lv)
+        try:
+            out.append(grids.with_steps(float(np.diff(grids.energy_j[:2])[0]) * f if grids.energy_j.size > 1 else None,
+                                        float(np.diff(grids.temp_c[:2])[0]) * f if grids.temp_c.size > 1 else None))
+        except Exception:  # a range that is not a whole number of the coarser steps: stop there
+            break
+    return out
+
+
+def _tasks(cycles: tuple[str, ...], grids, levels: int = 0) -> list[Task]:
+    out = []
+    for lv, g in enumerate([grids] + error_grids(grids, levels)):
+        n_e, n_t, n_s = g.energy_j.size, g.temp_c.size, g.sigma.size
+        for c in cycles:
+            n = load_cycle(c).n_steps
+            out.append(Task(c, "hybrid", True, ("hybrid-cold", "hybrid-warm"), n * n_e * n_t * (n_s + 2) * 2, g, lv))
+            out.append(Task(c, "conventional", True, ("conventional-cold", "conventional-warm"), n * n_t, g, lv))
+            out.append(Task(c, "hybrid", False, ("hybrid-cold",), n * n_e * (n_s + 2) * 2, g, lv))
     return sorted(out, key=lambda t: -t.cost)  # longest first: better load balance
 
 
@@ -98,6 +123,9 @@ def _run_task(task: Task, params_path: str | None, grids, store_cache: bool, wan
 
     params = load_plant_params(params_path)
     cycle = load_cycle(task.cycle)
+    grids = task.grids if task.grids is not None else grids
+    store_cache = store_cache and task.level == 0
+    want_traces = want_traces and task.level == 0
     first = DPProblem(cycle, get_setting(task.settings[0]), params, grids, task.with_theta)
     res0 = solve(first)
     out = []
@@ -106,8 +134,10 @@ def _run_task(task: Task, params_path: str | None, grids, store_cache: bool, wan
         res = res0 if name == task.settings[0] else res0.for_setting(get_setting(name))
         out_res.append(res)
         rec = res.summary()
+        rec["grid_level"] = task.level
         tr = res.trajectory
         rec["engine_only_s"] = _first_rotor_traction_s(tr)
+        rec["first_engine_off_s"] = _first_engine_off_s(tr)
         if store_cache:
             p = cache.store(res)
             rec["policy_file"] = str(p)
@@ -133,6 +163,12 @@ def _first_rotor_traction_s(tr) -> float | None:
     """
     m = np.asarray(tr.mode)
     hit = np.flatnonzero(((m == 1) & (tr.signals["p_wheel_w"] > 0.0)) | (m == 2))
+    return float(tr.cycle.time_s[hit[0]]) if hit.size else None
+
+
+def _first_engine_off_s(tr) -> float | None:
+    """First time the engine is off (mode 1, standstill included) [s]."""
+    hit = np.flatnonzero(np.asarray(tr.mode) == 1)
     return float(tr.cycle.time_s[hit[0]]) if hit.size else None
 
 
@@ -168,6 +204,8 @@ def _derive(runs: list[dict], cycles: tuple[str, ...]) -> tuple[list[dict], dict
             **{f"warmup_s[{s}]": w[s] for s in ("conventional-cold", "hybrid-cold")},
             "warmup_hybrid_vs_conventional_pct": _pct(w["hybrid-cold"], w["conventional-cold"]),
             "engine_only_s": by.get((c, "hybrid-cold", True), {}).get("engine_only_s"),
+            "first_engine_off_s": by.get((c, "hybrid-cold", True), {}).get("first_engine_off_s"),
+            "infeasible_steps": sum(int(r.get("infeasible_steps") or 0) for r in runs if r["cycle"] == c),
             "e_mean_abs_diff_vs_warm_kj": by.get((c, "hybrid-cold", True), {}).get("e_mean_abs_diff_vs_warm_kj"),
             "n_steps": load_cycle(c).n_steps,
             "fuel_g[hybrid-cold, no theta]": nt.get("fuel_g"),
@@ -184,12 +222,35 @@ def _derive(runs: list[dict], cycles: tuple[str, ...]) -> tuple[list[dict], dict
         v = [r[key] for r in rows if r.get(key) is not None and (sub is None or r["cycle"] in sub)]
         return [min(v), max(v)] if v else None
 
-    overall = {k: rng(k) for k in ("cold_increase_conventional_pct", "cold_increase_hybrid_pct",
-                                   "saving_warm_pct", "saving_cold_pct", "saving_lost_points",
-                                   "no_theta_extra_pct", "warmup_hybrid_vs_conventional_pct")}
+    overall = {k: rng(k) for k in FIGURES}
     overall["saving_warm_pct_urban"] = rng("saving_warm_pct", PAPER_URBAN)
     overall["saving_warm_pct_other"] = rng("saving_warm_pct", tuple(c for c in cycles if c not in PAPER_URBAN))
     return rows, overall
+
+
+#: Per-cycle figures of the table (the ranges of ``overall``), each with a discretisation error.
+FIGURES = ("cold_increase_conventional_pct", "cold_increase_hybrid_pct", "saving_warm_pct", "saving_cold_pct",
+           "saving_lost_points", "no_theta_extra_pct", "warmup_hybrid_vs_conventional_pct")
+ERROR_KEYS = tuple(f"fuel_g[{s}]" for s in SETTINGS) + ("fuel_g[hybrid-cold, no theta]",) + FIGURES
+
+
+def add_errors(rows: list[dict], coarse_rows: list[dict]) -> None:
+    """``<key>_err``: the discretisation error of each figure at the table's grids, estimated
+    from the grids with E and theta steps twice as coarse. The convergence study (``mhems
+    converge``, docs/DP.md) finds first order in the grid step, so the error of the finer
+    figure is |f_h - f_2h| / (2^1 - 1) = |f_h - f_2h|."""
+    by = {r["cycle"]: r for r in coarse_rows}
+    for r in rows:
+        c = by.get(r["cycle"])
+        for k in ERROR_KEYS:
+            a, b = r.get(k), (c or {}).get(k)
+            r[f"{k}_err"] = None if a is None or b is None else abs(a - b)
+
+
+def _pm(x: Any, err: Any, nd: int = 1, unit: str = "") -> str:
+    if err is None or x is None:
+        return _fmt(x, nd, unit)
+    return f"{_fmt(x, nd)} ± {err:.{nd}f}{unit}"
 
 
 def _fmt(x: Any, nd: int = 1, unit: str = "") -> str:
@@ -209,7 +270,8 @@ def _fmt_rng(r: list[float] | None, nd: int = 1, unit: str = " %") -> str:
 def write_csv(path: Path, runs: list[dict]) -> None:
     cols = ["cycle", "setting", "powertrain", "with_theta", "fuel_g", "fuel_l_per_100km", "dp_model", "dp_fuel_g",
             "forward_minus_dp_pct", "warmup_s", "engine_only_s", "solve_s", "states_per_stage", "controls",
-            "infeasible_steps", "dead_states", "distance_km"]
+            "feasible", "infeasible_steps", "infeasible_at", "dead_states", "energy_balance_rel", "lookup",
+            "distance_km", "grid_level"]
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
@@ -221,19 +283,29 @@ def write_csv(path: Path, runs: list[dict]) -> None:
 
 def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> None:
     rows, ov = res.per_cycle, res.overall
+    bad = res.infeasible_runs()
     L = ["# Paper reproduction (Section VI)", "",
          "Fuel from the forward simulation of each DP policy on its plant (the DP's own optimum is in "
          "results.csv as `dp_fuel_g`). Our plant stands in for the paper's unpublished model [24], so the "
          "numbers differ; the directions are what must hold (docs/DP.md).", "",
+         (f"**{len(bad)} run(s) have infeasible steps and do not meet the cycle's demand: {', '.join(bad)}.**"
+          if bad else "Every run met the cycle's demand in every step (no infeasible step)."), "",
+         (f"Grids: {res.grids_note}. ± is the discretisation error of each figure at these grids, "
+          f"estimated from grids twice as coarse (first order, `mhems converge`)." if res.grids_note else ""), "",
          "## Fuel per run", "",
          "| cycle | conv. cold | conv. warm | hybrid cold | hybrid warm | hybrid cold, no theta |",
          "|---|---|---|---|---|---|"]
+    inf = {(r["cycle"], r["setting"], r["with_theta"]): r.get("infeasible_steps") or 0 for r in res.runs}
     for r in rows:
         cells = []
         for s in SETTINGS:
-            cells.append(f"{_fmt(r[f'fuel_g[{s}]'])} g / {_fmt(r[f'l_per_100km[{s}]'], 2)} l")
+            n_inf = inf.get((r["cycle"], s, True), 0)
+            cells.append(f"{_pm(r[f'fuel_g[{s}]'], r.get(f'fuel_g[{s}]_err'))} g / {_fmt(r[f'l_per_100km[{s}]'], 2)} l"
+                         + (f" **INFEASIBLE ({n_inf} steps)**" if n_inf else ""))
         nt = r["fuel_g[hybrid-cold, no theta]"]
-        cells.append(f"{_fmt(nt)} g")
+        n_inf = inf.get((r["cycle"], "hybrid-cold", False), 0)
+        cells.append(f"{_pm(nt, r.get('fuel_g[hybrid-cold, no theta]_err'))} g"
+                     + (f" **INFEASIBLE ({n_inf} steps)**" if n_inf else ""))
         L.append(f"| {LABELS.get(r['cycle'], r['cycle'])} | " + " | ".join(cells) + " |")
     for m in MISSING:
         L.append(f"| {LABELS.get(m, m)} | not public | not public | not public | not public | not public |")
@@ -243,12 +315,13 @@ def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> Non
           "| no-theta extra fuel |",
           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        L.append(f"| {LABELS.get(r['cycle'], r['cycle'])} | {_fmt(r['cold_increase_conventional_pct'], 1, ' %')} "
-                 f"| {_fmt(r['cold_increase_hybrid_pct'], 1, ' %')} | {_fmt(r['saving_warm_pct'], 1, ' %')} "
-                 f"| {_fmt(r['saving_cold_pct'], 1, ' %')} | {_fmt(r['saving_lost_points'], 1, ' pt')} "
+        e = lambda k, nd=1, u=" %": _pm(r[k], r.get(f"{k}_err"), nd, u)  # noqa: E731
+        L.append(f"| {LABELS.get(r['cycle'], r['cycle'])} | {e('cold_increase_conventional_pct')} "
+                 f"| {e('cold_increase_hybrid_pct')} | {e('saving_warm_pct')} "
+                 f"| {e('saving_cold_pct')} | {e('saving_lost_points', 1, ' pt')} "
                  f"| {_warm(r['warmup_s[conventional-cold]'], r)} | {_warm(r['warmup_s[hybrid-cold]'], r)} "
                  f"| {_fmt(r['warmup_hybrid_vs_conventional_pct'], 0, ' %')} | {_fmt(r['engine_only_s'], 0, ' s')} "
-                 f"| {_fmt(r['no_theta_extra_pct'], 3, ' %')} |")
+                 f"| {e('no_theta_extra_pct', 2)} |")
     for m in MISSING:
         L.append(f"| {LABELS.get(m, m)} | " + " | ".join(["not public"] * 10) + " |")
     L += ["", "| figure | ours | paper |", "|---|---|---|",
@@ -270,8 +343,14 @@ def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> Non
                  f"| {_fmt(nedc['engine_only_s'], 0, ' s')} | {PAPER['engine_only_s']} |")
         L.append(f"| hybrid cold NEDC: E_r joins the warm-start trajectory (mean abs. difference after 300 s) "
                  f"| {_fmt(nedc['e_mean_abs_diff_vs_warm_kj'], 1, ' kJ')} of 150 kJ | converges (Fig. 7) |")
+    if nedc:
+        L.append(f"| hybrid cold NEDC: first engine-off (mode 1, standstill included) "
+                 f"| {_fmt(nedc['first_engine_off_s'], 0, ' s')} | - |")
+    nt_rows = [r for r in rows if r.get("no_theta_extra_pct") is not None]
+    nt_detail = "; ".join(f"{LABELS.get(r['cycle'], r['cycle'])} {_pm(r['no_theta_extra_pct'], r.get('no_theta_extra_pct_err'), 2, ' %')}"
+                          for r in nt_rows)
     L += [f"| EMS without theta: extra fuel on the cold plant | {_fmt_rng(ov['no_theta_extra_pct'], 3)} "
-          f"| {PAPER['no_theta_extra_pct']} |", "",
+          f"({nt_detail}) | {PAPER['no_theta_extra_pct']} |", "",
           f"EHV ({MISSING.get('ehv', 'missing')}): not public, not reproduced.", "",
           f"Wall time of all solves: {res.wall_s:.1f} s.", ""]
     path.write_text("\n".join(L))
@@ -338,7 +417,7 @@ def plot_fig7(path: Path, traces: dict[str, dict]) -> None:
 
 def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_path: str | None = None,
               grids=None, cycles: tuple[str, ...] = PAPER_CYCLES, store_cache: bool = True,
-              progress: Callable[[int, int], None] | None = None) -> PaperResult:
+              progress: Callable[[int, int], None] | None = None, error_levels: int = 0) -> PaperResult:
     """Run the reproduction and write results.csv, results.md, fig6.png, fig7.png into ``out_dir``.
 
     Parameters
@@ -356,6 +435,9 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
         Also store every policy in the policy cache (``mhems_offline.cache``).
     progress
         ``progress(tasks_done, tasks_total)``.
+    error_levels
+        Solve every run again on grids with E and theta steps 2x (and 4x, ...) coarser, for the
+        discretisation error of each figure (``<key>_err`` in ``per_cycle``; 0: none).
 
     Raises
     ------
@@ -372,7 +454,7 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
         cy = load_cycle(c)
         for s in SETTINGS:
             DPProblem(cy, get_setting(s), params, grids, True)
-    tasks = _tasks(tuple(cycles), grids)
+    tasks = _tasks(tuple(cycles), grids, error_levels)
     cores = os.cpu_count() or 1
     jobs = max(1, min(jobs or cores, len(tasks)))
     t0 = time.perf_counter()
@@ -395,9 +477,16 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
     wall = time.perf_counter() - t0
     traces = {r["setting"]: r.pop("trace") for r in runs if "trace" in r}
     order = {c: i for i, c in enumerate(cycles)}
-    runs.sort(key=lambda r: (order[r["cycle"]], not r["with_theta"], SETTINGS.index(r["setting"])))
+    runs.sort(key=lambda r: (r["grid_level"], order[r["cycle"]], not r["with_theta"], SETTINGS.index(r["setting"])))
+    coarse = [r for r in runs if r["grid_level"] == 1]
+    runs = [r for r in runs if r["grid_level"] == 0]
     rows, overall = _derive(runs, tuple(cycles))
-    res = PaperResult(runs, rows, overall, wall)
+    if coarse:
+        add_errors(rows, _derive(coarse, tuple(cycles))[0])
+    g = grids.to_dict()
+    note = (f"E_r step {g['energy_j']['step']:g} J, theta step {g['temp_c']['step']:g} K, sigma step "
+            f"{g['sigma']['step']:g}")
+    res = PaperResult(runs, rows, overall, wall, error_runs=coarse, grids_note=note)
     files = {"csv": out / "results.csv", "md": out / "results.md", "fig6": out / "fig6.png", "fig7": out / "fig7.png"}
     write_csv(files["csv"], runs)
     write_markdown(files["md"], res, tuple(cycles))

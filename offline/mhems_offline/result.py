@@ -9,11 +9,30 @@ from typing import Any
 import numpy as np
 from scipy.optimize import OptimizeResult
 
-from mhems.policy import Policy, make_metadata
+from mhems.model.interp import interp
+from mhems.policy import CostToGo, Policy, make_metadata
 from mhems.settings import Setting
 from mhems.simulate import Trajectory, simulate
-from mhems_offline.problem import DPProblem
+from mhems_offline.problem import NO_CONTROL, DPProblem
 from mhems_offline.errors import ProblemError
+
+
+def _uniform(axis: np.ndarray) -> tuple[bool, float]:
+    if axis.size < 2:
+        return True, 1.0
+    d = np.diff(axis)
+    return bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0)), float(d[0])
+
+
+def cost_at(problem: DPProblem, J0: np.ndarray, x) -> float:
+    """J_0 at the state x = (E_r, phi_pre, theta_p): bilinear in E_r and theta (the DP's own
+    interpolation, ``mhems.model.interp``), exact in phi_pre."""
+    E = np.ascontiguousarray(problem.energy_axis_j, dtype=np.float64)
+    T = np.ascontiguousarray(problem.temp_axis_c, dtype=np.float64)
+    e_uni, de = _uniform(E)
+    t_uni, dtk = _uniform(T)
+    theta = float(x[2]) if problem.with_theta else float(T[0])
+    return float(interp(J0, int(x[1]) - 1, float(x[0]), theta, E, e_uni, de, T, t_uni, dtk))
 
 
 class DPResult(OptimizeResult):
@@ -30,9 +49,12 @@ class DPResult(OptimizeResult):
         Without theta this is the *warm model's* optimum, not a figure of the real plant.
     fuel_g, fuel_l_per_100km : float
         Fuel of the forward simulation of the policy on the setting's plant (NaN if not run).
-    cost_to_go : ndarray
-        J, shape (n_steps + 1, n_E, 3, n_theta), phi_pre axis indexed by phi_pre - 1
-        (rows of phi_pre values that are not states are +inf).
+    cost_to_go : ndarray or None
+        J in float64, shape (n_steps + 1, n_E, 3, n_theta), phi_pre axis indexed by phi_pre - 1
+        (rows of phi_pre values that are not states are +inf); only when solved with
+        ``keep_cost_to_go`` (the policy carries every stage quantised: ``policy.cost_to_go``).
+    cost_to_go_0 : ndarray
+        J_0 in float64, shape (n_E, 3, n_theta).
     control_map : ndarray of uint8
         u* as indices into ``controls``, shape (n_steps, n_E, 3, n_theta); 255 = none.
     policy : mhems.policy.Policy
@@ -46,9 +68,18 @@ class DPResult(OptimizeResult):
     states_per_stage, evaluations_per_stage, controls : int
         Grid states per stage, model evaluations per stage, number of controls.
     dead_states_per_stage : ndarray of int
-        Per stage, the grid states where no control has a finite cost.
+        Per stage, the grid states where no control has a finite cost (not counting the
+        ``unreachable_states``).
+    unreachable_states : int
+        Grid states (over all stages) that no run can be in: phi_pre = 1 with a rotor below
+        the restart energy when the flywheel restarts the engine.
     infeasible_steps : list of int
-        Steps of the forward simulation where the looked-up control was infeasible.
+        Steps of the forward simulation where no control was feasible at the actual state
+        (the run is then infeasible: ``feasible`` False, in the message and the summary).
+    feasible : bool
+        The forward simulation met the demand in every step.
+    lookup : str
+        How the forward simulation chose its controls: "lookahead" or "nearest".
     stats : dict
         ``compile_s`` (kernel compile or cache load, not in ``solve_s``), ``evaluations``
         ((state, control) pairs evaluated).
@@ -58,13 +89,12 @@ class DPResult(OptimizeResult):
     """
 
     @classmethod
-    def from_solution(cls, problem: DPProblem, J: np.ndarray, U: np.ndarray, dead: np.ndarray,
-                      solve_s: float, *, simulate_forward: bool = True,
-                      stats: dict[str, Any] | None = None) -> "DPResult":
-        from mhems_offline.solver import SOLVER_VERSION, interpolate_cost_to_go
-
+    def from_solution(cls, problem: DPProblem, backward: dict[str, Any], *, solver_version: str,
+                      simulate_forward: bool = True, lookup: str = "lookahead") -> "DPResult":
+        """Build the result of ``problem`` from the backward sweep's output (``run_backward``)."""
         x0 = problem.initial_state
-        dp_cost = interpolate_cost_to_go(problem, J[0], x0)
+        J0, U, dead = backward["J0"], backward["U"], backward["dead"]
+        dp_cost = cost_at(problem, J0, x0)
         pre_idx = [p - 1 for p in problem.mode_prev_axis]
         cmap = U if pre_idx == [0, 1, 2] else U[:, :, pre_idx, :]
         if not problem.with_theta:
@@ -72,16 +102,35 @@ class DPResult(OptimizeResult):
         ctrl = problem.controls
         md = make_metadata(
             **{k: v for k, v in problem.describe().items()},
-            solver="mhems_offline.solver", solver_version=SOLVER_VERSION,
+            solver="mhems_offline.solver", solver_version=solver_version,
             dp_fuel_g=dp_cost if math.isfinite(dp_cost) else None,
             time_step_s=problem.plant.simulation.time_step_s,
         )
+        md["lookup"] = "lookahead"
         md["grids"] = {"energy_j": problem.grids.axis_dict(problem.energy_axis_j),
                        "temp_c": problem.grids.axis_dict(problem.temp_axis_c),
                        "sigma": problem.grids.axis_dict(problem.grids.sigma)}
+        class_of_mode = np.full(3, -1, dtype=np.int8)
+        for c, group in enumerate(problem.mode_prev_classes):
+            for m in group:
+                class_of_mode[m - 1] = c
+        ctg = CostToGo(backward["Q"], backward["q_off"], backward["q_scale"], class_of_mode,
+                       problem.cycle.step_speed_m_s, problem.cycle.step_accel_m_s2)
         policy = Policy(np.ascontiguousarray(cmap), np.array([m for m, _ in ctrl], dtype=np.uint8),
                         np.array([s for _, s in ctrl]), problem.energy_axis_j,
-                        np.array(problem.mode_prev_axis, dtype=np.uint8), problem.temp_axis_c, md)
+                        np.array(problem.mode_prev_axis, dtype=np.uint8), problem.temp_axis_c, md,
+                        cost_to_go=ctg)
+        # phi_pre = 1 with a rotor below the restart energy (restart_source flywheel) cannot occur:
+        # mode 1 needs that energy at the end of its step. Such grid states have no feasible
+        # control (the engine can neither stay off nor be restarted); they are not dead ends
+        # of the problem, and are counted apart.
+        eng = problem.plant.engine
+        unreachable = np.zeros_like(dead)
+        if problem.hybrid and eng.restart_source == "flywheel" and 1 in problem.mode_prev_axis:
+            rows = problem.energy_axis_j < eng.restart_energy_j
+            if rows.any():
+                unreachable = np.count_nonzero(U[:, rows, 0, :] == NO_CONTROL, axis=(1, 2)).astype(dead.dtype)
+        dead = dead - unreachable
         n_dead = int(dead.sum())
         ok = math.isfinite(dp_cost)
         msgs = ["optimal cost found" if ok else
@@ -93,24 +142,31 @@ class DPResult(OptimizeResult):
         msgs += problem.notes()
         res = cls(
             success=ok, status=0 if ok else 1, message="; ".join(msgs), fun=dp_cost, dp_fuel_g=dp_cost,
-            cost_to_go=J, control_map=U, policy=policy, problem=problem,
+            cost_to_go=backward.get("J"), cost_to_go_0=J0, control_map=U, policy=policy, problem=problem,
             grids={"energy_j": problem.energy_axis_j, "temp_c": problem.temp_axis_c,
                    "sigma": problem.grids.sigma, "mode_prev": problem.mode_prev_axis},
-            solve_s=solve_s, states_per_stage=problem.states_per_stage,
+            solve_s=backward["solve_s"], states_per_stage=problem.states_per_stage,
             evaluations_per_stage=problem.evaluations_per_stage, controls=problem.n_controls,
-            dead_states_per_stage=dead, trajectory=None, forward_s=0.0, fuel_g=math.nan,
-            fuel_l_per_100km=math.nan, infeasible_steps=[], warmup_s=None,
-            stats=dict(stats or {}),
+            dead_states_per_stage=dead, unreachable_states=int(unreachable.sum()), trajectory=None, forward_s=0.0, fuel_g=math.nan,
+            fuel_l_per_100km=math.nan, infeasible_steps=[], feasible=None, warmup_s=None, lookup=lookup,
+            stats={"compile_s": backward.get("compile_s", 0.0), "evaluations": backward.get("evaluations"),
+                   "memory_estimate_bytes": backward.get("memory_bytes")},
+            backward=backward, solver_version=solver_version,
         )
         if simulate_forward:
-            res.run_forward()
+            res.run_forward(lookup)
         return res
 
-    def run_forward(self) -> Trajectory:
-        """Simulate the policy on the setting's plant from x(0); fills the trajectory fields."""
+    def run_forward(self, lookup: str | None = None) -> Trajectory:
+        """Simulate the policy on the setting's plant from x(0); fills the trajectory fields.
+
+        ``lookup`` "lookahead" (default: the feasible control of least stage cost + J_{k+1}
+        at the actual state) or "nearest" (the control map at the nearest grid point).
+        """
         p = self.problem
+        self.lookup = lookup or self.lookup
         t0 = time.perf_counter()
-        tr = simulate(p.cycle, p.plant, p.initial_state, self.policy.controller())
+        tr = simulate(p.cycle, p.plant, p.initial_state, self.policy.controller(p.plant, lookup=self.lookup))
         self.forward_s = time.perf_counter() - t0
         self.trajectory = tr
         self.fuel_g = tr.fuel_g
@@ -118,6 +174,14 @@ class DPResult(OptimizeResult):
         self.fuel_l_per_100km = (tr.fuel_g / 1000.0 / p.plant.engine.fuel_density_kg_l / dist * 100.0
                                  if dist > 0 else math.nan)
         self.infeasible_steps = tr.infeasible_steps
+        self.feasible = not self.infeasible_steps
+        if not self.feasible:
+            k = self.infeasible_steps
+            first = ", ".join(str(i) for i in k[:5]) + (", ..." if len(k) > 5 else "")
+            note = (f"INFEASIBLE: no feasible control at {len(k)} step(s) of the forward simulation "
+                    f"(steps {first}); its fuel does not meet the cycle's demand")
+            if note not in self.message:
+                self.message = f"{self.message}; {note}"
         self.warmup_s = tr.warmup_s
         self.policy.metadata["summary"] = self.summary()
         return tr
@@ -145,8 +209,9 @@ class DPResult(OptimizeResult):
             raise ProblemError(f"setting {setting.name!r} ({setting.powertrain}) cannot reuse a "
                                f"{p.setting.powertrain} solution")
         q = DPProblem(p.cycle, setting, p.params, p.grids, p.with_theta)
-        return DPResult.from_solution(q, self.cost_to_go, self.control_map, self.dead_states_per_stage,
-                                      self.solve_s, simulate_forward=simulate_forward, stats=self.stats)
+        b = dict(self.backward)
+        return DPResult.from_solution(q, b, solver_version=self.solver_version,
+                                      simulate_forward=simulate_forward, lookup=self.lookup)
 
     def summary(self) -> dict[str, Any]:
         """Figures of the run (JSON-ready), as printed by ``mhems solve --json``."""
@@ -170,7 +235,13 @@ class DPResult(OptimizeResult):
             "model_evaluations": self.stats.get("evaluations"),
             "states_per_stage": int(self.states_per_stage),
             "evaluations_per_stage": int(self.evaluations_per_stage), "controls": int(self.controls),
-            "stages": p.n_steps, "infeasible_steps": len(self.infeasible_steps),
-            "dead_states": int(np.sum(self.dead_states_per_stage)), "warmup_s": self.warmup_s,
+            "stages": p.n_steps, "lookup": self.lookup,
+            "feasible": self.feasible, "infeasible_steps": len(self.infeasible_steps),
+            "infeasible_at": [int(k) for k in self.infeasible_steps[:20]],
+            "energy_balance_rel": (None if self.trajectory is None
+                                   else r(self.trajectory.energy_balance()["residual_rel"], 12)),
+            "memory_estimate_bytes": self.stats.get("memory_estimate_bytes"),
+            "dead_states": int(np.sum(self.dead_states_per_stage)),
+            "unreachable_states": getattr(self, "unreachable_states", 0), "warmup_s": self.warmup_s,
             "cycle_sha256": p.cycle.sha256, "params_sha256": p.plant.sha256,
         }

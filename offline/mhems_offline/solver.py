@@ -33,6 +33,7 @@ docs/DP.md has the figures.
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Callable
 
@@ -40,78 +41,33 @@ import numba
 import numpy as np
 from numba import get_thread_id, njit, prange
 
+from mhems.model.interp import Q_INF, interp
 from mhems.model.jit import register_dependent
 from mhems.model.plant import control_table, grid_terms, kernel_args, stage_terms, step_controls
-from mhems_offline.errors import SolverError
+from mhems_offline.errors import ProblemError, SolverError
 from mhems_offline.problem import NO_CONTROL, DPProblem
+from mhems_offline.result import DPResult
 
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
 
 #: Bumped whenever a change to the solver can change its results (part of cache keys).
-SOLVER_VERSION = "1.0.0"
+SOLVER_VERSION = "2.0.0"
 
 #: Kernel flags (``_backward``'s ``what``): the full recursion, or model evaluation only
 #: (no interpolation, no argmin bookkeeping; for the time breakdown of the benchmark).
 FULL, MODEL_ONLY = 0, 1
 
-_SNAP = 1e-12
-
-
-@njit(cache=True, inline="always")
-def _locate(axis, x, uniform, step):
-    """(lo, hi, frac) of ``x`` on ``axis`` for linear interpolation, clamped to the ends.
-
-    ``frac`` within 1e-12 of a grid point snaps to it (lo == hi, frac 0).
-    """
-    n = axis.shape[0]
-    if x <= axis[0]:  # also every x when n == 1
-        return 0, 0, 0.0
-    if x >= axis[n - 1]:
-        return n - 1, n - 1, 0.0
-    if uniform:
-        # division, not multiplication by 1/step: an exact grid value gives an exact index
-        r = (x - axis[0]) / step
-        lo = min(int(r), n - 2)
-        f = r - lo
-    else:
-        lo, hi = 0, n - 1
-        while hi - lo > 1:
-            mid = (lo + hi) >> 1
-            if axis[mid] <= x:
-                lo = mid
-            else:
-                hi = mid
-        f = (x - axis[lo]) / (axis[lo + 1] - axis[lo])
-    if f < _SNAP:
-        return lo, lo, 0.0
-    if f > 1.0 - _SNAP:
-        return lo + 1, lo + 1, 0.0
-    return lo, lo + 1, f
-
-
-@njit(cache=True, inline="always")
-def _interp(J, ip, e, t, E, e_uni, de, T, t_uni, dtk):
-    """Bilinear interpolation of J[:, ip, :] at (e, t); zero weights never touch +inf."""
-    i0, i1, fe = _locate(E, e, e_uni, de)
-    j0, j1, ft = _locate(T, t, t_uni, dtk)
-    if fe == 0.0:
-        if ft == 0.0:
-            return J[i0, ip, j0]
-        return (1.0 - ft) * J[i0, ip, j0] + ft * J[i0, ip, j1]
-    if ft == 0.0:
-        return (1.0 - fe) * J[i0, ip, j0] + fe * J[i1, ip, j0]
-    return ((1.0 - fe) * ((1.0 - ft) * J[i0, ip, j0] + ft * J[i0, ip, j1])
-            + fe * ((1.0 - ft) * J[i1, ip, j0] + ft * J[i1, ip, j1]))
-
-
 @njit(parallel=True, cache=True, _nrt=False)
 def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, spin, mu_e, mu_t, p_a,
               cls_rep, cls_of_pre, counts, c_mode, c_sig, c_idx, has_mode, P, tq_w, tq_t, map_w, map_t, map_f,
-              pen, J, U, dead, op, bufs, dead_s, what):
-    """Stages k_hi-1 down to k_lo: fill J[k], U[k], dead[k] from J[k+1].
+              pen, J, full, U, Q, q_off, q_scale, dead, op, bufs, dead_s, what):
+    """Stages k_hi-1 down to k_lo: fill J[k], U[k], dead[k] from J[k+1], and the quantised
+    J_k into Q[k-1] (the cost-to-go the lookahead of step k-1 reads).
 
-    J : (n+1, nE, 3, nT) float64, U : (n, nE, 3, nT) uint8; the phi_pre axis is indexed
-    by phi_pre - 1 (rows of phi_pre values that are not states stay +inf / NO_CONTROL).
+    J : float64 (n+1, nE, 3, nT) when ``full``, else (2, nE, 3, nT) used as a ring (stage k
+    in J[k & 1]); U : (n, nE, 3, nT) uint8; the phi_pre axis is indexed by phi_pre - 1 (rows
+    of phi_pre values that are not states stay +inf / NO_CONTROL). Q : (n, nE, n_class, nT)
+    uint16 with ``q_off``/``q_scale`` per row (``_quantise``).
     ``e0, w_p0, spin`` and ``mu_e, mu_t, p_a`` are ``plant.grid_terms`` of the grids,
     ``c_mode, c_sig, has_mode`` a ``plant.control_table``; ``op`` (nT, 5), ``bufs`` (threads, classes x
     controls, 3) and ``dead_s`` (states) are work arrays.
@@ -128,8 +84,8 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
     nS = nE * nT
     for k in range(k_hi - 1, k_lo - 1, -1):
         p_w, w_out, p_out = stage_terms(v_arr[k], a_arr[k], mu_t, P, tq_w, tq_t, map_w, map_t, map_f, op)
-        Jn = J[k + 1]
-        Jk = J[k]
+        Jn = J[k + 1] if full else J[(k + 1) & 1]
+        Jk = J[k] if full else J[k & 1]
         Uk = U[k]
         for si in prange(nS):
             ie = si // nT
@@ -147,7 +103,7 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
                     if g == math.inf:
                         continue
                     if what == 0:
-                        cost = g + _interp(Jn, c_idx[j], buf[r, 0], buf[r, 1], E, e_uni, de, T, t_uni, dtk)
+                        cost = g + interp(Jn, c_idx[j], buf[r, 0], buf[r, 1], E, e_uni, de, T, t_uni, dtk)
                     else:
                         cost = g
                     if cost < best:
@@ -164,6 +120,48 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
         for si in range(nS):  # a plain loop: dead_s.sum() would become a parallel reduction that allocates
             nd += dead_s[si]
         dead[k] = nd
+        if k >= 1:
+            _quantise(Jk, cls_rep, Q[k - 1], q_off, q_scale, k - 1)
+
+
+@njit(cache=True, _nrt=False)
+def _quantise(Jk, cls_rep, Qr, q_off, q_scale, r):
+    """J_k (float64, phi_pre rows) -> Qr (uint16, one row per phi_pre class):
+    ``offset + scale * q`` with offset the stage's least finite cost and 65534 steps up to its
+    largest; +inf -> Q_INF. The step is (max - min) / 65534 of the stage (1.5 mg for a 100 g
+    spread): well below the DP's own interpolation error."""
+    nE, nT = Jk.shape[0], Jk.shape[2]
+    lo = math.inf
+    hi = -math.inf
+    for c in range(cls_rep.shape[0]):
+        ip = cls_rep[c] - 1
+        for i in range(nE):
+            for t in range(nT):
+                x = Jk[i, ip, t]
+                if x < math.inf:
+                    if x < lo:
+                        lo = x
+                    if x > hi:
+                        hi = x
+    if lo == math.inf:
+        lo = 0.0
+        hi = 0.0
+    scale = (hi - lo) / (Q_INF - 1)
+    if scale <= 0.0:
+        scale = 1.0
+    q_off[r] = lo
+    q_scale[r] = scale
+    inv = 1.0 / scale
+    for c in range(cls_rep.shape[0]):
+        ip = cls_rep[c] - 1
+        for i in range(nE):
+            for t in range(nT):
+                x = Jk[i, ip, t]
+                if x < math.inf:
+                    q = int((x - lo) * inv + 0.5)
+                    Qr[i, c, t] = min(q, Q_INF - 1)
+                else:
+                    Qr[i, c, t] = Q_INF
 
 
 def _uniform_step(axis: np.ndarray) -> tuple[bool, float]:
@@ -198,31 +196,84 @@ def kernel_inputs(problem: DPProblem) -> dict:
     )
 
 
-def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64,
+def memory_estimate_bytes(problem: DPProblem, *, keep_cost_to_go: bool = False) -> int:
+    """Bytes a solve of ``problem`` holds at its peak: the control map (uint8), the quantised
+    cost-to-go of every stage (uint16 per phi_pre class), the float64 cost-to-go (two stages,
+    or every stage with ``keep_cost_to_go``), and the forward simulation's arrays."""
+    n = problem.n_steps
+    nE, nT = problem.energy_axis_j.size, problem.temp_axis_c.size
+    ncls = len(problem.mode_prev_classes)
+    stage = nE * nT
+    j_stages = (n + 1) if keep_cost_to_go else 2
+    return int(n * stage * 3 + n * stage * ncls * 2 + j_stages * stage * 3 * 8 + n * 8 * 40 + 64 * 2**20)
+
+
+def memory_limit_bytes() -> int:
+    """What a solve may use: ``MHEMS_DP_MEMORY_LIMIT_BYTES`` if set, else 80 % of the memory
+    available now."""
+    env = os.environ.get("MHEMS_DP_MEMORY_LIMIT_BYTES")
+    if env:
+        try:
+            return int(float(env))
+        except ValueError:
+            raise ProblemError(f"MHEMS_DP_MEMORY_LIMIT_BYTES: not a number: {env[:40]!r}") from None
+    import psutil
+
+    return int(0.8 * psutil.virtual_memory().available)
+
+
+def check_memory(problem: DPProblem, *, keep_cost_to_go: bool = False) -> int:
+    """The estimate of ``memory_estimate_bytes``; raises ProblemError, before anything is
+    allocated, when it exceeds ``memory_limit_bytes``."""
+    need = memory_estimate_bytes(problem, keep_cost_to_go=keep_cost_to_go)
+    limit = memory_limit_bytes()
+    if need > limit:
+        raise ProblemError(
+            f"{problem.cycle.name} {problem.setting.name}: the solve needs about {need / 2**30:.2f} GiB "
+            f"({problem.n_steps} stages x {problem.states_per_stage} states) but {limit / 2**30:.2f} GiB "
+            f"is available: coarsen the grids (--e-step, --theta-step) or split the cycle")
+    return need
+
+
+def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_cost_to_go: bool = False,
                  progress: Callable[[int, int], None] | None = None) -> dict:
     """Backward sweep.
+
+    Parameters
+    ----------
+    keep_cost_to_go
+        Keep J of every stage in float64 (``J`` of shape (n+1, nE, 3, nT)); else only J_0
+        and the quantised history ``Q`` (a solve of a long cycle then fits in memory).
 
     Returns
     -------
     dict
-        ``J``, ``U``, ``dead``, ``solve_s``, ``compile_s`` (kernel compile or cache load,
-        not in ``solve_s``), ``evaluations`` ((state, control) pairs evaluated).
+        ``J0`` (float64 J of stage 0), ``J`` (every stage, or None), ``U``, ``Q``, ``q_off``,
+        ``q_scale``, ``dead``, ``solve_s``, ``compile_s`` (kernel compile or cache load, not
+        in ``solve_s``), ``evaluations`` ((state, control) pairs evaluated), ``memory_bytes``
+        (the estimate checked before the solve).
     """
+    need = check_memory(problem, keep_cost_to_go=keep_cost_to_go)
     ki = kernel_inputs(problem)
     n = problem.n_steps
     nE, nT = ki["E"].size, ki["T"].size
-    J = np.full((n + 1, nE, 3, nT), np.inf)
-    J[n] = 0.0
+    ncls = ki["cls_rep"].size
+    J = np.full(((n + 1) if keep_cost_to_go else 2, nE, 3, nT), np.inf)
+    J[n if keep_cost_to_go else n & 1] = 0.0
     U = np.full((n, nE, 3, nT), NO_CONTROL, dtype=np.uint8)
+    Q = np.empty((n, nE, ncls, nT), dtype=np.uint16)
+    q_off = np.zeros(n)
+    q_scale = np.ones(n)
+    Q[n - 1] = 0  # J_n = 0 (no final-state cost)
     dead = np.zeros(n, dtype=np.int64)
     n_buf = numba.config.NUMBA_NUM_THREADS  # get_thread_id() < NUMBA_NUM_THREADS, whatever set_num_threads says
     # one scratch buffer per thread, 16 rows (384 bytes) longer than needed so that no
     # cache line holds the rows of two threads (false sharing)
-    work = (np.zeros((nT, 5)), np.empty((n_buf, ki["cls_rep"].size * ki["c_mode"].size + 16, 3)),
+    work = (np.zeros((nT, 5)), np.empty((n_buf, ncls * ki["c_mode"].size + 16, 3)),
             np.zeros(nE * nT, dtype=np.int64))
     args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
             *ki["temp"], ki["cls_rep"], ki["cls_of_pre"], ki["counts"], ki["c_mode"], ki["c_sig"], ki["c_idx"],
-            ki["has_mode"], *ki["kargs"], J, U, dead, *work, what)
+            ki["has_mode"], *ki["kargs"], J, keep_cost_to_go, U, Q, q_off, q_scale, dead, *work, what)
     # an empty sweep compiles the kernel (or loads it from numba's cache) outside the timing
     tc = time.perf_counter()
     _backward(n, n, *args)
@@ -238,20 +289,15 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64,
         if progress is not None:
             progress(n - k_hi, n)
     elapsed = time.perf_counter() - t0
-    return {"J": J, "U": U, "dead": dead, "solve_s": elapsed, "compile_s": compile_s,
-            "evaluations": n * problem.evaluations_per_stage}
-
-
-def interpolate_cost_to_go(problem: DPProblem, J0: np.ndarray, x) -> float:
-    """J_0 at the state x = (E_r, phi_pre, theta_p) (bilinear in E_r and theta, exact phi_pre)."""
-    ki = kernel_inputs(problem)
-    theta = float(x[2]) if problem.with_theta else float(ki["T"][0])
-    return float(_interp(J0, int(x[1]) - 1, float(x[0]), theta, ki["E"], ki["e_uni"], ki["de"],
-                         ki["T"], ki["t_uni"], ki["dtk"]))
+    J0 = J[0].copy() if not keep_cost_to_go else J[0]
+    return {"J0": J0, "J": J if keep_cost_to_go else None, "U": U, "Q": Q, "q_off": q_off, "q_scale": q_scale,
+            "dead": dead, "solve_s": elapsed, "compile_s": compile_s,
+            "evaluations": n * problem.evaluations_per_stage, "memory_bytes": need}
 
 
 def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = None,
-          simulate_forward: bool = True) -> "DPResult":
+          simulate_forward: bool = True, lookup: str = "lookahead",
+          keep_cost_to_go: bool = False) -> "DPResult":
     """Solve the DP of ``problem`` backward over its cycle, then simulate its policy forward.
 
     Parameters
@@ -262,6 +308,12 @@ def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = N
         ``progress(stages_done, stages_total)``, called after each block of stages.
     simulate_forward : bool
         Run the policy on the setting's plant from x(0) (``DPResult.trajectory``).
+    lookup : str
+        How the forward simulation chooses controls: "lookahead" (the feasible control of
+        least stage cost + J_{k+1} at the actual state) or "nearest" (the control map).
+    keep_cost_to_go : bool
+        Keep J of every stage in float64 (``DPResult.cost_to_go``; 8 bytes per state and
+        stage): for tests and small problems.
 
     Returns
     -------
@@ -272,12 +324,11 @@ def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = N
     ------
     SolverError
         If the cycle has no steps.
+    ProblemError
+        If the solve would not fit in memory (``check_memory``), before anything is allocated.
     """
-    from mhems_offline.result import DPResult
-
     if problem.n_steps < 1:
         raise SolverError(f"cycle {problem.cycle.name!r} has no steps")
-    out = run_backward(problem, progress=progress)
-    return DPResult.from_solution(problem, out["J"], out["U"], out["dead"], out["solve_s"],
-                                  simulate_forward=simulate_forward,
-                                  stats={k: out[k] for k in ("compile_s", "evaluations")})
+    out = run_backward(problem, progress=progress, keep_cost_to_go=keep_cost_to_go)
+    return DPResult.from_solution(problem, out, solver_version=SOLVER_VERSION,
+                                  simulate_forward=simulate_forward, lookup=lookup)

@@ -22,6 +22,7 @@ ROS_COMMANDS = ("emulate", "policy")
 OFFLINE_COMMANDS = {
     "solve": "mhems_offline.cli:solve_main",
     "paper": "mhems_offline.cli:paper_main",
+    "converge": "mhems_offline.cli:converge_main",
 }
 
 
@@ -97,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
     for name, hlp in (("solve", "DP-optimal policy for a cycle and setting"),
                       ("paper", "reproduce the paper's Section VI"),
+                      ("converge", "grid convergence of the DP, Richardson extrapolation"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),
                       ("policy", "swap the policy of a running emulation")):

@@ -86,6 +86,8 @@ class EngineParams:
     inertia_kg_m2: float = field_spec("kg m2", ge=0)
     start_speed_rpm: float = field_spec("rpm", ge=0)
     start_fuel_efficiency: float = field_spec("-", gt=0, le=1)
+    restart_source: str = field_spec(choices=("flywheel", "starter"))
+    restart_margin_j: float = field_spec("J", ge=0)
     operating_point_candidates: int = field_spec("-", ge=4, le=256)
 
     @property
@@ -97,6 +99,12 @@ class EngineParams:
     def start_energy_j(self) -> float:
         """Engine start energy 0.5 J_e w_start^2 [J]."""
         return 0.5 * self.inertia_kg_m2 * (self.start_speed_rpm * RPM) ** 2
+
+    @property
+    def restart_energy_j(self) -> float:
+        """Rotor energy that mode 1 (engine off) needs with ``restart_source: flywheel``:
+        the start work plus the margin [J]."""
+        return self.start_energy_j + self.restart_margin_j
 
 
 @dataclass(frozen=True)

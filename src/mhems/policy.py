@@ -5,10 +5,11 @@ A policy is the optimal-control map u*(k, E_r, phi_pre[, theta_p]) of one DP sol
 ``Policy.lookup`` on every step, so a lookup is pure Python arithmetic on precomputed
 constants: no file I/O, no numpy call, no allocation beyond the returned tuple.
 
-File format (version 1; docs/DP.md)
+File format (version 2; docs/DP.md)
 -----------------------------------
-A ZIP archive in numpy ``.npz`` layout (members ``<name>.npy``, LZMA-compressed; readable
-with ``numpy.load(path, allow_pickle=False)``):
+A ZIP archive in numpy ``.npz`` layout (members ``<name>.npy``; readable with
+``numpy.load(path, allow_pickle=False)``). The map and the small members are
+LZMA-compressed, the cost-to-go deflated (level 1: LZMA would take longer than the solve):
 
 ==================  ========  =============================================================
 member              dtype     content
@@ -23,19 +24,39 @@ member              dtype     content
 ``temp_axis_c``     float64   (n_theta,) temperature grid [degC] (without theta: [theta_op])
 ==================  ========  =============================================================
 
+With the cost-to-go (every policy ``mhems solve`` writes; ``lookup`` = "lookahead"):
+
+=======================  =======  ========================================================
+``cost_to_go_delta``     uint16   (n_steps, n_E, n_class, n_theta): row k is J_{k+1}
+                                  quantised (``q``), stored as differences along the E
+                                  axis modulo 2^16 (smooth in E, so it deflates 3-4x)
+``cost_offset_g``        float64  (n_steps,) J = offset + scale * q [g]; q = 65535 is +inf
+``cost_scale_g``         float64  (n_steps,) the quantisation step of each row [g]
+``cost_class_of_mode``   int8     (3,) row of the class axis for phi_pre = 1, 2, 3 (-1: none)
+``step_speed_m_s``       float64  (n_steps,) the cycle's step-mean speed the DP used
+``step_accel_m_s2``      float64  (n_steps,) the cycle's step acceleration
+=======================  =======  ========================================================
+
 Metadata keys: ``format`` ("mhems-policy"), ``format_version`` (1), ``setting``,
 ``powertrain``, ``with_theta``, ``cycle``, ``cycle_sha256``, ``cycle_n_steps``,
 ``params_sha256``, ``params_source``, ``grids``, ``lookup`` ("nearest"), ``solver``,
 ``solver_version``, ``created_utc``, ``dp_fuel_g`` and, when the solver ran its forward
 simulation, ``summary`` (its figures).
 
-Lookup rule
------------
-Nearest grid point in E_r and in theta_p (a state half-way between two points takes the
-upper one), phi_pre exact, states beyond a grid clamped to its end. A stored 255 ("no
-feasible control at this grid point") returns engine driving (3, 0.0), the one mode that
-needs no stored energy. A step outside 0..n_steps-1 or a phi_pre that is not on the
-map's axis raises ``PolicyError``.
+Decision rules
+--------------
+``lookahead`` (the default, ``Policy.decider``): at the actual state, the feasible control
+of least stage cost + interpolated J_{k+1}, evaluated with the plant's own ``step_one``
+(``mhems.model.lookahead``); when no control is feasible, engine driving (3, 0.0) and the
+step is reported infeasible.
+
+``nearest`` (``Policy.lookup``, for comparison): nearest grid point in E_r and in theta_p (a
+state half-way between two points takes the upper one), phi_pre exact, states beyond a grid
+clamped to its end. A stored 255 ("no feasible control at this grid point") returns engine
+driving (3, 0.0). The map's control was feasible at the grid point, not necessarily at the
+actual state.
+
+A step outside 0..n_steps-1 or a phi_pre that is not on the map's axis raises ``PolicyError``.
 
 Example
 -------
@@ -43,6 +64,9 @@ Example
 >>> pol = load_policy("nedc-hybrid-cold.npz", expect_cycle_sha256=cycle.sha256)
 >>> pol.lookup(0, 0.0, 3, 20.0)
 (3, 0.0)
+>>> decide = pol.decider(plant_params)                        # doctest: +SKIP
+>>> decide(0, 0.0, 3, 20.0)                                   # (mode, sigma, feasible)
+(3, 0.0, True)
 """
 
 from __future__ import annotations
@@ -64,12 +88,15 @@ import numpy as np
 from mhems.errors import PolicyError
 
 FORMAT = "mhems-policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 NO_CONTROL = 255
+LOOKUPS = ("lookahead", "nearest")
 #: Control returned where the map holds NO_CONTROL: engine driving.
 FALLBACK_CONTROL = (3, 0.0)
 _MEMBERS = ("metadata", "control_map", "control_mode", "control_sigma", "energy_axis_j",
             "mode_prev_axis", "temp_axis_c")
+_COST_MEMBERS = ("cost_to_go_delta", "cost_offset_g", "cost_scale_g", "cost_class_of_mode", "step_speed_m_s",
+                 "step_accel_m_s2")
 _REQUIRED_META = ("format", "format_version", "setting", "powertrain", "with_theta", "cycle",
                   "cycle_sha256", "cycle_n_steps", "params_sha256", "grids", "solver_version",
                   "created_utc")
@@ -104,6 +131,70 @@ class _Axis:
         return bisect.bisect_right(self.mids, x)
 
 
+class CostToGo:
+    """The quantised cost-to-go J_{k+1} of every step, for the one-step lookahead.
+
+    Parameters
+    ----------
+    q : ndarray of uint16
+        (n_steps, n_E, n_class, n_theta); row k holds J_{k+1}; 65535 is +inf.
+    offset_g, scale_g : ndarray of float64
+        (n_steps,): J = offset + scale * q [g].
+    class_of_mode : ndarray of int8
+        (3,): the class row of the successor phi_pre = 1, 2, 3 (-1 where it is no state).
+    step_speed_m_s, step_accel_m_s2 : ndarray of float64
+        (n_steps,): the cycle's exogenous inputs the DP solved with.
+    """
+
+    __slots__ = ("q", "offset_g", "scale_g", "class_of_mode", "step_speed_m_s", "step_accel_m_s2")
+
+    def __init__(self, q, offset_g, scale_g, class_of_mode, step_speed_m_s, step_accel_m_s2):
+        self.q = np.ascontiguousarray(q)
+        self.offset_g = np.ascontiguousarray(offset_g, dtype=np.float64)
+        self.scale_g = np.ascontiguousarray(scale_g, dtype=np.float64)
+        self.class_of_mode = np.ascontiguousarray(class_of_mode, dtype=np.int8)
+        self.step_speed_m_s = np.ascontiguousarray(step_speed_m_s, dtype=np.float64)
+        self.step_accel_m_s2 = np.ascontiguousarray(step_accel_m_s2, dtype=np.float64)
+        for a in (self.q, self.offset_g, self.scale_g, self.class_of_mode, self.step_speed_m_s,
+                  self.step_accel_m_s2):
+            a.flags.writeable = False
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The file members (``cost_to_go_delta`` not yet delta-coded: see ``_delta``)."""
+        return {"cost_offset_g": self.offset_g, "cost_scale_g": self.scale_g,
+                "cost_class_of_mode": self.class_of_mode, "step_speed_m_s": self.step_speed_m_s,
+                "step_accel_m_s2": self.step_accel_m_s2}
+
+    def validate(self, where: str, n_steps: int, n_e: int, n_theta: int, modes: set[int]) -> None:
+        q = self.q
+        if q.dtype != np.uint16 or q.ndim != 4 or q.shape[0] != n_steps or q.shape[1] != n_e \
+                or q.shape[3] != n_theta or not 1 <= q.shape[2] <= 3:
+            raise PolicyError(f"{where}: cost_to_go has shape {q.shape} ({q.dtype}); the map needs uint16 "
+                              f"({n_steps}, {n_e}, 1..3, {n_theta})")
+        for name in ("offset_g", "scale_g", "step_speed_m_s", "step_accel_m_s2"):
+            a = getattr(self, name)
+            if a.shape != (n_steps,) or not np.all(np.isfinite(a)):
+                raise PolicyError(f"{where}: {name} must hold {n_steps} finite values")
+        if np.any(self.scale_g <= 0.0):
+            raise PolicyError(f"{where}: cost_scale_g must be positive")
+        com = self.class_of_mode
+        if com.shape != (3,) or np.any(com < -1) or np.any(com >= q.shape[2]):
+            raise PolicyError(f"{where}: cost_class_of_mode must be 3 values in -1..{q.shape[2] - 1}")
+        if any(com[m - 1] < 0 for m in modes):
+            raise PolicyError(f"{where}: cost_class_of_mode has no row for a mode of the control table")
+
+
+def _delta(q: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Differences along the E axis modulo 2^16 (``_undelta`` inverts it exactly)."""
+    out[:, :1] = q[:, :1]
+    np.subtract(q[:, 1:], q[:, :-1], out=out[:, 1:])
+    return out
+
+
+def _undelta(d: np.ndarray) -> np.ndarray:
+    return np.cumsum(d, axis=1, dtype=np.uint16)
+
+
 class Policy:
     """An optimal-control map with its control table, grid axes and metadata.
 
@@ -119,6 +210,8 @@ class Policy:
         See the module docstring; ``with_theta`` must agree with the map's rank.
     sha256 : str, optional
         Hash of the file bytes (set by ``load_policy`` and ``save``).
+    cost_to_go : CostToGo, optional
+        For the lookahead (``decider``); a policy without it offers ``lookup`` only.
 
     Raises
     ------
@@ -128,7 +221,8 @@ class Policy:
 
     def __init__(self, control_map: np.ndarray, control_mode: np.ndarray, control_sigma: np.ndarray,
                  energy_axis_j: np.ndarray, mode_prev_axis: np.ndarray, temp_axis_c: np.ndarray,
-                 metadata: dict[str, Any], sha256: str | None = None, *, where: str = "policy"):
+                 metadata: dict[str, Any], sha256: str | None = None, *, where: str = "policy",
+                 cost_to_go: CostToGo | None = None):
         self.control_map = np.ascontiguousarray(control_map)
         self.control_mode = np.asarray(control_mode, dtype=np.uint8)
         self.control_sigma = np.asarray(control_sigma, dtype=np.float64)
@@ -137,6 +231,7 @@ class Policy:
         self.temp_axis_c = np.asarray(temp_axis_c, dtype=np.float64)
         self.metadata = dict(metadata)
         self._sha256 = sha256
+        self.cost_to_go = cost_to_go
         _validate(self, where)
         self.control_map.flags.writeable = False
         m = self.control_map
@@ -238,14 +333,93 @@ class Policy:
                 i += ta.nearest(temp_c) * self._s_t
         return self._table[self._buf[i]]
 
-    def controller(self) -> Callable[[int, Any, float, float], tuple[int, float]]:
-        """A controller for ``mhems.simulate.simulate``: ``(k, state, v, a) -> (mode, sigma)``."""
-        lookup = self.lookup
+    @property
+    def has_cost_to_go(self) -> bool:
+        return self.cost_to_go is not None
 
-        def control(k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> tuple[int, float]:
-            return lookup(k, state[0], state[1], state[2])
+    def decider(self, params: Any) -> Callable[[int, float, int, float], tuple[int, float, bool]]:
+        """The lookahead decision on the plant ``params`` (``PlantParams`` with the run's powertrain):
+        ``decide(k, E_r, phi_pre, theta_p) -> (mode, sigma, feasible)``.
 
-        return control
+        ``feasible`` is False when no control of the table is feasible at that state; the
+        command is then engine driving (3, 0.0), and the plant will flag the step.
+
+        Raises
+        ------
+        PolicyError
+            If the policy carries no cost-to-go, or ``params`` are not those it was solved for
+            (parameter hash or powertrain).
+        """
+        from mhems.model.lookahead import best_control
+        from mhems.model.layout import NSIG
+        from mhems.model.plant import kernel_args
+
+        where = f"policy {_short(self._sha256)}"
+        ctg = self.cost_to_go
+        if ctg is None:
+            raise PolicyError(f"{where}: carries no cost-to-go, so only the nearest-grid lookup can run it "
+                              f"(solve it again with this mhems)")
+        self.check(expect_params_sha256=params.sha256, expect_powertrain=params.powertrain, where=where)
+        kargs = kernel_args(params)
+        q, off, scale, com = ctg.q, ctg.offset_g, ctg.scale_g, ctg.class_of_mode
+        v_arr, a_arr = ctg.step_speed_m_s, ctg.step_accel_m_s2
+        c_mode = self.control_mode.astype(np.int64)
+        c_sig = self.control_sigma
+        E, T = self.energy_axis_j, self.temp_axis_c
+        e_uni, de = self._e.uniform, self._e.step
+        t_uni, dtk = self._t.uniform, self._t.step
+        theta_fixed = None if self._with_theta else float(T[0])
+        table = self._table
+        pre_off = self._pre_off
+        n = self._n_steps
+        scratch = np.empty(NSIG)
+        axis = [int(p) for p in self.mode_prev_axis]
+
+        def decide(k: int, rotor_energy_j: float, mode_prev: int, temp_c: float) -> tuple[int, float, bool]:
+            if not 0 <= k < n:
+                raise PolicyError(f"step {k} is beyond the policy's map (steps 0..{n - 1} of cycle "
+                                  f"{self.metadata.get('cycle')!r})")
+            try:
+                ok = pre_off[mode_prev] >= 0
+            except (IndexError, TypeError):
+                ok = False
+            if not ok:
+                raise PolicyError(f"previous mode {mode_prev!r} is not on the policy's phi_pre axis {axis}")
+            theta = float(temp_c)
+            j, _cost = best_control(float(rotor_energy_j), float(mode_prev), theta,
+                                    theta if theta_fixed is None else theta_fixed, v_arr[k], a_arr[k], c_mode, c_sig,
+                                    q[k], off[k], scale[k], com, E, e_uni, de, T, t_uni, dtk, *kargs, scratch)
+            if j < 0:
+                return FALLBACK_CONTROL[0], FALLBACK_CONTROL[1], False
+            m, sg = table[j]
+            return m, sg, True
+
+        return decide
+
+    def controller(self, params: Any = None, lookup: str = "lookahead") -> Callable[[int, Any, float, float], tuple[int, float]]:
+        """A controller for ``mhems.simulate.simulate``: ``(k, state, v, a) -> (mode, sigma)``.
+
+        ``lookup`` "lookahead" (needs the plant ``params``; see ``decider``) or "nearest"
+        (``lookup``).
+        """
+        if lookup not in LOOKUPS:
+            raise PolicyError(f"unknown lookup {lookup!r}; expected one of {LOOKUPS}")
+        if lookup == "nearest":
+            near = self.lookup
+
+            def control(k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> tuple[int, float]:
+                return near(k, state[0], state[1], state[2])
+
+            return control
+        if params is None:
+            raise PolicyError("the lookahead needs the plant parameters the policy runs on")
+        decide = self.decider(params)
+
+        def control_la(k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> tuple[int, float]:
+            m, sg, _ok = decide(k, state[0], state[1], state[2])
+            return m, sg
+
+        return control_la
 
     # --- checks and I/O ---------------------------------------------------------------
     def check(self, expect_cycle_sha256: str | None = None, expect_params_sha256: str | None = None, *,
@@ -266,37 +440,65 @@ class Policy:
             raise PolicyError(f"{where}: policy was solved for the {md['powertrain']} powertrain but the run "
                               f"uses the {expect_powertrain} powertrain")
 
-    def to_bytes(self) -> bytes:
-        """The policy file's bytes (format version 1)."""
+    def _write(self, f) -> None:
         arrays = {
             "metadata": np.array(json.dumps(self.metadata, sort_keys=True)),
             "control_map": self.control_map, "control_mode": self.control_mode,
             "control_sigma": self.control_sigma, "energy_axis_j": self.energy_axis_j,
             "mode_prev_axis": self.mode_prev_axis, "temp_axis_c": self.temp_axis_c,
         }
-        buf = io.BytesIO()
-        # LZMA: about 2x smaller than numpy's deflate on these maps; zipfile reads it natively.
-        with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_LZMA) as zf:
-            for name in _MEMBERS:
+        names = list(_MEMBERS)
+        if self.cost_to_go is not None:
+            arrays.update(self.cost_to_go.arrays())
+            names += [n for n in _COST_MEMBERS if n != "cost_to_go_delta"]
+        with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_LZMA, allowZip64=True) as zf:
+            for name in names:
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                # LZMA: about 2x smaller than numpy's deflate on these maps; zipfile reads it natively.
                 info.compress_type = zipfile.ZIP_LZMA
-                with zf.open(info, "w") as f:
-                    np.lib.format.write_array(f, np.asanyarray(arrays[name]), allow_pickle=False)
+                with zf.open(info, "w", force_zip64=True) as out:
+                    np.lib.format.write_array(out, np.asanyarray(arrays[name]), allow_pickle=False)
+            if self.cost_to_go is not None:
+                q = self.cost_to_go.q
+                info = zipfile.ZipInfo("cost_to_go_delta.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info._compresslevel = 1  # LZMA or a higher level would take longer than the solve
+                with zf.open(info, "w", force_zip64=True) as out:
+                    np.lib.format.write_array_header_2_0(
+                        out, {"descr": np.lib.format.dtype_to_descr(q.dtype), "fortran_order": False,
+                              "shape": q.shape})
+                    step = max(1, (8 << 20) // max(1, q[0].nbytes))  # delta-code 8 MB at a time
+                    buf = np.empty((min(step, q.shape[0]),) + q.shape[1:], dtype=q.dtype)
+                    for k in range(0, q.shape[0], step):
+                        part = q[k:k + step]
+                        out.write(_delta(part, buf[:part.shape[0]]).tobytes())
+
+    def to_bytes(self) -> bytes:
+        """The policy file's bytes (format version 2)."""
+        buf = io.BytesIO()
+        self._write(buf)
         return buf.getvalue()
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the policy file (atomically: temp file + rename); sets ``sha256``."""
         path = Path(path)
-        data = self.to_bytes()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
-            tmp.write_bytes(data)
+            with open(tmp, "wb") as f:
+                self._write(f)
+            h = hashlib.sha256()
+            with open(tmp, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
             os.replace(tmp, path)
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             raise PolicyError(f"{path}: cannot write policy file: {exc}") from exc
-        self._sha256 = hashlib.sha256(data).hexdigest()
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        self._sha256 = h.hexdigest()
         return path
 
 
@@ -348,6 +550,14 @@ def _validate(p: Policy, where: str) -> None:
         bad = (m >= nc) & (m != NO_CONTROL)
         if bad.any():
             raise PolicyError(f"{where}: control_map holds index {int(m[bad].max())} beyond the {nc} controls")
+    lookup = md.get("lookup", "nearest")
+    if lookup not in LOOKUPS:
+        raise PolicyError(f"{where}: unknown lookup {lookup!r} in the metadata; expected one of {LOOKUPS}")
+    if p.cost_to_go is not None:
+        n_theta = p.temp_axis_c.size if md["with_theta"] else 1
+        p.cost_to_go.validate(where, shape[0], p.energy_axis_j.size, n_theta, set(p.control_mode.tolist()))
+    elif lookup == "lookahead":
+        raise PolicyError(f"{where}: metadata says lookup 'lookahead' but the file carries no cost-to-go")
 
 
 def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
@@ -402,6 +612,12 @@ def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
             if missing:
                 raise PolicyError(f"{where}: not a policy file (member {missing[0]!r} missing)")
             arrays = {n: z[n] for n in _MEMBERS}
+            has_cost = [n for n in _COST_MEMBERS if n in names]
+            if has_cost and len(has_cost) != len(_COST_MEMBERS):
+                gone = [n for n in _COST_MEMBERS if n not in names]
+                raise PolicyError(f"{where}: cost-to-go member {gone[0]!r} missing")
+            if has_cost:
+                arrays.update({n: z[n] for n in _COST_MEMBERS})
     except PolicyError:
         raise
     except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, zlib.error, lzma.LZMAError,
@@ -416,9 +632,16 @@ def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
     if md.get("format_version", FORMAT_VERSION) != FORMAT_VERSION and "format" in md:
         raise PolicyError(f"{where}: policy format version {md['format_version']!r}; this mhems reads "
                           f"version {FORMAT_VERSION} (solve the policy again)")
+    ctg = None
+    if "cost_to_go_delta" in arrays:
+        d = arrays["cost_to_go_delta"]
+        if d.dtype != np.uint16 or d.ndim != 4:
+            raise PolicyError(f"{where}: cost_to_go_delta must be 4-d uint16, got {d.ndim}-d {d.dtype}")
+        ctg = CostToGo(_undelta(d), arrays["cost_offset_g"], arrays["cost_scale_g"], arrays["cost_class_of_mode"],
+                       arrays["step_speed_m_s"], arrays["step_accel_m_s2"])
     return Policy(arrays["control_map"], arrays["control_mode"], arrays["control_sigma"],
                   arrays["energy_axis_j"], arrays["mode_prev_axis"], arrays["temp_axis_c"], md, sha,
-                  where=where)
+                  where=where, cost_to_go=ctg)
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
@@ -438,6 +661,6 @@ def save_policy(policy: Policy, path: str | os.PathLike) -> Path:
     return policy.save(path)
 
 
-__all__ = ["FALLBACK_CONTROL", "FORMAT", "FORMAT_VERSION", "NO_CONTROL", "Policy", "PolicyError",
+__all__ = ["FALLBACK_CONTROL", "FORMAT", "FORMAT_VERSION", "LOOKUPS", "NO_CONTROL", "CostToGo", "Policy", "PolicyError",
            "load_policy", "make_metadata", "policy_from_bytes", "read_metadata", "save_policy"]
 

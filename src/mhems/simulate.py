@@ -7,6 +7,7 @@ ROS plant node all drive the same ``mhems.model.step``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -54,6 +55,23 @@ class Trajectory:
         """First time theta_p reaches theta_op [s], None if never."""
         hit = np.flatnonzero(self.temp_powertrain_c >= self.temp_operating_c - 1e-9)
         return float(self.cycle.time_s[hit[0]]) if hit.size else None
+
+    def energy_balance(self) -> dict[str, float]:
+        """The whole run's mechanical energy balance [J]: engine work = wheel work + every
+        driveline loss (final drive, CVT, clutches, spin, friction brakes, engine starts) +
+        the change of rotor energy (from the states, so a clipped state shows up), and the
+        residual relative to the fuel energy (round-off when every step is feasible)."""
+        s = self.signals
+        dt = float(self.cycle.time_s[1] - self.cycle.time_s[0]) if self.cycle.time_s.size > 1 else 1.0
+        engine_j = float(np.sum(s["p_engine_w"])) * dt
+        out_j = float(np.sum(s["p_wheel_w"] + s["p_final_drive_loss_w"] + s["p_cvt_loss_w"] + s["p_clutch_loss_w"]
+                             + s["p_spin_loss_w"] + s["p_brake_w"] + s["p_start_w"])) * dt
+        d_rotor_j = float(self.rotor_energy_j[-1] - self.rotor_energy_j[0])
+        fuel_j = float(np.sum(s["p_fuel_w"])) * dt
+        resid = engine_j - out_j - d_rotor_j
+        return {"engine_j": engine_j, "wheel_and_losses_j": out_j, "rotor_change_j": d_rotor_j,
+                "fuel_energy_j": fuel_j, "residual_j": resid,
+                "residual_rel": resid / fuel_j if fuel_j > 0 else (0.0 if resid == 0 else math.inf)}
 
     def summary(self) -> dict:
         return {

@@ -70,7 +70,11 @@ CASES = [
     # (name, setting, window, with_theta): windows where fuel and flywheel trade off
     ("low energy, cold, launch", Setting("bf-a", "hybrid", 1, 0.05, "ambient"), (11, 14), True),
     ("low energy, cold, launch and cruise", Setting("bf-b", "hybrid", 3, 0.1, "ambient"), (56, 60), True),
-    ("hybrid-cold, cruise and braking", get_setting("hybrid-cold"), (21, 25), True),
+    ("hybrid-cold, cruise and braking", get_setting("hybrid-cold"), (21, 26), True),
+    # E_r(0) = 2.0 kJ, just above the restart energy (1.82 kJ): mode 1 is allowed only where
+    # the step ends above it, so the rule's boundary is inside the search
+    ("near the restart energy, braking and standstill", Setting("bf-e", "hybrid", 1, 0.0133, "ambient"),
+     (21, 27), True),
     ("low energy, warm", Setting("bf-c", "hybrid", 3, 0.1, "operating"), (56, 61), True),
     ("low energy, cold start, warm model", Setting("bf-d", "hybrid", 3, 0.1, "ambient"), (56, 61), False),
     ("conventional cold", get_setting("conventional-cold"), (11, 16), True),
@@ -152,7 +156,7 @@ def reference_dp(prob: DPProblem):
 def test_solver_matches_python_reference(params, nedc, setting):
     grids = DPGrids.from_steps(50_000.0, 30.0, 0.5)  # 4 x 3 states, 5 controls
     prob = DPProblem(nedc.window(20, 24), get_setting(setting), params, grids, True)
-    res = solve(prob, simulate_forward=False)
+    res = solve(prob, simulate_forward=False, keep_cost_to_go=True)
     J, U = reference_dp(prob)
     rows = [p - 1 for p in prob.mode_prev_axis]
     np.testing.assert_allclose(res.cost_to_go[:, :, rows], J[:, :, rows], rtol=1e-12, atol=1e-12)

@@ -29,10 +29,10 @@ GOOD = """grids:
 
 def test_default_grids(default_grids):
     g = default_grids
-    assert (g.energy_j.size, g.temp_c.size, g.sigma.size) == (151, 31, 21)
-    assert g.energy_j[0] == 0.0 and g.energy_j[-1] == 150_000.0 and g.energy_j[1] == 1000.0
+    assert (g.energy_j.size, g.temp_c.size, g.sigma.size) == (301, 31, 21)
+    assert g.energy_j[0] == 0.0 and g.energy_j[-1] == 150_000.0 and g.energy_j[1] == 500.0
     assert g.temp_c[0] == 20.0 and g.temp_c[-1] == 80.0 and g.sigma[-1] == 1.0
-    assert g.to_dict()["energy_j"] == {"min": 0.0, "max": 150000.0, "step": 1000.0, "n": 151}
+    assert g.to_dict()["energy_j"] == {"min": 0.0, "max": 150000.0, "step": 500.0, "n": 301}
 
 
 @pytest.mark.parametrize("edit,match", [
@@ -62,11 +62,11 @@ def test_with_steps(default_grids):
 def test_problem_shapes(params, nedc, default_grids):
     hy = DPProblem(nedc, get_setting("hybrid-cold"), params, default_grids, True)
     assert hy.n_controls == 23 and hy.controls[0] == (1, 0.0) and hy.controls[-1] == (3, 0.0)
-    assert hy.states_per_stage == 151 * 3 * 31 == 14043
+    assert hy.states_per_stage == 301 * 3 * 31 == 27993
     assert hy.mode_prev_classes == ((1,), (2, 3))
-    assert hy.evaluations_per_stage == 151 * 31 * 2 * 23
+    assert hy.evaluations_per_stage == 301 * 31 * 2 * 23
     nt = DPProblem(nedc, get_setting("hybrid-cold"), params, default_grids, False)
-    assert nt.states_per_stage == 151 * 3 and list(nt.temp_axis_c) == [80.0]
+    assert nt.states_per_stage == 301 * 3 and list(nt.temp_axis_c) == [80.0]
     cv = DPProblem(nedc, get_setting("conventional-cold"), params, default_grids, True)
     assert cv.controls == ((3, 0.0),) and cv.mode_prev_axis == (3,) and list(cv.energy_axis_j) == [0.0]
     assert cv.states_per_stage == 31

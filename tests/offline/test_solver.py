@@ -77,7 +77,30 @@ def test_coarse_forward_reproduces_dp(coarse_nedc):
         print(f"{key}: DP {r.dp_fuel_g:.2f} g, forward {r.forward_cost_g:.2f} g, gap {100 * gap:+.3f} %, "
               f"infeasible steps {r.infeasible_steps}")
         assert abs(gap) < 0.025, key
-        assert len(r.infeasible_steps) <= 3
+        assert r.infeasible_steps == [] and r.feasible, key  # the lookahead never picks an infeasible control
+        assert abs(r.trajectory.energy_balance()["residual_rel"]) < 1e-9
+
+
+def test_lookahead_picks_a_feasible_control_where_the_nearest_grid_control_is_not(coarse_nedc):
+    """At the coarse grids the nearest-grid lookup hits controls that are infeasible at the
+    actual (off-grid) state; at each such state the lookahead finds a feasible one."""
+    from mhems.model import step
+
+    found = 0
+    for key, r in coarse_nedc.items():
+        p = r.problem
+        near = r.for_setting(p.setting, simulate_forward=False)
+        tr = near.run_forward("nearest")
+        decide = r.policy.decider(p.plant)
+        for k in tr.infeasible_steps:
+            x = (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
+            w = (p.cycle.step_speed_m_s[k], p.cycle.step_accel_m_s2[k])
+            assert step(x, (tr.mode[k], tr.sigma[k]), w, p.plant)[2]  # the map's control is infeasible here
+            m, sg, ok = decide(k, *x)
+            assert ok and not step(x, (m, sg), w, p.plant)[2], (key, k)
+            found += 1
+    print(f"{found} states where the nearest-grid control is infeasible; the lookahead was feasible at each")
+    assert found >= 1
 
 
 def test_directions_coarse(coarse_nedc):
@@ -116,7 +139,12 @@ def test_dead_states_are_counted_and_reported(params, default_grids):
                           True))
     assert not res.success
     assert math.isinf(res.dp_fuel_g)
-    assert res.dead_states_per_stage[1] == res.states_per_stage
+    # every grid state is dead at stage 1, but those no run can be in (phi_pre 1 with a rotor
+    # below the restart energy) are counted apart
+    p = res.problem
+    per_stage = int(np.sum(p.energy_axis_j < p.plant.engine.restart_energy_j)) * p.temp_axis_c.size
+    assert per_stage > 0 and res.unreachable_states >= per_stage
+    assert res.dead_states_per_stage[1] + per_stage == res.states_per_stage
     assert "no feasible control" in res.message and "first at stage 0" in res.message
     assert res.infeasible_steps  # the forward simulation ran anyway and lists the step
     assert 1 in res.infeasible_steps
@@ -140,9 +168,10 @@ def test_reference_problem_default_grids(params, nedc, default_grids, tmp_path):
     path = cold.policy.save(tmp_path / "nedc-hybrid-cold.npz")
     size = path.stat().st_size
     print(f"policy file {size} bytes for a map of {cold.policy.control_map.nbytes} bytes")
-    assert size < 400_000
+    assert size < 20e6
     pol = load_policy(path, nedc.sha256, cold.problem.plant.sha256, cycle_name="nedc")
     assert pol.metadata["dp_fuel_g"] == pytest.approx(cold.dp_fuel_g)
     assert pol.metadata["summary"]["fuel_g"] == pytest.approx(cold.fuel_g, abs=1e-4)
-    tr = simulate(nedc, cold.problem.plant, cold.problem.initial_state, pol.controller())
+    tr = simulate(nedc, cold.problem.plant, cold.problem.initial_state, pol.controller(cold.problem.plant))
     assert tr.fuel_g == cold.fuel_g
+    assert tr.infeasible_steps == []

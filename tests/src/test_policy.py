@@ -180,7 +180,7 @@ def test_wrong_version_and_inconsistent_shapes(tmp_path):
     pol = _policy(True)
     data = pol.to_bytes()
     md = dict(pol.metadata, format_version=99)
-    with pytest.raises(PolicyError, match="policy format version 99; this mhems reads version 1"):
+    with pytest.raises(PolicyError, match="policy format version 99; this mhems reads version 2"):
         policy_from_bytes(_rewrite(data, metadata=md))
     with pytest.raises(PolicyError, match=r"control_map has shape \(6, 4, 3, 2\), but the axes .* need \(6, 4, 3, 3\)"):
         policy_from_bytes(_rewrite(data, control_map=pol.control_map[..., :2].copy()))
@@ -208,7 +208,7 @@ def test_controller_drives_simulate():
     cycle = load_cycle("nedc").window(0, N_STEPS)
     pol = _policy(True, cycle_sha=cycle.sha256, params_sha=params.sha256)
     x0 = get_setting("hybrid-cold").initial_state(params)
-    tr = simulate(cycle, params, x0, pol.controller())
+    tr = simulate(cycle, params, x0, pol.controller(lookup="nearest"))
     for k in range(N_STEPS):
         want = pol.lookup(k, tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
         assert (tr.mode[k], tr.sigma[k]) == want

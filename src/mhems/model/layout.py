@@ -19,10 +19,11 @@ SCALARS = (
     "willans_e", "friction_torque", "w_idle", "w_min", "w_max", "lhv", "e_start",
     "start_eff", "use_map", "n_cand", "e_max", "j_fly", "c1", "c2", "i_f",
     "theta_amb", "theta_op", "heat_cap", "c_amb", "ce1", "ce2", "ct1", "ct2", "cx1", "cx2",
+    "restart_flywheel", "restart_min_j",
 )
 (DT, HYBRID, MASS, ROT, CDA, CR, RHO, RW, G, IFD, ETAFD, RMIN, RMAX, TAU0, KTAU, KI,
  WE, TFRIC, WIDLE, WMIN, WMAX, LHV, ESTART, STARTEFF, USEMAP, NCAND, EMAX, JFLY, C1, C2, IF,
- TAMB, TOP, CAP, CAMB, CE1, CE2, CT1, CT2, CX1, CX2) = range(len(SCALARS))
+ TAMB, TOP, CAP, CAMB, CE1, CE2, CT1, CT2, CX1, CX2, RESTART_FLY, RESTART_MIN) = range(len(SCALARS))
 
 #: Signals every step reports, in the order of the kernel's signal vector (all per step).
 SIGNALS = (
@@ -57,6 +58,7 @@ def pack(p: PlantParams) -> PackedParams:
         ce1=t.fuel_coeff1_per_kk / 1000.0, ce2=t.fuel_coeff2_per_kk / 1000.0,
         ct1=t.cvt_coeff1_per_kk / 1000.0, ct2=t.cvt_coeff2_per_kk / 1000.0,
         cx1=t.exhaust_fraction_base, cx2=t.exhaust_fraction_slope_s_rad,
+        restart_flywheel=1.0 if e.restart_source == "flywheel" else 0.0, restart_min_j=e.restart_energy_j,
     )
     scalars = np.array([values[k] for k in SCALARS], dtype=np.float64)
     if p.fuel_map is not None:

@@ -37,7 +37,7 @@ from mhems.model import clutch, cvt, engine, flywheel, thermal, vehicle
 from mhems.model.jit import model_inline, model_kernel
 from mhems.model.layout import (
     CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, IF, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
-    RW, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
+    RESTART_FLY, RESTART_MIN, RW, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
     S_PSPIN, S_PSTART, S_PT, S_PW, S_PX, S_RATIO, S_TE, S_WE, S_WF, SIGNALS, STARTEFF, WIDLE,
     WMAX, WMIN,
 )
@@ -211,18 +211,25 @@ def finish(e0, theta0, m, m_pre, hybrid, engine_on, w_e, p_e, p_t, p_c, p_rotor_
     """
     dt = P[DT]
     bad = False
-    # engine start when leaving flywheel driving: paid by the rotor when it can, else by fuel
+    # engine start when leaving flywheel driving: by the rotor (restart_source flywheel: a
+    # rotor that cannot pay it makes the step infeasible) or by a starter motor, paid by fuel
     p_start = 0.0
     p_f_start = 0.0
     p_e_run = p_e  # engine power for its own operating point (start work excluded)
+    fly_restart = P[RESTART_FLY] > 0.5
     e1 = e0 + p_rotor_in - spin * dt
     if hybrid and m_pre == 1 and m != 1:
         p_start = P[ESTART] / dt
-        if e1 >= P[ESTART]:
+        if fly_restart:
+            if e1 < P[ESTART]:
+                bad = True
             e1 -= P[ESTART]
         else:
             p_f_start = p_start / P[STARTEFF]
             p_e += p_start
+    # engine off only while the rotor can restart it, before and after the step
+    if hybrid and m == 1 and fly_restart and (e0 < P[RESTART_MIN] or e1 < P[RESTART_MIN]):
+        bad = True
     if e1 < -1e-9 or e1 > P[EMAX] * (1 + 1e-12):
         bad = True
     e1 = min(max(e1, 0.0), P[EMAX])

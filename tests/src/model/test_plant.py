@@ -59,10 +59,17 @@ def test_rule_based_run_balances_and_no_infeasible_steps(params):
     assert set(tr.signals) == set(SIGNALS)
 
 
+def with_starter(params):
+    import dataclasses
+
+    return dataclasses.replace(params, engine=dataclasses.replace(params.engine, restart_source="starter"))
+
+
 def test_stationary_flywheel_charged_by_braking_through_slipping_clutch(params):
     J = params.flywheel.inertia_kg_m2 * params.flywheel.gear_ratio ** 2  # seen on the primary
-    for mode in (1, 3):
-        (E1, _, _), _, bad, s = step((0.0, mode, 80.0), (mode, 0.0), (10.0, -1.0), params)
+    # mode 1 from an empty rotor needs a starter motor (an empty rotor cannot restart the engine)
+    for mode, p in ((1, with_starter(params)), (3, params)):
+        (E1, _, _), _, bad, s = step((0.0, mode, 80.0), (mode, 0.0), (10.0, -1.0), p)
         assert not bad and E1 > 0.0
         assert s["p_clutch_loss_w"] > 0.0 and s["p_brake_w"] > 0.0
         # closed form: constant clutch torque T from rest over dt = 1 s gains T^2 / (2 J), loses as much in slip
@@ -85,15 +92,42 @@ def test_infeasible_cases(params):
     assert not step((75e3, 2, 80.0), (2, 0.5), (10.0, 0.5), params)[2]
 
 
-def test_engine_start_from_rotor_or_fuel(params):
-    (Ea, _, _), _, _, sa = step((75e3, 1, 80.0), (3, 0.0), (0.0, 0.0), params)
+def test_engine_start_from_rotor_or_starter(params):
+    assert params.engine.restart_source == "flywheel"
+    (Ea, _, _), _, bad_a, sa = step((75e3, 1, 80.0), (3, 0.0), (0.0, 0.0), params)
     (Eb, _, _), _, _, sb = step((75e3, 3, 80.0), (3, 0.0), (0.0, 0.0), params)
+    assert not bad_a
     assert float(Eb - Ea) == pytest.approx(params.engine.start_energy_j)
     assert sa["fuel_g"] == pytest.approx(sb["fuel_g"])
-    (_, _, _), _, _, sc = step((0.0, 1, 80.0), (3, 0.0), (0.0, 0.0), params)  # empty rotor: fuel pays
+    # the flywheel restarts the engine: a rotor that cannot pay the start makes the step infeasible
+    assert step((500.0, 1, 80.0), (3, 0.0), (0.0, 0.0), params)[2]
+    # a starter motor pays it with fuel, the rotor keeps its energy
+    st = with_starter(params)
+    (Ec, _, _), _, bad_c, sc = step((75e3, 1, 80.0), (3, 0.0), (0.0, 0.0), st)
+    assert not bad_c and float(Ec) == pytest.approx(float(Eb))
     extra_j = (sc["p_fuel_w"] - sb["p_fuel_w"]) * 1.0
     assert extra_j == pytest.approx(params.engine.start_energy_j / params.engine.start_fuel_efficiency)
     assert abs(mech_residual(sc)) < 1e-9
+    (_, _, _), _, bad_d, _ = step((0.0, 1, 80.0), (3, 0.0), (0.0, 0.0), st)
+    assert not bad_d
+
+
+@pytest.mark.parametrize("v_a", [(0.0, 0.0), (10.0, 0.3), (12.0, 0.0), (10.0, -0.5)],
+                         ids=["standstill", "accelerating", "cruising", "coasting"])
+def test_engine_off_needs_the_restart_energy(params, v_a):
+    """Mode 1 is refused with the rotor below start work + margin, at standstill and moving;
+    with a starter it is allowed (at standstill it costs nothing but the rotor's spin loss)."""
+    e_min = params.engine.restart_energy_j
+    assert e_min == pytest.approx(params.engine.start_energy_j + params.engine.restart_margin_j)
+    below = 0.9 * e_min
+    assert step((below, 3, 80.0), (1, 0.0), v_a, params)[2]
+    assert step((below, 1, 80.0), (1, 0.0), v_a, params)[2]
+    if v_a == (0.0, 0.0):
+        assert not step((below, 3, 80.0), (1, 0.0), v_a, with_starter(params))[2]
+        assert not step((50e3, 3, 80.0), (1, 0.0), v_a, params)[2]
+    # a step that would end below the restart energy is refused too
+    (e1, _, _), _, bad, _ = step((e_min + 1.0, 3, 80.0), (1, 0.0), (0.0, 0.0), params)
+    assert bad and float(e1) < e_min
 
 
 def test_switch_penalty_table(tmp_path, plant_yaml_text):

@@ -8,6 +8,7 @@ float64 latency_ms_p99        # command latency 99th percentile [ms]
 float64 latency_ms_max        # command latency maximum [ms]
 uint32 deadline_misses        # commands that arrived after their deadline
 uint32 fallback_steps         # steps that applied the fallback command
+uint32 infeasible_steps       # steps the model flagged infeasible (the demand was not met)
 uint32 policy_swaps           # accepted policy swaps
 float64 fuel_g                # fuel so far [g]
 bool finished                 # true when the cycle has finished

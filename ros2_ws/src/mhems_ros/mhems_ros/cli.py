@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--replay", metavar="BAG", help="take the reference from a recorded MCAP bag")
     e.add_argument("--setting", required=True, help="setting of params/settings.yaml, e.g. hybrid-cold")
     e.add_argument("--policy", required=True, help="policy file (mhems solve)")
+    e.add_argument("--lookup", choices=("lookahead", "nearest"), default="lookahead",
+                   help="EMS rule: the feasible control of least stage cost + cost-to-go at the actual state "
+                        "(default), or the control map at the nearest grid point")
     e.add_argument("--clock", required=True, choices=("lockstep", "realtime"))
     e.add_argument("--rtf", type=float, help="real-time factor for --clock realtime (default: params/nodes.yaml)")
     e.add_argument("--params", help="plant parameter YAML (default params/plant.yaml)")
@@ -100,7 +103,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         setting=args.setting, policy=args.policy, clock=args.clock, cycle=args.cycle, replay=args.replay,
         rtf=args.rtf, params=args.params, nodes_file=args.nodes_file, domain_id=args.domain_id,
         record=args.record, no_record=args.no_record, timeout_s=args.timeout_s, log_dir=args.log_dir,
-        log_level=args.log_level,
+        log_level=args.log_level, lookup=args.lookup,
         node_params=node_params)
     launcher = Launcher(req)  # validates: raises MhemsError (exit 2)
     summary = launcher.run()

@@ -1,8 +1,11 @@
 """EMS controller node: answers each plant state with the DP policy's command.
 
 Subscribes to ``/mhems/state`` (x(k)); publishes ``EmsCommand`` (step k, mode, sigma) on
-``/mhems/command`` from ``Policy.lookup(k, E_r, phi_pre, theta_p)`` (with or without theta,
-as the policy was solved). When several states are queued (a slow EMS in real time) only
+``/mhems/command``. ``lookup`` "lookahead" (default): the feasible control of least stage cost
++ interpolated cost-to-go at the actual state (``Policy.decider``, the same rule as the offline
+forward simulation, so a lockstep run reproduces its fuel); "nearest": the control map at the
+nearest grid point (``Policy.lookup``). With or without theta, as the policy was solved. A
+state where no control is feasible gets engine driving, logged (the plant flags the step). When several states are queued (a slow EMS in real time) only
 the newest is answered: a command for a state the plant has left behind is useless.
 
 Validation. At start the policy (``policy_path``) is loaded with the run's plant-parameter
@@ -81,6 +84,9 @@ class EmsNode(Node):
             T.P_STR, read_only=True))
         self.declare_parameter("cycle_sha256", "", d(
             "sha256 of the run's cycle samples (alternative to cycle)", T.P_STR, read_only=True))
+        self.declare_parameter("lookup", "lookahead", d(
+            "command rule: lookahead (cost-to-go at the actual state) or nearest (control map)",
+            T.P_STR, read_only=True))
         self.declare_parameter("delay_ms", 0.0, d(
             "test: sleep this long before publishing each command [ms]", T.P_DOUBLE, lo=0.0, hi=60000.0))
         self.declare_parameter("wait_for_nodes", "", d(
@@ -92,7 +98,11 @@ class EmsNode(Node):
             "exit when the plant reports the cycle done (else stay until SIGINT)", T.P_BOOL))
 
         g = self.get_parameter
+        self.lookup_rule = g("lookup").value
+        if self.lookup_rule not in ("lookahead", "nearest"):
+            raise PolicyError(f"lookup: unknown rule {self.lookup_rule!r}; expected lookahead or nearest")
         params = load_plant_params(g("params_file").value or None)
+        self._params = params
         self.params_sha256 = params.sha256
         setting_name = g("setting").value
         self.powertrain = get_setting(setting_name).powertrain if setting_name else None
@@ -108,7 +118,7 @@ class EmsNode(Node):
         path = g("policy_path").value
         if not path:
             raise PolicyError("policy_path: no policy file given")
-        self.policy = self._validate(path)
+        self.policy, self._decide = self._validate(path)
         if self.powertrain is None:
             self.powertrain = self.policy.powertrain
         self.policy_path = str(Path(path).resolve())
@@ -127,8 +137,9 @@ class EmsNode(Node):
         self._poller: T.Poller | None = None
         self._reference_seen = threading.Event()
         self._fatal: str | None = None
-        self._pending: tuple[Policy, str] | None = None
-        self._param_policy: tuple[Policy, str] | None = None
+        self._pending: tuple[tuple[Policy, Any], str] | None = None
+        self._param_policy: tuple[tuple[Policy, Any], str] | None = None
+        self.infeasible_decisions = 0
         self._last_step = -1
         self._stamp = PolicyEvent().header.stamp  # sim time of the last state answered
         self.swaps = 0
@@ -148,8 +159,9 @@ class EmsNode(Node):
             f"{self.policy.cycle_name})")
 
     # --- validation ---------------------------------------------------------------------
-    def _validate(self, path: str) -> Policy:
-        """Load ``path`` and check it against the run; raises PolicyError naming the mismatch."""
+    def _validate(self, path: str) -> tuple[Policy, Any]:
+        """Load ``path``, check it against the run and prepare its decision function (all off
+        the loop's thread); raises PolicyError naming the mismatch."""
         pol = load_policy(path, expect_cycle_sha256=self.cycle_sha256,
                           expect_params_sha256=self.params_sha256, cycle_name=self.cycle_name,
                           expect_powertrain=self.powertrain)
@@ -157,7 +169,12 @@ class EmsNode(Node):
             self.get_logger().warning(
                 f"{path}: policy solved for setting {pol.setting!r}, the run uses {self.setting_name!r} "
                 f"(same powertrain and cycle: allowed, e.g. a warm policy on a cold start)")
-        return pol
+        if self.lookup_rule == "nearest":
+            near = pol.lookup
+            return pol, lambda k, e, p, t: (*near(k, e, p, t), True)
+        decide = pol.decider(self._params.with_powertrain(self.powertrain or pol.powertrain))
+        decide(0, 0.0, int(pol.mode_prev_axis[-1]), float(pol.temp_axis_c[0]))  # compile/load before the loop
+        return pol, decide
 
     def _on_reference(self, msg: DriveReference) -> None:
         if self._reference_seen.is_set():
@@ -193,14 +210,14 @@ class EmsNode(Node):
         ev.reason = reason
         self._pub_events.publish(ev)
 
-    def _schedule(self, pol: Policy, path: str) -> int:
-        """Make ``pol`` pending for the next step boundary; returns that step."""
+    def _schedule(self, pol: tuple[Policy, Any], path: str) -> int:
+        """Make ``pol`` (policy, decision function) pending for the next step boundary; returns that step."""
         with self._lock:
             old = self._pending
             self._pending = (pol, path)
             eff = self._last_step + 1
         if old is not None:
-            self._event(eff, old[1], old[0].sha256, False, f"superseded by {path} before step {eff}")
+            self._event(eff, old[1], old[0][0].sha256, False, f"superseded by {path} before step {eff}")
         return eff
 
     def _refuse(self, path: str, reason: str) -> None:
@@ -214,7 +231,7 @@ class EmsNode(Node):
         try:
             if not path:
                 raise PolicyError("empty path")
-            pol = self._validate(path)
+            pol, decide = self._validate(path)
         except PolicyError as exc:
             self._refuse(path or req.path, str(exc))
             resp.success = False
@@ -223,7 +240,7 @@ class EmsNode(Node):
             with self._lock:
                 resp.effective_step = self._last_step + 1
             return resp
-        eff = self._schedule(pol, path)
+        eff = self._schedule((pol, decide), path)
         self.get_logger().info(f"policy {path} (sha256 {pol.sha256[:12]}) validated; takes effect at step {eff}")
         resp.success = True
         resp.message = f"validated; takes effect at step {eff}"
@@ -255,7 +272,7 @@ class EmsNode(Node):
                 self._param_policy = None
                 eff = self._schedule(pol, path)
                 self.get_logger().info(
-                    f"policy {path} (sha256 {pol.sha256[:12]}) validated; takes effect at step {eff}")
+                    f"policy {path} (sha256 {pol[0].sha256[:12]}) validated; takes effect at step {eff}")
             elif p.name == "delay_ms":
                 self.delay_s = float(p.value) / 1000.0
             elif p.name == "exit_when_done":
@@ -352,18 +369,23 @@ class EmsNode(Node):
                 self._last_step = k
             stamp = self._stamp = Time(sec=sec, nanosec=nanosec)
             if pending is not None:
-                self.policy, self.policy_path = pending
+                (self.policy, self._decide), self.policy_path = pending
                 self.swaps += 1
                 self.get_logger().info(
                     f"policy swapped at step {k}: {self.policy_path} (sha256 {self.policy.sha256[:12]})")
                 self._event(k, self.policy_path, self.policy.sha256, True, "ok")
             t0 = time.perf_counter()
             try:
-                mode, sigma = self.policy.lookup(k, e_r, mode_prev, temp_c)
+                mode, sigma, feasible = self._decide(k, e_r, mode_prev, temp_c)
             except PolicyError as exc:
                 self.get_logger().error(f"step {k}: no command: {exc}", throttle_duration_sec=5.0)
                 continue
             compute_ms = (time.perf_counter() - t0) * 1e3
+            if not feasible:
+                self.infeasible_decisions += 1
+                self.get_logger().error(f"step {k}: no feasible control at E_r {e_r:.1f} J, phi_pre {mode_prev}, "
+                                        f"theta_p {temp_c:.2f} C: engine driving sent "
+                                        f"({self.infeasible_decisions} such steps)", throttle_duration_sec=2.0)
             if self.delay_s > 0.0:
                 time.sleep(self.delay_s)
             cmd.header.stamp = stamp

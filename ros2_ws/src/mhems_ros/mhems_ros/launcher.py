@@ -83,6 +83,8 @@ class EmulationRequest:
     log_dir: str | None = None
     #: ROS log level of the nodes (``--ros-args --log-level``), e.g. "debug"
     log_level: str | None = None
+    #: how the EMS picks its command: "lookahead" (cost-to-go at the actual state) or "nearest"
+    lookup: str = "lookahead"
     #: extra ROS parameters per role, e.g. {"ems": {"delay_ms": 50.0}}
     node_params: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -226,6 +228,8 @@ class Launcher:
             raise LaunchError("--rtf applies to --clock realtime only")
         if req.domain_id is not None and not 0 <= req.domain_id <= 232:
             raise LaunchError(f"--domain-id: must be in 0..232, got {req.domain_id}")
+        if req.lookup not in ("lookahead", "nearest"):
+            raise LaunchError(f"--lookup: unknown rule {req.lookup!r}; expected lookahead or nearest")
         if req.record and req.no_record:
             raise LaunchError("--record and --no-record exclude each other")
         unknown = sorted(set(req.node_params) - set(ROLES))
@@ -277,7 +281,8 @@ class Launcher:
         from mhems.simulate import simulate
 
         tr = simulate(self.sim_cycle, self.params, self.setting.initial_state(self.params),
-                      self.policy.controller())
+                      self.policy.controller(self.params, lookup=self.req.lookup))
+        self.offline_infeasible_steps = len(tr.infeasible_steps)
         return tr.fuel_g
 
     # --- node configuration ---------------------------------------------------------------
@@ -312,7 +317,7 @@ class Launcher:
         common = {"nodes_file": str(Path(self.cfg.source).resolve())}
         wait = T.NODE_RECORDER if self.record_path else ""
         out = {
-            "ems": {**common, "policy_path": self.policy_path, "setting": self.setting.name,
+            "ems": {**common, "policy_path": self.policy_path, "setting": self.setting.name, "lookup": self.req.lookup,
                     "params_file": params_file, "cycle_sha256": self.series.cycle_sha256,
                     "use_sim_time": True},
             "player": {**common, "use_sim_time": True,
@@ -527,6 +532,10 @@ class Launcher:
             "latency_ms_max": float(s.latency_ms_max) if s is not None else None,
             "deadline_misses": int(s.deadline_misses) if s is not None else None,
             "fallback_steps": int(s.fallback_steps) if s is not None else None,
+            "infeasible_steps": int(s.infeasible_steps) if s is not None else None,
+            "feasible": (s is not None and int(s.infeasible_steps) == 0),
+            "offline_infeasible_steps": getattr(self, "offline_infeasible_steps", None),
+            "lookup": self.req.lookup,
             "policy_swaps": int(s.policy_swaps) if s is not None else len(swaps_ok),
             "policy_events": [{"step": int(e.step), "path": e.path, "policy_sha256": e.policy_sha256,
                                "accepted": bool(e.accepted), "reason": e.reason} for e in self.events],
@@ -541,8 +550,8 @@ class Launcher:
         }
         if outcome.startswith("interrupted"):
             code = EXIT_INTERRUPTED
-        elif not finished or failed:
-            code = EXIT_FAILED
+        elif not finished or failed or (s is not None and int(s.infeasible_steps) > 0):
+            code = EXIT_FAILED  # an infeasible step did not meet the cycle's demand: not a valid run
         else:
             code = EXIT_OK
         out["exit_code"] = code
@@ -586,6 +595,8 @@ def format_summary(s: dict[str, Any]) -> str:
                                 f"{f(s['latency_ms_max'], '.3f')} ms"),
         ("deadline misses", f(s["deadline_misses"], "d")),
         ("fallback steps", f(s["fallback_steps"], "d")),
+        ("infeasible steps", f(s["infeasible_steps"], "d") + ("" if not s["infeasible_steps"] else
+                                                              "  INFEASIBLE: the demand was not met")),
         ("policy swaps", f(s["policy_swaps"], "d")),
         ("policy", f"{s['policy']} (sha256 {s['policy_sha256'][:12]})"),
         ("record", s["record"] or "off"),

@@ -196,6 +196,7 @@ class PlantNode(Node):
         self.fuel_g = 0.0
         self.deadline_misses = 0
         self.fallback_steps = 0
+        self.infeasible_steps = 0
         self.invalid_commands = 0  # commands with a mode outside 1..3 or sigma outside [0, 1] / NaN
         self.stale_commands = 0
         self.reference_stalls = 0
@@ -339,6 +340,7 @@ class PlantNode(Node):
         s.latency_ms_max = lat[-1] if lat else 0.0
         s.deadline_misses = self.deadline_misses
         s.fallback_steps = self.fallback_steps
+        s.infeasible_steps = self.infeasible_steps
         with self._swap_lock:
             s.policy_swaps = self._swaps
         s.fuel_g = self.fuel_g
@@ -372,6 +374,11 @@ class PlantNode(Node):
             cmd = self._fallback_command(ref)
             self.fallback_steps += 1
         x1, bad = self._step(self.x, cmd, ref.speed_m_s, ref.accel_m_s2)
+        if bad:
+            self.infeasible_steps += 1
+            self.get_logger().error(f"step {self.k}: command (mode {cmd[0]}, sigma {cmd[1]:.3f}) is infeasible at "
+                                    f"the plant's state: the cycle's demand is not met "
+                                    f"({self.infeasible_steps} infeasible steps)", throttle_duration_sec=2.0)
         sig = self._step.signals.tolist()
         fuel = sig[_FUEL_SLOT]
         self.fuel_g += fuel
@@ -470,7 +477,7 @@ class PlantNode(Node):
                 f"cycle finished: {final.steps} steps, fuel {final.fuel_g:.6f} g, rtf {final.rtf:.1f}, "
                 f"latency p50/p99/max {final.latency_ms_p50:.3f}/{final.latency_ms_p99:.3f}/"
                 f"{final.latency_ms_max:.3f} ms, deadline misses {final.deadline_misses}, fallback steps "
-                f"{final.fallback_steps}, policy swaps {final.policy_swaps}, stale commands "
+                f"{final.fallback_steps}, infeasible steps {final.infeasible_steps}, policy swaps {final.policy_swaps}, stale commands "
                 f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}")
             self._pub_stats.wait_for_all_acked(Duration(seconds=2.0))
             self._pub_state.wait_for_all_acked(Duration(seconds=2.0))
