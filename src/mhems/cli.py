@@ -42,12 +42,17 @@ def _cmd_cycles(args: argparse.Namespace) -> int:
     return 0
 
 
-def baseline(cycle: str, powertrain: str, start: str, params_file: str | None = None) -> dict:
-    """Forward simulation of the rule-based baseline; the summary of ``mhems simulate --json``."""
+def baseline(cycle: str, powertrain: str, start: str, params_file: str | Sequence[str] | None = None,
+             trace_csv: str | os.PathLike | None = None) -> dict:
+    """Forward simulation of the rule-based baseline; the summary of ``mhems simulate --json``.
+
+    ``params_file`` may be a list (a plant file and overlays, later wins); ``trace_csv``
+    receives the per-step trace (``mhems.simulate.write_trace_csv``).
+    """
     from mhems.cycles import load_cycle
     from mhems.params import load_plant_params
     from mhems.settings import get_setting
-    from mhems.simulate import simulate
+    from mhems.simulate import simulate, write_trace_csv
     from mhems.strategy import RuleBased
 
     setting = get_setting(f"{powertrain}-{start}")
@@ -57,11 +62,13 @@ def baseline(cycle: str, powertrain: str, start: str, params_file: str | None = 
     out = {"setting": setting.name, "powertrain": powertrain, "start": start,
            "strategy": "rule-based" if powertrain == "hybrid" else "engine driving (mode 3)",
            **tr.summary(), "params_sha256": params.sha256, "cycle_sha256": c.sha256}
+    if trace_csv is not None:
+        out["trace_file"] = str(write_trace_csv(trace_csv, tr))
     return out
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    out = baseline(args.cycle, args.powertrain, args.start, args.params)
+    out = baseline(args.cycle, args.powertrain, args.start, args.params, args.trace)
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -69,6 +76,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print(f"{out['cycle']} {out['setting']} ({out['strategy']}): {out['fuel_g']:.1f} g, "
               f"{out['fuel_l_per_100km']:.3f} l/100 km over {out['distance_km']:.3f} km, "
               f"warm-up {'never' if w is None else f'{w:.0f} s'}, infeasible steps {out['infeasible_steps']}")
+        if "trace_file" in out:
+            print(f"wrote {out['trace_file']}")
     return 0
 
 
@@ -88,7 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cycle", required=True, help="cycle name (file stem in cycles/) or CSV path")
     p.add_argument("--powertrain", required=True, choices=("conventional", "hybrid"))
     p.add_argument("--start", required=True, choices=("cold", "warm"))
-    p.add_argument("--params", help="plant parameter YAML (default params/plant.yaml)")
+    p.add_argument("--params", action="append", metavar="FILE",
+                   help="plant parameter YAML; repeat for overlays, later wins (default params/plant.yaml)")
+    p.add_argument("--trace", metavar="FILE.csv", help="write the per-step trace (states, controls, power flows)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_simulate)
     p = sub.add_parser("demo", help="the quick-start demo on built-in defaults")

@@ -7,12 +7,15 @@ ROS plant node all drive the same ``mhems.model.step``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from mhems.cycles import Cycle
+from mhems.errors import MhemsError
 from mhems.model import SIGNALS, State, step
 from mhems.params import PlantParams
 
@@ -102,3 +105,48 @@ def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controlle
     return Trajectory(cycle, e, pre, th, mode, sigma, inf, sig,
                       temp_operating_c=params.thermal.temp_operating_c,
                       fuel_density_kg_l=params.engine.fuel_density_kg_l)
+
+
+#: Columns of ``write_trace_csv`` before the step signals (``mhems.model.SIGNALS``).
+TRACE_STATE_COLUMNS = ("time_s", "speed_kmh", "mode", "sigma", "infeasible", "rotor_energy_j", "temp_powertrain_c")
+
+
+def write_trace_csv(path: str | os.PathLike, tr: Trajectory) -> Path:
+    """Write the per-step trace of ``tr`` as CSV (atomically: temp name, then rename).
+
+    Columns: ``TRACE_STATE_COLUMNS`` then every signal of ``mhems.model.SIGNALS`` (units in
+    the names). Row k is the cycle sample k: its time and speed, the state x(k) (rotor
+    energy, powertrain temperature) and the step k -> k + 1 that starts there (mode, sigma,
+    infeasible flag, every power flow). The last row holds the final state only: its step
+    columns are empty.
+
+    Raises
+    ------
+    MhemsError
+        If the file cannot be written (naming it).
+    """
+    path = Path(path)
+    n = tr.cycle.n_steps
+    names = (*TRACE_STATE_COLUMNS, *SIGNALS)
+    lines = [",".join(names)]
+    for k in range(n + 1):
+        head = [f"{tr.cycle.time_s[k]:g}", f"{tr.cycle.speed_kmh[k]:g}"]
+        state = [repr(float(tr.rotor_energy_j[k])), repr(float(tr.temp_powertrain_c[k]))]
+        if k < n:
+            step_ = [str(int(tr.mode[k])), repr(float(tr.sigma[k])), str(int(tr.infeasible[k]))]
+            sig = [repr(float(tr.signals[s][k])) for s in SIGNALS]
+        else:
+            step_, sig = [""] * 3, [""] * len(SIGNALS)
+        lines.append(",".join(head + step_ + state + sig))
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:  # e.g. the parent is not a directory: there is no temp file either
+            pass
+        raise MhemsError(f"{path}: cannot write the trace: {exc}") from None
+    return path
