@@ -51,7 +51,8 @@ def _grid_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--theta-step", type=float, metavar="K", help="temperature grid step [K]")
     ap.add_argument("--sigma-step", type=float, metavar="-", help="power-split grid step [-]")
     ap.add_argument("--dp-params", metavar="FILE", help="DP grid YAML (default params/dp.yaml)")
-    ap.add_argument("--params", metavar="FILE", help="plant parameter YAML (default params/plant.yaml)")
+    ap.add_argument("--params", metavar="FILE", action="append",
+                    help="plant parameter YAML; repeat for overlays, later wins (default params/plant.yaml)")
 
 
 def _grids(args: argparse.Namespace):
