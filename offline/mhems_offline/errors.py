@@ -1,10 +1,10 @@
-"""Exceptions of mhems_offline, raised at its boundaries (problem set-up, solve entry)."""
+"""Exceptions of mhems_offline, raised at its boundaries (problem set-up, solve entry, rig data)."""
 
 from __future__ import annotations
 
 from mhems.errors import MhemsError, ParameterError, PolicyError
 
-__all__ = ["MhemsError", "ParameterError", "PolicyError", "ProblemError", "SolverError"]
+__all__ = ["IdentificationError", "MhemsError", "ParameterError", "PolicyError", "ProblemError", "SolverError"]
 
 
 class ProblemError(MhemsError, ValueError):
@@ -13,3 +13,9 @@ class ProblemError(MhemsError, ValueError):
 
 class SolverError(MhemsError, RuntimeError):
     """The solver could not produce a result (e.g. no feasible control from x(0))."""
+
+
+class IdentificationError(MhemsError, ValueError):
+    """Rig data that cannot identify a coefficient: a malformed CSV (the message names the
+    file and the line), too few usable points, or a fit whose coefficients are not
+    identifiable from the data (singular or ill-conditioned Jacobian)."""
