@@ -1,7 +1,8 @@
 """The ``mhems`` command line.
 
 Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper`` (offline DP,
-``mhems_offline.cli``); ``bag`` (``mhems.bag.cli``); ``emulate``, ``policy`` (ROS 2 loop,
+``mhems_offline.cli``); ``identify`` (thermal coefficients from rig data,
+``mhems_offline.identify_cli``); ``bag`` (``mhems.bag.cli``); ``emulate``, ``policy`` (ROS 2 loop,
 ``mhems_ros.cli``, started as its own interpreter so that this library never imports rclpy).
 
 Bad input ends with exit code 2 and one line on stderr naming the culprit.
@@ -22,6 +23,7 @@ ROS_COMMANDS = ("emulate", "policy")
 OFFLINE_COMMANDS = {
     "solve": "mhems_offline.cli:solve_main",
     "paper": "mhems_offline.cli:paper_main",
+    "identify": "mhems_offline.identify_cli:main",
 }
 
 
@@ -108,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
     for name, hlp in (("solve", "DP-optimal policy for a cycle and setting"),
                       ("paper", "reproduce the paper's Section VI"),
+                      ("identify", "fit the thermal coefficients to rig data (paper Sec. II.D)"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),
                       ("policy", "swap the policy of a running emulation")):
