@@ -47,6 +47,13 @@ def work(tmp_path_factory) -> dict:
     return out
 
 
+def _plant(setting: str):
+    from mhems.params import load_plant_params
+    from mhems.settings import get_setting
+
+    return get_setting(setting).plant(load_plant_params())
+
+
 def _offline_fuel(cycle: Path, setting: str, controller) -> float:
     from mhems.cycles import load_cycle
     from mhems.params import load_plant_params
@@ -97,7 +104,7 @@ def test_lockstep_fuel_equals_offline_simulation(work, ros_domain_id, key, setti
                                 str(work[key]), "--clock", "lockstep", "--no-record"], ros_domain_id)
     assert code == 0, log
     assert s["finished"] and s["steps"] == s["n_steps"] == 200
-    offline = _offline_fuel(work["cycle"], setting, load_policy(work[key]).controller())
+    offline = _offline_fuel(work["cycle"], setting, load_policy(work[key]).controller(_plant(setting)))
     assert s["offline_fuel_g"] == pytest.approx(offline, rel=1e-12)
     assert abs(s["fuel_g"] - offline) / offline < REL_TOL, (s["fuel_g"], offline)
     assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0
@@ -112,6 +119,7 @@ def test_recorded_run_replays_to_the_same_fuel(work, ros_domain_id, tmp_path):
     from mhems.policy import load_policy
 
     pol = load_policy(work["hc_theta"])
+    decide = pol.decider(_plant("hybrid-cold"))
     bag = tmp_path / "run.mcap"
     common = ["--setting", "hybrid-cold", "--policy", str(work["hc_theta"]), "--clock", "lockstep"]
     code, s, log = run_emulate(["--cycle", str(work["cycle"]), *common, "--record", str(bag)], ros_domain_id)
@@ -125,7 +133,7 @@ def test_recorded_run_replays_to_the_same_fuel(work, ros_domain_id, tmp_path):
     assert [r.step for r in refs] == list(range(200)) and refs[-1].last
     for c in commands:  # the EMS sent exactly the policy's command for the recorded state
         x = states[c.step]
-        assert (c.mode, c.sigma) == pol.lookup(c.step, x.rotor_energy_j, x.mode_prev, x.temp_powertrain_c)
+        assert (c.mode, c.sigma, True) == decide(c.step, x.rotor_energy_j, x.mode_prev, x.temp_powertrain_c)
         assert c.policy_sha256 == pol.sha256
     assert states[200].done and states[200].fuel_total_g == s["fuel_g"]
     clock_s = {c.clock.sec for c in read_topic(bag, "/clock")}  # lockstep: every 8 steps and the end
@@ -276,11 +284,13 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
     assert s["policy_swaps"] == 1 and s["finished"]
     assert 5 <= eff < 200, f"swap must happen mid-run, got step {eff}"
     states = {m.step: m for m in read_topic(bag, "/mhems/state")}
+    plant = _plant("hybrid-cold")
+    dec = {old.sha256: old.decider(plant), new.sha256: new.decider(plant)}
     for c in read_topic(bag, "/mhems/command"):
         pol = new if c.step >= eff else old
         x = states[c.step]
         assert c.policy_sha256 == pol.sha256, c.step
-        assert (c.mode, c.sigma) == pol.lookup(c.step, x.rotor_energy_j, x.mode_prev, x.temp_powertrain_c)
+        assert (c.mode, c.sigma, True) == dec[pol.sha256](c.step, x.rotor_energy_j, x.mode_prev, x.temp_powertrain_c)
     events = read_topic(bag, "/mhems/policy_events")
     accepted = [e for e in events if e.accepted]
     refused = [e for e in events if not e.accepted]
@@ -289,10 +299,40 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
 
     # the closed loop equals the offline simulation of the switched controller
     def switched(k, x, v, a):
-        return (new if k >= eff else old).lookup(k, x[0], x[1], x[2])
+        return dec[(new if k >= eff else old).sha256](k, x[0], x[1], x[2])[:2]
 
     offline = _offline_fuel(work["cycle"], "hybrid-cold", switched)
     assert abs(s["fuel_g"] - offline) / offline < REL_TOL
+
+
+def test_ems_lookahead_is_feasible_where_the_nearest_grid_control_is_not(work, ros_domain_id, tmp_path):
+    """On the coarse test policy the nearest-grid rule sends controls that are infeasible at the
+    plant's actual state (off the grid): that run is marked infeasible and exits 1. The EMS's
+    lookahead (the default) sends a feasible control at every step, as the offline simulation."""
+    from mhems.policy import load_policy
+
+    path = work["hc_theta"]
+    plant = _plant("hybrid-cold")
+    near = simulate_with(work["cycle"], plant, load_policy(path).controller(lookup="nearest"))
+    assert near.infeasible_steps, "the test needs a policy whose nearest-grid control is infeasible somewhere"
+    common = ["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy", str(path),
+              "--clock", "lockstep", "--no-record"]
+    code, s, log = run_emulate([*common, "--lookup", "nearest"], ros_domain_id)
+    assert code == 1 and s["finished"], log
+    assert s["infeasible_steps"] == len(near.infeasible_steps) and not s["feasible"]
+    code, s, log = run_emulate(common, ros_domain_id)
+    assert code == 0, log
+    assert s["infeasible_steps"] == 0 and s["feasible"] and s["lookup"] == "lookahead"
+    offline = _offline_fuel(work["cycle"], "hybrid-cold", load_policy(path).controller(plant))
+    assert abs(s["fuel_g"] - offline) / offline < REL_TOL
+
+
+def simulate_with(cycle: Path, plant, controller):
+    from mhems.cycles import load_cycle
+    from mhems.settings import get_setting
+    from mhems.simulate import simulate
+
+    return simulate(load_cycle(cycle), plant, get_setting("hybrid-cold").initial_state(plant), controller)
 
 
 # --- real time ----------------------------------------------------------------------------------
