@@ -186,7 +186,8 @@ def _saving(conv: float | None, hyb: float | None) -> float | None:
     return 100.0 * (conv - hyb) / conv
 
 
-def _derive(runs: list[dict], cycles: tuple[str, ...]) -> tuple[list[dict], dict]:
+def _derive(runs: list[dict], cycles: tuple[str, ...], n_steps: dict[str, int]) -> tuple[list[dict], dict]:
+    """Per-cycle figures (``cycles``: the cycles' names, as in the runs) and their ranges."""
     by = {(r["cycle"], r["setting"], r["with_theta"]): r for r in runs}
     rows = []
     for c in cycles:
@@ -207,7 +208,7 @@ def _derive(runs: list[dict], cycles: tuple[str, ...]) -> tuple[list[dict], dict
             "first_engine_off_s": by.get((c, "hybrid-cold", True), {}).get("first_engine_off_s"),
             "infeasible_steps": sum(int(r.get("infeasible_steps") or 0) for r in runs if r["cycle"] == c),
             "e_mean_abs_diff_vs_warm_kj": by.get((c, "hybrid-cold", True), {}).get("e_mean_abs_diff_vs_warm_kj"),
-            "n_steps": load_cycle(c).n_steps,
+            "n_steps": n_steps[c],
             "fuel_g[hybrid-cold, no theta]": nt.get("fuel_g"),
             "no_theta_extra_pct": _pct(nt.get("fuel_g"), f["hybrid-cold"]),
             "no_theta_extra_vs_dp_pct": _pct(nt.get("fuel_g"), by.get((c, "hybrid-cold", True), {}).get("dp_fuel_g")),
@@ -476,20 +477,23 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
                     progress(i + 1, len(tasks))
     wall = time.perf_counter() - t0
     traces = {r["setting"]: r.pop("trace") for r in runs if "trace" in r}
-    order = {c: i for i, c in enumerate(cycles)}
+    loaded = [load_cycle(c) for c in cycles]  # names or CSV paths -> the names the runs carry
+    names = tuple(c.name for c in loaded)
+    n_steps = {c.name: c.n_steps for c in loaded}
+    order = {c: i for i, c in enumerate(names)}
     runs.sort(key=lambda r: (r["grid_level"], order[r["cycle"]], not r["with_theta"], SETTINGS.index(r["setting"])))
     coarse = [r for r in runs if r["grid_level"] == 1]
     runs = [r for r in runs if r["grid_level"] == 0]
-    rows, overall = _derive(runs, tuple(cycles))
+    rows, overall = _derive(runs, names, n_steps)
     if coarse:
-        add_errors(rows, _derive(coarse, tuple(cycles))[0])
+        add_errors(rows, _derive(coarse, names, n_steps)[0])
     g = grids.to_dict()
     note = (f"E_r step {g['energy_j']['step']:g} J, theta step {g['temp_c']['step']:g} K, sigma step "
             f"{g['sigma']['step']:g}")
     res = PaperResult(runs, rows, overall, wall, error_runs=coarse, grids_note=note)
     files = {"csv": out / "results.csv", "md": out / "results.md", "fig6": out / "fig6.png", "fig7": out / "fig7.png"}
     write_csv(files["csv"], runs)
-    write_markdown(files["md"], res, tuple(cycles))
+    write_markdown(files["md"], res, names)
     plot_fig6(files["fig6"], rows)
     sel = {k: traces[k] for k in ("hybrid-cold", "hybrid-warm", "conventional-cold") if k in traces}
     if sel:

@@ -1,7 +1,9 @@
 """DP benchmarks (``make bench``; print figures, assert nothing about time).
 
-Reference problem: hybrid-cold NEDC at the default grids (151 x 3 x 31 states, 23 controls,
-1180 stages). Figures: solve seconds, evaluations per second, peak RSS, numba compile time
+Reference problem: hybrid-cold NEDC at the default grids (301 x 3 x 31 states, 23 controls,
+1180 stages). Ratios are against the kernel before the lookahead work (issue "A DP optimum
+you can trust"): 5.6 ns per (state, control) pair on 2 threads, 9.1 ns on the 14 043-state
+grid as measured here on the same day. Figures: solve seconds, evaluations per second, peak RSS, numba compile time
 (fresh cache) vs cache load, growth with the E_r and theta grid sizes, and where the time
 goes (model evaluation, interpolation, forward simulation). Each measurement that needs a
 clean process (peak memory, compile) runs in a subprocess.
@@ -31,7 +33,14 @@ REFERENCE = textwrap.dedent(r"""
     from mhems_offline.solver import FULL, MODEL_ONLY, run_backward
     import_s = time.perf_counter() - t0
     what = sys.argv[1]
-    prob = DPProblem(load_cycle("nedc"), get_setting("hybrid-cold"), load_plant_params(), load_dp_grids(), True)
+    cycle = load_cycle("nedc")
+    if what == "long":  # a 3-hour cycle: NEDC repeated to 10 800 steps
+        import numpy as np
+        from mhems.cycles import Cycle
+        reps = int(np.ceil(10800 / cycle.n_steps))
+        v = np.concatenate([cycle.speed_kmh[:-1]] * reps + [cycle.speed_kmh[-1:]])[:10801]
+        cycle = Cycle("nedc-3h", "", np.arange(v.size, dtype=float), v)
+    prob = DPProblem(cycle, get_setting("hybrid-cold"), load_plant_params(), load_dp_grids(), True)
     out = {"import_s": import_s, "threads": numba.get_num_threads()}
     if what == "compile":
         t = time.perf_counter()
@@ -47,7 +56,12 @@ REFERENCE = textwrap.dedent(r"""
         import io
         out["policy_bytes"] = len(res.policy.to_bytes())
         out["map_bytes"] = int(res.policy.control_map.nbytes)
-        out["cost_to_go_bytes"] = int(res.cost_to_go.nbytes)
+        out["cost_to_go_bytes"] = int(res.policy.cost_to_go.q.nbytes)
+    elif what == "long":
+        from mhems_offline.solver import memory_estimate_bytes
+        out["estimate_bytes"] = memory_estimate_bytes(prob)
+        res = solve(prob)
+        out.update(res.summary())
     elif what == "breakdown":
         full = run_backward(prob)
         model = run_backward(prob, what=MODEL_ONLY)
@@ -90,10 +104,22 @@ def test_bench_reference_solve():
           f"  states/stage {d['states_per_stage']}, controls {d['controls']}, evaluations/stage "
           f"{d['evaluations_per_stage']} (phi_pre 2 and 3 merged)\n"
           f"  evaluations/s: {nominal / d['solve_s'] / 1e6:.1f} M (state x control per s)\n"
-          f"  peak RSS {d['peak_rss_mb']:.0f} MiB (cost-to-go {d['cost_to_go_bytes'] / 2**20:.0f} MiB)\n"
+          f"  {1e9 * d['solve_s'] / nominal:.2f} ns per (state, control) pair = "
+          f"{1e9 * d['solve_s'] / nominal / 5.6:.2f} x the 5.6 ns of the kernel before\n"
+          f"  peak RSS {d['peak_rss_mb']:.0f} MiB = {d['peak_rss_mb'] / 1024:.2f} x the 1 GB goal (quantised "
+          f"cost-to-go {d['cost_to_go_bytes'] / 2**20:.0f} MiB, estimate checked before the solve "
+          f"{d['memory_estimate_bytes'] / 2**20:.0f} MiB)\n"
           f"  DP {d['dp_fuel_g']:.3f} g, forward {d['fuel_g']:.3f} g ({d['forward_minus_dp_pct']:+.3f} %), "
           f"infeasible steps {d['infeasible_steps']}\n"
           f"  policy file {d['policy_bytes']:,} bytes (map {d['map_bytes']:,} bytes uncompressed)")
+
+
+def test_bench_three_hour_cycle_memory():
+    """A 10 800-step cycle at the default grids: peak memory against the 4 GB goal."""
+    d = _run("long")
+    print(f"\n3-hour cycle (10 800 steps, default grids): peak RSS {d['peak_rss_mb']:.0f} MiB = "
+          f"{d['peak_rss_mb'] / 4096:.2f} x the 4 GB goal (estimate {d['estimate_bytes'] / 2**20:.0f} MiB), "
+          f"solve {d['solve_s']:.1f} s, fuel {d['fuel_g']:.1f} g, infeasible steps {d['infeasible_steps']}")
 
 
 def test_bench_breakdown():
@@ -114,7 +140,7 @@ def test_bench_grid_scaling(params, nedc, default_grids):
 
     cyc = nedc.window(40, 140)
     rows = []
-    for de in (5000.0, 2000.0, 1000.0):
+    for de in (5000.0, 2000.0, 1000.0, 500.0):
         for dt in (10.0, 4.0, 2.0):
             g = default_grids.with_steps(de, dt)
             prob = DPProblem(cyc, get_setting("hybrid-cold"), params, g, True)
@@ -126,6 +152,9 @@ def test_bench_grid_scaling(params, nedc, default_grids):
         print(f"  {ne:4d}  {nt:7d}  {s:12d}  {t * 1e3:8.2f}  {pe * 1e9:13.0f}")
     ne, nt, s, t, _ = rows[-1]
     print(f"  reference grid at this rate: {t * nedc.n_steps:.1f} s for 1180 stages")
+    old = next(r for r in rows if r[0] == 151 and r[1] == 31)
+    print(f"  the old default grid (1000 J / 2 K) at this rate: {old[3] * nedc.n_steps:.1f} s; "
+          f"per pair {old[4] * 1e9:.1f} ns")
 
 
 def test_bench_paper(tmp_path):
@@ -135,6 +164,6 @@ def test_bench_paper(tmp_path):
     rc = paper_main(["--out", str(tmp_path), "--no-cache"])
     wall = time.perf_counter() - t
     assert rc == 0
-    print(f"\nmhems paper (5 cycles x 4 settings + 5 without theta = 15 solves, default grids): {wall:.1f} s "
-          f"= {wall / 60.0:.2f} x the 60 s goal")
+    print(f"\nmhems paper (5 cycles x 4 settings + 5 without theta = 15 solves at the default grids, and "
+          f"15 more at 2x coarser grids for the error bars): {wall:.1f} s = {wall / 60.0:.2f} x the 60 s goal")
     print((tmp_path / "results.md").read_text())

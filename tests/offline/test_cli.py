@@ -143,3 +143,56 @@ def test_get_or_solve_caches(tmp_path, short_csv, monkeypatch, coarse_grids):
     p5, s5 = cache.get_or_solve(str(short_csv), "hybrid-cold", grids=coarse_grids)
     assert p5 == p1 and s5["cached"] is False and load_policy(p5).sha256 == s5["policy_sha256"]
     assert np.isfinite(s5["fuel_g"])
+
+
+@pytest.fixture
+def impossible_csv(tmp_path):
+    """0 -> 150 km/h in one second: no powertrain can drive it."""
+    p = tmp_path / "impossible.csv"
+    p.write_text("time_s,speed_kmh\n0,0\n1,0\n2,150\n3,150\n4,0\n5,0\n")
+    return p
+
+
+def test_failed_solve_keeps_the_policy_at_out(short_csv, impossible_csv, tmp_path, capsys):
+    out = tmp_path / "pol.npz"
+    assert solve_main(["--cycle", str(short_csv), "--setting", "hybrid-cold", "--grid", COARSE, "--out", str(out)]) == 0
+    good = out.read_bytes()
+    rc = solve_main(["--cycle", str(impossible_csv), "--setting", "hybrid-cold", "--grid", COARSE,
+                     "--out", str(out), "--json"])
+    captured = capsys.readouterr()
+    d = json.loads(captured.out.split("\n", 1)[1] if captured.out.startswith("short") else captured.out)
+    assert rc == 1 and out.read_bytes() == good
+    assert d["policy_file"] is None and "not written" in d["policy_not_written"]
+    assert d["infeasible_steps"] > 0 and d["feasible"] is False
+    assert "FAILED" in captured.err
+
+
+def test_paper_exits_1_on_an_infeasible_run(impossible_csv, tmp_path, capsys):
+    args = ["--out", str(tmp_path / "p"), "--cycles", f"nedc,{impossible_csv}", "--grid", COARSE, "--no-cache",
+            "--jobs", "1"]
+    assert paper_main(args) == 1
+    err = capsys.readouterr().err
+    assert "run(s) with infeasible steps: impossible" in err
+    md = (tmp_path / "p" / "results.md").read_text()
+    assert "INFEASIBLE" in md and "do not meet the cycle's demand" in md
+    assert paper_main([*args, "--allow-infeasible"]) == 0
+    assert "allowed by --allow-infeasible" in capsys.readouterr().err
+
+
+def test_every_paper_run_is_feasible_and_closes_its_energy_balance(tmp_path):
+    """The paper's table at the default grids (15 solves): no infeasible step in any run, and
+    each run's energy balance (engine work = wheel work + every loss + change of rotor
+    energy) closes to 1e-6 of its fuel energy."""
+    from mhems_offline.experiments import run_paper
+
+    res = run_paper(tmp_path, jobs=2, store_cache=False)
+    assert len(res.runs) == 25
+    for r in res.runs:
+        key = (r["cycle"], r["setting"], r["with_theta"])
+        assert r["infeasible_steps"] == 0 and r["feasible"], key
+        assert abs(r["energy_balance_rel"]) < 1e-6, key
+    assert res.infeasible_runs() == []
+    nedc = next(r for r in res.per_cycle if r["cycle"] == "nedc")
+    print(f"hybrid cold NEDC: first engine-off {nedc['first_engine_off_s']} s, first flywheel traction "
+          f"{nedc['engine_only_s']} s; wall {res.wall_s:.1f} s")
+    assert nedc["engine_only_s"] > 100.0  # the empty flywheel keeps the engine driving first

@@ -175,3 +175,19 @@ def test_reference_problem_default_grids(params, nedc, default_grids, tmp_path):
     tr = simulate(nedc, cold.problem.plant, cold.problem.initial_state, pol.controller(cold.problem.plant))
     assert tr.fuel_g == cold.fuel_g
     assert tr.infeasible_steps == []
+
+
+def test_a_problem_that_would_not_fit_is_refused_before_solving(params, default_grids, monkeypatch):
+    """A 100 000-step cycle at the default grids needs about 15 GiB: with a 4 GiB limit it is
+    refused at once, with the estimate in the message."""
+    import time
+
+    from mhems_offline.errors import ProblemError
+
+    v = np.tile(np.concatenate([np.linspace(0, 50, 20), np.linspace(50, 0, 20)]), 2500)
+    cyc = Cycle("long", "", np.arange(v.size + 1.0), np.concatenate([v, [0.0]]))
+    monkeypatch.setenv("MHEMS_DP_MEMORY_LIMIT_BYTES", str(4 * 2**30))
+    t = time.perf_counter()
+    with pytest.raises(ProblemError, match=r"needs about \d+\.\d+ GiB .* but 4\.00 GiB is available"):
+        solve(DPProblem(cyc, get_setting("hybrid-cold"), params, default_grids, True))
+    assert time.perf_counter() - t < 2.0
