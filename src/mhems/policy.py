@@ -9,7 +9,7 @@ File format (version 2; docs/DP.md)
 -----------------------------------
 A ZIP archive in numpy ``.npz`` layout (members ``<name>.npy``; readable with
 ``numpy.load(path, allow_pickle=False)``). The map and the small members are
-LZMA-compressed, the cost-to-go deflated (level 1: LZMA would take longer than the solve):
+LZMA-compressed, the map and the cost-to-go deflated (LZMA would take longer than the solve):
 
 ==================  ========  =============================================================
 member              dtype     content
@@ -192,7 +192,13 @@ def _delta(q: np.ndarray, out: np.ndarray) -> np.ndarray:
 
 
 def _undelta(d: np.ndarray) -> np.ndarray:
-    return np.cumsum(d, axis=1, dtype=np.uint16)
+    """In place (row by row along E: 10x faster than a strided ``np.cumsum``)."""
+    d = np.array(d, dtype=np.uint16, copy=False)
+    if not d.flags.writeable:
+        d = d.copy()
+    for i in range(1, d.shape[1]):
+        np.add(d[:, i], d[:, i - 1], out=d[:, i])  # uint16 wraps modulo 2^16, as _delta did
+    return d
 
 
 class Policy:
@@ -454,8 +460,13 @@ class Policy:
         with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_LZMA, allowZip64=True) as zf:
             for name in names:
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                # LZMA: about 2x smaller than numpy's deflate on these maps; zipfile reads it natively.
-                info.compress_type = zipfile.ZIP_LZMA
+                # the map: deflate (0.2 s and 0.3 MB for NEDC at the default grids; LZMA halves the
+                # size but takes 2.6 s); the small members: LZMA
+                if name == "control_map":
+                    info.compress_type = zipfile.ZIP_DEFLATED
+                    info._compresslevel = 6
+                else:
+                    info.compress_type = zipfile.ZIP_LZMA
                 with zf.open(info, "w", force_zip64=True) as out:
                     np.lib.format.write_array(out, np.asanyarray(arrays[name]), allow_pickle=False)
             if self.cost_to_go is not None:
@@ -547,9 +558,10 @@ def _validate(p: Policy, where: str) -> None:
         raise PolicyError(f"{where}: control_map has shape {m.shape}, but the axes and the cycle's "
                           f"{md['cycle_n_steps']} steps need {shape}")
     if m.size:
-        bad = (m >= nc) & (m != NO_CONTROL)
-        if bad.any():
-            raise PolicyError(f"{where}: control_map holds index {int(m[bad].max())} beyond the {nc} controls")
+        counts = np.bincount(m.reshape(-1), minlength=256)  # one pass, no temporaries of the map's size
+        bad = np.flatnonzero(counts[nc:NO_CONTROL])
+        if bad.size:
+            raise PolicyError(f"{where}: control_map holds index {int(bad[-1]) + nc} beyond the {nc} controls")
     lookup = md.get("lookup", "nearest")
     if lookup not in LOOKUPS:
         raise PolicyError(f"{where}: unknown lookup {lookup!r} in the metadata; expected one of {LOOKUPS}")
