@@ -47,8 +47,10 @@ def optimal_policy(cycle: str, params_file: str | None, runs: dict[str, dict]) -
                              ("hybrid, rule-based", rule, runs["hybrid-cold"]["fuel_l_per_100km"]),
                              ("hybrid, DP policy (forward sim.)", dp["fuel_g"], dp["fuel_l_per_100km"])):
         print(f"{name:<34}{fuel:>9.1f}{l100:>9.3f}{(fuel / conv - 1) * 100:>+16.1f}%")
-    print(f"(DP optimum {dp['dp_fuel_g']:.1f} g; the lookup snaps states to the grid: "
-          f"{dp['forward_minus_dp_pct']:+.2f} %)")
+    inf = dp.get("infeasible_steps")
+    print(f"(DP optimum J_0 {dp['dp_fuel_g']:.1f} g, {dp['forward_minus_dp_pct']:+.2f} % from the forward "
+          f"simulation: J_0 interpolates the cost-to-go between grid points, the EMS decides at the actual "
+          f"state; infeasible steps {inf}" + (" - INFEASIBLE RUN" if inf else "") + ")")
     return str(path), dp
 
 
