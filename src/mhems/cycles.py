@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mhems.errors import CycleError
+from mhems.errors import CycleError, short_repr
 from mhems.params import REPO_ROOT
+from mhems.textfiles import read_text_file
 
 CYCLES_DIR = Path(os.environ.get("MHEMS_CYCLES_DIR", REPO_ROOT / "cycles"))
 HEADER = ("time_s", "speed_kmh")
@@ -106,17 +107,14 @@ def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
     Raises
     ------
     CycleError
-        Naming the file and line: wrong header, a row that is not two numbers, time not
-        0, 1, 2, ... s, a non-finite or negative speed, fewer than two samples.
+        Naming the file and line: not UTF-8 (a byte-order mark is accepted), wrong header,
+        a row that is not two numbers, time not 0, 1, 2, ... s, a non-finite or negative
+        speed, fewer than two samples.
     """
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise CycleError(f"{path}: cannot read cycle: {exc}") from exc
-    lines = text.splitlines()
+    lines = read_text_file(path, what="cycle", error=CycleError).splitlines()
     if not lines or tuple(h.strip() for h in lines[0].split(",")) != HEADER:
-        got = lines[0] if lines else "(empty file)"
-        raise CycleError(f"{path}:1: header must be 'time_s,speed_kmh', got {got!r}")
+        got = short_repr(lines[0]) if lines else "(empty file)"
+        raise CycleError(f"{path}:1: header must be 'time_s,speed_kmh', got {got}")
     times: list[float] = []
     speeds: list[float] = []
     for n, line in enumerate(lines[1:], start=2):
@@ -124,15 +122,15 @@ def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
             continue
         parts = line.split(",")
         if len(parts) != 2:
-            raise CycleError(f"{path}:{n}: expected 2 columns 'time_s,speed_kmh', got {line!r}")
+            raise CycleError(f"{path}:{n}: expected 2 columns 'time_s,speed_kmh', got {short_repr(line)}")
         try:
             t, v = float(parts[0]), float(parts[1])
         except ValueError:
-            raise CycleError(f"{path}:{n}: not a number in {line!r}") from None
+            raise CycleError(f"{path}:{n}: not a number in {short_repr(line)}") from None
         if not math.isfinite(t) or t != len(times):
-            raise CycleError(f"{path}:{n}: time_s must be {len(times)} (1 Hz from 0), got {parts[0].strip()!r}")
+            raise CycleError(f"{path}:{n}: time_s must be {len(times)} (1 Hz from 0), got {short_repr(parts[0].strip())}")
         if not math.isfinite(v) or v < 0.0:
-            raise CycleError(f"{path}:{n}: speed_kmh must be finite and >= 0, got {parts[1].strip()!r}")
+            raise CycleError(f"{path}:{n}: speed_kmh must be finite and >= 0, got {short_repr(parts[1].strip())}")
         times.append(t)
         speeds.append(v)
     if len(times) < 2:

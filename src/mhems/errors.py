@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import reprlib
+
 
 class MhemsError(Exception):
     """Base class of every error mhems raises on purpose."""
@@ -27,3 +29,37 @@ class PolicyError(MhemsError, ValueError):
 
 class SettingError(MhemsError, ValueError):
     """An unknown setting name or an inconsistent setting."""
+
+
+# --- bounded reprs for error messages --------------------------------------------------
+class _ShortRepr(reprlib.Repr):
+    """``reprlib.Repr`` that never builds a long string first (a nested list of 10^8
+    items, a 5000-digit int): reprs in messages stay small and cheap."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.maxlevel = 3
+        self.maxlist = self.maxtuple = self.maxset = self.maxfrozenset = self.maxdeque = 6
+        self.maxdict = 4
+        self.maxstring = self.maxother = 80
+        self.maxlong = 40
+
+    def repr_int(self, x: int, level: int) -> str:
+        if x.bit_length() > 128:  # repr() of a huge int is slow (and raises past 4300 digits)
+            return f"<int of {x.bit_length()} bits>"
+        return super().repr_int(x, level)
+
+
+_SHORT = _ShortRepr()
+
+
+def short_repr(value: object, limit: int = 80) -> str:
+    """``repr(value)`` cut to at most ``limit`` characters (ending in ``...`` when cut).
+
+    For user values in error messages: the cost is bounded too, whatever the value's size.
+    """
+    try:
+        text = _SHORT.repr(value)
+    except Exception:  # noqa: BLE001 - a broken __repr__ must not hide the real error
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: max(0, limit - 3)] + "..."

@@ -20,7 +20,6 @@ import hashlib
 import json
 import math
 import os
-import re
 import types
 import typing
 from dataclasses import dataclass, field, fields
@@ -28,9 +27,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from mhems.errors import ParameterError
+from mhems.errors import ParameterError, short_repr
+from mhems.strict_yaml import YamlRuleError, load_strict
+from mhems.textfiles import read_text_file
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PARAMS_DIR = Path(os.environ.get("MHEMS_PARAMS_DIR", REPO_ROOT / "params"))
@@ -206,33 +206,40 @@ class PackedParams(typing.NamedTuple):
     switch_penalty_g: np.ndarray
 
 
-class _Loader(yaml.SafeLoader):
-    """SafeLoader that reads ``1.6e5`` as a float (YAML 1.2), not as a string."""
-
-
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-    |\.[0-9_]+(?:[eE][-+][0-9]+)?
-    |[-+]?\.(?:inf|Inf|INF)
-    |\.(?:nan|NaN|NAN))$""", re.X),
-    list("-+0123456789."),
-)
+#: Size limit of a YAML parameter file [bytes]: plant.yaml is about 5 kB, and PyYAML (pure
+#: Python) needs about 2.5 s for 128 KiB of the densest YAML.
+MAX_YAML_BYTES = 128 * 1024
 
 
 def read_yaml(path: Path) -> Any:
-    """Parse a YAML file with the float rule above; errors name the file."""
+    """Parse a parameter YAML file; every error names the file (and the line).
+
+    The file must be UTF-8 (a byte-order mark is accepted) and follow the rules of
+    :mod:`mhems.strict_yaml`: no anchors or aliases, no duplicate keys, string keys;
+    ``1.6e5`` is a float.
+
+    Raises
+    ------
+    ParameterError
+        If the file cannot be read, is not UTF-8, is larger than ``MAX_YAML_BYTES`` or is
+        not valid YAML under those rules.
+    """
+    text = read_text_file(path, what="parameter file", error=ParameterError, max_bytes=MAX_YAML_BYTES)
     try:
-        return yaml.load(path.read_text(), Loader=_Loader)
-    except OSError as exc:
-        raise ParameterError(f"{path}: cannot read parameter file: {exc}") from exc
-    except yaml.YAMLError as exc:
-        raise ParameterError(f"{path}: not valid YAML: {exc}") from exc
+        return load_strict(text, str(path))
+    except YamlRuleError as exc:
+        raise ParameterError(str(exc)) from None
 
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _as_float(where: str, value: int | float) -> float:
+    try:
+        return float(value)
+    except OverflowError:  # an int beyond the float range
+        raise ParameterError(f"{where}: must be finite, got an integer of {len(str(abs(value)))} digits") from None
 
 
 def _check_value(where: str, meta: dict, value: float) -> None:
@@ -255,38 +262,47 @@ def check_value(where: str, tp: Any, meta: dict, value: Any) -> Any:
         return check_value(where, args[0], meta, value)
     if tp is str:
         if not isinstance(value, str):
-            raise ParameterError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
+            raise ParameterError(f"{where}: expected a string, got {type(value).__name__} {short_repr(value)}")
         if meta["choices"] and value not in meta["choices"]:
-            raise ParameterError(f"{where}: unknown value {value!r}; expected one of {meta['choices']}")
+            raise ParameterError(f"{where}: unknown value {short_repr(value)}; expected one of {meta['choices']}")
         return value
     if tp is int:
         if not isinstance(value, int) or isinstance(value, bool):
-            raise ParameterError(f"{where}: expected an integer, got {type(value).__name__} {value!r}")
-        _check_value(where, meta, float(value))
+            raise ParameterError(f"{where}: expected an integer, got {type(value).__name__} {short_repr(value)}")
+        _check_value(where, meta, _as_float(where, value))
         return value
     if tp is float:
         if not _is_number(value):
-            raise ParameterError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
-        _check_value(where, meta, float(value))
-        return float(value)
+            raise ParameterError(f"{where}: expected a number, got {type(value).__name__} {short_repr(value)}")
+        value = _as_float(where, value)
+        _check_value(where, meta, value)
+        return value
     if origin is tuple:
         inner = typing.get_args(tp)[0]
         if not isinstance(value, list) or not value:
-            raise ParameterError(f"{where}: expected a non-empty list, got {value!r}")
+            raise ParameterError(f"{where}: expected a non-empty list, got {short_repr(value)}")
         out = tuple(check_value(f"{where}[{i}]", inner, {**meta, "increasing": False}, v)
                     for i, v in enumerate(value))
         if meta["increasing"] and any(b <= a for a, b in zip(out, out[1:])):
-            raise ParameterError(f"{where}: must be strictly increasing, got {list(out)}")
+            raise ParameterError(f"{where}: must be strictly increasing, got {short_repr(list(out))}")
         return out
     raise TypeError(f"no converter for {tp}")  # programming error, not user input
 
 
 def load_section(path: Path, name: str, cls: type, raw: Any) -> Any:
+    """Check the mapping ``raw`` of section ``name`` against the dataclass ``cls``; return it.
+
+    Raises
+    ------
+    ParameterError
+        ``"<path>: <name>.<key>: ..."`` for an unknown, missing or bad key (values in the
+        message are cut to 80 characters).
+    """
     if not isinstance(raw, dict):
-        raise ParameterError(f"{path}: {name}: expected a mapping, got {raw!r}")
+        raise ParameterError(f"{path}: {name}: expected a mapping, got {short_repr(raw)}")
     hints = typing.get_type_hints(cls)
     names = [f.name for f in fields(cls)]
-    unknown = sorted(set(raw) - set(names))
+    unknown = sorted(set(raw) - set(names), key=str)
     if unknown:
         raise ParameterError(f"{path}: {name}.{unknown[0]}: unknown key (known: {', '.join(names)})")
     missing = [n for n in names if n not in raw]
@@ -306,15 +322,15 @@ def load_fuel_map(path: Path) -> tuple[tuple[float, ...], tuple[float, ...], tup
     Raises
     ------
     ParameterError
-        If the file is missing, malformed, not a full grid, or has negative/non-finite values.
+        If the file is missing, not UTF-8 (a byte-order mark is accepted), malformed, not a
+        full grid, has a grid point twice, or has negative/non-finite values.
     """
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise ParameterError(f"{path}: cannot read fuel map: {exc}") from exc
+    lines = read_text_file(path, what="fuel map", error=ParameterError).splitlines()
     if not lines or [h.strip() for h in lines[0].split(",")] != ["speed_rpm", "torque_nm", "fuel_power_w"]:
-        raise ParameterError(f"{path}:1: header must be 'speed_rpm,torque_nm,fuel_power_w'")
+        got = short_repr(lines[0]) if lines else "(empty file)"
+        raise ParameterError(f"{path}:1: header must be 'speed_rpm,torque_nm,fuel_power_w', got {got}")
     table: dict[tuple[float, float], float] = {}
+    first_line: dict[tuple[float, float], int] = {}
     for n, line in enumerate(lines[1:], start=2):
         if not line.strip():
             continue
@@ -322,10 +338,14 @@ def load_fuel_map(path: Path) -> tuple[tuple[float, ...], tuple[float, ...], tup
         try:
             s, t, f = (float(p) for p in parts)
         except ValueError:
-            raise ParameterError(f"{path}:{n}: expected three numbers, got {line!r}") from None
+            raise ParameterError(f"{path}:{n}: expected three numbers, got {short_repr(line)}") from None
         if not all(math.isfinite(x) for x in (s, t, f)) or s <= 0 or t < 0 or f < 0:
             raise ParameterError(f"{path}:{n}: values must be finite, speed > 0, torque and fuel >= 0")
+        if (s, t) in table:
+            raise ParameterError(f"{path}:{n}: duplicate grid point speed_rpm={s:g}, torque_nm={t:g} "
+                                 f"(first on line {first_line[(s, t)]})")
         table[(s, t)] = f
+        first_line[(s, t)] = n
     speeds = sorted({k[0] for k in table})
     torques = sorted({k[1] for k in table})
     if len(speeds) < 2 or len(torques) < 2 or len(table) != len(speeds) * len(torques):
@@ -411,7 +431,7 @@ def load_plant_params(path: ParamsPaths = None, *,
     raw = read_yaml(first)
     if not isinstance(raw, dict):
         raise ParameterError(f"{first}: expected a mapping of sections {list(SECTIONS)}")
-    unknown = sorted(set(raw) - set(SECTIONS))
+    unknown = sorted(set(raw) - set(SECTIONS), key=str)
     if unknown:
         raise ParameterError(f"{first}: {unknown[0]}: unknown section (known: {', '.join(SECTIONS)})")
     missing = [s for s in SECTIONS if s not in raw]

@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from mhems.errors import SettingError
+from mhems.errors import SettingError, short_repr
 from mhems.model.plant import State
 from mhems.params import PARAMS_DIR, POWERTRAINS, ParameterError, PlantParams, read_yaml
 
@@ -67,24 +67,26 @@ def load_settings(path: str | os.PathLike | None = None) -> dict[str, Setting]:
         where = f"{path}: {name}"
         if not isinstance(row, dict):
             raise ParameterError(f"{where}: expected a mapping with keys {_KEYS}")
-        unknown = sorted(set(row) - set(_KEYS))
+        unknown = sorted(set(row) - set(_KEYS), key=str)
         if unknown:
             raise ParameterError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(_KEYS)})")
         for k in _KEYS:
             if k not in row:
                 raise ParameterError(f"{where}.{k}: missing key")
         if row["powertrain"] not in POWERTRAINS:
-            raise ParameterError(f"{where}.powertrain: unknown value {row['powertrain']!r}; expected one of {POWERTRAINS}")
+            raise ParameterError(f"{where}.powertrain: unknown value {short_repr(row['powertrain'])}; expected one of {POWERTRAINS}")
         if row["mode_initial"] not in (1, 2, 3) or isinstance(row["mode_initial"], bool):
-            raise ParameterError(f"{where}.mode_initial: must be 1, 2 or 3, got {row['mode_initial']!r}")
+            raise ParameterError(f"{where}.mode_initial: must be 1, 2 or 3, got {short_repr(row['mode_initial'])}")
         if row["powertrain"] == "conventional" and row["mode_initial"] != 3:
             raise ParameterError(f"{where}.mode_initial: the conventional car has mode 3 only")
         f = row["rotor_energy_fraction_initial"]
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f <= 1.0:
-            raise ParameterError(f"{where}.rotor_energy_fraction_initial: must be a number in [0, 1], got {f!r}")
+            raise ParameterError(f"{where}.rotor_energy_fraction_initial: must be a number in [0, 1], got {short_repr(f)}")
         t = row["temp_initial"]
-        if not (t in ("ambient", "operating") or (isinstance(t, (int, float)) and not isinstance(t, bool))):
-            raise ParameterError(f"{where}.temp_initial: 'ambient', 'operating' or degC, got {t!r}")
+        if not (t in ("ambient", "operating") or (isinstance(t, (int, float)) and not isinstance(t, bool)
+                                                   and -273.15 <= t < 1e4)):
+            raise ParameterError(f"{where}.temp_initial: 'ambient', 'operating' or degC (a finite number), "
+                                 f"got {short_repr(t)}")
         out[str(name)] = Setting(str(name), row["powertrain"], int(row["mode_initial"]), float(f), t)
     return out
 

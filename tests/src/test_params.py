@@ -59,7 +59,7 @@ def test_bad_yaml_names_file_and_key(tmp_path, plant_yaml_text, old, new, match)
 
 
 def test_unparsable_and_missing_file(tmp_path):
-    with pytest.raises(ParameterError, match=r"bad\.yaml: not valid YAML"):
+    with pytest.raises(ParameterError, match=r"bad\.yaml:\d+:\d+: not valid YAML"):
         load_plant_params(_write(tmp_path, "vehicle: [unclosed"))
     with pytest.raises(ParameterError, match=r"nope\.yaml: cannot read"):
         load_plant_params(tmp_path / "nope.yaml")
