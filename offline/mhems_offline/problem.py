@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from mhems.cycles import Cycle
+from mhems.cycles import Cycle, check_time_step
 from mhems.errors import ParameterError
 from mhems.model.plant import State
 from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_section, read_yaml
@@ -208,6 +208,7 @@ class DPProblem:
                 raise ProblemError(f"DPProblem.{name}: expected {tp.__name__}, got {type(getattr(self, name)).__name__}")
         if not isinstance(self.with_theta, bool):
             raise ProblemError(f"DPProblem.with_theta: expected bool, got {self.with_theta!r}")
+        check_time_step(self.cycle, self.params)
         p = self.plant
         e, t = self.grids.energy_j, self.grids.temp_c
         e_max = p.flywheel.energy_max_j

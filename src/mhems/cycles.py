@@ -20,12 +20,16 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mhems.errors import CycleError, short_repr
+from mhems.errors import CycleError, ParameterError, short_repr
 from mhems.params import REPO_ROOT
 from mhems.textfiles import read_text_file
+
+if TYPE_CHECKING:
+    from mhems.params import PlantParams
 
 CYCLES_DIR = Path(os.environ.get("MHEMS_CYCLES_DIR", REPO_ROOT / "cycles"))
 HEADER = ("time_s", "speed_kmh")
@@ -136,6 +140,26 @@ def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
     if len(times) < 2:
         raise CycleError(f"{path}: a cycle needs at least 2 samples, got {len(times)}")
     return Cycle(name or path.stem, str(path), np.array(times), np.array(speeds))
+
+
+def check_time_step(cycle: Cycle, params: "PlantParams") -> None:
+    """Check that the plant's time step ``simulation.time_step_s`` is the cycle's sample step.
+
+    The model integrates one cycle step with dt = ``time_step_s``; with another dt the fuel
+    and the energies scale wrongly while the distance (taken from the cycle) stays right.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``simulation.time_step_s``, the parameter file and the cycle.
+    """
+    dt = params.simulation.time_step_s
+    steps = np.diff(cycle.time_s)
+    if steps.size and not np.allclose(steps, dt, rtol=1e-9, atol=0.0):
+        got = f"{steps[0]:g} s" if np.all(steps == steps[0]) else f"{steps.min():g}..{steps.max():g} s"
+        raise ParameterError(
+            f"{params.source or 'plant parameters'}: simulation.time_step_s is {dt:g} s, but cycle "
+            f"{cycle.name!r} ({cycle.path}) is sampled every {got}; they must be equal")
 
 
 def available_cycles() -> list[str]:

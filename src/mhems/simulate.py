@@ -12,7 +12,7 @@ from typing import Callable
 
 import numpy as np
 
-from mhems.cycles import Cycle
+from mhems.cycles import Cycle, check_time_step
 from mhems.model import SIGNALS, State, step
 from mhems.params import PlantParams
 
@@ -80,7 +80,13 @@ def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controlle
     -------
     Trajectory
         Infeasible steps are advanced (clipped) and listed, not hidden.
+
+    Raises
+    ------
+    ParameterError
+        If ``simulation.time_step_s`` is not the cycle's sample step.
     """
+    check_time_step(cycle, params)
     n = cycle.n_steps
     v, a = cycle.step_speed_m_s, cycle.step_accel_m_s2
     e = np.empty(n + 1)

@@ -111,3 +111,14 @@ def test_mode_prev_merge_matches_the_kernel(params, nedc):
         np.testing.assert_array_equal(qa, qb)
     for name in a[3]:
         np.testing.assert_array_equal(a[3][name], b[3][name])
+
+
+def test_problem_refuses_a_time_step_other_than_the_cycle_step(tmp_path, nedc, default_grids):
+    from pathlib import Path
+
+    from mhems.params import DEFAULT_PLANT_FILE, load_plant_params
+
+    bad = tmp_path / "p.yaml"
+    bad.write_text(Path(DEFAULT_PLANT_FILE).read_text().replace("time_step_s: 1.0", "time_step_s: 2.0"))
+    with pytest.raises(ParameterError, match=r"p\.yaml: simulation\.time_step_s is 2 s, but cycle 'nedc\[0:20\]'"):
+        DPProblem(nedc.window(0, 20), get_setting("hybrid-cold"), load_plant_params(bad), default_grids)

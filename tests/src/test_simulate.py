@@ -43,3 +43,32 @@ def test_cli_bad_input_is_one_clear_line(capsys, tmp_path):
     bad.write_text("vehicle: {}\n")
     assert main(["simulate", "--cycle", "nedc", "--powertrain", "hybrid", "--start", "cold", "--params", str(bad)]) == 2
     assert "p.yaml: cvt: missing section" in capsys.readouterr().err
+
+
+def test_time_step_must_equal_the_cycle_step(tmp_path, capsys):
+    """Regression: time_step_s 0.5 with a 1 Hz cycle gave 215.8 g instead of 391.4 g."""
+    from pathlib import Path
+
+    from mhems.cycles import check_time_step, load_cycle
+    from mhems.errors import ParameterError
+    from mhems.params import DEFAULT_PLANT_FILE, load_plant_params
+    from mhems.settings import get_setting
+    from mhems.simulate import simulate
+    from mhems.strategy import RuleBased
+
+    bad = tmp_path / "half.yaml"
+    bad.write_text(Path(DEFAULT_PLANT_FILE).read_text().replace("time_step_s: 1.0", "time_step_s: 0.5"))
+    params = load_plant_params(bad)
+    cycle = load_cycle("nedc")
+    match = r"half\.yaml: simulation\.time_step_s is 0\.5 s, but cycle 'nedc' \(.*nedc\.csv\) is sampled every 1 s"
+    with pytest.raises(ParameterError, match=match):
+        check_time_step(cycle, params)
+    setting = get_setting("conventional-cold")
+    plant = setting.plant(params)
+    with pytest.raises(ParameterError, match=match):
+        simulate(cycle, plant, setting.initial_state(plant), RuleBased(plant))
+    assert main(["simulate", "--cycle", "nedc", "--powertrain", "conventional", "--start", "cold",
+                 "--params", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "simulation.time_step_s" in err and "half.yaml" in err and len(err.strip().splitlines()) == 1
+    check_time_step(cycle, load_plant_params())  # the shipped files agree
