@@ -174,7 +174,6 @@ def test_settings_temperature_must_be_finite(tmp_path: Path) -> None:
 _OTHER_YAML_READS = {
     "ros2_ws/src/mhems_ros/mhems_ros/cli.py": "a --param value typed on the command line, not a file",
     "ros2_ws/src/mhems_ros/mhems_ros/bag_player_node.py": "the QoS YAML of a bag channel",
-    "src/mhems/bag/reader.py": "the QoS YAML of a bag channel, in recover (next commit)",
 }
 
 

@@ -7,6 +7,9 @@
 >>> for log_ns, pub_ns, msg in read_messages("run.mcap", "/mhems/state"):
 ...     print(msg.step, msg.fuel_total_g)
 
+Every chunk read is checked (size, decompression, CRC): a corrupt one is a
+:class:`CorruptChunkError` naming it; :func:`recover` keeps the good ones.
+
 ``mhems bag info|export|plot|play|recover`` is :func:`mhems.bag.cli.main`.
 """
 
@@ -15,23 +18,26 @@ from __future__ import annotations
 from mhems.bag.errors import BagError, BagWriteError, SchemaNotFoundError
 from mhems.bag.reader import (
     BagMessage,
-    RecoveryReport,
     iter_messages,
     read_messages,
     read_metadata,
     read_summary,
-    recover,
 )
+from mhems.bag.recover import RecoveryReport, recover
+from mhems.bag.verify import BadRecord, CorruptChunkError, VerifyReport, verify_bag
 from mhems.bag.schema import schema_text
 from mhems.bag.writer import BagWriter, available_compressions, qos_profile_dict
 
 __all__ = [
+    "BadRecord",
     "BagError",
     "BagMessage",
     "BagWriteError",
     "BagWriter",
+    "CorruptChunkError",
     "RecoveryReport",
     "SchemaNotFoundError",
+    "VerifyReport",
     "available_compressions",
     "iter_messages",
     "qos_profile_dict",
@@ -40,4 +46,5 @@ __all__ = [
     "read_summary",
     "recover",
     "schema_text",
+    "verify_bag",
 ]

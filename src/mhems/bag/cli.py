@@ -56,7 +56,7 @@ def build_parser(prog: str = "mhems bag") -> argparse.ArgumentParser:
         p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the player (default: the environment's)")
         p.add_argument("--timeout", type=float, default=10.0, help="wait this long for the player [s]")
 
-    p = sub.add_parser("recover", help="salvage the complete chunks of a truncated bag")
+    p = sub.add_parser("recover", help="salvage the good chunks of a truncated or damaged bag")
     p.add_argument("file", type=Path)
     p.add_argument("--out", type=Path, help="repaired file (default FILE.recovered.mcap)")
     return parser
@@ -81,10 +81,12 @@ def player_command(file: Path, rate: float, loop: bool, topics: Sequence[str] | 
 
 def _play(args: argparse.Namespace) -> int:
     from mhems.bag.reader import topics_and_types
+    from mhems.bag.verify import verify_bag
 
     if args.rate <= 0:
         raise BagError(f"--rate must be > 0, got {args.rate}")
     available = topics_and_types(args.file)  # checks the file before starting ROS
+    verify_bag(args.file)  # every chunk, so a bad one stops us before anything is published
     if args.topics:
         missing = [t for t in args.topics if t not in available]
         if missing:
@@ -153,15 +155,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.command in ("pause", "resume"):
             return _set_paused(args)
         elif args.command == "recover":
-            from mhems.bag.reader import recover
+            from mhems.bag.recover import recover
 
             out = args.out or _default_recovered(args.file)
             report = recover(args.file, out)
             state = "file was complete" if report.complete else f"stopped at: {report.reason}"
+            dropped = report.describe_dropped()
             print(
-                f"recovered {report.messages} messages ({report.chunks} chunks, "
-                f"{report.dropped_bytes} bytes dropped; {state}) to {out}"
+                f"recovered {report.messages} messages ({report.chunks} good chunks, "
+                f"{len(report.dropped)} bad record{'' if len(report.dropped) == 1 else 's'} dropped, "
+                f"{report.dropped_bytes} bytes not used; {state}) to {out}"
             )
+            for line in dropped:
+                print(f"  dropped {line}")
     except BagError as exc:
         print(f"mhems bag {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_ERROR

@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from mhems.atomic import atomic_open
 from mhems.bag.errors import BagError
 from mhems.bag.reader import iter_messages
 
@@ -36,18 +37,22 @@ def flatten(msg: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
 def export_csv(path: str | os.PathLike[str], topic: str, out: str | os.PathLike[str]) -> int:
     """Write ``topic`` of the bag at ``path`` to the CSV file ``out``; returns the row count.
 
-    Booleans are written as 0/1, floats with ``repr`` precision (round-trip exact).
+    Booleans are written as 0/1, floats with ``repr`` precision (round-trip exact). The
+    file appears only when every message was read: on an error ``out`` is left as it was.
 
     Raises
     ------
     BagError
-        If the bag cannot be read, the topic is not in it or ``out`` cannot be written.
+        If the bag cannot be read (a corrupt chunk: :class:`~mhems.bag.verify.CorruptChunkError`),
+        the topic is not in it or ``out`` cannot be written.
     """
     out = Path(out)
     messages = iter_messages(path, [topic])
     rows = 0
     try:
-        with out.open("w", newline="", encoding="utf-8") as f:
+        # to a temporary file renamed at the end: a bad message half-way leaves an
+        # existing ``out`` as it was
+        with atomic_open(out, "w", newline="", encoding="utf-8") as f:
             writer = csv.writer(f)
             header: list[str] | None = None
             for m in messages:
@@ -66,5 +71,5 @@ def export_csv(path: str | os.PathLike[str], topic: str, out: str | os.PathLike[
             if header is None:
                 writer.writerow(["log_time_s", "publish_time_s"])
     except OSError as exc:
-        raise BagError(f"{out}: cannot write CSV: {exc.strerror}") from None
+        raise BagError(f"{out}: cannot write CSV: {exc.strerror or exc}") from None
     return rows

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from mhems.bag.reader import iter_messages, read_metadata, read_summary
+from mhems.bag.verify import verify_bag
 
 __all__ = ["POLICY_EVENTS_TOPIC", "bag_info", "format_info"]
 
@@ -26,15 +27,18 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         ``encoding``, ``size_bytes``), ``metadata`` (name -> {key: value}; the long
         ``rosbag2`` YAML is left out) and ``policy_swaps`` (one per PolicyEvent:
         ``log_time_s`` since the bag start, ``step``, ``path``, ``policy_sha256``,
-        ``accepted``, ``reason``).
+        ``accepted``, ``reason``) and ``verified`` (chunks checked: every one is read,
+        decompressed and CRC-checked).
 
     Raises
     ------
     BagError
-        If the file cannot be read.
+        If the file cannot be read; :class:`~mhems.bag.verify.CorruptChunkError` for a bad
+        chunk.
     """
     path = Path(path)
     summary = read_summary(path)
+    verified = verify_bag(path)
     duration_s = max(0, summary.end_ns - summary.start_ns) / 1e9 if summary.message_count else 0.0
     topics = []
     for name, t in summary.topics.items():
@@ -85,6 +89,7 @@ def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:
         ],
         "metadata": metadata,
         "policy_swaps": swaps,
+        "verified": {"chunks": verified.chunks, "messages": verified.messages, "crc_ok": verified.ok},
     }
 
 
@@ -96,6 +101,7 @@ def format_info(info: dict[str, Any]) -> str:
         f"duration:    {info['duration_s']:.3f} s",
         f"messages:    {info['message_count']} in {info['chunk_count']} chunks "
         f"({', '.join(info['compression']) or 'none'})",
+        f"verified:    {info['verified']['chunks']} chunks read, sizes and CRCs ok",
         "topics:",
     ]
     width = max((len(t["topic"]) for t in info["topics"]), default=0)

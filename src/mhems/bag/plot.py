@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mhems.atomic import atomic_path
 from mhems.bag.errors import BagError
 from mhems.bag.reader import iter_messages
 
@@ -33,8 +34,9 @@ def plot_run(path: str | os.PathLike[str], out: str | os.PathLike[str], topic: s
     Raises
     ------
     BagError
-        If the bag cannot be read, the topic is missing or empty, or ``out`` cannot be
-        written.
+        If the bag cannot be read (a corrupt chunk included), the topic is missing, empty
+        or not a PlantState, or ``out`` cannot be written (an existing ``out`` is then left
+        as it was).
     """
     import matplotlib
 
@@ -42,7 +44,13 @@ def plot_run(path: str | os.PathLike[str], out: str | os.PathLike[str], topic: s
     import matplotlib.pyplot as plt
 
     names = ["time_s"] + [p[0] for p in _PANELS]
-    rows = [[float(getattr(m.msg, n)) for n in names] for m in iter_messages(path, [topic])]
+    rows = []
+    for m in iter_messages(path, [topic]):
+        try:
+            rows.append([float(getattr(m.msg, n)) for n in names])
+        except (AttributeError, TypeError, ValueError) as exc:
+            raise BagError(f"{path}: topic {topic} ({m.type_name or 'no schema'}) is not a PlantState: "
+                           f"{type(exc).__name__}: {str(exc)[:120]}") from None
     if not rows:
         raise BagError(f"{path}: topic {topic} has no messages to plot")
     data = np.asarray(rows)
@@ -65,9 +73,10 @@ def plot_run(path: str | os.PathLike[str], out: str | os.PathLike[str], topic: s
     axes[-1].set_xlabel("sim time [s]")
     axes[0].set_title(f"{Path(path).name}: {topic} ({len(rows)} messages)")
     try:
-        fig.savefig(out, dpi=110)
+        with atomic_path(out) as tmp:  # an existing PNG survives a failed write
+            fig.savefig(tmp, dpi=110, format="png")  # the temporary name does not end in .png
     except OSError as exc:
-        raise BagError(f"{out}: cannot write PNG: {exc.strerror}") from None
+        raise BagError(f"{out}: cannot write PNG: {exc.strerror or exc}") from None
     finally:
         plt.close(fig)
     return len(rows)

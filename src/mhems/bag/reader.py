@@ -1,5 +1,9 @@
-"""Read MCAP bags: decoded messages (``mcap`` + ``mcap_ros2``), metadata, summary, and
-:func:`recover` for files truncated by a crash.
+"""Read MCAP bags: decoded messages (``mcap`` + ``mcap_ros2``), metadata and summary.
+
+Every chunk read is checked (bounds, capped decompression, size, CRC) by
+:mod:`mhems.bag.verify`; a bad one is a :class:`~mhems.bag.verify.CorruptChunkError`
+naming the chunk and its file offset, never garbage data. :func:`mhems.bag.recover.recover`
+salvages the good chunks of a damaged or truncated file.
 
 Times are ns since the Unix epoch: ``log_time`` = when the recorder received the message,
 ``publish_time`` = when the publisher sent it (the DDS source timestamp).
@@ -8,42 +12,43 @@ Times are ns since the Unix epoch: ``log_time`` = when the recorder received the
 from __future__ import annotations
 
 import contextlib
+import heapq
 import io
 import os
 import struct
-from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import yaml
-
-from mcap.exceptions import EndOfFile, McapError
-from mcap.reader import SeekingReader, make_reader
-from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Message, Schema
 from mcap.summary import Summary
 from mcap_ros2.decoder import DecoderFactory
 
 from mhems.bag.errors import BagError
+from mhems.bag.schema import KNOWN_TOPIC_TYPES, expected_fields, field_names
+from mhems.bag.verify import ScanState, read_chunk, scan, summary_crc_problem
 
 __all__ = [
     "BagMessage",
-    "RecoveryReport",
+    "BagSummary",
+    "chunk_offsets",
     "iter_messages",
     "open_bag",
     "read_messages",
     "read_metadata",
     "read_summary",
-    "recover",
-    "scan",
     "topics_and_types",
 ]
 
-MAGIC = b"\x89MCAP0\r\n"
-_OP_HEADER, _OP_FOOTER, _OP_CHUNK, _OP_DATA_END = 0x01, 0x02, 0x06, 0x0F
-# errors the mcap readers raise on corrupt input (besides McapError)
-_CORRUPT = (McapError, struct.error, EOFError, ValueError, KeyError, IndexError, UnicodeDecodeError)
+# errors the mcap readers raise on corrupt input (besides McapError); OSError: a seek
+# before the start (a file shorter than a footer) or past the end
+_CORRUPT = (McapError, struct.error, EOFError, ValueError, KeyError, IndexError, UnicodeDecodeError,
+            OverflowError, OSError)
+# smallest valid MCAP: magic, header record (9 + 8), footer record (9 + 20), magic
+_MIN_SIZE = 8 + 17 + 29 + 8
 
 
 @dataclass(frozen=True)
@@ -63,7 +68,7 @@ def _check_file(path: Path) -> None:
         raise BagError(f"{path}: no such file")
     if path.is_dir():
         raise BagError(f"{path}: is a directory, expected an .mcap file")
-    if path.stat().st_size < 2 * len(MAGIC):
+    if path.stat().st_size < _MIN_SIZE:
         raise BagError(f"{path}: not an MCAP file (too short: {path.stat().st_size} bytes)")
 
 
@@ -71,7 +76,10 @@ def _check_file(path: Path) -> None:
 def open_bag(path: str | os.PathLike[str], *, decode: bool = True) -> Iterator[SeekingReader]:
     """Open an MCAP file with the ``mcap`` seeking reader (with the ROS 2 decoder).
 
-    The summary is read at once so that a truncated file fails here, with a hint.
+    The summary is read, and its CRC checked, at once so that a truncated or damaged file
+    fails here, with a hint. No record may claim more bytes than the file has (a corrupt length is an error, not an
+    allocation). Read messages with :func:`iter_messages`, which checks every chunk; the
+    reader's own ``iter_messages`` does not.
 
     Raises
     ------
@@ -85,19 +93,32 @@ def open_bag(path: str | os.PathLike[str], *, decode: bool = True) -> Iterator[S
     except OSError as exc:
         raise BagError(f"{path}: cannot open: {exc.strerror}") from None
     with stream:
+        size = os.fstat(stream.fileno()).st_size
         try:
-            reader = make_reader(stream, decoder_factories=[DecoderFactory()] if decode else ())
+            reader = SeekingReader(stream, decoder_factories=[DecoderFactory()] if decode else (),
+                                   record_size_limit=size)
         except _CORRUPT as exc:
             raise BagError(f"{path}: not an MCAP file ({exc})") from None
-        assert isinstance(reader, SeekingReader)
         try:
             reader.get_summary()
+            problem = summary_crc_problem(stream, size)
         except _CORRUPT:
+            problem = "no valid footer/summary; was the recorder killed?"
+        if problem is not None:
             raise BagError(
-                f"{path}: truncated or corrupt MCAP file (no valid footer/summary; was the "
-                f"recorder killed?). Run `mhems bag recover {path}` to salvage the complete chunks"
-            ) from None
+                f"{path}: truncated or corrupt MCAP file ({problem}). Run `mhems bag recover {path}` "
+                f"to salvage the good chunks"
+            )
         yield reader
+
+
+def chunk_offsets(reader: SeekingReader) -> list[int] | None:
+    """File offsets of the chunk records listed in the summary, in file order (chunk
+    ``i`` of every message is the ``i``-th of these); None without a summary or index."""
+    summary = reader.get_summary()
+    if summary is None or not summary.chunk_indexes:
+        return None
+    return sorted(c.chunk_start_offset for c in summary.chunk_indexes)
 
 
 def _summary(reader: SeekingReader, path: Path) -> Summary:
@@ -105,11 +126,11 @@ def _summary(reader: SeekingReader, path: Path) -> Summary:
     if summary is None:
         # a valid file written without a summary: build the parts we use by scanning
         summary = Summary()
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            if schema is not None:
-                summary.schemas[schema.id] = schema
-            summary.channels[channel.id] = channel
-        del message
+        for record in scan(path, ScanState(), strict=True):
+            if isinstance(record, Schema):
+                summary.schemas.setdefault(record.id, record)
+            elif isinstance(record, Channel):
+                summary.channels.setdefault(record.id, record)
     return summary
 
 
@@ -147,12 +168,19 @@ def iter_messages(
     """Messages of the bag in log-time order, optionally only of some topics.
 
     The file is checked (and the topics validated) when this is called, not when the
-    iterator is first advanced.
+    iterator is first advanced. Each chunk is checked when it is read: the iterator
+    raises at the first bad one, before yielding any of its messages.
+
+    With ``decode``, the schema of each mhems topic (``/mhems/state``, ...) must be our
+    type with our fields (:data:`~mhems.bag.schema.KNOWN_TOPIC_TYPES`).
 
     Raises
     ------
     BagError
-        If the file cannot be read or a topic is not in the bag.
+        If the file cannot be read, a topic is not in the bag, or a schema of an mhems
+        topic is foreign.
+    CorruptChunkError
+        At a bad chunk (a BagError too), naming the chunk and its offset.
     """
     path = Path(path)
     available = topics_and_types(path)
@@ -160,35 +188,146 @@ def iter_messages(
     return _iter_messages(path, wanted, decode)
 
 
-def _iter_messages(path: Path, wanted: list[str] | None, decode: bool) -> Iterator[BagMessage]:
-    with open_bag(path, decode=decode) as reader:
+def _check_schema(path: Path, channel: Channel, schema: Schema | None) -> None:
+    """Refuse a foreign schema on an mhems topic before anything decodes it."""
+    expected = KNOWN_TOPIC_TYPES.get(channel.topic)
+    if expected is None:
+        return
+    name = schema.name if schema is not None else "(no schema)"
+    if name != expected:
+        raise BagError(f"{path}: topic {channel.topic} has type {name[:100]}, expected {expected}")
+    want = expected_fields(expected)
+    if want is None:  # our definition is not installed: nothing to compare with
+        return
+    got = set(field_names(schema.data.decode("utf-8", "replace")))
+    missing = [f for f in want if f not in got]
+    if missing:
+        raise BagError(f"{path}: topic {channel.topic}: the recorded {name} schema lacks field(s) "
+                       f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''} (recorded with "
+                       f"another definition)")
+
+
+class _Decoders:
+    """One mcap_ros2 decoder per channel, created (and its schema checked) on first use."""
+
+    def __init__(self, path: Path, summary: Summary) -> None:
+        self.path = path
+        self.summary = summary
+        self.factory = DecoderFactory()
+        self.cache: dict[int, Callable[[bytes], Any]] = {}
+
+    def __call__(self, channel: Channel, schema: Schema | None, message: Message, where: str) -> Any:
+        decoder = self.cache.get(channel.id)
+        if decoder is None:
+            _check_schema(self.path, channel, schema)
+            try:
+                # the vendored rosidl parser prints its own line to stderr before raising
+                with contextlib.redirect_stderr(io.StringIO()):
+                    decoder = self.factory.decoder_for(channel.message_encoding, schema)
+            except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises many types on a bad schema
+                raise BagError(f"{self.path}: topic {channel.topic}: cannot use the recorded schema "
+                               f"{schema.name if schema else ''} ({type(exc).__name__}: {str(exc)[:200]})") from None
+            if decoder is None:
+                raise BagError(f"{self.path}: topic {channel.topic}: no decoder for message encoding "
+                               f"{channel.message_encoding[:40]!r}")
+            self.cache[channel.id] = decoder
         try:
-            if decode:
-                for schema, channel, message, decoded in reader.iter_decoded_messages(topics=wanted):
-                    yield BagMessage(
-                        channel.topic, schema.name if schema else "", message.log_time,
-                        message.publish_time, message.data, decoded,
-                    )
-            else:
-                for schema, channel, message in reader.iter_messages(topics=wanted):
-                    yield BagMessage(
-                        channel.topic, schema.name if schema else "", message.log_time,
-                        message.publish_time, message.data, None,
-                    )
-        except _CORRUPT as exc:
-            raise BagError(f"{path}: corrupt message data ({exc})") from None
+            return decoder(message.data)
+        except Exception as exc:  # noqa: BLE001 - a CDR decoder fed bad bytes raises anything
+            raise BagError(f"{self.path}: {where}: a {channel.topic} message does not decode "
+                           f"({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def _iter_messages(path: Path, wanted: list[str] | None, decode: bool) -> Iterator[BagMessage]:
+    with open_bag(path, decode=False) as reader:
+        summary = _summary(reader, path)
+        offsets = chunk_offsets(reader)
+    decoders = _Decoders(path, summary) if decode else None
+    if offsets is None:
+        yield from _iter_scanned(path, summary, wanted, decoders)
+        return
+    yield from _iter_indexed(path, summary, offsets, wanted, decoders)
+
+
+def _message(channel: Channel, schema: Schema | None, message: Message, decoders: _Decoders | None,
+             where: str) -> BagMessage:
+    decoded = decoders(channel, schema, message, where) if decoders is not None else None
+    return BagMessage(channel.topic, schema.name if schema else "", message.log_time, message.publish_time,
+                      message.data, decoded)
+
+
+def _iter_indexed(path: Path, summary: Summary, offsets: list[int], wanted: list[str] | None,
+                  decoders: _Decoders | None) -> Iterator[BagMessage]:
+    """Messages of the chunks in the summary, merged in log-time order (ties: file order)."""
+    wanted_set = set(wanted) if wanted is not None else None
+    number = {off: i for i, off in enumerate(offsets)}
+    heap: list[tuple] = []
+    for ci in summary.chunk_indexes:
+        if wanted_set is not None and ci.message_index_offsets:
+            topics = {summary.channels[c].topic if c in summary.channels else None
+                      for c in ci.message_index_offsets}
+            if None not in topics and not topics & wanted_set:
+                continue  # no message of the wanted topics in this chunk
+        heap.append((ci.message_start_time, ci.chunk_start_offset, -1, None))
+    heapq.heapify(heap)
+    size = path.stat().st_size
+    with path.open("rb") as stream:
+        while heap:
+            _t, offset, pos, item = heapq.heappop(heap)
+            if item is not None:
+                channel, schema, message, where = item
+                yield _message(channel, schema, message, decoders, where)
+                continue
+            index = number[offset]
+            where = f"chunk {index} at offset {offset}"
+            _chunk, records = read_chunk(stream, offset, size, index, path)
+            k = 0
+            for record in records:
+                if not isinstance(record, Message):
+                    continue
+                channel = summary.channels.get(record.channel_id)
+                if channel is None:
+                    raise BagError(f"{path}: {where}: message of channel {record.channel_id}, which the "
+                                   f"summary does not list")
+                if wanted_set is not None and channel.topic not in wanted_set:
+                    continue
+                schema = summary.schemas.get(channel.schema_id) if channel.schema_id else None
+                heapq.heappush(heap, (record.log_time, offset, k, (channel, schema, record, where)))
+                k += 1
+
+
+def _iter_scanned(path: Path, summary: Summary, wanted: list[str] | None,
+                  decoders: _Decoders | None) -> Iterator[BagMessage]:
+    """Messages of a file without chunk index, in file order (every record checked)."""
+    wanted_set = set(wanted) if wanted is not None else None
+    channels = dict(summary.channels)
+    schemas = dict(summary.schemas)
+    for record in scan(path, ScanState(), strict=True):
+        if isinstance(record, Schema):
+            schemas.setdefault(record.id, record)
+        elif isinstance(record, Channel):
+            channels.setdefault(record.id, record)
+        elif isinstance(record, Message):
+            channel = channels.get(record.channel_id)
+            if channel is None:
+                raise BagError(f"{path}: message of channel {record.channel_id} before its channel record")
+            if wanted_set is not None and channel.topic not in wanted_set:
+                continue
+            schema = schemas.get(channel.schema_id) if channel.schema_id else None
+            yield _message(channel, schema, record, decoders, "message")
 
 
 def read_messages(path: str | os.PathLike[str], topic: str) -> Iterator[tuple[int, int, Any]]:
     """``(log_time_ns, publish_time_ns, decoded_msg)`` of one topic, in log-time order.
 
     Decoded messages are ``mcap_ros2`` objects: attribute access by field name
-    (``msg.speed_m_s``, ``msg.header.stamp.sec``).
+    (``msg.speed_m_s``, ``msg.header.stamp.sec``). Chunks are checked as they are read.
 
     Raises
     ------
     BagError
-        If the file cannot be read or the topic is not in it.
+        If the file cannot be read, the topic is not in it, its schema is foreign (an
+        mhems topic), or a chunk is corrupt (:class:`CorruptChunkError`).
     """
     messages = iter_messages(path, [topic], decode=True)
     return ((m.log_time_ns, m.publish_time_ns, m.msg) for m in messages)
@@ -229,6 +368,9 @@ class BagSummary:
 def read_summary(path: str | os.PathLike[str]) -> BagSummary:
     """Header, statistics, channels and schemas of a bag.
 
+    Only the summary section is read: chunks are not (see
+    :func:`mhems.bag.verify.verify_bag`).
+
     Raises
     ------
     BagError
@@ -240,18 +382,21 @@ def read_summary(path: str | os.PathLike[str]) -> BagSummary:
             header = reader.get_header()
             summary = _summary(reader, path)
             stats = summary.statistics
-            if stats is None:
-                counts: dict[int, int] = {}
-                times = []
-                for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                    counts[channel.id] = counts.get(channel.id, 0) + 1
-                    times.append(message.log_time)
-                n, start, end = sum(counts.values()), min(times, default=0), max(times, default=0)
-            else:
-                counts = dict(stats.channel_message_counts)
-                n, start, end = stats.message_count, stats.message_start_time, stats.message_end_time
+            offsets = chunk_offsets(reader)
         except _CORRUPT as exc:
             raise BagError(f"{path}: corrupt MCAP file ({exc})") from None
+    if stats is None:
+        counts: dict[int, int] = {}
+        start, end = None, 0
+        for m in iter_messages(path, decode=False):
+            ch = next((c.id for c in summary.channels.values() if c.topic == m.topic), -1)
+            counts[ch] = counts.get(ch, 0) + 1
+            start = m.log_time_ns if start is None else min(start, m.log_time_ns)
+            end = max(end, m.log_time_ns)
+        n, start = sum(counts.values()), start or 0
+    else:
+        counts = dict(stats.channel_message_counts)
+        n, start, end = stats.message_count, stats.message_start_time, stats.message_end_time
     topics = {}
     for ch in sorted(summary.channels.values(), key=lambda c: c.topic):
         schema = summary.schemas.get(ch.schema_id)
@@ -266,6 +411,7 @@ def read_summary(path: str | os.PathLike[str]) -> BagSummary:
         s.name: {"encoding": s.encoding, "size_bytes": len(s.data), "text": s.data.decode("utf-8", "replace")}
         for s in sorted(summary.schemas.values(), key=lambda s: s.name)
     }
+    chunk_indexes = summary.chunk_indexes
     return BagSummary(
         path=path,
         profile=header.profile,
@@ -273,214 +419,9 @@ def read_summary(path: str | os.PathLike[str]) -> BagSummary:
         message_count=n,
         start_ns=start,
         end_ns=end,
-        chunk_count=len(summary.chunk_indexes),
-        compression=sorted({c.compression or "none" for c in summary.chunk_indexes}),
+        chunk_count=len(offsets or ()),
+        compression=sorted({c.compression or "none" for c in chunk_indexes}),
         topics=topics,
         schemas=schemas,
     )
 
-
-# --- sequential scan and recovery --------------------------------------------------
-@dataclass
-class RecoveryReport:
-    """What :func:`recover` found in (and salvaged from) a possibly truncated file."""
-
-    path: Path
-    out: Path | None
-    complete: bool  # the file ended with a valid footer (nothing to recover)
-    messages: int  # messages salvaged
-    chunks: int  # complete chunks read
-    valid_bytes: int  # bytes up to the end of the last complete record
-    dropped_bytes: int  # bytes after it (the incomplete record, e.g. a half-written chunk)
-    reason: str  # why the scan stopped
-    topics: dict[str, int] = field(default_factory=dict)  # messages salvaged per topic
-    start_ns: int = 0
-    end_ns: int = 0
-
-
-@dataclass
-class _ScanState:
-    complete: bool = False
-    chunks: int = 0
-    valid_bytes: int = 0
-    reason: str = ""
-
-
-def _records_of(blob: bytes) -> list[Any]:
-    """Records of one raw record (opcode + length + body); a chunk is decompressed, its
-    CRC checked and broken up into its records."""
-    out = []
-    try:
-        for record in StreamReader(io.BytesIO(blob), skip_magic=True, validate_crcs=True).records:
-            out.append(record)
-    except EndOfFile:
-        pass  # the end of this one record
-    return out
-
-
-def scan(path: str | os.PathLike[str], state: _ScanState | None = None) -> Iterator[Any]:
-    """Read the records of an MCAP file one by one, stopping at the first incomplete or
-    corrupt one (a crash leaves at most one, at the end). Chunks are decompressed, CRC
-    checked and broken up into their records; summary-section records are not yielded.
-
-    ``state`` (optional) is filled in with how far the scan got.
-
-    Raises
-    ------
-    BagError
-        If the file is missing or does not start with the MCAP magic and a Header.
-    """
-    path = Path(path)
-    state = state if state is not None else _ScanState()
-    if not path.exists():
-        raise BagError(f"{path}: no such file")
-    size = path.stat().st_size
-    with path.open("rb") as stream:
-        if stream.read(len(MAGIC)) != MAGIC:
-            raise BagError(f"{path}: not an MCAP file (bad magic)")
-        pos = len(MAGIC)
-        state.valid_bytes = pos
-        first = True
-        while True:
-            head = stream.read(9)
-            if len(head) < 9:
-                state.reason = "end of file inside a record header" if head else "end of file"
-                return
-            opcode, length = struct.unpack("<BQ", head)
-            if first and opcode != _OP_HEADER:
-                raise BagError(f"{path}: not an MCAP file (first record is not a Header)")
-            first = False
-            if pos + 9 + length > size:
-                state.reason = (
-                    f"incomplete record (opcode 0x{opcode:02x}, {length} bytes) at offset {pos}: "
-                    f"file ends {size - pos - 9} bytes into it"
-                )
-                return
-            body = stream.read(length)
-            try:
-                records = _records_of(head + body)
-            except Exception as exc:  # noqa: BLE001 - any decode failure ends the salvage
-                state.reason = f"corrupt record (opcode 0x{opcode:02x}) at offset {pos}: {exc}"
-                return
-            pos += 9 + length
-            state.valid_bytes = pos
-            if opcode == _OP_CHUNK:
-                state.chunks += 1
-            for record in records:
-                if isinstance(record, (DataEnd, Footer)):
-                    continue
-                yield record
-            if opcode == _OP_DATA_END:
-                # the summary section follows; the footer tells us the file is whole
-                tail = stream.read()
-                state.complete = tail.endswith(MAGIC) and len(tail) >= 37
-                state.valid_bytes = size if state.complete else pos
-                state.reason = "complete file" if state.complete else "data end without footer"
-                return
-
-
-def recover(
-    path: str | os.PathLike[str],
-    out: str | os.PathLike[str] | None = None,
-    *,
-    compression: str | None = None,
-    chunk_size_bytes: int | None = None,
-) -> RecoveryReport:
-    """Salvage every complete record of an MCAP file truncated by a crash (SIGKILL).
-
-    Reads the file sequentially (:func:`scan`); what was written before the first
-    incomplete record -- all finished chunks, schemas, channels, metadata -- is kept.
-    With ``out``, a clean, indexed file with a summary (and a fresh ``rosbag2`` metadata
-    record) is written there.
-
-    Parameters
-    ----------
-    path
-        The (possibly truncated) MCAP file.
-    out
-        Where to write the repaired file (must differ from ``path``); None only reports.
-    compression, chunk_size_bytes
-        For the repaired file (defaults: those of :class:`~mhems.bag.writer.BagWriter`).
-
-    Returns
-    -------
-    RecoveryReport
-
-    Raises
-    ------
-    BagError
-        If the file is missing or not MCAP, or ``out`` is ``path``.
-    """
-    from mhems.bag.writer import DEFAULT_CHUNK_SIZE_BYTES, BagWriter
-
-    path = Path(path)
-    out_path = Path(out) if out is not None else None
-    if out_path is not None and out_path.resolve() == path.resolve():
-        raise BagError(f"{path}: recover needs another output file than its input")
-    state = _ScanState()
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    writer: BagWriter | None = None
-    out_channel: dict[int, int] = {}
-    counts: dict[str, int] = {}
-    start_ns, end_ns = None, 0
-    run_metadata: list[Metadata] = []
-    try:
-        for record in scan(path, state):
-            if isinstance(record, Header) and out_path is not None and writer is None:
-                writer = BagWriter(
-                    out_path,
-                    compression=compression,
-                    chunk_size_bytes=chunk_size_bytes or DEFAULT_CHUNK_SIZE_BYTES,
-                )
-            elif isinstance(record, Schema):
-                schemas.setdefault(record.id, record)
-            elif isinstance(record, Channel):
-                channels.setdefault(record.id, record)
-            elif isinstance(record, Metadata):
-                if record.name != "rosbag2":
-                    run_metadata.append(record)
-                    if writer is not None:
-                        writer.add_metadata(record.name, record.metadata)
-            elif isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is None:
-                    continue  # its channel record was lost: cannot be interpreted
-                counts[channel.topic] = counts.get(channel.topic, 0) + 1
-                start_ns = record.log_time if start_ns is None else min(start_ns, record.log_time)
-                end_ns = max(end_ns, record.log_time)
-                schema = schemas.get(channel.schema_id)
-                if writer is not None and schema is not None:
-                    if record.channel_id not in out_channel:
-                        qos_text = channel.metadata.get("offered_qos_profiles", "")
-                        try:
-                            qos = yaml.safe_load(qos_text) if qos_text else []
-                        except yaml.YAMLError:
-                            qos = []
-                        out_channel[record.channel_id] = writer.add_topic(
-                            channel.topic,
-                            schema.name,
-                            schema=schema.data.decode("utf-8"),
-                            qos_profiles=qos if isinstance(qos, list) else [],
-                            type_hash=channel.metadata.get("topic_type_hash", ""),
-                        )
-                    writer.write(
-                        out_channel[record.channel_id], record.data, record.log_time, record.publish_time
-                    )
-    finally:
-        if writer is not None:
-            writer.close()
-    size = path.stat().st_size
-    return RecoveryReport(
-        path=path,
-        out=out_path,
-        complete=state.complete,
-        messages=sum(counts.values()),
-        chunks=state.chunks,
-        valid_bytes=state.valid_bytes,
-        dropped_bytes=size - state.valid_bytes,
-        reason=state.reason,
-        topics=counts,
-        start_ns=start_ns or 0,
-        end_ns=end_ns,
-    )

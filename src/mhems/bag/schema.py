@@ -26,9 +26,12 @@ from pathlib import Path
 from mhems.bag.errors import SchemaNotFoundError
 
 __all__ = [
+    "KNOWN_TOPIC_TYPES",
     "PRIMITIVE_TYPES",
     "SCHEMA_ENCODING",
     "SEPARATOR",
+    "expected_fields",
+    "field_names",
     "find_msg_file",
     "msg_dependencies",
     "normalize_type",
@@ -38,6 +41,18 @@ __all__ = [
 
 SCHEMA_ENCODING = "ros2msg"
 SEPARATOR = "=" * 80
+
+#: The type every mhems topic carries. A bag whose schema on one of these topics is
+#: another type (or lacks fields of ours) is refused when its messages are decoded,
+#: instead of failing later with an AttributeError in a consumer.
+KNOWN_TOPIC_TYPES: dict[str, str] = {
+    "/mhems/reference": "mhems_interfaces/msg/DriveReference",
+    "/mhems/state": "mhems_interfaces/msg/PlantState",
+    "/mhems/command": "mhems_interfaces/msg/EmsCommand",
+    "/mhems/stats": "mhems_interfaces/msg/EmulationStats",
+    "/mhems/policy_events": "mhems_interfaces/msg/PolicyEvent",
+    "/clock": "rosgraph_msgs/msg/Clock",
+}
 
 PRIMITIVE_TYPES = frozenset(
     {
@@ -230,3 +245,30 @@ def schema_text(type_name: str) -> str:
     for dep in msg_dependencies(root):
         parts.append(f"\n{SEPARATOR}\nMSG: {dep}\n{_definition(dep)}")
     return "".join(parts)
+
+
+def field_names(text: str) -> list[str]:
+    """Names of the top-level fields of a ``.msg`` or ``ros2msg`` schema text (the part
+    before the first ``MSG:`` separator; constants left out)."""
+    names = []
+    for line in text.split(SEPARATOR, 1)[0].splitlines():
+        code = line.split("#", 1)[0].strip()
+        if not code:
+            continue
+        match = _FIELD_RE.match(code)
+        if not match:
+            continue
+        rest = match.group(4).split()
+        if not rest or "=" in rest[0] or (len(rest) > 1 and rest[1].startswith("=")):
+            continue  # a constant: NAME=VALUE or NAME = VALUE
+        names.append(rest[0])
+    return names
+
+
+@functools.lru_cache(maxsize=None)
+def expected_fields(type_name: str) -> tuple[str, ...] | None:
+    """Top-level field names of our definition of ``type_name``; None if none is found."""
+    try:
+        return tuple(field_names(_definition(normalize_type(type_name))))
+    except SchemaNotFoundError:
+        return None

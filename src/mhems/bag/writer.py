@@ -28,6 +28,7 @@ from typing import Any
 import yaml
 from mcap.writer import CompressionType, Writer
 
+from mhems.atomic import AtomicPath
 from mhems.bag.errors import BagError, BagWriteError
 from mhems.bag.schema import SCHEMA_ENCODING, normalize_type, schema_text
 
@@ -255,6 +256,11 @@ class BagWriter:
         Run configuration (str -> str), stored at once as the ``mhems_run`` Metadata record.
     fsync
         ``os.fsync`` after each chunk too (survives power loss; slower).
+    atomic
+        Write to a temporary file beside ``path`` and rename it to ``path`` in
+        :meth:`close` (on an exception inside ``with``, or :meth:`abort`, it is removed and
+        ``path`` keeps its old content). For derived files (``bag recover``); not for the
+        recorder, whose partial file must survive a crash at ``path``.
 
     Raises
     ------
@@ -278,8 +284,10 @@ class BagWriter:
         compression: str | None = None,
         run_config: Mapping[str, str] | None = None,
         fsync: bool = False,
+        atomic: bool = False,
     ) -> None:
         self.path = Path(path)
+        self._atomic: AtomicPath | None = None
         if compression is None:
             compression = default_compression()
         if compression not in _COMPRESSIONS:
@@ -298,13 +306,19 @@ class BagWriter:
         self.compression = compression
         self.chunk_size_bytes = int(chunk_size_bytes)
         try:
-            self._file = _UnbufferedFile(self.path, fsync)
+            if atomic:
+                self._atomic = AtomicPath(self.path, fsync=True)
+            self._file = _UnbufferedFile(self._atomic.tmp if self._atomic else self.path, fsync)
         except OSError as exc:
+            if self._atomic is not None:
+                self._atomic.discard()
             raise BagWriteError(f"cannot create bag file {self.path}: {exc.strerror}") from None
         self._writer = Writer(
             self._file,
             chunk_size=self.chunk_size_bytes,
             compression=_COMPRESSIONS[compression],
+            # the data-section CRC also covers what is outside chunks (the metadata)
+            enable_data_crcs=True,
         )
         self._schemas: dict[str, int] = {}
         self._topics: dict[str, _Topic] = {}
@@ -319,6 +333,8 @@ class BagWriter:
                 self.add_metadata(RUN_METADATA_NAME, run_config)
         except OSError as exc:
             self._file.close()
+            if self._atomic is not None:
+                self._atomic.discard()
             raise BagWriteError(f"cannot write bag file {self.path}: {exc.strerror}") from None
 
     @staticmethod
@@ -333,7 +349,7 @@ class BagWriter:
         topic: str,
         type_name: str,
         *,
-        schema: str | None = None,
+        schema: str | bytes | None = None,
         qos_profiles: Sequence[Mapping[str, Any]] | None = None,
         type_hash: str = "",
     ) -> int:
@@ -346,7 +362,8 @@ class BagWriter:
         type_name
             ROS 2 type, ``pkg/msg/Type`` (also accepted: ``pkg/Type``).
         schema
-            ``ros2msg`` schema text; None builds it with :func:`mhems.bag.schema.schema_text`.
+            ``ros2msg`` schema text (or its bytes, stored as given); None builds it with
+            :func:`mhems.bag.schema.schema_text`.
         qos_profiles
             Offered QoS profiles of the publishers (:func:`qos_profile_dict` items).
         type_hash
@@ -372,7 +389,8 @@ class BagWriter:
         if schema_id is None:
             text = schema if schema is not None else schema_text(full_type)
             schema_id = self._writer.register_schema(
-                name=full_type, encoding=SCHEMA_ENCODING, data=text.encode("utf-8")
+                name=full_type, encoding=SCHEMA_ENCODING,
+                data=text if isinstance(text, bytes) else text.encode("utf-8"),
             )
             self._schemas[full_type] = schema_id
         qos = [dict(q) for q in (qos_profiles or [])]
@@ -441,10 +459,12 @@ class BagWriter:
         return {name: t.count for name, t in self._topics.items()}
 
     def close(self) -> None:
-        """Write the last chunk, the ``rosbag2`` metadata record, indexes and summary."""
+        """Write the last chunk, the ``rosbag2`` metadata record, indexes and summary (and,
+        with ``atomic``, rename the file into place)."""
         if self.closed:
             return
         self.closed = True
+        done = False
         try:
             self._writer.add_metadata(
                 "rosbag2",
@@ -470,16 +490,35 @@ class BagWriter:
             )
             self._writer.finish()
             self._file.flush()
+            self._file.close()
+            if self._atomic is not None:
+                self._atomic.commit()
+            done = True
         except OSError as exc:
             raise BagWriteError(f"cannot finish bag file {self.path}: {exc.strerror}") from None
         finally:
             self._file.close()
+            if not done and self._atomic is not None:
+                self._atomic.discard()
+
+    def abort(self) -> None:
+        """Stop without finishing: with ``atomic``, remove the temporary file (``path`` is
+        left as it was); otherwise close the file as it is (readable by ``recover``)."""
+        if self.closed:
+            return
+        self.closed = True
+        self._file.close()
+        if self._atomic is not None:
+            self._atomic.discard()
 
     def __enter__(self) -> BagWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        if exc_type is not None and self._atomic is not None:
+            self.abort()
+        else:
+            self.close()
 
 
 def _ros2_name(type_name: str) -> str:
