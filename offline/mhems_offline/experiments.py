@@ -24,6 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from mhems.atomic import atomic_open, atomic_path
 from mhems.cycles import MISSING, PAPER_CYCLES, load_cycle
 from mhems.params import load_plant_params
 from mhems.settings import get_setting
@@ -210,7 +211,7 @@ def write_csv(path: Path, runs: list[dict]) -> None:
     cols = ["cycle", "setting", "powertrain", "with_theta", "fuel_g", "fuel_l_per_100km", "dp_model", "dp_fuel_g",
             "forward_minus_dp_pct", "warmup_s", "engine_only_s", "solve_s", "states_per_stage", "controls",
             "infeasible_steps", "dead_states", "distance_km"]
-    with path.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:  # an old results.csv survives a failure
         w = csv.writer(f)
         w.writerow(cols)
         for r in runs:
@@ -274,7 +275,8 @@ def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> Non
           f"| {PAPER['no_theta_extra_pct']} |", "",
           f"EHV ({MISSING.get('ehv', 'missing')}): not public, not reproduced.", "",
           f"Wall time of all solves: {res.wall_s:.1f} s.", ""]
-    path.write_text("\n".join(L))
+    with atomic_open(path, "w") as f:
+        f.write("\n".join(L))
 
 
 def plot_fig6(path: Path, rows: list[dict]) -> None:
@@ -303,8 +305,11 @@ def plot_fig6(path: Path, rows: list[dict]) -> None:
     ax2.set_xticks(x, [LABELS.get(n, n) for n in names])
     fig.suptitle("Fig. 6: cold-start impact on fuel (top) and on the fuel saving potential (bottom)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")  # the temporary name does not end in .png
+    finally:
+        plt.close(fig)
 
 
 def plot_fig7(path: Path, traces: dict[str, dict]) -> None:
@@ -332,8 +337,11 @@ def plot_fig7(path: Path, traces: dict[str, dict]) -> None:
     axes[-1].set_xlabel("t [s]")
     fig.suptitle("Fig. 7: NEDC, DP-optimal EMS (sigma shown in mode 2 only)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)
 
 
 def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_path: str | None = None,
@@ -408,5 +416,6 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
     else:
         files.pop("fig7")
     res.files = {k: str(v) for k, v in files.items()}
-    (out / "results.json").write_text(json.dumps(res.to_json(), indent=2))
+    with atomic_open(out / "results.json", "w") as f:
+        f.write(json.dumps(res.to_json(), indent=2))
     return res
