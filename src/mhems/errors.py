@@ -31,6 +31,12 @@ class SettingError(MhemsError, ValueError):
     """An unknown setting name or an inconsistent setting."""
 
 
+class FileFormatError(MhemsError, ValueError):
+    """A data file (e.g. an ``.npz`` archive) is corrupt, truncated, of the wrong layout or
+    larger than allowed. The message names the file and, where it applies, the member.
+    """
+
+
 # --- bounded reprs for error messages --------------------------------------------------
 class _ShortRepr(reprlib.Repr):
     """``reprlib.Repr`` that never builds a long string first (a nested list of 10^8
