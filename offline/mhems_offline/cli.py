@@ -129,9 +129,10 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps(out, indent=2))
         else:
             w = out["warmup_s"]
+            fmt = lambda x, nd: "-" if x is None else f"{x:.{nd}f}"  # noqa: E731 - None: no distance, no DP
             print(f"{out['cycle']} {out['setting']}{'' if problem.with_theta else ' (no theta)'}: "
-                  f"{out['fuel_g']:.2f} g = {out['fuel_l_per_100km']:.3f} l/100 km (DP optimum "
-                  f"{out['dp_fuel_g']:.2f} g), solve {out['solve_s']:.2f} s, {out['states_per_stage']} states x "
+                  f"{out['fuel_g']:.2f} g = {fmt(out['fuel_l_per_100km'], 3)} l/100 km (DP optimum "
+                  f"{fmt(out['dp_fuel_g'], 2)} g), solve {out['solve_s']:.2f} s, {out['states_per_stage']} states x "
                   f"{out['controls']} controls per stage, infeasible steps {out['infeasible_steps']}, warm-up "
                   f"{'never' if w is None else f'{w:.0f} s'}; policy {path} ({out['policy_bytes']} bytes)")
             if not res.success:

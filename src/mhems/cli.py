@@ -66,8 +66,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print(json.dumps(out, indent=2))
     else:
         w = out["warmup_s"]
+        per_100km = out["fuel_l_per_100km"]  # None for a cycle that does not move
         print(f"{out['cycle']} {out['setting']} ({out['strategy']}): {out['fuel_g']:.1f} g, "
-              f"{out['fuel_l_per_100km']:.3f} l/100 km over {out['distance_km']:.3f} km, "
+              f"{'-' if per_100km is None else f'{per_100km:.3f}'} l/100 km over {out['distance_km']:.3f} km, "
               f"warm-up {'never' if w is None else f'{w:.0f} s'}, infeasible steps {out['infeasible_steps']}")
     return 0
 

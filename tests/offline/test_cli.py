@@ -143,3 +143,12 @@ def test_get_or_solve_caches(tmp_path, short_csv, monkeypatch, coarse_grids):
     p5, s5 = cache.get_or_solve(str(short_csv), "hybrid-cold", grids=coarse_grids)
     assert p5 == p1 and s5["cached"] is False and load_policy(p5).sha256 == s5["policy_sha256"]
     assert np.isfinite(s5["fuel_g"])
+
+
+def test_solve_of_a_cycle_that_does_not_move(tmp_path, capsys):
+    """Found by the fuzz suite: the text summary crashed on l/100 km = None."""
+    still = tmp_path / "still.csv"
+    still.write_text("time_s,speed_kmh\n0,0\n1,0\n2,0\n")
+    assert solve_main(["--cycle", str(still), "--setting", "hybrid-cold", "--grid", "50000,30,0.5",
+                       "--out", str(tmp_path / "p.npz")]) == 0
+    assert "= - l/100 km" in capsys.readouterr().out

@@ -72,3 +72,11 @@ def test_time_step_must_equal_the_cycle_step(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "simulation.time_step_s" in err and "half.yaml" in err and len(err.strip().splitlines()) == 1
     check_time_step(cycle, load_plant_params())  # the shipped files agree
+
+
+def test_cycle_that_does_not_move_is_reported_not_a_traceback(tmp_path, capsys):
+    """Found by the fuzz suite: l/100 km is None without distance; the text output crashed."""
+    still = tmp_path / "still.csv"
+    still.write_text("time_s,speed_kmh\n0,0\n1,0\n2,0\n")
+    assert main(["simulate", "--cycle", str(still), "--powertrain", "hybrid", "--start", "cold"]) == 0
+    assert "- l/100 km over 0.000 km" in capsys.readouterr().out
