@@ -12,6 +12,7 @@ bag/test_verify.py, test_npz.py and test_simulate.py.
 from __future__ import annotations
 
 import itertools
+import sys
 import time
 from pathlib import Path
 
@@ -181,8 +182,6 @@ def _simulate(cycle: Path, params: Path | None = None) -> int:
 
 def _rc(fn) -> int:
     """Library call -> CLI-like exit code (MhemsError = 2, printed on one line)."""
-    import sys
-
     try:
         fn()
     except MhemsError as exc:
@@ -274,7 +273,7 @@ def _base_bag(compression: str) -> bytes:
     if compression not in _BAGS:
         import tempfile
 
-        from test_roundtrip import _write_bag  # tests/src/bag, on sys.path via conftest below
+        from test_roundtrip import _write_bag  # tests/src/bag: on sys.path (fixture below)
 
         with tempfile.TemporaryDirectory() as d:
             p = Path(d) / "b.mcap"
@@ -308,8 +307,6 @@ def _bag_inputs() -> st.SearchStrategy[bytes]:
 
 @pytest.fixture(autouse=True, scope="module")
 def _bag_tests_on_path():
-    import sys
-
     sys.path.insert(0, str(Path(__file__).parent / "bag"))
     yield
     sys.path.remove(str(Path(__file__).parent / "bag"))
@@ -392,7 +389,7 @@ def test_fuzz_npz(workdir: Path, capsys: pytest.CaptureFixture[str], data: bytes
         try:
             arrays = read_npz(p, POLICY_MEMBERS, max_bytes=1 << 24, where=str(p))
         except FileFormatError as exc:
-            print(f"error: {exc}", file=__import__("sys").stderr)
+            print(f"error: {exc}", file=sys.stderr)
             return 2
         assert set(arrays) == set(POLICY_MEMBERS)
         return 0

@@ -238,3 +238,24 @@ def test_fortran_order_and_byte_order(tmp_path: Path) -> None:
     np.savez(buf, a=a)
     got = read_npz(buf.getvalue(), {"a": MemberSpec("f", (8,), (3,))}, max_bytes=MiB, where="a.npz")["a"]
     np.testing.assert_array_equal(got, a)
+
+
+def test_the_load_policy_recipe(tmp_path: Path) -> None:
+    """How mhems.policy can use the reader: the small members first, then the map's shape
+    checked against the metadata and the axes, and only then the map itself."""
+    import json
+
+    path = _policy(tmp_path, n=6)
+    data = path.read_bytes()
+    headers = read_npz_headers(data, POLICY_MEMBERS, max_bytes=1 << 30, where=str(path), error=PolicyError)
+    small = read_npz_arrays(data, {n: h for n, h in headers.items() if n != "control_map"}, where=str(path),
+                            error=PolicyError)
+    md = json.loads(str(small["metadata"][()]))
+    want = (md["cycle_n_steps"], small["energy_axis_j"].size, small["mode_prev_axis"].size)
+    want += (small["temp_axis_c"].size,) if md["with_theta"] else ()
+    assert headers["control_map"].shape == want  # else: PolicyError before reading the map
+    arrays = small | read_npz_arrays(data, {"control_map": headers["control_map"]}, where=str(path),
+                                     error=PolicyError)
+    pol = Policy(arrays["control_map"], arrays["control_mode"], arrays["control_sigma"], arrays["energy_axis_j"],
+                 arrays["mode_prev_axis"], arrays["temp_axis_c"], md, where=str(path))
+    assert pol.lookup(0, 0.0, 3, 20.0) in pol.controls + [(3, 0.0)]
