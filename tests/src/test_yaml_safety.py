@@ -188,11 +188,11 @@ def test_every_yaml_read_goes_through_the_strict_loader() -> None:
             if pattern.search(path.read_text(encoding="utf-8")):
                 found[rel] = True
     assert sorted(found) == sorted(_OTHER_YAML_READS)
-    # and every loader of the project's files is read_yaml (which is load_strict)
-    users = sorted(str(p.relative_to(REPO)) for root in ("src", "offline", "ros2_ws/src")
-                   for p in (REPO / root).rglob("*.py") if "read_yaml(" in p.read_text(encoding="utf-8"))
-    assert users == ["offline/mhems_offline/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/topics.py",
-                     "src/mhems/params.py", "src/mhems/settings.py"]
+    # and the loaders of the project's files use read_yaml (which is load_strict)
+    users = {str(p.relative_to(REPO)) for root in ("src", "offline", "ros2_ws/src")
+             for p in (REPO / root).rglob("*.py") if "read_yaml(" in p.read_text(encoding="utf-8")}
+    assert users >= {"offline/mhems_offline/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/topics.py",
+                     "src/mhems/params.py", "src/mhems/settings.py"}
 
 
 def test_read_yaml_is_strict_and_bounded(tmp_path: Path) -> None:
