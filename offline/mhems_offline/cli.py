@@ -142,10 +142,10 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps(out, indent=2))
         else:
             w = out["warmup_s"]
-            dp = out['dp_fuel_g']
+            fmt = lambda x, nd: "-" if x is None else f"{x:.{nd}f}"  # noqa: E731 - None: no distance, no DP
             print(f"{out['cycle']} {out['setting']}{'' if problem.with_theta else ' (no theta)'}: "
-                  f"{out['fuel_g']:.2f} g = {out['fuel_l_per_100km']:.3f} l/100 km (DP optimum "
-                  f"{'-' if dp is None else f'{dp:.2f}'} g), solve {out['solve_s']:.2f} s, "
+                  f"{out['fuel_g']:.2f} g = {fmt(out['fuel_l_per_100km'], 3)} l/100 km (DP optimum "
+                  f"{fmt(out['dp_fuel_g'], 2)} g), solve {out['solve_s']:.2f} s, "
                   f"{out['states_per_stage']} states x {out['controls']} controls per stage, infeasible steps "
                   f"{out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}; "
                   + (f"policy {path} ({out['policy_bytes']} bytes)" if path else out["policy_not_written"]))

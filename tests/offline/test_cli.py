@@ -196,3 +196,12 @@ def test_every_paper_run_is_feasible_and_closes_its_energy_balance(tmp_path):
     print(f"hybrid cold NEDC: first engine-off {nedc['first_engine_off_s']} s, first flywheel traction "
           f"{nedc['engine_only_s']} s; wall {res.wall_s:.1f} s")
     assert nedc["engine_only_s"] > 100.0  # the empty flywheel keeps the engine driving first
+
+
+def test_solve_of_a_cycle_that_does_not_move(tmp_path, capsys):
+    """Found by the fuzz suite: the text summary crashed on l/100 km = None."""
+    still = tmp_path / "still.csv"
+    still.write_text("time_s,speed_kmh\n0,0\n1,0\n2,0\n")
+    assert solve_main(["--cycle", str(still), "--setting", "hybrid-cold", "--grid", "50000,30,0.5",
+                       "--out", str(tmp_path / "p.npz")]) == 0
+    assert "= - l/100 km" in capsys.readouterr().out
