@@ -86,6 +86,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mhems.errors import PolicyError
+from mhems.npz import MemberSpec, read_npz_arrays, read_npz_headers
 
 FORMAT = "mhems-policy"
 FORMAT_VERSION = 2
@@ -603,9 +604,15 @@ def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
     path = Path(path)
     where = str(path)
     try:
+        size = path.stat().st_size
+        if size > max_policy_bytes():
+            raise PolicyError(f"{where}: {size} bytes is more than a policy file may hold ({max_policy_bytes()}; "
+                              f"MHEMS_POLICY_MAX_BYTES)")
         data = path.read_bytes()
     except FileNotFoundError:
         raise PolicyError(f"{where}: no such policy file") from None
+    except IsADirectoryError:
+        raise PolicyError(f"{where}: is a directory, not a policy file") from None
     except OSError as exc:
         raise PolicyError(f"{where}: cannot read policy file: {exc}") from exc
     pol = policy_from_bytes(data, where=where)
@@ -614,43 +621,85 @@ def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
     return pol
 
 
-def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
-    """Parse and validate policy file bytes (see ``load_policy``)."""
-    sha = hashlib.sha256(data).hexdigest()
+#: What each member may hold (checked from the headers before any array data is read).
+_SPECS = {"metadata": MemberSpec("U", None, (0,)), "control_map": MemberSpec("u", (1,), (3, 4)),
+          "control_mode": MemberSpec("u", (1,), (1,)), "control_sigma": MemberSpec("f", (8,), (1,)),
+          "energy_axis_j": MemberSpec("f", (8,), (1,)), "mode_prev_axis": MemberSpec("u", (1,), (1,)),
+          "temp_axis_c": MemberSpec("f", (8,), (1,))}
+_COST_SPECS = {"cost_to_go_delta": MemberSpec("u", (2,), (4,)), "cost_offset_g": MemberSpec("f", (8,), (1,)),
+               "cost_scale_g": MemberSpec("f", (8,), (1,)), "cost_class_of_mode": MemberSpec("i", (1,), (1,)),
+               "step_speed_m_s": MemberSpec("f", (8,), (1,)), "step_accel_m_s2": MemberSpec("f", (8,), (1,))}
+_BIG = ("control_map", "cost_to_go_delta")
+
+
+def max_policy_bytes() -> int:
+    """Largest policy (file, and arrays once read) accepted: ``MHEMS_POLICY_MAX_BYTES`` or 1.5 GiB
+    (a 3-hour cycle at the default grids is 0.7 GB; NEDC 77 MB)."""
+    env = os.environ.get("MHEMS_POLICY_MAX_BYTES")
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            names = set(z.files)
-            missing = [n for n in _MEMBERS if n not in names]
-            if missing:
-                raise PolicyError(f"{where}: not a policy file (member {missing[0]!r} missing)")
-            arrays = {n: z[n] for n in _MEMBERS}
-            has_cost = [n for n in _COST_MEMBERS if n in names]
-            if has_cost and len(has_cost) != len(_COST_MEMBERS):
-                gone = [n for n in _COST_MEMBERS if n not in names]
-                raise PolicyError(f"{where}: cost-to-go member {gone[0]!r} missing")
-            if has_cost:
-                arrays.update({n: z[n] for n in _COST_MEMBERS})
-    except PolicyError:
-        raise
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, zlib.error, lzma.LZMAError,
-            NotImplementedError) as exc:
-        raise PolicyError(f"{where}: truncated or corrupt policy file ({type(exc).__name__}: {exc})") from None
+        return int(float(env)) if env else 3 << 29
+    except ValueError:
+        raise PolicyError(f"MHEMS_POLICY_MAX_BYTES: not a number: {env[:40]!r}") from None
+
+
+def _parse_metadata(arr: np.ndarray, where: str) -> dict[str, Any]:
     try:
-        md = json.loads(str(arrays["metadata"][()]))
+        md = json.loads(str(arr[()]))
     except (ValueError, TypeError, IndexError) as exc:
-        raise PolicyError(f"{where}: metadata is not valid JSON: {exc}") from None
+        raise PolicyError(f"{where}: metadata is not valid JSON: {str(exc)[:120]}") from None
     if not isinstance(md, dict):
         raise PolicyError(f"{where}: metadata must be a JSON object")
     if md.get("format_version", FORMAT_VERSION) != FORMAT_VERSION and "format" in md:
         raise PolicyError(f"{where}: policy format version {md['format_version']!r}; this mhems reads "
                           f"version {FORMAT_VERSION} (solve the policy again)")
+    return md
+
+
+def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
+    """Parse and validate policy file bytes (see ``load_policy``).
+
+    Nothing large is decompressed before it is known to fit: the members and their ``.npy``
+    headers are checked first (``mhems.npz``: no unknown or duplicate member, no pickle, the
+    declared sizes within ``max_policy_bytes``), then the small members are read, and the
+    declared shapes of the map and the cost-to-go are checked against the metadata and the
+    axes before those two are read.
+    """
+    sha = hashlib.sha256(data).hexdigest()
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            names = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, NotImplementedError) as exc:
+        raise PolicyError(f"{where}: truncated or corrupt policy file ({type(exc).__name__}: "
+                          f"{str(exc)[:120]})") from None
+    if "control_map" not in names or "metadata" not in names:
+        raise PolicyError(f"{where}: not a policy file (member "
+                          f"{'metadata' if 'metadata' not in names else 'control_map'!r} missing)")
+    spec = dict(_SPECS, **(_COST_SPECS if names & set(_COST_SPECS) else {}))
+    headers = read_npz_headers(data, spec, max_bytes=max_policy_bytes(), where=where, error=PolicyError)
+    arrays = read_npz_arrays(data, {n: h for n, h in headers.items() if n not in _BIG}, where=where,
+                             error=PolicyError)
+    md = _parse_metadata(arrays["metadata"], where)
+    try:
+        n_steps = int(md.get("cycle_n_steps"))
+        with_theta = bool(md.get("with_theta"))
+    except (TypeError, ValueError):
+        raise PolicyError(f"{where}: metadata lacks a valid cycle_n_steps / with_theta") from None
+    n_e, n_pre, n_t = arrays["energy_axis_j"].size, arrays["mode_prev_axis"].size, arrays["temp_axis_c"].size
+    want = (n_steps, n_e, n_pre) + ((n_t,) if with_theta else ())
+    if headers["control_map"].shape != want:
+        raise PolicyError(f"{where}: control_map has shape {headers['control_map'].shape}, but the axes and the "
+                          f"cycle's {n_steps} steps need {want}")
+    if "cost_to_go_delta" in headers:
+        q = headers["cost_to_go_delta"].shape
+        if q[:2] != (n_steps, n_e) or q[3] != (n_t if with_theta else 1) or not 1 <= q[2] <= 3:
+            raise PolicyError(f"{where}: cost_to_go has shape {q}; the map needs ({n_steps}, {n_e}, 1..3, "
+                              f"{n_t if with_theta else 1})")
+    arrays.update(read_npz_arrays(data, {n: headers[n] for n in _BIG if n in headers}, where=where,
+                                  error=PolicyError))
     ctg = None
     if "cost_to_go_delta" in arrays:
-        d = arrays["cost_to_go_delta"]
-        if d.dtype != np.uint16 or d.ndim != 4:
-            raise PolicyError(f"{where}: cost_to_go_delta must be 4-d uint16, got {d.ndim}-d {d.dtype}")
-        ctg = CostToGo(_undelta(d), arrays["cost_offset_g"], arrays["cost_scale_g"], arrays["cost_class_of_mode"],
-                       arrays["step_speed_m_s"], arrays["step_accel_m_s2"])
+        ctg = CostToGo(_undelta(arrays["cost_to_go_delta"]), arrays["cost_offset_g"], arrays["cost_scale_g"],
+                       arrays["cost_class_of_mode"], arrays["step_speed_m_s"], arrays["step_accel_m_s2"])
     return Policy(arrays["control_map"], arrays["control_mode"], arrays["control_sigma"],
                   arrays["energy_axis_j"], arrays["mode_prev_axis"], arrays["temp_axis_c"], md, sha,
                   where=where, cost_to_go=ctg)
@@ -659,13 +708,27 @@ def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """Only the metadata of a policy file (no map validation); raises ``PolicyError``."""
     path = Path(path)
+    where = str(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            return json.loads(str(z["metadata"][()]))
+        if path.stat().st_size > max_policy_bytes():
+            raise PolicyError(f"{where}: {path.stat().st_size} bytes is more than a policy file may hold "
+                              f"({max_policy_bytes()}; MHEMS_POLICY_MAX_BYTES)")
+        data = path.read_bytes()
     except FileNotFoundError:
-        raise PolicyError(f"{path}: no such policy file") from None
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, zlib.error, lzma.LZMAError) as exc:
-        raise PolicyError(f"{path}: truncated or corrupt policy file ({type(exc).__name__}: {exc})") from None
+        raise PolicyError(f"{where}: no such policy file") from None
+    except IsADirectoryError:
+        raise PolicyError(f"{where}: is a directory, not a policy file") from None
+    except OSError as exc:
+        raise PolicyError(f"{where}: cannot read policy file: {exc}") from exc
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            names = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, NotImplementedError) as exc:
+        raise PolicyError(f"{where}: truncated or corrupt policy file ({type(exc).__name__})") from None
+    spec = dict(_SPECS, **(_COST_SPECS if names & set(_COST_SPECS) else {}))
+    headers = read_npz_headers(data, spec, max_bytes=max_policy_bytes(), where=where, error=PolicyError)
+    arr = read_npz_arrays(data, {"metadata": headers["metadata"]}, where=where, error=PolicyError)
+    return _parse_metadata(arr["metadata"], where)
 
 
 def save_policy(policy: Policy, path: str | os.PathLike) -> Path:

@@ -154,7 +154,7 @@ def test_missing_truncated_corrupt(tmp_path):
     bad = bytearray(data)
     mid = len(bad) // 2
     bad[mid:mid + 16] = bytes(16)
-    with pytest.raises(PolicyError, match="truncated or corrupt|control_map"):
+    with pytest.raises(PolicyError, match="truncated or corrupt|control_map|: corrupt"):
         policy_from_bytes(bytes(bad), where="flipped")
 
 
@@ -186,7 +186,7 @@ def test_wrong_version_and_inconsistent_shapes(tmp_path):
         policy_from_bytes(_rewrite(data, control_map=pol.control_map[..., :2].copy()))
     with pytest.raises(PolicyError, match=r"need \(7, 4, 3, 3\)"):
         policy_from_bytes(_rewrite(data, metadata=dict(pol.metadata, cycle_n_steps=7)))
-    with pytest.raises(PolicyError, match="control_map has 4 axes; with_theta=False needs 3"):
+    with pytest.raises(PolicyError, match=r"control_map has 4 axes; with_theta=False needs 3|control_map has shape \(6, 4, 3, 3\), .* need \(6, 4, 3\)"):
         policy_from_bytes(_rewrite(data, metadata=dict(pol.metadata, with_theta=False)))
     with pytest.raises(PolicyError, match="control_mode and control_sigma must be 1-d of equal length"):
         policy_from_bytes(_rewrite(data, control_sigma=np.zeros(3)))
@@ -212,3 +212,62 @@ def test_controller_drives_simulate():
     for k in range(N_STEPS):
         want = pol.lookup(k, tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
         assert (tr.mode[k], tr.sigma[k]) == want
+
+
+def test_a_policy_declaring_a_huge_map_is_refused_before_decompressing(tmp_path):
+    """A member that declares 1e14 elements, and a map that inflates to 2 GB: refused from
+    the headers in well under a second, without allocating the data."""
+    import resource
+    import zlib
+
+    pol = _policy(True)
+    data = pol.to_bytes()
+    # 1e14-element map: only the .npy header is replaced (the data is never reached)
+    src = zipfile.ZipFile(io.BytesIO(data))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for info in src.infolist():
+            if info.filename == "control_map.npy":
+                buf = io.BytesIO()
+                np.lib.format.write_array_header_2_0(buf, {"descr": "|u1", "fortran_order": False,
+                                                           "shape": (10 ** 8, 10 ** 6)})
+                zf.writestr(info.filename, buf.getvalue() + bytes(64))
+            else:
+                zf.writestr(info.filename, src.read(info.filename))
+    t = time.perf_counter()
+    with pytest.raises(PolicyError, match="control_map"):
+        policy_from_bytes(out.getvalue(), where="bomb")
+    assert time.perf_counter() - t < 1.0
+    # a 2 GB map of zeros deflated to about 2 MB, with metadata that agrees with it
+    n = 2 * 10 ** 9 // (4 * 3 * 3)
+    md = dict(pol.metadata, cycle_n_steps=n)
+    hdr = io.BytesIO()
+    np.lib.format.write_array_header_2_0(hdr, {"descr": "|u1", "fortran_order": False, "shape": (n, 4, 3, 3)})
+    raw = hdr.getvalue()
+    big = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(big, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for info in src.infolist():
+            name = info.filename[:-4]
+            if name == "control_map":
+                zi = zipfile.ZipInfo(info.filename)
+                zi.compress_type = zipfile.ZIP_DEFLATED
+                with zf.open(zi, "w", force_zip64=True) as f:
+                    f.write(raw)
+                    chunk = bytes(1 << 24)
+                    left = n * 36
+                    while left > 0:
+                        f.write(chunk[:min(left, len(chunk))])
+                        left -= len(chunk)
+            elif name == "metadata":
+                b = io.BytesIO()
+                np.lib.format.write_array(b, np.array(json.dumps(md)))
+                zf.writestr(info.filename, b.getvalue())
+            else:
+                zf.writestr(info.filename, src.read(info.filename))
+    assert big.stat().st_size < 10e6
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t = time.perf_counter()
+    with pytest.raises(PolicyError, match="bytes|at most"):
+        load_policy(big)
+    assert time.perf_counter() - t < 1.0
+    assert (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024 < 100  # MiB
