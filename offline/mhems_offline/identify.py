@@ -45,7 +45,7 @@ from scipy import stats
 from scipy.optimize import OptimizeResult, least_squares
 
 from mhems.cycles import Cycle
-from mhems.model.layout import CE1, CE2, CT1, CT2
+from mhems.model.layout import CE1, CE2, CT1, CT2, packed
 from mhems.model.plant import State
 from mhems.model.thermal import multiplier
 from mhems.params import PROVENANCE_KEY, PlantParams, ThermalParams, load_plant_params
@@ -331,7 +331,7 @@ def multiplier_values(temp_c: np.ndarray, params: PlantParams, which: str) -> np
 
     The model's own ``thermal.multiplier`` on the model's own packed parameters.
     """
-    P = params.packed.scalars
+    P = packed(params).scalars
     c1, c2 = (P[CE1], P[CE2]) if which == "engine" else (P[CT1], P[CT2])
     return np.array([multiplier(float(t), c1, c2, P) for t in np.ravel(temp_c)])
 

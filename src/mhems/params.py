@@ -188,13 +188,6 @@ class PlantParams:
         d.pop("powertrain")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
-    @functools.cached_property
-    def packed(self) -> "PackedParams":
-        """Flat arrays for the compiled model kernel (built once per object)."""
-        from mhems.model.layout import pack
-
-        return pack(self)
-
 
 POWERTRAINS = ("hybrid", "conventional")
 SECTIONS: dict[str, type] = {

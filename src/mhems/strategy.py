@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from mhems.model import State, step
+from mhems.model.layout import packed
 from mhems.model.vehicle import wheel_power_w
 from mhems.params import PlantParams
 
@@ -34,7 +35,7 @@ class RuleBased:
     def __call__(self, k: int, x: State, v: float, a: float) -> tuple[int, float]:
         if self.params.powertrain != "hybrid":
             return 3, 0.0
-        p_w = wheel_power_w(v, a, self.params.packed.scalars)
+        p_w = wheel_power_w(v, a, packed(self.params).scalars)
         cands: list[tuple[int, float]] = []
         if p_w <= 0.0:
             cands.append((1, 0.0))

@@ -102,5 +102,7 @@ def test_packing_refuses_inconsistent_shapes_built_in_code(params, section, fiel
     import dataclasses
 
     bad = dataclasses.replace(params, **{section: dataclasses.replace(getattr(params, section), **{field: value})})
+    from mhems.model.layout import packed
+
     with pytest.raises(ParameterError, match=match):
-        bad.packed
+        packed(bad)

@@ -37,6 +37,16 @@ SIGNALS = (
 NSIG = len(SIGNALS)
 
 
+def packed(p: PlantParams) -> PackedParams:
+    """``pack(p)``, computed once per parameter object (kept on it; a ``dataclasses.replace``
+    copy packs its own values)."""
+    pk = p.__dict__.get("_packed")
+    if pk is None:
+        pk = pack(p)
+        p.__dict__["_packed"] = pk  # frozen dataclass: set in the instance dict, as cached_property does
+    return pk
+
+
 def pack(p: PlantParams) -> PackedParams:
     """Flatten ``p`` (SI units, per-kelvin coefficients) for the kernel."""
     v, c, e, f, t = p.vehicle, p.cvt, p.engine, p.flywheel, p.thermal

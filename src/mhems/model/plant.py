@@ -39,7 +39,7 @@ from mhems.model.layout import (
     CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, IF, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
     RESTART_FLY, RESTART_MIN, RW, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
     S_PSPIN, S_PSTART, S_PT, S_PW, S_PX, S_RATIO, S_TE, S_WE, S_WF, SIGNALS, STARTEFF, WIDLE,
-    WMAX, WMIN,
+    WMAX, WMIN, packed,
 )
 from mhems.params import PlantParams
 
@@ -446,7 +446,7 @@ def _step_many(e, phi_pre, theta, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
 
 def kernel_args(params: PlantParams) -> tuple:
     """The packed parameter arrays in the order ``step_one`` takes them after ``a``."""
-    pk = params.packed
+    pk = packed(params)
     return (pk.scalars, pk.torque_speed_rad_s, pk.torque_max_nm, pk.map_speed_rad_s,
             pk.map_torque_nm, pk.map_fuel_w, pk.switch_penalty_g)
 

@@ -10,13 +10,14 @@ from mhems.model import State, engine
 from mhems.params import load_plant_params
 from mhems.simulate import simulate
 from mhems.strategy import RuleBased
+from mhems.model.layout import packed
 
 RPM = math.pi / 30
 
 
 def test_peak_efficiency_about_035(params):
-    P = params.packed.scalars
-    pk = params.packed
+    P = packed(params).scalars
+    pk = packed(params)
     w = 3000 * RPM
     pe = 140.0 * w
     pf = engine.fuel_power_nominal_w(pe, w, P, pk.map_speed_rad_s, pk.map_torque_nm, pk.map_fuel_w)
@@ -25,7 +26,7 @@ def test_peak_efficiency_about_035(params):
 
 
 def test_torque_curve(params):
-    pk = params.packed
+    pk = packed(params)
     assert engine.max_torque_nm(1000 * RPM, pk.torque_speed_rad_s, pk.torque_max_nm) == pytest.approx(110)
     assert engine.max_torque_nm(1500 * RPM, pk.torque_speed_rad_s, pk.torque_max_nm) == pytest.approx(125)
     assert engine.max_torque_nm(6000 * RPM, pk.torque_speed_rad_s, pk.torque_max_nm) * 6000 * RPM == pytest.approx(80e3, rel=1e-4)
@@ -33,7 +34,7 @@ def test_torque_curve(params):
 
 def test_best_point_is_lowest_feasible_speed(params):
     """Willans: fuel rises with speed at fixed output power, so the optimum sits on the torque limit."""
-    pk = params.packed
+    pk = packed(params)
     args = (pk.scalars, pk.torque_speed_rad_s, pk.torque_max_nm, pk.map_speed_rad_s, pk.map_torque_nm, pk.map_fuel_w)
     w_out = 60 / 3.6 / 0.282 * 5.5
     ok, w, p_e, *_ = engine.best_operating_point(w_out, 30e3, 1.0, *args)

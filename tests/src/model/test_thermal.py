@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from mhems.model import step, thermal
+from mhems.model.layout import packed
 
 
 def test_multipliers_at_20c_by_hand(params):
-    P = params.packed.scalars
+    P = packed(params).scalars
     # eq. (3): 1 + c_e1 (80 - 20) exp(c_e2 (80 - 20)), c in 1/K = Table I / 1000
     assert thermal.multiplier(20.0, 3.4e-3, 16e-3, P) == pytest.approx(1 + 0.0034 * 60 * math.exp(0.96))
     assert thermal.multiplier(20.0, 3.4e-3, 16e-3, P) == pytest.approx(1.532786, abs=1e-6)
@@ -32,7 +33,7 @@ def test_model_uses_the_multipliers(params):
 
 def test_constant_heat_closed_form(params):
     """With no ambient loss (theta = theta_amb) a constant heat P raises theta by P dt / C_p per step."""
-    P = params.packed.scalars
+    P = packed(params).scalars
     cap = 180 * 630 * 0.62
     q = 5000.0
     th = 20.0
@@ -46,14 +47,14 @@ def test_constant_heat_closed_form(params):
 
 
 def test_cap_at_operating_and_floor_at_ambient(params):
-    P = params.packed.scalars
+    P = packed(params).scalars
     assert thermal.next_temp_c(79.99, 1e6, 1.0, P) == 80.0
     assert thermal.next_temp_c(80.0, -1e6, 1.0, P) == 80.0  # d theta / dt = 0 at theta_op
     assert thermal.next_temp_c(20.5, -1e6, 1.0, P) == 20.0
 
 
 def test_exhaust_fraction_positive_over_speed_range(params):
-    P = params.packed.scalars
+    P = packed(params).scalars
     for rpm in (800, 1000, 3000, 6000):
         frac = thermal.exhaust_w(1.0, rpm * math.pi / 30, P)
         assert 0.0 < frac < 1.0
