@@ -46,7 +46,7 @@ export PIP_DISABLE_PIP_VERSION_CHECK := 1
 PIP_FILTER := sed -u "/^WARNING: Location 'file:/d"
 
 WS_SOURCES := $(shell find $(WS)/src -type f -not -path '*/__pycache__/*' -not -name '*.pyc' 2>/dev/null)
-PKG_INITS := $(wildcard $(CURDIR)/src/*/__init__.py $(CURDIR)/offline/*/__init__.py)
+PKG_INITS := $(wildcard $(CURDIR)/src/*/__init__.py $(CURDIR)/offline/*/__init__.py $(CURDIR)/app/*/__init__.py)
 
 # A venv removed by hand invalidates every stamp.
 ifeq ($(wildcard $(PY)),)
@@ -73,7 +73,7 @@ $(STAMPS)/venv: $(LOCK)
 	@mkdir -p $(STAMPS) $(ROS_LOG_DIR)
 	@touch $@
 
-# 2. the project itself, editable (src/mhems, offline/mhems_offline). Re-done when
+# 2. the project itself, editable (src/mhems, offline/mhems_offline, app/mhems_app). Re-done when
 #    pyproject.toml changes or a top-level package appears.
 $(STAMPS)/project: $(STAMPS)/venv pyproject.toml $(PKG_INITS)
 	@echo "== pip install -e . (no deps: they are in $(LOCK))"

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import yaml
 
-from mhems.cli import baseline
-from mhems.cli import main as mhems_main
+from mhems.baseline import baseline
+from mhems_app.cli import main as mhems_main
 from mhems.cycles import load_cycle
 from mhems.params import DEFAULT_PLANT_FILE, load_plant_params
 from mhems_offline import identify

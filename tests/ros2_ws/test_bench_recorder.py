@@ -17,7 +17,7 @@ import pytest
 
 from mhems.bag import BagWriter, available_compressions, read_summary
 from mhems.bag.reader import iter_messages
-from mhems.bag.record import recorder_command
+from mhems_ros.commands import recorder_command
 
 pytestmark = [pytest.mark.bench, pytest.mark.ros]
 

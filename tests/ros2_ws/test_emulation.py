@@ -253,7 +253,7 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
         r = request_policy_load(work["corrupt"], domain_id=ros_domain_id, timeout_s=30.0)
         assert not r.success and "corrupt" in r.message
         # 2. the good file through the `mhems policy load` command line
-        p = subprocess.run([sys.executable, "-m", "mhems.cli", "policy", "load", "--policy", str(work["hc_notheta"]),
+        p = subprocess.run([sys.executable, "-m", "mhems_app.cli", "policy", "load", "--policy", str(work["hc_notheta"]),
                             "--domain-id", str(ros_domain_id), "--timeout", "30"], capture_output=True, text=True,
                            timeout=60, env=child_env(ros_domain_id))
         assert p.returncode == 0, p.stderr

@@ -15,7 +15,7 @@ import pytest
 
 from mhems.bag import read_messages, read_metadata, read_summary, recover
 from mhems.bag.errors import BagError
-from mhems.bag.record import recorder_command
+from mhems_ros.commands import recorder_command
 
 pytestmark = pytest.mark.ros
 
@@ -259,7 +259,7 @@ def _spin_until(executor, cond, timeout_s: float, what: str) -> None:
 
 
 def _bag_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mhems.bag.cli", *args], env=_env(),
+    return subprocess.run([sys.executable, "-m", "mhems_app.bag_cli", *args], env=_env(),
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=60)
 
 
@@ -297,7 +297,7 @@ def test_player_replays_a_bag(ros_node, ros_context, spawn_peer, tmp_path: Path)
                                        QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
     listener.create_subscription(Clock, "/clock", clocks.append, 100)
     player = spawn_peer(
-        [sys.executable, "-m", "mhems.bag.cli", "play", str(out), "--rate", "0.5", "--topics", STATE_TOPIC, "--clock",
+        [sys.executable, "-m", "mhems_app.bag_cli", "play", str(out), "--rate", "0.5", "--topics", STATE_TOPIC, "--clock",
          "--start-paused"],
         env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )

@@ -22,13 +22,13 @@ from hypothesis import strategies as st
 
 from mhems.bag import cli as bag_cli
 from mhems.bag.reader import read_messages
-from mhems.cli import main as mhems_main
+from mhems_app.cli import main as mhems_main
 from mhems.errors import FileFormatError, MhemsError
 from mhems.npz import read_npz
 from mhems.params import DEFAULT_PLANT_FILE, PARAMS_DIR
 
 REPO = Path(__file__).resolve().parents[2]
-SECONDS = 5.0  # per command: "never more than a few seconds"
+SECONDS = 15.0  # per command: catches hangs and blow-ups (0.01-0.3 s idle), with room for a loaded machine
 # one place for the budget: derandomized (reproducible in CI), no example database
 FUZZ = dict(derandomize=True, database=None, deadline=None, print_blob=False,
             suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from mhems.cli import baseline, main
+from mhems.baseline import baseline
+from mhems_app.cli import main
 
 
 def test_conventional_nedc_cold_above_warm_with_warmup():

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from mhems.cli import main
+from mhems_app.cli import main
 from mhems.cycles import parse_cycle_csv
 from mhems.errors import CycleError, ParameterError
 from mhems.params import DEFAULT_PLANT_FILE, load_fuel_map, load_plant_params

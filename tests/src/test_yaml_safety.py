@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from mhems.cli import main
+from mhems_app.cli import main
 from mhems.errors import ParameterError
 from mhems.params import DEFAULT_PLANT_FILE, PARAMS_DIR, load_plant_params, read_yaml
 from mhems.settings import load_settings

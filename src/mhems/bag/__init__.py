@@ -10,7 +10,8 @@
 Every chunk read is checked (size, decompression, CRC): a corrupt one is a
 :class:`CorruptChunkError` naming it; :func:`recover` keeps the good ones.
 
-``mhems bag info|export|plot|play|recover`` is :func:`mhems.bag.cli.main`.
+``mhems bag info|export|plot|recover`` is :func:`mhems.bag.cli.main` (``play``, ``pause``,
+``resume`` start ROS nodes: ``mhems_app.bag_cli``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from mhems.bag.reader import (
     read_summary,
 )
 from mhems.bag.recover import RecoveryReport, recover
-from mhems.bag.verify import BadRecord, CorruptChunkError, VerifyReport, verify_bag
+from mhems.bag.reader import VerifyReport, verify_bag
+from mhems.bag.verify import BadRecord, CorruptChunkError
 from mhems.bag.schema import schema_text
 from mhems.bag.writer import BagWriter, available_compressions, qos_profile_dict
 

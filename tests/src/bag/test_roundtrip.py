@@ -284,8 +284,6 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "recover" in capsys.readouterr().err
     assert cli.main(["recover", str(cut)]) == 0
     assert (tmp_path / "cut.recovered.mcap").exists()
-    assert cli.main(["play", str(tmp_path / "missing.mcap")]) == 2
-    assert cli.main(["play", str(path), "--topics", "/nope"]) == 2
     assert cli.main(["bogus"]) == 2
 
 

@@ -92,9 +92,11 @@ def test_every_read_path_checks_chunk_crcs(tmp_path: Path, capsys: pytest.Captur
         plot_run(bad, tmp_path / "x.png")
     report = verify_bag(bad, raise_on_error=False)
     assert [(p.index, p.offset) for p in report.problems] == [(3, offset)]
-    for argv in (["info", str(bad)], ["plot", str(bad), "--out", str(tmp_path / "x.png")],
-                 ["play", str(bad)]):  # play: checked before the ROS node starts
-        assert cli.main(argv) == 2
+    from mhems_app.bag_cli import main as app_bag_main
+
+    for run, argv in ((cli.main, ["info", str(bad)]), (cli.main, ["plot", str(bad), "--out", str(tmp_path / "x.png")]),
+                      (app_bag_main, ["play", str(bad)])):  # play: checked before the ROS node starts
+        assert run(argv) == 2
         _one_line_error(capsys, where)
 
 
@@ -219,7 +221,9 @@ def test_damaged_ends_are_one_line_errors(tmp_path: Path, case: str, capsys: pyt
     bad.write_bytes(bytes(data))
     for argv in (["info", str(bad)], ["export", str(bad), "--topic", "/mhems/state", "--csv", str(tmp_path / "x.csv")],
                  ["plot", str(bad), "--out", str(tmp_path / "x.png")], ["play", str(bad)]):
-        assert cli.main(argv) == 2, argv
+        from mhems_app.bag_cli import main as app_bag_main  # play is the application's (it starts a node)
+
+        assert app_bag_main(argv) == 2, argv
         _one_line_error(capsys, "bad.mcap")
     with pytest.raises(BagError, match="bad.mcap"):
         list(read_messages(bad, "/mhems/reference"))

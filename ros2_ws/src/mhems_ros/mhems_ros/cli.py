@@ -1,8 +1,8 @@
 """``mhems emulate``, ``mhems policy`` and ``mhems bag pause|resume``: the ROS 2 side of the
 ``mhems`` command line.
 
-``mhems.cli`` and ``mhems.bag.cli`` (which never import rclpy) run
-``python -m mhems_ros.cli <argv>`` for them.
+The application (``mhems_app.cli``, ``mhems_app.bag_cli``) calls ``main(argv)`` for them;
+``python -m mhems_ros.cli <argv>`` works too.
 
     mhems emulate --cycle NAME --setting SETTING --policy FILE --clock lockstep|realtime
                   [--rtf X] [--params FILE] [--json] [--domain-id N]

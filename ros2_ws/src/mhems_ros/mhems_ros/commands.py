@@ -1,4 +1,7 @@
-"""Command line of the recorder node (``mhems_ros.recorder_node``), for launchers.
+"""Command lines of the recorder and bag player nodes, for launchers (no rclpy import).
+
+``recorder_command`` starts ``mhems_ros.recorder_node``, ``player_command``
+``mhems_ros.bag_player_node``.
 
 Builds the ``--ros-args`` correctly: rcl parses each ``-p name:=value`` as YAML, so a JSON
 object must be passed as a single-quoted YAML string (a bare ``{...}`` is a YAML mapping
@@ -13,7 +16,7 @@ import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["recorder_command", "yaml_string"]
+__all__ = ["player_command", "recorder_command", "yaml_string"]
 
 
 def yaml_string(text: str) -> str:
@@ -65,4 +68,21 @@ def recorder_command(
     cmd = [python, "-m", "mhems_ros.recorder_node", "--ros-args"]
     for p in params:
         cmd += ["-p", p]
+    return cmd
+
+
+def player_command(file: str | os.PathLike[str], rate: float, loop: bool, topics: Sequence[str] | None,
+                   clock: bool, start_paused: bool = False, python: str | None = None) -> list[str]:
+    """Command line of the bag player node for these options."""
+    flag = lambda b: "true" if b else "false"  # noqa: E731
+    cmd = [
+        python or sys.executable, "-m", "mhems_ros.bag_player_node", "--ros-args",
+        "-p", f"bag:={file}",
+        "-p", f"rate:={float(rate)!r}",
+        "-p", f"loop:={flag(loop)}",
+        "-p", f"publish_clock:={flag(clock)}",
+        "-p", f"start_paused:={flag(start_paused)}",
+    ]
+    if topics:
+        cmd += ["-p", "topics:=[" + ",".join(json.dumps(t) for t in topics) + "]"]
     return cmd

@@ -15,7 +15,7 @@ import json
 import subprocess
 import sys
 
-from mhems.cli import baseline
+from mhems.baseline import baseline
 
 
 def baseline_table(cycle: str, params_file: str | None) -> dict[str, dict]:
@@ -55,7 +55,7 @@ def optimal_policy(cycle: str, params_file: str | None, runs: dict[str, dict]) -
 
 
 def closed_loop(cycle: str, params_file: str | None, policy: str, dp: dict) -> int:
-    cmd = [sys.executable, "-m", "mhems_ros.cli", "emulate", "--cycle", cycle, "--setting", "hybrid-cold",
+    cmd = [sys.executable, "-m", "mhems_app.cli", "emulate", "--cycle", cycle, "--setting", "hybrid-cold",
            "--policy", policy, "--clock", "lockstep", "--json"]
     if params_file:
         cmd += ["--params", params_file]

@@ -1,9 +1,9 @@
-"""The ``mhems`` command line.
+"""The ``mhems`` command line (the application layer: it may import every package below it).
 
-Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper`` (offline DP,
-``mhems_offline.cli``); ``identify`` (thermal coefficients from rig data,
-``mhems_offline.identify_cli``); ``bag`` (``mhems.bag.cli``); ``emulate``, ``policy`` (ROS 2 loop,
-``mhems_ros.cli``, started as its own interpreter so that this library never imports rclpy).
+Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper``, ``converge``,
+``identify`` (offline, ``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
+``policy`` (ROS 2 loop, ``mhems_ros.cli``, imported only when one of them runs: the other
+commands start without rclpy).
 
 Bad input ends with exit code 2 and one line on stderr naming the culprit.
 """
@@ -45,32 +45,9 @@ def _cmd_cycles(args: argparse.Namespace) -> int:
     return 0
 
 
-def baseline(cycle: str, powertrain: str, start: str, params_file: str | Sequence[str] | None = None,
-             trace_csv: str | os.PathLike | None = None) -> dict:
-    """Forward simulation of the rule-based baseline; the summary of ``mhems simulate --json``.
-
-    ``params_file`` may be a list (a plant file and overlays, later wins); ``trace_csv``
-    receives the per-step trace (``mhems.simulate.write_trace_csv``).
-    """
-    from mhems.cycles import load_cycle
-    from mhems.params import load_plant_params
-    from mhems.settings import get_setting
-    from mhems.simulate import simulate, write_trace_csv
-    from mhems.strategy import RuleBased
-
-    setting = get_setting(f"{powertrain}-{start}")
-    params = setting.plant(load_plant_params(params_file))
-    c = load_cycle(cycle)
-    tr = simulate(c, params, setting.initial_state(params), RuleBased(params))
-    out = {"setting": setting.name, "powertrain": powertrain, "start": start,
-           "strategy": "rule-based" if powertrain == "hybrid" else "engine driving (mode 3)",
-           **tr.summary(), "params_sha256": params.sha256, "cycle_sha256": c.sha256}
-    if trace_csv is not None:
-        out["trace_file"] = str(write_trace_csv(trace_csv, tr))
-    return out
-
-
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    from mhems.baseline import baseline
+
     out = baseline(args.cycle, args.powertrain, args.start, args.params, args.trace)
     if args.json:
         print(json.dumps(out, indent=2))
@@ -86,7 +63,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from mhems.demo import run_demo
+    from mhems_app.demo import run_demo
 
     return run_demo(args)
 
@@ -131,12 +108,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             module, func = OFFLINE_COMMANDS[argv[0]].split(":")
             return getattr(importlib.import_module(module), func)(argv[1:])
         if argv and argv[0] == "bag":
-            from mhems.bag.cli import main as bag_main
+            from mhems_app.bag_cli import main as bag_main
 
             return bag_main(argv[1:])
         if argv and argv[0] in ROS_COMMANDS:
-            sys.stdout.flush()
-            os.execv(sys.executable, [sys.executable, "-m", "mhems_ros.cli", *argv])
+            from mhems_ros.cli import main as ros_main
+
+            return ros_main(argv)
         args = build_parser().parse_args(argv)
         return args.func(args)
     except MhemsError as exc:

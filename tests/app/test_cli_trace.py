@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from mhems.cli import main
+from mhems_app.cli import main
 from mhems.model import SIGNALS
 from mhems.params import DEFAULT_PLANT_FILE, load_plant_params
 from mhems.simulate import TRACE_STATE_COLUMNS
