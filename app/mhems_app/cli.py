@@ -48,7 +48,8 @@ def _cmd_cycles(args: argparse.Namespace) -> int:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from mhems.baseline import baseline
 
-    out = baseline(args.cycle, args.powertrain, args.start, args.params, args.trace)
+    out = baseline(args.cycle, args.powertrain, args.start, args.params, args.trace, strategy=args.strategy,
+                   policy=args.policy)
     if args.json:
         print(json.dumps(out, indent=2))
     else:
@@ -74,13 +75,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cycles", help="list the drive cycles with their statistics")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_cycles)
-    p = sub.add_parser("simulate", help="forward simulation of a rule-based baseline")
+    from mhems.strategies import strategy_names
+
+    p = sub.add_parser("simulate", help="forward simulation of an EMS strategy (default: the rule-based baseline)")
     p.add_argument("--cycle", required=True, help="cycle name (file stem in cycles/) or CSV path")
     p.add_argument("--powertrain", required=True, choices=("conventional", "hybrid"))
     p.add_argument("--start", required=True, choices=("cold", "warm"))
     p.add_argument("--params", action="append", metavar="FILE",
                    help="plant parameter YAML; repeat for overlays, later wins (default params/plant.yaml)")
     p.add_argument("--trace", metavar="FILE.csv", help="write the per-step trace (states, controls, power flows)")
+    p.add_argument("--strategy", default="rule-based", metavar="NAME",
+                   help=f"EMS strategy: {', '.join(strategy_names())} (default %(default)s)")
+    p.add_argument("--policy", metavar="FILE", help="policy file of the dp-policy strategy (mhems solve --out)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_simulate)
     p = sub.add_parser("demo", help="the quick-start demo on built-in defaults")

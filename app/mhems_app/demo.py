@@ -1,7 +1,7 @@
 """``make demo``: the main job on built-in defaults, printed as small tables.
 
 1. Baselines: NEDC forward simulation for both powertrains, cold and warm start
-   (conventional: engine driving; hybrid: the rule-based strategy of ``mhems.strategy``).
+   (conventional: engine driving; hybrid: the rule-based strategy of ``mhems.strategies``).
 2. The DP-optimal hybrid-cold policy (solved once, then cached by content hash under
    ``.cache/policies``), its fuel beside the baselines.
 3. That policy run in lockstep through the three ROS 2 node processes (cycle player, plant,

@@ -15,7 +15,7 @@ No second copy of the physics: the multipliers are the model's own
 ``mhems.model.thermal.multiplier``, fed with the model's own packed parameters (so the
 per-kK units are converted where the model converts them, ``layout.pack``), and the heat
 balance is the model's own ``step`` run by ``mhems.simulate.simulate`` under the baseline
-controller of ``mhems simulate`` (``mhems.strategy.RuleBased``; engine driving for the
+controller of ``mhems simulate`` (``mhems.strategies.rule_based.RuleBased``; engine driving for the
 conventional car).
 
 Statistics of every fit: the 95 % confidence interval
@@ -465,7 +465,7 @@ def warmup_trace(cycle: Cycle, params: PlantParams, powertrain: str,
     """
     from mhems.settings import get_setting
     from mhems.simulate import simulate
-    from mhems.strategy import RuleBased
+    from mhems.strategies.rule_based import RuleBased
 
     setting = get_setting(f"{powertrain}-cold")
     p = setting.plant(params)

@@ -31,6 +31,10 @@ class SettingError(MhemsError, ValueError):
     """An unknown setting name or an inconsistent setting."""
 
 
+class StrategyError(MhemsError, ValueError):
+    """An unknown EMS strategy name, or a strategy without what it needs (e.g. a policy file)."""
+
+
 class FileFormatError(MhemsError, ValueError):
     """A data file (e.g. an ``.npz`` archive) is corrupt, truncated, of the wrong layout or
     larger than allowed. The message names the file and, where it applies, the member.

@@ -1,7 +1,7 @@
 """Forward simulation of the plant over a cycle under any controller.
 
 A controller is a callable ``controller(k, state, speed_m_s, accel_m_s2) -> (mode, sigma)``.
-The rule-based baseline (``mhems.strategy``), a DP policy lookup (``mhems.policy``) and the
+The rule-based baseline (``mhems.strategies``), a DP policy lookup (``mhems.policy``) and the
 ROS plant node all drive the same ``mhems.model.step``.
 """
 

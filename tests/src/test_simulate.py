@@ -55,7 +55,7 @@ def test_time_step_must_equal_the_cycle_step(tmp_path, capsys):
     from mhems.params import DEFAULT_PLANT_FILE, load_plant_params
     from mhems.settings import get_setting
     from mhems.simulate import simulate
-    from mhems.strategy import RuleBased
+    from mhems.strategies.rule_based import RuleBased
 
     bad = tmp_path / "half.yaml"
     bad.write_text(Path(DEFAULT_PLANT_FILE).read_text().replace("time_step_s: 1.0", "time_step_s: 0.5"))

@@ -9,7 +9,7 @@ from mhems.cycles import load_cycle
 from mhems.model import State, engine
 from mhems.params import load_plant_params
 from mhems.simulate import simulate
-from mhems.strategy import RuleBased
+from mhems.strategies.rule_based import RuleBased
 from mhems.model.layout import packed
 
 RPM = math.pi / 30

@@ -6,7 +6,7 @@ import pytest
 from mhems.cycles import load_cycle
 from mhems.model import SIGNALS, State, step
 from mhems.simulate import simulate
-from mhems.strategy import RuleBased
+from mhems.strategies.rule_based import RuleBased
 
 
 def mech_residual(s):

@@ -1,0 +1,97 @@
+"""EMS strategies: one protocol and a registry by name.
+
+A strategy is made for one run, on the plant parameters with the run's powertrain (and, for
+the DP policy, its policy file), and answers every step with a command::
+
+    from mhems.strategies import make_strategy
+    s = make_strategy("rule-based", plant)                    # or "dp-policy", policy="p.npz"
+    s.command(k, state, speed_m_s, accel_m_s2)                # Command(mode, sigma, feasible)
+    simulate(cycle, plant, x0, s.controller())                # offline
+
+The same object runs in the EMS node (``mhems emulate --strategy NAME``) and offline
+(``mhems simulate --strategy NAME``). ``feasible`` is False when the strategy found no
+feasible control at that state (the command is then engine driving, and the plant flags
+the step).
+
+Registered (``STRATEGIES``; an unknown name is an error listing these):
+
+* ``dp-policy``: the DP policy of a cycle (``mhems.strategies.dp_policy``), with the
+  one-step lookahead on its stored cost-to-go (or the nearest-grid map);
+* ``rule-based``: thresholds of ``params/strategies.yaml`` (``mhems.strategies.rule_based``).
+
+Adding a strategy: one new module here with ``make(params, *, policy=None, **options) ->
+Strategy``, and one line in ``STRATEGIES``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Callable, NamedTuple, Protocol
+
+from mhems.errors import StrategyError
+
+#: name -> "module:factory"; the factory is ``make(params, *, policy=None, **options)``.
+STRATEGIES: dict[str, str] = {
+    "dp-policy": "mhems.strategies.dp_policy:make",
+    "rule-based": "mhems.strategies.rule_based:make",
+}
+
+
+class Command(NamedTuple):
+    """One step's command."""
+
+    mode: int
+    sigma: float
+    feasible: bool = True
+
+
+class Strategy(Protocol):
+    """What every strategy offers."""
+
+    name: str
+    #: the file it runs from (the policy of ``dp-policy``), or None
+    source: str | None
+
+    def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
+        """The command for step ``k`` at ``state`` = (E_r [J], phi_pre, theta_p [degC]) and
+        the step's (v, a)."""
+
+    def controller(self) -> Callable[[int, Any, float, float], tuple[int, float]]:
+        """A controller for ``mhems.simulate.simulate``."""
+
+
+def strategy_names() -> tuple[str, ...]:
+    return tuple(STRATEGIES)
+
+
+def make_strategy(name: str, params: Any, *, policy: Any = None, **options: Any) -> Strategy:
+    """The strategy ``name`` for the plant ``params`` (with the run's powertrain).
+
+    Raises
+    ------
+    StrategyError
+        For an unknown name (the message lists the known ones) or missing inputs.
+    PolicyError
+        For a policy file that does not fit (``dp-policy``).
+    """
+    spec = STRATEGIES.get(name)
+    if spec is None:
+        raise StrategyError(f"unknown strategy {name!r}; known: {', '.join(STRATEGIES)}")
+    module, factory = spec.split(":")
+    return getattr(importlib.import_module(module), factory)(params, policy=policy, **options)
+
+
+class ControllerAdapter:
+    """``controller()`` of a strategy: ``(k, state, v, a) -> (mode, sigma)``."""
+
+    __slots__ = ("_command",)
+
+    def __init__(self, command: Callable[[int, Any, float, float], Command]):
+        self._command = command
+
+    def __call__(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> tuple[int, float]:
+        c = self._command(k, state, speed_m_s, accel_m_s2)
+        return c[0], c[1]
+
+
+__all__ = ["Command", "ControllerAdapter", "STRATEGIES", "Strategy", "make_strategy", "strategy_names"]

@@ -1,0 +1,120 @@
+"""Rule-based EMS (a simple, documented baseline; the DP is the optimum). Registry name
+``rule-based``; thresholds in ``params/strategies.yaml``.
+
+Conventional car: engine driving (mode 3) throughout.
+
+Hybrid, per step, first feasible of an ordered candidate list:
+
+1. braking or standstill: flywheel driving (mode 1: engine off, the rotor recuperates);
+2. traction with a rotor above ``rotor_min_j`` and a wheel power below
+   ``flywheel_power_max_w``: flywheel driving;
+3. traction with a rotor below ``rotor_target_j``: hybrid driving (mode 2) with
+   ``sigma_charge`` of the spare torque to the rotor;
+4. otherwise, and as the fallback of every rule: engine driving (mode 3).
+
+Feasibility of a candidate is checked with the model's own ``step``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from mhems.model import State, step
+from mhems.model.layout import packed
+from mhems.model.vehicle import wheel_power_w
+from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_section, read_yaml
+
+DEFAULT_STRATEGIES_FILE = PARAMS_DIR / "strategies.yaml"
+
+
+@dataclass(frozen=True)
+class RuleBasedParams:
+    """The ``rule-based`` section of ``params/strategies.yaml``."""
+
+    rotor_min_j: float = field_spec("J", ge=0.0)
+    rotor_target_j: float = field_spec("J", ge=0.0)
+    flywheel_power_max_w: float = field_spec("W", ge=0.0)
+    sigma_charge: float = field_spec("-", ge=0.0, le=1.0)
+
+
+def load_rule_based_params(path: str | os.PathLike | None = None) -> RuleBasedParams:
+    """The ``rule-based`` section of a strategies file (default ``params/strategies.yaml``).
+
+    Raises
+    ------
+    ParameterError
+        Naming the file and the key.
+    """
+    from pathlib import Path
+
+    from mhems.errors import ParameterError
+
+    path = Path(path) if path is not None else DEFAULT_STRATEGIES_FILE
+    raw = read_yaml(path)
+    if not isinstance(raw, dict) or "rule-based" not in raw:
+        raise ParameterError(f"{path}: rule-based: missing section")
+    return load_section(path, "rule-based", RuleBasedParams, raw["rule-based"])
+
+
+@dataclass(frozen=True)
+class RuleBased:
+    """The rule-based controller on the plant ``params`` (a ``mhems.simulate`` controller:
+    ``(k, state, v, a) -> (mode, sigma)``); ``rules`` default to ``params/strategies.yaml``."""
+
+    params: PlantParams
+    rules: RuleBasedParams | None = None
+
+    def __post_init__(self) -> None:
+        if self.rules is None:
+            object.__setattr__(self, "rules", load_rule_based_params())
+
+    def __call__(self, k: int, x: State, v: float, a: float) -> tuple[int, float]:
+        if self.params.powertrain != "hybrid":
+            return 3, 0.0
+        r = self.rules
+        p_w = wheel_power_w(v, a, packed(self.params).scalars)
+        cands: list[tuple[int, float]] = []
+        if p_w <= 0.0:
+            cands.append((1, 0.0))
+        else:
+            if x.rotor_energy_j > r.rotor_min_j and p_w < r.flywheel_power_max_w:
+                cands.append((1, 0.0))
+            if x.rotor_energy_j < r.rotor_target_j:
+                cands.append((2, r.sigma_charge))
+        for u in cands:
+            _, _, bad, _ = step(x, u, (v, a), self.params)
+            if not bad:
+                return u
+        return 3, 0.0
+
+
+class RuleBasedStrategy:
+    """``RuleBased`` as a registry strategy (name ``rule-based``)."""
+
+    name = "rule-based"
+    source = None
+
+    def __init__(self, params: PlantParams, rules: RuleBasedParams | None = None):
+        self._rule = RuleBased(params, rules)
+        self.rules = self._rule.rules
+
+    def command(self, k: int, state: State, speed_m_s: float, accel_m_s2: float):
+        from mhems.strategies import Command
+
+        m, s = self._rule(k, state if isinstance(state, State) else State(*state), speed_m_s, accel_m_s2)
+        return Command(m, s, True)
+
+    def controller(self):
+        return self._rule
+
+
+def make(params: PlantParams, *, policy=None, rules_file: str | os.PathLike | None = None, **options):
+    """``rules_file``: a strategies YAML (default ``params/strategies.yaml``); no policy."""
+    from mhems.errors import StrategyError
+
+    if options:
+        raise StrategyError(f"rule-based: unknown option {sorted(options)[0]!r} (known: rules_file)")
+    if policy is not None:
+        raise StrategyError("rule-based takes no policy file")
+    return RuleBasedStrategy(params, load_rule_based_params(rules_file))
