@@ -62,31 +62,39 @@ def load_settings(path: str | os.PathLike | None = None) -> dict[str, Setting]:
     raw = read_yaml(path)
     if not isinstance(raw, dict) or not raw:
         raise ParameterError(f"{path}: expected a mapping of setting names")
-    out = {}
-    for name, row in raw.items():
-        where = f"{path}: {name}"
-        if not isinstance(row, dict):
-            raise ParameterError(f"{where}: expected a mapping with keys {_KEYS}")
-        unknown = sorted(set(row) - set(_KEYS))
-        if unknown:
-            raise ParameterError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(_KEYS)})")
-        for k in _KEYS:
-            if k not in row:
-                raise ParameterError(f"{where}.{k}: missing key")
-        if row["powertrain"] not in POWERTRAINS:
-            raise ParameterError(f"{where}.powertrain: unknown value {row['powertrain']!r}; expected one of {POWERTRAINS}")
-        if row["mode_initial"] not in (1, 2, 3) or isinstance(row["mode_initial"], bool):
-            raise ParameterError(f"{where}.mode_initial: must be 1, 2 or 3, got {row['mode_initial']!r}")
-        if row["powertrain"] == "conventional" and row["mode_initial"] != 3:
-            raise ParameterError(f"{where}.mode_initial: the conventional car has mode 3 only")
-        f = row["rotor_energy_fraction_initial"]
-        if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f <= 1.0:
-            raise ParameterError(f"{where}.rotor_energy_fraction_initial: must be a number in [0, 1], got {f!r}")
-        t = row["temp_initial"]
-        if not (t in ("ambient", "operating") or (isinstance(t, (int, float)) and not isinstance(t, bool))):
-            raise ParameterError(f"{where}.temp_initial: 'ambient', 'operating' or degC, got {t!r}")
-        out[str(name)] = Setting(str(name), row["powertrain"], int(row["mode_initial"]), float(f), t)
-    return out
+    return {str(name): parse_setting(name, row, str(path)) for name, row in raw.items()}
+
+
+def parse_setting(name: str, row: object, where: str) -> Setting:
+    """Validate one setting's mapping (as in ``params/settings.yaml``) and build it.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``where``, the setting and the key of a wrong or missing value.
+    """
+    where = f"{where}: {name}"
+    if not isinstance(row, dict):
+        raise ParameterError(f"{where}: expected a mapping with keys {_KEYS}")
+    unknown = sorted(set(row) - set(_KEYS))
+    if unknown:
+        raise ParameterError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(_KEYS)})")
+    for k in _KEYS:
+        if k not in row:
+            raise ParameterError(f"{where}.{k}: missing key")
+    if row["powertrain"] not in POWERTRAINS:
+        raise ParameterError(f"{where}.powertrain: unknown value {row['powertrain']!r}; expected one of {POWERTRAINS}")
+    if row["mode_initial"] not in (1, 2, 3) or isinstance(row["mode_initial"], bool):
+        raise ParameterError(f"{where}.mode_initial: must be 1, 2 or 3, got {row['mode_initial']!r}")
+    if row["powertrain"] == "conventional" and row["mode_initial"] != 3:
+        raise ParameterError(f"{where}.mode_initial: the conventional car has mode 3 only")
+    f = row["rotor_energy_fraction_initial"]
+    if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f <= 1.0:
+        raise ParameterError(f"{where}.rotor_energy_fraction_initial: must be a number in [0, 1], got {f!r}")
+    t = row["temp_initial"]
+    if not (t in ("ambient", "operating") or (isinstance(t, (int, float)) and not isinstance(t, bool))):
+        raise ParameterError(f"{where}.temp_initial: 'ambient', 'operating' or degC, got {t!r}")
+    return Setting(str(name), row["powertrain"], int(row["mode_initial"]), float(f), t)
 
 
 def get_setting(name: str, path: str | os.PathLike | None = None) -> Setting:
