@@ -1,8 +1,9 @@
 """The ``mhems`` command line.
 
 Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper`` (offline DP,
-``mhems_offline.cli``); ``bag`` (``mhems.bag.cli``); ``emulate``, ``policy`` (ROS 2 loop,
-``mhems_ros.cli``, started as its own interpreter so that this library never imports rclpy).
+``mhems_offline.cli``), ``sweep`` (``mhems_offline.sweep_cli``); ``bag`` (``mhems.bag.cli``);
+``emulate``, ``policy`` (ROS 2 loop, ``mhems_ros.cli``, started as its own interpreter so
+that this library never imports rclpy).
 
 Bad input ends with exit code 2 and one line on stderr naming the culprit.
 """
@@ -22,6 +23,7 @@ ROS_COMMANDS = ("emulate", "policy")
 OFFLINE_COMMANDS = {
     "solve": "mhems_offline.cli:solve_main",
     "paper": "mhems_offline.cli:paper_main",
+    "sweep": "mhems_offline.sweep_cli:sweep_main",
 }
 
 
@@ -97,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
     for name, hlp in (("solve", "DP-optimal policy for a cycle and setting"),
                       ("paper", "reproduce the paper's Section VI"),
+                      ("sweep", "design-space sweep of DP solves on Dask (resumable)"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),
                       ("policy", "swap the policy of a running emulation")):
