@@ -148,6 +148,9 @@ def paper_parser() -> argparse.ArgumentParser:
     ap.add_argument("--jobs", type=int, default=None, metavar="N", help="parallel processes (default: cores)")
     ap.add_argument("--cycles", metavar="A,B,...", help="subset of the paper's cycles (default: all five)")
     ap.add_argument("--no-cache", action="store_true", help="do not store the policies in the policy cache")
+    ap.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run the solves on a Dask scheduler (tcp://host:8786 or a scheduler file) instead of "
+                         "local processes")
     _grid_args(ap)
     return ap
 
@@ -168,8 +171,15 @@ def paper_main(argv: Sequence[str] | None = None) -> int:
             load_cycle(c)
         if args.jobs is not None and args.jobs < 1:
             raise ParameterError(f"--jobs: must be >= 1, got {args.jobs}")
-        res = run_paper(args.out, jobs=args.jobs, params_path=args.params, grids=_grids(args), cycles=cycles,
-                        store_cache=not args.no_cache, progress=Progress("paper solves"))
+        kw = dict(jobs=args.jobs, params_path=args.params, grids=_grids(args), cycles=cycles,
+                  store_cache=not args.no_cache, progress=Progress("paper solves"))
+        if args.scheduler:
+            from mhems_offline.executor import dask_client
+
+            with dask_client(args.scheduler) as client:
+                res = run_paper(args.out, client=client, **kw)
+        else:
+            res = run_paper(args.out, **kw)
         if args.json:
             print(json.dumps(res.to_json(), indent=2))
         else:

@@ -84,7 +84,7 @@ def _connect_args(scheduler: str) -> dict[str, Any]:
 @contextlib.contextmanager
 def dask_client(scheduler: str | None = None, *, workers: int | None = None, threads: int | None = None,
                 dashboard_address: str | None = DEFAULT_DASHBOARD, timeout_s: float = 30.0,
-                silence_logs: int = logging.ERROR) -> Iterator[Any]:
+                env: dict[str, str] | None = None, silence_logs: int = logging.ERROR) -> Iterator[Any]:
     """A ``distributed.Client`` on a local cluster or on the user's scheduler.
 
     Parameters
@@ -99,6 +99,8 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, thr
         bokeh is installed) listens; None lets Dask choose.
     timeout_s
         How long to wait for the scheduler and for at least one worker.
+    env
+        Local cluster only: more environment variables of the workers (e.g. ``MHEMS_CACHE_DIR``).
 
     Raises
     ------
@@ -110,7 +112,7 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, thr
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
-        if workers is not None or threads is not None:
+        if workers is not None or threads is not None or env:
             raise ExecutorError("--workers/--threads set up a local cluster; with --scheduler the cluster's "
                                 "own workers run the tasks")
         kw = _connect_args(scheduler)
@@ -131,7 +133,7 @@ def dask_client(scheduler: str | None = None, *, workers: int | None = None, thr
     try:
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address=dashboard_address, silence_logs=silence_logs,
-                               env=worker_env(t))
+                               env={**worker_env(t), **(env or {})})
     except (OSError, TimeoutError, RuntimeError) as exc:
         raise ExecutorError(f"cannot start a local Dask cluster of {n} workers: {exc}") from exc
     try:

@@ -338,7 +338,7 @@ def plot_fig7(path: Path, traces: dict[str, dict]) -> None:
 
 def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_path: str | None = None,
               grids=None, cycles: tuple[str, ...] = PAPER_CYCLES, store_cache: bool = True,
-              progress: Callable[[int, int], None] | None = None) -> PaperResult:
+              progress: Callable[[int, int], None] | None = None, client=None) -> PaperResult:
     """Run the reproduction and write results.csv, results.md, fig6.png, fig7.png into ``out_dir``.
 
     Parameters
@@ -356,6 +356,9 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
         Also store every policy in the policy cache (``mhems_offline.cache``).
     progress
         ``progress(tasks_done, tasks_total)``.
+    client
+        A ``distributed.Client`` (``mhems_offline.executor.dask_client``): the solves run as
+        its tasks instead of in a local process pool (``jobs`` is then ignored).
 
     Raises
     ------
@@ -379,7 +382,18 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
     runs: list[dict] = []
     if progress:
         progress(0, len(tasks))
-    if jobs == 1:
+    if client is not None:
+        from distributed import as_completed
+
+        from mhems_offline.executor import call_with_threads
+
+        pending = [client.submit(call_with_threads, _run_task, t, params_path, grids, store_cache, True,
+                                 priority=len(tasks) - i, pure=False) for i, t in enumerate(tasks)]
+        for i, f in enumerate(as_completed(pending, loop=client.loop)):
+            runs += f.result()
+            if progress:
+                progress(i + 1, len(tasks))
+    elif jobs == 1:
         for i, t in enumerate(tasks):
             runs += _run_task(t, params_path, grids, store_cache, True)
             if progress:

@@ -2,7 +2,7 @@
 
 Layout of a sweep's output directory::
 
-    DIR/parts/part-<utc>-<pid>-<n>.parquet   one file per finished solve (its 1-3 rows)
+    DIR/parts/part-<utc>.<ns>-<tag>.parquet  one file per finished solve (its 1-3 rows)
     DIR/results.parquet, DIR/results.csv     every point of the current spec, one row each,
                                              with the derived columns (rewritten at the end)
     DIR/spec.yaml                            the spec of the last run
@@ -28,6 +28,7 @@ import fcntl
 import json
 import os
 import time
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +134,6 @@ class ResultTable:
         self.dir = Path(out_dir)
         self.parts = self.dir / "parts"
         self._lock_fd: int | None = None
-        self._seq = 0
         self.warnings: list[str] = []
 
     def __enter__(self) -> "ResultTable":
@@ -163,9 +163,11 @@ class ResultTable:
     # --- parts ---------------------------------------------------------------------
     def append(self, rows: list[dict[str, Any]]) -> Path:
         """Write ``rows`` as a new part (atomically); returns its path."""
-        self._seq += 1
-        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
-        path = self.parts / f"part-{stamp}-{os.getpid()}-{self._seq:05d}.parquet"
+        ns = time.time_ns()
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(ns // 1_000_000_000))
+        # time to the nanosecond (names sort in the order written) and a random tag: two
+        # tables of one process in one second, or two hosts, never pick the same name
+        path = self.parts / f"part-{stamp}.{ns % 1_000_000_000:09d}-{uuid.uuid4().hex[:8]}.parquet"
         return write_parquet(path, to_table(rows))
 
     def part_files(self) -> list[Path]:

@@ -9,6 +9,11 @@ from mhems.params import load_plant_params
 from mhems_offline.problem import DPGrids, load_dp_grids
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "dask: starts a local Dask cluster (worker processes, loopback only); "
+                                       "runs in make test")
+
+
 @pytest.fixture(scope="session")
 def params():
     return load_plant_params()
