@@ -131,7 +131,7 @@ def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], s
             head = [param_header(k) for k in keys] + [f"{s} [g]" for s in hyb]
             head += [f"penalty {c} vs {w} [g / %]" for c in cold_h for w in warm_h]
             head += [f"saving {s} [%]" for s in hyb]
-            head += [f"saving lost {c} [pt / share %]" for c in cold_h]
+            head += [f"saving lost {c} vs {w} [pt / share %]" for c in cold_h for w in warm_h]
             L += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
             series: dict[str, list[tuple[Any, Any]]] = {}
             for combo in combos:
@@ -146,19 +146,24 @@ def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], s
                         pen = None if fc is None or fw is None else fc - fw
                         pct = None if pen is None or not fw else 100.0 * pen / fw
                         cells.append(f"{_f(pen)} / {_f(pct)}")
-                        series.setdefault(f"penalty {c} vs {w}", []).append((combo, (pen, pct)))
+                        series.setdefault(f"cold-start penalty {c} vs {w}", []).append((combo, (pen, pct)))
                 cells += [_f(_get(get[s], "saving_pct")) for s in hyb]
                 for c in cold_h:
-                    lost, share = _get(get[c], "saving_lost_points"), _get(get[c], "saving_lost_share_pct")
-                    cells.append(f"{_f(lost)} / {_f(share, 0)}")
-                    series.setdefault(f"share lost {c}", []).append((combo, share))
+                    for w in warm_h:
+                        sc, sw = _get(get[c], "saving_pct"), _get(get[w], "saving_pct")
+                        lost = None if sc is None or sw is None else sw - sc
+                        share = None if lost is None or not sw else 100.0 * lost / sw
+                        cells.append(f"{_f(lost)} / {_f(share, 0)}")
+                        series.setdefault(f"share of the saving lost, {c} vs {w} [%]", []).append((combo, share))
                 L.append("| " + " | ".join(cells) + " |")
             L.append("")
             head2 = [param_header(k) for k in keys]
             for c in cold_h:
                 head2 += [f"{c}: warm-up to theta_op [s]", "to half-way [s]", "theta at the end [C]",
-                          f"mean E_r, first {window_s:g} s [kJ]", "mean E_r while cold [kJ]",
-                          "engine -> rotor while cold [kJ]", "mean engine power while cold [kW]"]
+                          f"heat into the powertrain, first {window_s:g} s [kJ]",
+                          f"mean E_r, first {window_s:g} s [kJ]", f"engine -> rotor, first {window_s:g} s [kJ]",
+                          "mean E_r while cold [kJ]", "engine -> rotor while cold [kJ]",
+                          "mean engine power while cold [kW]"]
             for w in warm_h:
                 head2 += [f"{w}: mean E_r, first {window_s:g} s [kJ]", f"engine -> rotor, first {window_s:g} s [kJ]"]
             if cold_h or warm_h:
@@ -173,16 +178,21 @@ def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], s
                         w_s = _get(r, "warmup_s")
                         cells += [_f(w_s, 0) if w_s is not None else (f"not in {r.get('stages')} s" if _ok(r) else "-"),
                                   _f(_get(r, "half_warmup_s"), 0), _f(_get(r, "temp_end_c")),
-                                  _f(_get(r, "rotor_energy_mean_window_kj")), _f(_get(r, "rotor_energy_mean_cold_kj")),
-                                  _f(_get(r, "engine_to_rotor_cold_kj")), _f(_get(r, "engine_power_mean_cold_kw"), 2)]
-                        series.setdefault(f"warm-up {c}", []).append((combo, w_s))
-                        series.setdefault(f"half warm-up {c}", []).append((combo, _get(r, "half_warmup_s")))
-                        series.setdefault(f"engine->rotor cold {c}", []).append((combo, _get(r, "engine_to_rotor_cold_kj")))
-                        series.setdefault(f"E_r window {c}", []).append((combo, _get(r, "rotor_energy_mean_window_kj")))
+                                  _f(_get(r, "heat_window_kj"), 0), _f(_get(r, "rotor_energy_mean_window_kj")),
+                                  _f(_get(r, "engine_to_rotor_window_kj")), _f(_get(r, "rotor_energy_mean_cold_kj")),
+                                  _f(_get(r, "engine_to_rotor_cold_kj"), 0), _f(_get(r, "engine_power_mean_cold_kw"), 2)]
+                        series.setdefault(f"{c} warm-up to theta_op [s]", []).append((combo, w_s))
+                        series.setdefault(f"{c} time to half-way [s]", []).append((combo, _get(r, "half_warmup_s")))
+                        series.setdefault(f"{c} theta at the end [C]", []).append((combo, _get(r, "temp_end_c")))
+                        series.setdefault(f"{c} heat, first {window_s:g} s [kJ]", []).append(
+                            (combo, _get(r, "heat_window_kj")))
+                        series.setdefault(f"{c} engine -> rotor, first {window_s:g} s [kJ]", []).append(
+                            (combo, _get(r, "engine_to_rotor_window_kj")))
                     for w in warm_h:
                         r = get[w]
                         cells += [_f(_get(r, "rotor_energy_mean_window_kj")), _f(_get(r, "engine_to_rotor_window_kj"))]
-                        series.setdefault(f"E_r window {w}", []).append((combo, _get(r, "rotor_energy_mean_window_kj")))
+                        series.setdefault(f"{w} engine -> rotor, first {window_s:g} s [kJ]", []).append(
+                            (combo, _get(r, "engine_to_rotor_window_kj")))
                     L.append("| " + " | ".join(cells) + " |")
                 L.append("")
             if len(keys) == 1 and combos:
@@ -203,7 +213,7 @@ def _trends(title: str, key: str, series: dict[str, list[tuple[Any, Any]]]) -> l
             txt = f"{_f(va[0])} g ({_f(va[1])} %) -> {_f(vb[0])} g ({_f(vb[1])} %)"
         else:
             txt = f"{_f(va)} -> {_f(vb)}"
-        out.append(f"{title}, {name}: {txt} ({param_value(key, a)} -> {param_value(key, b)} {param_header(key)})")
+        out.append(f"{title}, {name}: {txt} ({param_header(key)} {param_value(key, a)} -> {param_value(key, b)})")
     return out
 
 
@@ -242,8 +252,10 @@ def plot_sweep(out_dir: str | os.PathLike, rows: list[dict[str, Any]], keys: lis
     """One PNG per swept parameter: fuel, saving, cold-start penalty and warm-up against its value.
 
     One line per cycle and setting (and per value of the other swept parameters in
-    ``product`` mode); the conventional car, which the flywheel keys do not change, is a
-    dashed horizontal line. Written atomically as ``DIR/sweep-<key>.png``.
+    ``product`` mode), one colour per line in every panel; the cold-start penalty of a cold
+    setting is drawn against each warm setting of its car. The conventional car, which the
+    flywheel keys do not change, is a dotted horizontal line. Written atomically as
+    ``DIR/sweep-<key>.png``.
     """
     import matplotlib
 
@@ -252,14 +264,15 @@ def plot_sweep(out_dir: str | os.PathLike, rows: list[dict[str, Any]], keys: lis
 
     out = []
     ok = [r for r in rows if r.get("success")]
+    nan = float("nan")
     for key in keys:
         others = [k for k in keys if k != key] if mode == "product" else []
-        fig, axes = plt.subplots(2, 2, figsize=(11, 8), sharex=True)
+        fig, axes = plt.subplots(2, 2, figsize=(12, 8.5), sharex=True)
         (ax_f, ax_s), (ax_p, ax_w) = axes
         lines: dict[tuple, list[dict]] = {}
         flat: dict[tuple, list[dict]] = {}
         for r in ok:
-            tag = (r["cycle"], r["setting"], r["with_theta"], *(r.get(k) for k in others))
+            tag = (r["cycle"], r["with_theta"], *(r.get(k) for k in others), r["setting"])
             (lines if r.get(key) is not None else flat).setdefault(tag, []).append(r)
         numeric = all(_num(r.get(key)) is not None for g in lines.values() for r in g)
         cats = list(dict.fromkeys(r.get(key) for g in lines.values() for r in g))
@@ -269,51 +282,63 @@ def plot_sweep(out_dir: str | os.PathLike, rows: list[dict[str, Any]], keys: lis
                 return float(v) / 1000.0 if key.endswith("_j") else float(v)
             return float(cats.index(v))
 
+        colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        colour = {tag: colours[i % len(colours)] for i, tag in enumerate(lines)}
+
+        def label(tag: tuple) -> str:
+            cyc, wt, *ov, setting = tag
+            return (f"{LABELS.get(cyc, cyc)} {setting}" + ("" if wt else " (no theta)")
+                    + "".join(f", {k}={param_value(k, v)}" for k, v in zip(others, ov)))
+
+        fuel_at: dict[tuple, dict[float, float]] = {}
         for tag, g in lines.items():
-            g = sorted(g, key=lambda r: xv(r[key]))
+            g.sort(key=lambda r: xv(r[key]))
             x = [xv(r[key]) for r in g]
-            cyc, setting, wt, *ov = tag
-            lab = f"{LABELS.get(cyc, cyc)} {setting}" + ("" if wt else " (no theta)") + \
-                "".join(f", {k}={param_value(k, v)}" for k, v in zip(others, ov))
-            style = "-o" if g[0]["start"] == "cold" else "--s"
-            nan = float("nan")
-            ax_f.plot(x, [r.get("fuel_g") for r in g], style, ms=3, lw=1, label=lab)
+            cold = g[0]["start"] == "cold"
+            kw = dict(color=colour[tag], ms=3, lw=1, label=label(tag))
+            style = "-o" if cold else "--s"
+            ax_f.plot(x, [r["fuel_g"] for r in g], style, **kw)
+            fuel_at[tag] = {xv(r[key]): r["fuel_g"] for r in g}
             if g[0].get("powertrain") == "hybrid":
-                ax_s.plot(x, [r.get("saving_pct") if r.get("saving_pct") is not None else nan for r in g], style,
-                          ms=3, lw=1, label=lab)
-            if g[0]["start"] == "cold":
-                ax_p.plot(x, [r.get("cold_penalty_pct") if r.get("cold_penalty_pct") is not None else nan for r in g],
-                          style, ms=3, lw=1, label=lab)
-                line, = ax_w.plot(x, [r.get("warmup_s") if r.get("warmup_s") is not None else nan for r in g],
-                                  style, ms=3, lw=1, label=lab)
-                ax_w.plot(x, [r.get("half_warmup_s") if r.get("half_warmup_s") is not None else nan for r in g],
-                          ":", marker="^", ms=3, lw=1, color=line.get_color())
+                ax_s.plot(x, [nan if r.get("saving_pct") is None else r["saving_pct"] for r in g], style, **kw)
+            if cold:
+                ax_w.plot(x, [nan if r.get("warmup_s") is None else r["warmup_s"] for r in g], "-o", **kw)
+                ax_w.plot(x, [nan if r.get("half_warmup_s") is None else r["half_warmup_s"] for r in g], ":^",
+                          color=colour[tag], ms=3, lw=1)
+        for tag, g in lines.items():  # cold - warm, against each warm twin
+            if g[0]["start"] != "cold":
+                continue
+            twins = [t for t, h in lines.items() if t[:-1] == tag[:-1] and h[0]["start"] == "warm"]
+            for j, w in enumerate(twins):
+                xs = sorted(set(fuel_at[tag]) & set(fuel_at[w]))
+                ax_p.plot(xs, [100.0 * (fuel_at[tag][x] - fuel_at[w][x]) / fuel_at[w][x] for x in xs],
+                          ("-o", "--s", "-.^", ":v")[j % 4], color=colour[tag], ms=3, lw=1,
+                          label=f"{label(tag)} vs {w[-1]}")
         for tag, g in flat.items():  # runs the parameter does not apply to (the conventional car)
             r = g[0]
             lab = f"{LABELS.get(r['cycle'], r['cycle'])} {r['setting']}"
-            ax_f.axhline(r["fuel_g"], ls=":", lw=1, color="grey")
-            ax_f.annotate(lab, (0.01, r["fuel_g"]), xycoords=("axes fraction", "data"), fontsize=7, color="grey",
-                          va="bottom")
-            if r["start"] == "cold" and r.get("cold_penalty_pct") is not None:
-                ax_p.axhline(r["cold_penalty_pct"], ls=":", lw=1, color="grey")
-                ax_p.annotate(lab, (0.01, r["cold_penalty_pct"]), xycoords=("axes fraction", "data"), fontsize=7,
-                              color="grey", va="bottom")
-            if r["start"] == "cold" and r.get("warmup_s") is not None:
-                ax_w.axhline(r["warmup_s"], ls=":", lw=1, color="grey")
-                ax_w.annotate(lab, (0.01, r["warmup_s"]), xycoords=("axes fraction", "data"), fontsize=7,
-                              color="grey", va="bottom")
+            marks = [(ax_f, r.get("fuel_g"))]
+            if r["start"] == "cold":
+                marks += [(ax_p, r.get("cold_penalty_pct")), (ax_w, r.get("warmup_s"))]
+            for ax, y in marks:
+                if y is None:
+                    continue
+                ax.axhline(y, ls=":", lw=1, color="grey")
+                ax.annotate(lab, (0.99, y), xycoords=("axes fraction", "data"), fontsize=6.5, color="grey",
+                            ha="right", va="bottom")
         ax_f.set_ylabel("fuel [g]")
-        ax_s.set_ylabel("saving vs conventional [%]")
-        ax_p.set_ylabel("cold-start penalty [%]")
-        ax_w.set_ylabel("time to theta_op (line), half-way (dotted) [s]")
+        ax_s.set_ylabel("saving vs conventional, same start [%]")
+        ax_p.set_ylabel("cold-start penalty: cold vs warm [%]")
+        ax_w.set_ylabel("cold start: time to theta_op (o), half-way (^) [s]")
         for ax in (ax_p, ax_w):
             ax.set_xlabel(param_header(key))
             if not numeric:
                 ax.set_xticks(range(len(cats)), [str(c) for c in cats])
         for ax in axes.flat:
             ax.grid(True, lw=0.3)
-        ax_f.legend(fontsize=7)
-        fig.suptitle(f"sweep over {key} (dotted: conventional car, independent of it)")
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=6.5)
+        fig.suptitle(f"sweep over {key} (dotted grey: conventional car, which it does not change)")
         fig.tight_layout()
         path = Path(out_dir) / f"sweep-{re.sub(r'[^A-Za-z0-9_.-]+', '_', key)}.png"
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")

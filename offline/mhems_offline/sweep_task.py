@@ -79,7 +79,8 @@ def trajectory_figures(tr, temp_ambient_c: float, temp_operating_c: float, dt_s:
         and over the first ``window_s`` seconds (``*_window``): mean and peak rotor energy
         [kJ], energy the engine puts into the rotor in mode 2 [kJ], mean engine power while
         it runs [kW], heat into the powertrain [kJ] and fuel [g]; ``first_traction_s``
-        (first time the rotor helps propel the car). Means over no steps are None.
+        (first time the rotor helps propel the car), ``rotor_energy_start_kj`` and
+        ``rotor_energy_end_kj``. Means over no steps are None.
     """
     theta = np.asarray(tr.temp_powertrain_c, dtype=float)
     e = np.asarray(tr.rotor_energy_j, dtype=float)[:-1]
@@ -109,6 +110,9 @@ def trajectory_figures(tr, temp_ambient_c: float, temp_operating_c: float, dt_s:
         out[f"fuel_{name}_g"] = _r(np.sum(fuel[m]), 4)
         out[f"mode2_share_{name}"] = _r(np.count_nonzero(m & (mode == 2)) / k, 4) if k else None
     out["engine_to_rotor_kj"] = _r(np.sum(charge) / 1000.0, 3)
+    ea = np.asarray(tr.rotor_energy_j, dtype=float)
+    out["rotor_energy_start_kj"] = _r(ea[0] / 1000.0, 3)
+    out["rotor_energy_end_kj"] = _r(ea[-1] / 1000.0, 3)
     traction = np.flatnonzero(((mode == 1) & (np.asarray(sig["p_wheel_w"]) > 0.0)) | (mode == 2))
     out["first_traction_s"] = float(t[traction[0]]) if traction.size else None
     return out
