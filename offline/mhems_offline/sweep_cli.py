@@ -37,6 +37,8 @@ class SweepProgress:
         if not self.enabled or total <= 0:
             return
         now = time.perf_counter()
+        if done == 0 and self._last < 0:
+            self.t0 = now  # the rate counts from the first task, not from the cluster's start-up
         if done < total and now - self._last < 0.2 and done:
             return
         self._last = now
