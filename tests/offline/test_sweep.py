@@ -131,6 +131,23 @@ def test_bad_layout_and_scheduler(spec_dir, capsys):
             pass
 
 
+def test_dashboard_link_only_when_a_dashboard_runs():
+    class Fake:
+        dashboard_link = "http://127.0.0.1:8787/status"
+
+        def __init__(self, running):
+            self.running = running
+
+        def run_on_scheduler(self, fn):
+            if self.running is None:
+                raise RuntimeError("run_on_scheduler is blocked")
+            return self.running
+
+    assert dashboard_link(Fake(True)) == "http://127.0.0.1:8787/status"
+    assert dashboard_link(Fake(False)) is None  # Dask's plain HTTP routes without bokeh: no dashboard
+    assert dashboard_link(Fake(None)) is None
+
+
 def test_plan_grids_follow_the_flywheel_and_baselines_are_shared(spec_dir):
     spec = load_spec(_spec(spec_dir, params={"flywheel.energy_max_j": [50000, 150000, 600000]}, grids={}))
     plan = spec.plan()
@@ -348,6 +365,13 @@ def test_paper_through_the_dask_client_equals_the_process_pool(tmp_path, cluster
     fa = {(r["setting"], r["with_theta"]): r["fuel_g"] for r in a.runs}
     fb = {(r["setting"], r["with_theta"]): r["fuel_g"] for r in b.runs}
     assert fa == fb and len(fa) == 5
+    from mhems_offline.cli import paper_main
+
+    rc = paper_main(["--out", str(tmp_path / "c"), "--cycles", "nedc", "--grid", "10000,10,0.5", "--no-cache",
+                     "--scheduler", cluster_client.scheduler.address, "--json"])
+    assert rc == 0
+    c = json.loads((tmp_path / "c" / "results.json").read_text())
+    assert {(r["setting"], r["with_theta"]): r["fuel_g"] for r in c["runs"]} == fa
 
 
 @pytest.mark.dask
