@@ -128,6 +128,14 @@ def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], s
             L += [f"#### {title}", ""]
             if conv_line:
                 L += [f"Conventional car: {conv_line}.", ""]
+            mine = [r for r in rows if r["cycle"] == cyc and r.get("success") and
+                    (r.get("powertrain") != "hybrid" or r["with_theta"] == wt)]
+            gaps = [r["forward_minus_dp_pct"] for r in mine if r.get("forward_minus_dp_pct") is not None]
+            bad = [int(r.get("infeasible_steps") or 0) for r in mine]
+            if mine:
+                L += [f"Checks: forward simulation vs DP optimum {_f(min(gaps), 2) if gaps else '-'} .. "
+                      f"{_f(max(gaps), 2) if gaps else '-'} %; infeasible forward steps {min(bad)} .. {max(bad)} per "
+                      f"run ({sum(1 for b in bad if b)} of {len(bad)} runs have any; listed in results.csv).", ""]
             head = [param_header(k) for k in keys] + [f"{s} [g]" for s in hyb]
             head += [f"penalty {c} vs {w} [g / %]" for c in cold_h for w in warm_h]
             head += [f"saving {s} [%]" for s in hyb]
