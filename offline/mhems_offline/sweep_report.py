@@ -68,9 +68,10 @@ def _index(rows: list[dict], keys: list[str]) -> dict[tuple, dict]:
 def _settings(rows: list[dict], powertrain: str, cold: bool | None = None) -> list[str]:
     out: list[str] = []
     for r in rows:
-        if r.get("powertrain") == powertrain and r.get("role") == "point" and (cold is None or (r["start"] == "cold") == cold):
-            if r["setting"] not in out:
-                out.append(r["setting"])
+        if r.get("powertrain") != powertrain or r.get("role") != "point":
+            continue
+        if (cold is None or (r["start"] == "cold") == cold) and r["setting"] not in out:
+            out.append(r["setting"])
     return out
 
 
@@ -81,6 +82,11 @@ def _ok(r: dict | None) -> dict | None:
 def _get(r: dict | None, k: str) -> Any:
     r = _ok(r)
     return None if r is None else r.get(k)
+
+
+def _warmup(r: dict | None) -> str:
+    w = _get(r, "warmup_s")
+    return f"{w:.0f} s" if w is not None else ("not reached" if _ok(r) else "-")
 
 
 def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], source: str = "",
@@ -122,9 +128,8 @@ def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], s
         for wt in thetas:
             title = LABELS.get(cyc, cyc) + ("" if len(thetas) == 1 and wt else f", with_theta {wt}")
             base = {r["start"]: r for r in rows if r["cycle"] == cyc and r.get("powertrain") == "conventional"}
-            conv_line = ", ".join(
-                f"{s} {_f(_get(r, 'fuel_g'))} g (warm-up {_f(_get(r, 'warmup_s'), 0, ' s') if _get(r, 'warmup_s') is not None else 'not reached'})"
-                for s, r in sorted(base.items()))
+            conv_line = ", ".join(f"{s} {_f(_get(r, 'fuel_g'))} g (warm-up {_warmup(r)})"
+                                  for s, r in sorted(base.items()))
             L += [f"#### {title}", ""]
             if conv_line:
                 L += [f"Conventional car: {conv_line}.", ""]
@@ -188,7 +193,8 @@ def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], s
                                   _f(_get(r, "half_warmup_s"), 0), _f(_get(r, "temp_end_c")),
                                   _f(_get(r, "heat_window_kj"), 0), _f(_get(r, "rotor_energy_mean_window_kj")),
                                   _f(_get(r, "engine_to_rotor_window_kj")), _f(_get(r, "rotor_energy_mean_cold_kj")),
-                                  _f(_get(r, "engine_to_rotor_cold_kj"), 0), _f(_get(r, "engine_power_mean_cold_kw"), 2)]
+                                  _f(_get(r, "engine_to_rotor_cold_kj"), 0),
+                                  _f(_get(r, "engine_power_mean_cold_kw"), 2)]
                         series.setdefault(f"{c} warm-up to theta_op [s]", []).append((combo, w_s))
                         series.setdefault(f"{c} time to half-way [s]", []).append((combo, _get(r, "half_warmup_s")))
                         series.setdefault(f"{c} theta at the end [C]", []).append((combo, _get(r, "temp_end_c")))
