@@ -59,7 +59,7 @@ def sweep_parser() -> argparse.ArgumentParser:
                                  description="Design-space sweep: DP solves over cycles, settings and plant "
                                              "parameters, on a local Dask cluster or your scheduler; resumable.")
     ap.add_argument("spec", metavar="SPEC.yaml", help="sweep spec (docs/SWEEPS.md)")
-    ap.add_argument("--out", required=True, metavar="DIR", help="output directory (a rerun resumes it)")
+    ap.add_argument("--out", metavar="DIR", help="output directory (a rerun resumes it); required unless --dry-run")
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="a running Dask scheduler (tcp://host:8786) or its scheduler file (default: a local cluster)")
     ap.add_argument("--workers", type=int, metavar="N", help="local cluster: worker processes (default: cores)")
@@ -87,11 +87,20 @@ def _plan_json(plan) -> dict[str, Any]:
                      for r in runs]}
 
 
+def _usage_error(ap: argparse.ArgumentParser, msg: str) -> int:
+    ap.print_usage(sys.stderr)
+    print(f"{ap.prog}: error: {msg}", file=sys.stderr)
+    return 2
+
+
 def sweep_main(argv: Sequence[str] | None = None) -> int:
     """``mhems sweep ...``; returns the exit code."""
-    args = _parse(sweep_parser(), sys.argv[1:] if argv is None else argv)
+    ap = sweep_parser()
+    args = _parse(ap, sys.argv[1:] if argv is None else argv)
     if isinstance(args, int):
         return args
+    if args.out is None and not args.dry_run:
+        return _usage_error(ap, "the following arguments are required: --out")
 
     def run() -> int:
         from mhems_offline import executor

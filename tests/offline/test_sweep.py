@@ -131,6 +131,15 @@ def test_bad_layout_and_scheduler(spec_dir, capsys):
             pass
 
 
+def test_dry_run_lists_the_points_and_needs_no_out(spec_dir, capsys):
+    assert sweep_main([str(_spec(spec_dir)), "--dry-run", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert (d["points"], d["spec_points"], d["baselines"], d["solves"]) == (6, 4, 2, 3)
+    assert [r["setting"] for r in d["runs"]][-2:] == ["conventional-cold", "conventional-warm"]
+    assert sweep_main([str(_spec(spec_dir))]) == 2
+    assert "required: --out" in capsys.readouterr().err
+
+
 def test_dashboard_link_only_when_a_dashboard_runs():
     class Fake:
         dashboard_link = "http://127.0.0.1:8787/status"
