@@ -2,8 +2,10 @@
 
 * Throughput in points per minute on a local cluster with 1 worker x 1 thread, 2 workers x
   1 thread and 1 worker x 2 threads, and the 2-worker / 1-worker ratio (goal >= 1.8x: the
-  engine's overhead is negligible against a solve). Points: 8 equal DP solves (hybrid-cold
-  NEDC at the default grids, 8 vehicle masses), no baseline, no policy files.
+  engine's overhead is negligible against a solve). Points: 6 equal DP solves (hybrid-cold
+  NEDC at the default grids, 6 vehicle masses), no baseline, no policy files. Each figure
+  comes with ``other_processes_cores``, the cores other processes kept busy meanwhile: on
+  a shared machine a figure with others > 0.1 is not this code's.
 * The scheduler's overhead per task on 1000 trivial tasks (throughput) and the round trip
   of one task, to show how short a task can be before a cluster stops paying off.
 """
@@ -21,7 +23,36 @@ from mhems_offline.sweep import load_spec, run_sweep
 
 pytestmark = pytest.mark.bench
 
-MASSES = [1110, 1120, 1130, 1140, 1150, 1160, 1170, 1180]
+MASSES = [1110, 1120, 1130, 1140, 1150, 1160]
+
+
+class ForeignCpu:
+    """CPU seconds that processes outside this test's tree used meanwhile (a shared machine)."""
+
+    def __init__(self):
+        import psutil
+
+        self.psutil = psutil
+        self.busy0, self.own0 = self._busy(), self._own()
+
+    def _busy(self) -> float:
+        t = self.psutil.cpu_times()
+        return sum(t) - t.idle - getattr(t, "iowait", 0.0)
+
+    def _own(self) -> float:
+        me = self.psutil.Process()
+        total = 0.0
+        for p in [me, *me.children(recursive=True)]:
+            try:
+                c = p.cpu_times()
+                total += c.user + c.system
+            except self.psutil.Error:
+                pass
+        return total
+
+    def cores(self, wall_s: float) -> float:
+        """Mean number of cores the others kept busy over ``wall_s``."""
+        return max(0.0, (self._busy() - self.busy0) - (self._own() - self.own0)) / wall_s
 
 
 def _noop(x):
@@ -39,8 +70,10 @@ def _sweep(tmp_path, workers: int, threads: int) -> dict:
         # load the compiled kernel on every worker first (numba's cache: 0.01 s, or a compile)
         client.run(lambda: __import__("mhems_offline.solver"))
         t1 = time.perf_counter()
+        foreign = ForeignCpu()
         out = run_sweep(plan, tmp_path / f"out-{workers}x{threads}", client)
         wall = time.perf_counter() - t1
+        others = foreign.cores(wall)
     assert out.done == len(MASSES) and out.failed == 0
     from mhems_offline.sweep_table import read_rows
 
@@ -49,7 +82,8 @@ def _sweep(tmp_path, workers: int, threads: int) -> dict:
     return {"layout": f"{workers} worker(s) x {threads} thread(s)", "points": len(rows), "wall_s": round(wall, 2),
             "startup_s": round(up, 2), "points_per_min": round(len(rows) / wall * 60.0, 2),
             "mean_solve_s": round(solve / len(rows), 3), "engine_overhead_pct": round(
-                100.0 * (wall * workers - solve - sum(r["forward_s"] for r in rows)) / (wall * workers), 1)}
+                100.0 * (wall * workers - solve - sum(r["forward_s"] for r in rows)) / (wall * workers), 1),
+            "other_processes_cores": round(others, 2)}
 
 
 def test_bench_sweep_throughput(tmp_path):
