@@ -1,7 +1,7 @@
 """The ``mhems`` command line (the application layer: it may import every package below it).
 
 Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper``, ``converge``,
-``identify`` (offline, ``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
+``identify``, ``sweep`` (offline, ``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
 ``policy`` (ROS 2 loop, ``mhems_ros.cli``, imported only when one of them runs: the other
 commands start without rclpy).
 
@@ -25,6 +25,7 @@ OFFLINE_COMMANDS = {
     "paper": "mhems_offline.cli:paper_main",
     "converge": "mhems_offline.cli:converge_main",
     "identify": "mhems_offline.identify_cli:main",
+    "sweep": "mhems_offline.sweep_cli:sweep_main",
 }
 
 
@@ -97,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
                       ("paper", "reproduce the paper's Section VI"),
                       ("converge", "grid convergence of the DP, Richardson extrapolation"),
                       ("identify", "fit the thermal coefficients to rig data (paper Sec. II.D)"),
+                      ("sweep", "design-space sweep of DP solves on Dask (resumable)"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),
                       ("policy", "swap the policy of a running emulation")):

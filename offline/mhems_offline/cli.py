@@ -168,6 +168,9 @@ def paper_parser() -> argparse.ArgumentParser:
     ap.add_argument("--error-levels", type=int, default=1, metavar="N",
                     help="refinements per cycle for the discretisation error of each figure (hybrid cold and warm, "
                          "and without theta, on grids with E and theta steps halved N times; 0: none; default 1)")
+    ap.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run the solves on a Dask scheduler (tcp://host:8786 or a scheduler file) instead of "
+                         "local processes")
     _grid_args(ap)
     return ap
 
@@ -190,9 +193,15 @@ def paper_main(argv: Sequence[str] | None = None) -> int:
             raise ParameterError(f"--jobs: must be >= 1, got {args.jobs}")
         if args.error_levels < 0:
             raise ParameterError(f"--error-levels: must be >= 0, got {args.error_levels}")
-        res = run_paper(args.out, jobs=args.jobs, params_path=args.params, grids=_grids(args), cycles=cycles,
-                        store_cache=not args.no_cache, progress=Progress("paper solves"),
-                        error_levels=args.error_levels)
+        kw = dict(jobs=args.jobs, params_path=args.params, grids=_grids(args), cycles=cycles,
+                  store_cache=not args.no_cache, progress=Progress("paper solves"), error_levels=args.error_levels)
+        if args.scheduler:
+            from mhems_offline.executor import dask_client
+
+            with dask_client(args.scheduler) as client:
+                res = run_paper(args.out, client=client, **kw)
+        else:
+            res = run_paper(args.out, **kw)
         if args.json:
             print(json.dumps(res.to_json(), indent=2))
         else:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from mhems.errors import MhemsError, ParameterError, PolicyError
 
-__all__ = ["IdentificationError", "MhemsError", "ParameterError", "PolicyError", "ProblemError", "SolverError"]
+__all__ = ["ExecutorError", "IdentificationError", "MhemsError", "ParameterError", "PolicyError", "ProblemError",
+           "SolverError", "SweepError"]
 
 
 class ProblemError(MhemsError, ValueError):
@@ -19,3 +20,11 @@ class IdentificationError(MhemsError, ValueError):
     """Rig data that cannot identify a coefficient: a malformed CSV (the message names the
     file and the line), too few usable points, or a fit whose coefficients are not
     identifiable from the data (singular or ill-conditioned Jacobian)."""
+
+
+class SweepError(MhemsError, ValueError):
+    """A sweep spec is invalid (unknown key, bad value, empty product) or its output is in use."""
+
+
+class ExecutorError(MhemsError, RuntimeError):
+    """The Dask scheduler cannot be reached or the cluster cannot be started."""
