@@ -559,7 +559,11 @@ def _validate(p: Policy, where: str) -> None:
         raise PolicyError(f"{where}: control_map has shape {m.shape}, but the axes and the cycle's "
                           f"{md['cycle_n_steps']} steps need {shape}")
     if m.size:
-        counts = np.bincount(m.reshape(-1), minlength=256)  # one pass, no temporaries of the map's size
+        flat = m.reshape(-1)
+        counts = np.zeros(256, dtype=np.int64)
+        step = 1 << 24  # bincount converts to intp: in chunks, not 8 bytes per element of the whole map
+        for i in range(0, flat.size, step):
+            counts += np.bincount(flat[i:i + step], minlength=256)
         bad = np.flatnonzero(counts[nc:NO_CONTROL])
         if bad.size:
             raise PolicyError(f"{where}: control_map holds index {int(bad[-1]) + nc} beyond the {nc} controls")
