@@ -67,11 +67,22 @@ thermal:
   # 0.29 at 6000 rpm, inside (0, 1) over the whole speed range. See docs/MODEL.md.
   exhaust_fraction_slope_s_rad: 2.0e-4
 modes:
-  # Comfort constraints of [24] are unknown: penalty in g of fuel per switch phi_pre -> phi
-  # (rows phi_pre = 1, 2, 3; columns phi = 1, 2, 3); .inf forbids the switch. Default: none.
+  # Comfort constraints (paper Sec. III: "comfort-related constraints apply to driving modes
+  # and driving mode switches that are expected to be uncomfortable"). Those of [24] are
+  # unknown: every value here is assumed (docs/DP.md sec. 7 has the choice and its fuel cost).
+  # Penalty in g of fuel per switch phi_pre -> phi (rows phi_pre = 1, 2, 3; columns phi =
+  # 1, 2, 3), paid in the DP's objective, not in the fuel; .inf forbids the switch.
   switch_penalty_g:
     - [0.0, 0.0, 0.0]
     - [0.0, 0.0, 0.0]
     - [0.0, 0.0, 0.0]
+  # Minimum dwell: once started (left mode 1) the engine runs for at least engine_on_min_s,
+  # once stopped (entered mode 1) it stays off for at least engine_off_min_s [s]; 0: none.
+  # Rounded up to whole steps; at most 60 s. Assumed.
+  engine_on_min_s: 0.0
+  engine_off_min_s: 0.0
+  # Forbidden by the driving condition (.inf or null: no rule). Assumed.
+  mode1_speed_max_kmh: .inf         # no flywheel driving (engine off) above this step-mean speed [km/h]
+  switch_accel_max_m_s2: .inf       # no mode switch while the car accelerates harder than this [m/s2]
 simulation:
   time_step_s: 1.0                  # paper eq. (5): forward Euler, dt = 1 s

@@ -40,10 +40,10 @@ RPM = 2.0 * math.pi / 60.0  # rad/s per rpm
 
 def field_spec(unit: str = "-", *, gt: float | None = None, ge: float | None = None,
           lt: float | None = None, le: float | None = None, source: str = "",
-          choices: tuple[str, ...] | None = None, increasing: bool = False) -> Any:
-    """Field with validation metadata (range, choices, monotonic) and its unit."""
+          choices: tuple[str, ...] | None = None, increasing: bool = False, allow_inf: bool = False) -> Any:
+    """Field with validation metadata (range, choices, monotonic, whether +inf is allowed) and its unit."""
     return field(metadata=dict(unit=unit, gt=gt, ge=ge, lt=lt, le=le, source=source,
-                               choices=choices, increasing=increasing))
+                               choices=choices, increasing=increasing, allow_inf=allow_inf))
 
 
 @dataclass(frozen=True)
@@ -143,9 +143,27 @@ class ThermalParams:
         return self.mass_kg * self.specific_heat_j_kgk * self.heating_coefficient
 
 
+#: Longest minimum dwell time [s]: its lock must fit the uint8 state code (mhems.model.comfort).
+DWELL_MAX_S = 60.0
+
+
 @dataclass(frozen=True)
 class ModeParams:
+    """Comfort constraints on the driving modes (paper Sec. III; docs/MODEL.md).
+
+    ``switch_penalty_g[phi_pre - 1][phi - 1]``: fuel-equivalent cost of a switch [g]
+    (``.inf`` forbids it). ``engine_on_min_s`` / ``engine_off_min_s``: once started (left
+    mode 1) the engine stays on, once stopped (entered mode 1) it stays off, for at least
+    this long [s] (0: no constraint). ``mode1_speed_max_kmh``: no flywheel driving above
+    this step-mean speed; ``switch_accel_max_m_s2``: no mode switch while the car
+    accelerates harder than this (``.inf`` or null: no rule).
+    """
+
     switch_penalty_g: tuple[tuple[float, ...], ...] = field_spec("g", ge=0)
+    engine_on_min_s: float = field_spec("s", ge=0, le=DWELL_MAX_S)
+    engine_off_min_s: float = field_spec("s", ge=0, le=DWELL_MAX_S)
+    mode1_speed_max_kmh: float | None = field_spec("km/h", ge=0, allow_inf=True)
+    switch_accel_max_m_s2: float | None = field_spec("m/s2", ge=0, allow_inf=True)
 
 
 @dataclass(frozen=True)
@@ -244,7 +262,7 @@ def _is_number(v: Any) -> bool:
 
 
 def _check_value(where: str, meta: dict, value: float) -> None:
-    if not math.isfinite(value) and not (meta["unit"] == "g" and value == math.inf):
+    if not math.isfinite(value) and not ((meta["unit"] == "g" or meta.get("allow_inf")) and value == math.inf):
         raise ParameterError(f"{where}: must be finite, got {value!r}")
     for key, op, word in (("gt", float.__gt__, ">"), ("ge", float.__ge__, ">="),
                           ("lt", float.__lt__, "<"), ("le", float.__le__, "<=")):
@@ -472,3 +490,8 @@ def _check_cross(path: Path, s: dict[str, Any]) -> None:
     pen = s["modes"].switch_penalty_g
     if len(pen) != 3 or any(len(r) != 3 for r in pen):
         raise ParameterError(f"{path}: modes.switch_penalty_g: must be a 3 x 3 table (rows phi_pre, cols phi)")
+    dt = s["simulation"].time_step_s
+    for key in ("engine_on_min_s", "engine_off_min_s"):
+        n = math.ceil(getattr(s["modes"], key) / dt - 1e-9)
+        if 3 * n > 255:  # the lock is carried in a uint8 state code (mhems.model.comfort)
+            raise ParameterError(f"{path}: modes.{key}: at most 85 steps of simulation.time_step_s ({dt:g} s)")

@@ -49,7 +49,12 @@ def _write(tmp_path, text):
      r"engine\.operating_point_candidates: expected an integer"),
     ("  gear_ratio: 3.33", "  # gear_ratio removed", r"flywheel\.gear_ratio: missing key"),
     ("simulation:", "simulaton:", r"simulaton: unknown section"),
-    ("    - [0.0, 0.0, 0.0]\nsimulation", "simulation", r"modes\.switch_penalty_g: must be a 3 x 3"),
+    ("    - [0.0, 0.0, 0.0]\n  # Minimum dwell", "  # Minimum dwell", r"modes\.switch_penalty_g: must be a 3 x 3"),
+    ("  engine_off_min_s: 0.0", "  engine_off_min_s: -1.0", r"modes\.engine_off_min_s: must be >= 0"),
+    ("  engine_on_min_s: 0.0", "  engine_on_min_s: 61.0", r"modes\.engine_on_min_s: must be <= 60"),
+    ("  engine_on_min_s: 0.0", "  engine_on_min_s: .inf", r"modes\.engine_on_min_s: must be finite"),
+    ("  mode1_speed_max_kmh: .inf", "  mode1_speed_max_kmh: -5.0", r"modes\.mode1_speed_max_kmh: must be >= 0"),
+    ("  engine_off_min_s: 0.0", "  # engine_off_min_s removed", r"modes\.engine_off_min_s: missing key"),
 ])
 def test_bad_yaml_names_file_and_key(tmp_path, plant_yaml_text, old, new, match):
     assert old in plant_yaml_text
@@ -104,3 +109,26 @@ def test_packing_refuses_inconsistent_shapes_built_in_code(params, section, fiel
     bad = dataclasses.replace(params, **{section: dataclasses.replace(getattr(params, section), **{field: value})})
     with pytest.raises(ParameterError, match=match):
         bad.packed
+
+
+def test_comfort_rules_off_by_inf_or_null(tmp_path, plant_yaml_text):
+    import re
+
+    text = re.sub(r"(?m)^  mode1_speed_max_kmh: .*$", "  mode1_speed_max_kmh: null", plant_yaml_text)
+    text = re.sub(r"(?m)^  switch_accel_max_m_s2: .*$", "  switch_accel_max_m_s2: .inf", text)
+    p = load_plant_params(_write(tmp_path, text))
+    assert p.modes.mode1_speed_max_kmh is None and p.modes.switch_accel_max_m_s2 == math.inf
+    assert p.packed.scalars[list(__import__("mhems.model.layout", fromlist=["SCALARS"]).SCALARS).index(
+        "mode1_speed_max_m_s")] == math.inf
+    text = re.sub(r"(?m)^  engine_off_min_s: .*$", "  engine_off_min_s: 2.5", text)
+    p = load_plant_params(_write(tmp_path, text))
+    assert p.modes.engine_off_min_s == 2.5  # 3 steps of 1 s (rounded up)
+
+
+def test_dwell_must_fit_the_state_code(tmp_path, plant_yaml_text):
+    import re
+
+    text = re.sub(r"(?m)^  time_step_s: .*$", "  time_step_s: 0.5", plant_yaml_text)
+    text = re.sub(r"(?m)^  engine_on_min_s: .*$", "  engine_on_min_s: 50.0", text)
+    with pytest.raises(ParameterError, match=r"modes\.engine_on_min_s: at most 85 steps"):
+        load_plant_params(_write(tmp_path, text))

@@ -19,11 +19,15 @@ SCALARS = (
     "willans_e", "friction_torque", "w_idle", "w_min", "w_max", "lhv", "e_start",
     "start_eff", "use_map", "n_cand", "e_max", "j_fly", "c1", "c2", "i_f",
     "theta_amb", "theta_op", "heat_cap", "c_amb", "ce1", "ce2", "ct1", "ct2", "cx1", "cx2",
-    "restart_flywheel", "restart_min_j",
+    "restart_flywheel", "restart_min_j", "dwell_on_steps", "dwell_off_steps", "mode1_speed_max_m_s",
+    "switch_accel_max_m_s2",
 )
 (DT, HYBRID, MASS, ROT, CDA, CR, RHO, RW, G, IFD, ETAFD, RMIN, RMAX, TAU0, KTAU, KI,
  WE, TFRIC, WIDLE, WMIN, WMAX, LHV, ESTART, STARTEFF, USEMAP, NCAND, EMAX, JFLY, C1, C2, IF,
- TAMB, TOP, CAP, CAMB, CE1, CE2, CT1, CT2, CX1, CX2, RESTART_FLY, RESTART_MIN) = range(len(SCALARS))
+ TAMB, TOP, CAP, CAMB, CE1, CE2, CT1, CT2, CX1, CX2, RESTART_FLY, RESTART_MIN, DWELL_ON, DWELL_OFF,
+ V1MAX, AMAX) = range(len(SCALARS))
+#: Scalars that may be +inf (a comfort rule switched off); every other one must be finite.
+MAY_BE_INF = frozenset({"mode1_speed_max_m_s", "switch_accel_max_m_s2"})
 
 #: Signals every step reports, in the order of the kernel's signal vector (all per step).
 SIGNALS = (
@@ -39,7 +43,12 @@ NSIG = len(SIGNALS)
 
 def pack(p: PlantParams) -> PackedParams:
     """Flatten ``p`` (SI units, per-kelvin coefficients) for the kernel."""
+    from mhems.model.comfort import dwell_steps
+
     v, c, e, f, t = p.vehicle, p.cvt, p.engine, p.flywheel, p.thermal
+    md, dt = p.modes, p.simulation.time_step_s
+    v1 = md.mode1_speed_max_kmh
+    amax = md.switch_accel_max_m_s2
     values = dict(
         dt=p.simulation.time_step_s, hybrid=1.0 if p.powertrain == "hybrid" else 0.0,
         mass=p.mass_kg, rot_factor=v.rotating_mass_factor, drag_area=v.drag_area_m2,
@@ -59,6 +68,10 @@ def pack(p: PlantParams) -> PackedParams:
         ct1=t.cvt_coeff1_per_kk / 1000.0, ct2=t.cvt_coeff2_per_kk / 1000.0,
         cx1=t.exhaust_fraction_base, cx2=t.exhaust_fraction_slope_s_rad,
         restart_flywheel=1.0 if e.restart_source == "flywheel" else 0.0, restart_min_j=e.restart_energy_j,
+        dwell_on_steps=float(dwell_steps(md.engine_on_min_s, dt)),
+        dwell_off_steps=float(dwell_steps(md.engine_off_min_s, dt)),
+        mode1_speed_max_m_s=math.inf if v1 is None else v1 / 3.6,
+        switch_accel_max_m_s2=math.inf if amax is None else amax,
     )
     scalars = np.array([values[k] for k in SCALARS], dtype=np.float64)
     if p.fuel_map is not None:
@@ -78,7 +91,7 @@ def pack(p: PlantParams) -> PackedParams:
         raise ParameterError("modes.switch_penalty_g: must be a 3 x 3 table (rows phi_pre, cols phi)")
     for a in (scalars, ms, mt, mf, pen, tq_w, tq_t):
         a.flags.writeable = False
-    assert all(math.isfinite(x) for x in scalars)
+    assert all(math.isfinite(x) or (k in MAY_BE_INF and x == math.inf) for k, x in zip(SCALARS, scalars))
     return PackedParams(
         scalars=scalars, torque_speed_rad_s=tq_w, torque_max_nm=tq_t,
         map_speed_rad_s=ms, map_torque_nm=mt, map_fuel_w=mf, switch_penalty_g=pen,

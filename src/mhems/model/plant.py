@@ -5,8 +5,13 @@ contract of mhems. The DP calls it on whole state x control grids, the plant nod
 baseline simulation on scalars. It broadcasts like numpy and never raises in its hot path:
 infeasibility is a boolean mask.
 
-State x = (E_r [J], phi_pre [1..3], theta_p [degC]); control u = (phi [1..3], sigma [0..1]);
+State x = (E_r [J], phi_pre, theta_p [degC]); control u = (phi [1..3], sigma [0..1]);
 exogenous w = (v [m/s], a [m/s^2]) (step-mean speed and step acceleration of the cycle).
+phi_pre is the previous mode (1..3) plus 3 x the steps left of a minimum engine-on or
+engine-off time (``mhems.model.comfort``; without dwell times it is the previous mode);
+``step`` returns the next code, ``comfort.next_code`` computes it for scalar callers.
+Comfort rules (the dwell lock, modes forbidden by speed or acceleration) and the switch
+penalties are part of the model: a control they forbid is infeasible for every caller.
 
 Modes (docs/MODEL.md has the full derivation):
 
@@ -33,7 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mhems.model import clutch, cvt, engine, flywheel, thermal, vehicle
+from mhems.model import clutch, comfort, cvt, engine, flywheel, thermal, vehicle
 from mhems.model.jit import model_inline, model_kernel
 from mhems.model.layout import (
     CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, IF, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
@@ -45,7 +50,8 @@ from mhems.params import PlantParams
 
 
 class State(NamedTuple):
-    """Plant state x = (E_r, phi_pre, theta_p)."""
+    """Plant state x = (E_r, phi_pre, theta_p); ``mode_prev`` is the previous-mode code
+    (``mhems.model.comfort``: the previous mode 1..3 when no dwell lock is running)."""
 
     rotor_energy_j: float
     mode_prev: int
@@ -275,16 +281,20 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
     hybrid = P[HYBRID] > 0.5
     # comparisons written so that NaN inputs are flagged, never cast or propagated
     phi_ok = phi >= 0.5 and phi <= 3.5
-    pre_ok = phi_pre >= 0.5 and phi_pre <= 3.5
+    pre_ok = phi_pre >= 0.5 and phi_pre <= comfort.CODE_MAX + 0.5
     m = int(phi + 0.5) if phi_ok else 3
-    m_pre = int(phi_pre + 0.5) if pre_ok else 3
+    code = int(phi_pre + 0.5) if pre_ok else 3
+    pre_ok = pre_ok and comfort.code_ok(code, P)
     if not (phi_ok and pre_ok) or abs(phi - m) > 1e-9:
         infeasible = True
         m = 3
-        m_pre = 3
+        code = 3
+    m_pre = comfort.decode(code)[0]
     if not hybrid and m != 3:
         infeasible = True
         m = 3
+    if comfort.forbidden(code, m, v, a, P):  # dwell lock, mode 1 above a speed, switch while accelerating
+        infeasible = True
     if not (sigma >= -1e-12 and sigma <= 1.0 + 1e-12) or not (e0 >= 0.0) or not (e0 <= P[EMAX] * (1 + 1e-12)):
         infeasible = True
     sigma = min(max(sigma, 0.0), 1.0) if sigma == sigma else 0.0
@@ -346,13 +356,13 @@ def step_one(e0, phi_pre, theta0, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t,
 
 
 @model_kernel
-def step_controls(buf, e0, theta0, mu_e, mu_t, p_a, w_p0, spin, p_w, w_out, p_out, op,
+def step_controls(buf, e0, theta0, mu_e, mu_t, p_a, w_p0, spin, v, a, p_w, w_out, p_out, op,
                   cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen):
     """``step_one`` for every (phi_pre class, control) of one state at once (the DP's entry).
 
-    ``buf[c * nC + j]`` gets (E_r', theta', stage cost) of phi_pre = ``cls_rep[c]`` and
-    control (``c_mode[j]``, ``c_sig[j]``); the cost is +inf where ``step_one`` reports the
-    control infeasible. The state (``e0`` already clipped to [0, E_max], ``theta0``) comes
+    ``buf[c * nC + j]`` gets (E_r', theta', stage cost) of the phi_pre code ``cls_rep[c]``
+    (valid codes only) and control (``c_mode[j]``, ``c_sig[j]``) at the stage's (v, a); the
+    cost is +inf where ``step_one`` reports the control infeasible. The state (``e0`` already clipped to [0, E_max], ``theta0``) comes
     with its ``temp_terms`` and ``rotor_terms`` (``grid_terms``), the stage with its
     ``stage_terms`` (``op``: the row of mode 3's operating point at this temperature, used
     when P_out > 0); ``c_mode, c_sig, has_mode`` are a ``control_table``.
@@ -384,22 +394,27 @@ def step_controls(buf, e0, theta0, mu_e, mu_t, p_a, w_p0, spin, p_w, w_out, p_ou
         else:
             we3, pt3, pc3, _r, rin3, ps3 = mode3_coast(e0, w_p0, spin, w_out, p_out, mu_t, hybrid, P)
     for c in range(cls_rep.shape[0]):
-        m_pre = cls_rep[c]
+        code = cls_rep[c]
+        m_pre = comfort.decode(code)[0]
+        # the comfort rules depend on (code, mode, v, a), not on sigma: once per mode
+        ok1c = ok1 and not comfort.forbidden(code, 1, v, a, P)
+        ok2c = ok2 and not comfort.forbidden(code, 2, v, a, P)
+        ok3c = ok3 and not comfort.forbidden(code, 3, v, a, P)
         for j in range(nC):
             m = c_mode[j]
             r = c * nC + j
             buf[r, 2] = math.inf
             if m == 1:
-                if not ok1:
+                if not ok1c:
                     continue
                 on, w_e, p_e, p_t, p_c, rin, ps = False, 0.0, 0.0, pt1, pc1, rin1, ps1
             elif m == 2:
-                if not ok2:
+                if not ok2c:
                     continue
                 p_e, rin = mode2_engine(c_sig[j], we2, pin2, td2, tsp2, P)
                 on, w_e, p_t, p_c, ps = True, we2, pt2, pc2, ps2
             else:
-                if not ok3:
+                if not ok3c:
                     continue
                 on, w_e, p_e, p_t, p_c, rin, ps = True, we3, pe3, pt3, pc3, rin3, ps3
             e1, t1, fuel, penalty, bad = finish(e0, theta0, m, m_pre, hybrid, on, w_e, p_e, p_t, p_c, rin, ps, spin,
@@ -434,10 +449,11 @@ def stage_terms(v, a, mu_t_of, P, tq_w, tq_t, map_w, map_t, map_f, op):
 
 @model_kernel
 def _step_many(e, phi_pre, theta, phi, sigma, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen,
-               out_e, out_theta, out_cost, out_inf, out_sig):
+               out_e, out_pre, out_theta, out_cost, out_inf, out_sig):
     for i in range(e.shape[0]):
         e1, t1, c, inf = step_one(e[i], phi_pre[i], theta[i], phi[i], sigma[i], v[i], a[i],
                                   P, tq_w, tq_t, map_w, map_t, map_f, pen, out_sig[:, i])
+        out_pre[i] = comfort.next_code(phi_pre[i], phi[i], P)
         out_e[i] = e1
         out_theta[i] = t1
         out_cost[i] = c
@@ -482,7 +498,8 @@ def step(x, u, w, params: PlantParams):
     Parameters
     ----------
     x : tuple of array_like
-        ``(rotor_energy_j, mode_prev, temp_powertrain_c)``.
+        ``(rotor_energy_j, mode_prev, temp_powertrain_c)``; mode_prev is the previous-mode
+        code (``mhems.model.comfort``).
     u : tuple of array_like
         ``(mode, sigma)``: mode 1, 2 or 3; sigma in [0, 1] (used in mode 2).
     w : tuple of array_like
@@ -493,7 +510,8 @@ def step(x, u, w, params: PlantParams):
     Returns
     -------
     x_next : tuple of ndarray
-        ``(rotor_energy_j, mode_prev, temp_powertrain_c)`` after the step (mode_prev = mode).
+        ``(rotor_energy_j, mode_prev, temp_powertrain_c)`` after the step (mode_prev: the
+        code of ``mode`` with its dwell lock, ``comfort.next_code``; = mode without dwell times).
     stage_cost_g : ndarray
         Fuel of the step plus any mode-switch penalty [g].
     infeasible : ndarray of bool
@@ -508,11 +526,12 @@ def step(x, u, w, params: PlantParams):
     flat = [np.ascontiguousarray(q).ravel() for q in arrs]
     n = flat[0].shape[0]
     out_e = np.empty(n)
+    out_p = np.empty(n)
     out_t = np.empty(n)
     out_c = np.empty(n)
     out_i = np.empty(n, dtype=np.bool_)
     out_s = np.empty((NSIG, n))
-    _step_many(*flat, *kernel_args(params), out_e, out_t, out_c, out_i, out_s)
-    x_next = (out_e.reshape(shape), np.rint(flat[3]).reshape(shape), out_t.reshape(shape))
+    _step_many(*flat, *kernel_args(params), out_e, out_p, out_t, out_c, out_i, out_s)
+    x_next = (out_e.reshape(shape), out_p.reshape(shape), out_t.reshape(shape))
     signals = {name: out_s[k].reshape(shape) for k, name in enumerate(SIGNALS)}
     return x_next, out_c.reshape(shape), out_i.reshape(shape), signals

@@ -182,32 +182,44 @@ def _step_controls_grid(plant, cycle, ks, E, T, pres, controls):
                                         tq_w, tq_t, map_w, map_t, map_f, op)
         for i in range(E.size):
             for j in range(T.size):
-                step_controls(buf, e0[i], T[j], mu_e[j], mu_t[j], p_a[j], w_p0[i], spin[i], p_w, w_out, p_out,
+                step_controls(buf, e0[i], T[j], mu_e[j], mu_t[j], p_a[j], w_p0[i], spin[i],
+                              cycle.step_speed_m_s[k], cycle.step_accel_m_s2[k], p_w, w_out, p_out,
                               op[j], cls, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen)
                 out[a, i, j] = buf.reshape(cls.size, c_mode.size, 3)
     return out
 
 
+def with_modes(params, **kw):
+    import dataclasses
+
+    return dataclasses.replace(params, modes=dataclasses.replace(params.modes, **kw))
+
+
 @pytest.mark.parametrize("powertrain", ["hybrid", "conventional"])
-@pytest.mark.parametrize("penalties", ["none", "some forbidden"])
+@pytest.mark.parametrize("penalties", ["none", "some forbidden", "comfort rules"])
 def test_step_controls_equals_step_one(params, powertrain, penalties):
     """The DP's entry (all controls of a state at once) gives exactly what ``step`` gives.
 
     Bit for bit, over stages of two cycles (standstill, traction at every load, braking),
-    rotor energies from empty to full, cold to warm, every phi_pre and 23 controls.
+    rotor energies from empty to full, cold to warm, every phi_pre code (with the comfort
+    rules: every dwell lock) and 23 controls.
     """
-    import dataclasses
-
-    from mhems.params import ModeParams
+    from mhems.model.comfort import state_codes
 
     p = params.with_powertrain(powertrain)
-    if penalties != "none":
-        p = dataclasses.replace(p, modes=ModeParams(switch_penalty_g=((0.0, 0.3, float("inf")),
-                                                                      (0.0, 0.0, 0.2), (0.1, 0.0, 0.0))))
+    pres = [1, 2, 3]
+    if penalties == "some forbidden":
+        p = with_modes(p, switch_penalty_g=((0.0, 0.3, float("inf")), (0.0, 0.0, 0.2), (0.1, 0.0, 0.0)))
+    elif penalties == "comfort rules":
+        p = with_modes(p, switch_penalty_g=((0.0, 0.3, 0.3), (0.0, 0.0, 0.2), (0.1, 0.0, 0.0)),
+                       engine_on_min_s=3.0, engine_off_min_s=2.0, mode1_speed_max_kmh=40.0,
+                       switch_accel_max_m_s2=0.5)
+        if powertrain == "hybrid":
+            pres = list(state_codes(3, 2))
+            assert pres == [1, 2, 3, 4, 5, 6, 8, 9]
     E = np.array([0.0, 500.0, 3000.0, 17_500.0, 40_000.0, 75_000.0, 120_000.0, 149_000.0, 150_000.0])
     T = np.array([20.0, 21.3, 35.0, 60.0, 79.0, 80.0])
     controls = [(1, 0.0)] + [(2, s / 20) for s in range(21)] + [(3, 0.0)]
-    pres = [1, 2, 3]
     for cname, stride in (("nedc", 7), ("ftp75", 13)):
         c = load_cycle(cname)
         ks = np.arange(0, c.n_steps, stride)
