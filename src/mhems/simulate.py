@@ -16,6 +16,7 @@ from typing import Callable
 import numpy as np
 
 from mhems.cycles import Cycle
+from mhems.drivability import drivability
 from mhems.errors import MhemsError
 from mhems.model import SIGNALS, State, step
 from mhems.params import PlantParams
@@ -25,7 +26,8 @@ Controller = Callable[[int, State, float, float], tuple[int, float]]
 
 @dataclass
 class Trajectory:
-    """States x(0..n), controls u(0..n-1) and every signal of each step."""
+    """States x(0..n), controls u(0..n-1) and every signal of each step (``mode_prev`` holds
+    the previous-mode codes of the states, ``mhems.model.comfort``)."""
 
     cycle: Cycle
     rotor_energy_j: np.ndarray
@@ -76,6 +78,13 @@ class Trajectory:
                 "fuel_energy_j": fuel_j, "residual_j": resid,
                 "residual_rel": resid / fuel_j if fuel_j > 0 else (0.0 if resid == 0 else math.inf)}
 
+    def drivability(self) -> dict:
+        """Engine starts (per km), mode switches, shortest complete engine-on and engine-off
+        intervals [s] (``mhems.drivability``)."""
+        t = self.cycle.time_s
+        dt = float(t[1] - t[0]) if t.size > 1 else 1.0
+        return drivability(self.mode, int(self.mode_prev[0]), self.cycle.distance_km, dt)
+
     def summary(self) -> dict:
         return {
             "cycle": self.cycle.name,
@@ -84,6 +93,7 @@ class Trajectory:
             "distance_km": round(self.cycle.distance_km, 4),
             "warmup_s": self.warmup_s,
             "infeasible_steps": len(self.infeasible_steps),
+            **self.drivability(),
         }
 
 
