@@ -6,9 +6,12 @@
 puts a cycle, a Table II setting, the plant parameters and the grids together and derives
 what the solver needs: the state axes, the control list and the initial state.
 
-State space per stage: rotor energy grid x phi_pre {1, 2, 3} (exact) x temperature grid.
-The conventional car has a one-point energy grid (E_r = 0) and phi_pre = 3 only; without
-theta as a state the temperature axis is the single point theta_op (the warm model).
+State space per stage: rotor energy grid x phi_pre codes (exact) x temperature grid. The
+phi_pre codes are the previous mode 1, 2, 3 and, with minimum engine-on / engine-off times
+(``modes.engine_on_min_s``, ``engine_off_min_s``), the same modes with a dwell lock
+(``mhems.model.comfort``). The conventional car has a one-point energy grid (E_r = 0) and
+phi_pre = 3 only; without theta as a state the temperature axis is the single point
+theta_op (the warm model).
 Controls: mode 1 (sigma irrelevant), mode 2 x every sigma of the grid, mode 3; the
 conventional car has mode 3 only.
 """
@@ -26,6 +29,7 @@ import numpy as np
 
 from mhems.cycles import Cycle
 from mhems.errors import ParameterError
+from mhems.model import comfort
 from mhems.model.plant import State
 from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_section, read_yaml
 from mhems.settings import Setting
@@ -260,10 +264,19 @@ class DPProblem:
             return self.grids.temp_c
         return np.array([self.plant.thermal.temp_operating_c])
 
-    @property
+    @cached_property
+    def dwell_steps(self) -> tuple[int, int]:
+        """(n_on, n_off): the minimum engine-on and engine-off times in steps (1: none)."""
+        if not self.hybrid:
+            return 1, 1
+        md, dt = self.plant.modes, self.plant.simulation.time_step_s
+        return comfort.dwell_steps(md.engine_on_min_s, dt), comfort.dwell_steps(md.engine_off_min_s, dt)
+
+    @cached_property
     def mode_prev_axis(self) -> tuple[int, ...]:
-        """phi_pre values that are states: 1, 2, 3 (hybrid) or 3 (conventional)."""
-        return (1, 2, 3) if self.hybrid else (3,)
+        """phi_pre codes that are states: 1, 2, 3 and, with dwell times, the locked codes
+        (``mhems.model.comfort.state_codes``) for the hybrid; 3 for the conventional car."""
+        return comfort.state_codes(*self.dwell_steps) if self.hybrid else (3,)
 
     @cached_property
     def controls(self) -> tuple[tuple[int, float], ...]:
@@ -280,27 +293,91 @@ class DPProblem:
     def states_per_stage(self) -> int:
         return self.energy_axis_j.size * len(self.mode_prev_axis) * self.temp_axis_c.size
 
+    def _eval_key(self, mode: int) -> tuple:
+        """What a previous mode changes in ``step_one`` (lock 0): the engine start (leaving
+        mode 1), its row of the switch-penalty table and, with the acceleration rule, which
+        control is a switch."""
+        if not self.hybrid:
+            return ()
+        md = self.plant.modes
+        accel_rule = md.switch_accel_max_m_s2 is not None and math.isfinite(md.switch_accel_max_m_s2)
+        return (mode == 1, tuple(md.switch_penalty_g[mode - 1]), mode if accel_rule else 0)
+
+    @cached_property
+    def eval_classes(self) -> tuple[tuple[int, ...], ...]:
+        """Groups of previous modes (lock 0) for which ``step_one`` gives identical results:
+        the model is evaluated once per group, state and control (``solver``).
+
+        phi_pre enters the plant only through the engine start (paid when leaving mode 1),
+        the row phi_pre of the switch-penalty table, the comfort rules and the dwell lock
+        (tests/offline/test_problem.py checks this against the kernel). Without an
+        acceleration rule and with the default table, modes 2 and 3 are one group.
+        """
+        groups: dict[tuple, list[int]] = {}
+        for m in sorted({comfort.mode_of(c) for c in self.mode_prev_axis}):
+            groups.setdefault(self._eval_key(m), []).append(m)
+        return tuple(tuple(g) for g in groups.values())
+
     @cached_property
     def mode_prev_classes(self) -> tuple[tuple[int, ...], ...]:
-        """Groups of phi_pre values for which ``step_one`` gives identical results.
-
-        phi_pre enters the plant only through the engine start (paid when leaving mode 1)
-        and the row phi_pre of the switch-penalty table (tests/offline/test_problem.py
-        checks this against the kernel). phi_pre values that both are or both are not 1
-        and have equal penalty rows are evaluated once per state and control.
-        """
-        pen = self.plant.modes.switch_penalty_g
+        """Groups of phi_pre codes with the same cost-to-go: the same evaluation group
+        (``eval_classes``) and the same dwell lock, hence the same stage costs, the same
+        allowed controls and the same successors. One row of the cost-to-go and of the
+        control map per group; ordered by evaluation group, then lock."""
+        ev_of = {m: i for i, g in enumerate(self.eval_classes) for m in g}
         groups: dict[tuple, list[int]] = {}
-        for p in self.mode_prev_axis:
-            key = (p == 1 and self.hybrid, tuple(pen[p - 1]) if self.hybrid else ())
-            groups.setdefault(key, []).append(p)
+        for c in sorted(self.mode_prev_axis, key=lambda c: (ev_of[comfort.mode_of(c)], comfort.lock_of(c), c)):
+            groups.setdefault((ev_of[comfort.mode_of(c)], comfort.lock_of(c)), []).append(c)
         return tuple(tuple(g) for g in groups.values())
+
+    @cached_property
+    def class_of_code(self) -> dict[int, int]:
+        """phi_pre code -> its row in ``mode_prev_classes``."""
+        return {c: i for i, g in enumerate(self.mode_prev_classes) for c in g}
+
+    @cached_property
+    def class_eval(self) -> tuple[int, ...]:
+        """The evaluation group (``eval_classes``) of each cost-to-go class."""
+        ev_of = {m: i for i, g in enumerate(self.eval_classes) for m in g}
+        return tuple(ev_of[comfort.mode_of(g[0])] for g in self.mode_prev_classes)
+
+    @cached_property
+    def successor_class(self) -> np.ndarray:
+        """(n_class, n_controls) int64: the class of the next state's phi_pre after control j
+        from class c (``comfort.next_code``), -1 where the dwell lock forbids the control.
+
+        Raises
+        ------
+        ProblemError
+            If two codes of one class had different successors (a bug in the grouping).
+        """
+        P = self.plant.packed.scalars
+        out = np.full((len(self.mode_prev_classes), self.n_controls), -1, dtype=np.int64)
+        for c, group in enumerate(self.mode_prev_classes):
+            for j, (m, _s) in enumerate(self.controls):
+                got = set()
+                for code in group:
+                    if self.hybrid and not comfort.lock_allows(code, m):
+                        got.add(-1)
+                    else:
+                        got.add(self.class_of_code[int(comfort.next_code(float(code), float(m), P))])
+                if len(got) != 1:
+                    raise ProblemError(f"phi_pre class {group}: control {m} leads to classes {sorted(got)}")
+                out[c, j] = got.pop()
+        out.flags.writeable = False
+        return out
 
     @property
     def evaluations_per_stage(self) -> int:
-        """Model evaluations (``step_one`` calls) per stage after merging phi_pre classes."""
-        return (self.energy_axis_j.size * self.temp_axis_c.size * len(self.mode_prev_classes)
-                * self.n_controls)
+        """(state, control) pairs the recursion weighs per stage: every control a phi_pre
+        class allows (a dwell lock allows fewer), per class and grid point."""
+        return self.energy_axis_j.size * self.temp_axis_c.size * int(np.count_nonzero(self.successor_class >= 0))
+
+    @property
+    def model_evaluations_per_stage(self) -> int:
+        """Model evaluations (``step_one`` equivalents) per stage: once per evaluation group,
+        grid point and control (the locked classes reuse their group's evaluations)."""
+        return self.energy_axis_j.size * self.temp_axis_c.size * len(self.eval_classes) * self.n_controls
 
     @cached_property
     def initial_state(self) -> State:
@@ -328,4 +405,15 @@ class DPProblem:
             "setting": self.setting.name, "powertrain": self.setting.powertrain,
             "with_theta": self.with_theta, "params_sha256": self.plant.sha256,
             "params_source": self.plant.source, "grids": self.grids.to_dict(),
+            "comfort": comfort_dict(self.plant),
         }
+
+
+def comfort_dict(params: PlantParams) -> dict[str, Any]:
+    """The comfort constraints of ``params`` (``modes``), JSON-ready (inf -> None)."""
+    md = params.modes
+    fin = lambda x: None if x is None or not math.isfinite(x) else float(x)  # noqa: E731
+    return {"switch_penalty_g": [[fin(x) if math.isfinite(x) else "inf" for x in row] for row in md.switch_penalty_g],
+            "engine_on_min_s": float(md.engine_on_min_s), "engine_off_min_s": float(md.engine_off_min_s),
+            "mode1_speed_max_kmh": fin(md.mode1_speed_max_kmh),
+            "switch_accel_max_m_s2": fin(md.switch_accel_max_m_s2)}

@@ -9,11 +9,13 @@ from typing import Any
 import numpy as np
 from scipy.optimize import OptimizeResult
 
+from mhems.drivability import KEYS as DRIVABILITY_KEYS
+from mhems.model.comfort import mode_of
 from mhems.model.interp import interp
 from mhems.policy import CostToGo, Policy, make_metadata
 from mhems.settings import Setting
 from mhems.simulate import Trajectory, simulate
-from mhems_offline.problem import NO_CONTROL, DPProblem
+from mhems_offline.problem import NO_CONTROL, DPProblem, comfort_dict
 from mhems_offline.errors import ProblemError
 
 
@@ -26,13 +28,13 @@ def _uniform(axis: np.ndarray) -> tuple[bool, float]:
 
 def cost_at(problem: DPProblem, J0: np.ndarray, x) -> float:
     """J_0 at the state x = (E_r, phi_pre, theta_p): bilinear in E_r and theta (the DP's own
-    interpolation, ``mhems.model.interp``), exact in phi_pre."""
+    interpolation, ``mhems.model.interp``), exact in phi_pre (the row of its class)."""
     E = np.ascontiguousarray(problem.energy_axis_j, dtype=np.float64)
     T = np.ascontiguousarray(problem.temp_axis_c, dtype=np.float64)
     e_uni, de = _uniform(E)
     t_uni, dtk = _uniform(T)
     theta = float(x[2]) if problem.with_theta else float(T[0])
-    return float(interp(J0, int(x[1]) - 1, float(x[0]), theta, E, e_uni, de, T, t_uni, dtk))
+    return float(interp(J0, problem.class_of_code[int(x[1])], float(x[0]), theta, E, e_uni, de, T, t_uni, dtk))
 
 
 class DPResult(OptimizeResult):
@@ -50,13 +52,15 @@ class DPResult(OptimizeResult):
     fuel_g, fuel_l_per_100km : float
         Fuel of the forward simulation of the policy on the setting's plant (NaN if not run).
     cost_to_go : ndarray or None
-        J in float64, shape (n_steps + 1, n_E, 3, n_theta), phi_pre axis indexed by phi_pre - 1
-        (rows of phi_pre values that are not states are +inf); only when solved with
-        ``keep_cost_to_go`` (the policy carries every stage quantised: ``policy.cost_to_go``).
+        J in float64, shape (n_steps + 1, n_E, n_class, n_theta), one row per phi_pre class
+        (``class_of_code``); only when solved with ``keep_cost_to_go`` (the policy carries
+        every stage quantised: ``policy.cost_to_go``).
     cost_to_go_0 : ndarray
-        J_0 in float64, shape (n_E, 3, n_theta).
+        J_0 in float64, shape (n_E, n_class, n_theta).
     control_map : ndarray of uint8
-        u* as indices into ``controls``, shape (n_steps, n_E, 3, n_theta); 255 = none.
+        u* as indices into ``controls``, shape (n_steps, n_E, n_class, n_theta); 255 = none.
+    class_of_code : dict of int to int
+        The row of each phi_pre code (``grids["mode_prev"]``) in the class axis.
     policy : mhems.policy.Policy
         The lookup policy built from ``control_map`` (``policy.save(path)`` writes it).
     trajectory : mhems.simulate.Trajectory or None
@@ -95,8 +99,7 @@ class DPResult(OptimizeResult):
         x0 = problem.initial_state
         J0, U, dead = backward["J0"], backward["U"], backward["dead"]
         dp_cost = cost_at(problem, J0, x0)
-        pre_idx = [p - 1 for p in problem.mode_prev_axis]
-        cmap = U if pre_idx == [0, 1, 2] else U[:, :, pre_idx, :]
+        cmap = U
         if not problem.with_theta:
             cmap = cmap[..., 0]
         ctrl = problem.controls
@@ -110,26 +113,26 @@ class DPResult(OptimizeResult):
         md["grids"] = {"energy_j": problem.grids.axis_dict(problem.energy_axis_j),
                        "temp_c": problem.grids.axis_dict(problem.temp_axis_c),
                        "sigma": problem.grids.axis_dict(problem.grids.sigma)}
-        class_of_mode = np.full(3, -1, dtype=np.int8)
-        for c, group in enumerate(problem.mode_prev_classes):
-            for m in group:
-                class_of_mode[m - 1] = c
-        ctg = CostToGo(backward["Q"], backward["q_off"], backward["q_scale"], class_of_mode,
+        code_cls = problem.class_of_code
+        ctg = CostToGo(backward["Q"], backward["q_off"], backward["q_scale"],
                        problem.cycle.step_speed_m_s, problem.cycle.step_accel_m_s2)
         policy = Policy(np.ascontiguousarray(cmap), np.array([m for m, _ in ctrl], dtype=np.uint8),
                         np.array([s for _, s in ctrl]), problem.energy_axis_j,
                         np.array(problem.mode_prev_axis, dtype=np.uint8), problem.temp_axis_c, md,
-                        cost_to_go=ctg)
+                        cost_to_go=ctg,
+                        mode_prev_class=np.array([code_cls[c] for c in problem.mode_prev_axis], dtype=np.uint8))
         # phi_pre = 1 with a rotor below the restart energy (restart_source flywheel) cannot occur:
         # mode 1 needs that energy at the end of its step. Such grid states have no feasible
         # control (the engine can neither stay off nor be restarted); they are not dead ends
         # of the problem, and are counted apart.
         eng = problem.plant.engine
         unreachable = np.zeros_like(dead)
-        if problem.hybrid and eng.restart_source == "flywheel" and 1 in problem.mode_prev_axis:
+        if problem.hybrid and eng.restart_source == "flywheel":
             rows = problem.energy_axis_j < eng.restart_energy_j
-            if rows.any():
-                unreachable = np.count_nonzero(U[:, rows, 0, :] == NO_CONTROL, axis=(1, 2)).astype(dead.dtype)
+            for c, group in enumerate(problem.mode_prev_classes):
+                if rows.any() and mode_of(group[0]) == 1:  # engine off, with or without a dwell lock
+                    unreachable = unreachable + len(group) * np.count_nonzero(
+                        U[:, rows, c, :] == NO_CONTROL, axis=(1, 2)).astype(dead.dtype)
         dead = dead - unreachable
         n_dead = int(dead.sum())
         ok = math.isfinite(dp_cost)
@@ -145,11 +148,13 @@ class DPResult(OptimizeResult):
             cost_to_go=backward.get("J"), cost_to_go_0=J0, control_map=U, policy=policy, problem=problem,
             grids={"energy_j": problem.energy_axis_j, "temp_c": problem.temp_axis_c,
                    "sigma": problem.grids.sigma, "mode_prev": problem.mode_prev_axis},
+            class_of_code=dict(code_cls),
             solve_s=backward["solve_s"], states_per_stage=problem.states_per_stage,
             evaluations_per_stage=problem.evaluations_per_stage, controls=problem.n_controls,
             dead_states_per_stage=dead, unreachable_states=int(unreachable.sum()), trajectory=None, forward_s=0.0, fuel_g=math.nan,
             fuel_l_per_100km=math.nan, infeasible_steps=[], feasible=None, warmup_s=None, lookup=lookup,
             stats={"compile_s": backward.get("compile_s", 0.0), "evaluations": backward.get("evaluations"),
+                   "model_evaluations": backward.get("model_evaluations"),
                    "memory_estimate_bytes": backward.get("memory_bytes")},
             backward=backward, solver_version=solver_version,
         )
@@ -241,6 +246,10 @@ class DPResult(OptimizeResult):
             "energy_balance_rel": (None if self.trajectory is None
                                    else r(self.trajectory.energy_balance()["residual_rel"], 12)),
             "memory_estimate_bytes": self.stats.get("memory_estimate_bytes"),
+            "model_evaluations_per_stage": int(p.model_evaluations_per_stage),
+            "phi_pre_codes": len(p.mode_prev_axis), "phi_pre_classes": len(p.mode_prev_classes),
+            **(self.trajectory.drivability() if self.trajectory is not None else dict.fromkeys(DRIVABILITY_KEYS)),
+            "comfort": comfort_dict(p.plant),
             "dead_states": int(np.sum(self.dead_states_per_stage)),
             "unreachable_states": getattr(self, "unreachable_states", 0), "warmup_s": self.warmup_s,
             "cycle_sha256": p.cycle.sha256, "params_sha256": p.plant.sha256,

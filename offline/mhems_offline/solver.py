@@ -5,9 +5,11 @@ Recursion (paper eq. 6, no final-state constraint, J_N = 0):
     J_k(x) = min_u [ g(x, u, w_k) + J_{k+1}(f(x, u, w_k)) ],   x = (E_r, phi_pre, theta_p)
 
 with g = fuel of the step plus any mode-switch penalty [g]. J_{k+1} is interpolated
-linearly in E_r and theta_p (bilinear; exact in phi_pre, since phi_pre(k+1) = phi(k)); an
-infeasible control costs +inf; a state where no control gives a finite cost gets +inf and is
-counted per stage (``DPResult.dead_states_per_stage``).
+linearly in E_r and theta_p (bilinear; exact in phi_pre, whose successor is the model's
+``comfort.next_code`` of the control: the mode, with a dwell lock when minimum engine-on /
+engine-off times are set); an infeasible control (including one a comfort rule forbids)
+costs +inf; a state where no control gives a finite cost gets +inf and is counted per stage
+(``DPResult.dead_states_per_stage``).
 
 The whole backward sweep runs in one compiled function (``parallel=True``: the states of a
 stage are shared out over the cores with ``prange``); Python only sees blocks of stages
@@ -16,9 +18,14 @@ controls of a state with the pieces ``step_one`` is built from, bit for bit the 
 results (tests/src/model/test_plant.py); there is no second copy of the model here.
 
 Work saved, none of it changing a result (tests/offline/test_bruteforce.py):
-* phi_pre values that behave identically (``DPProblem.mode_prev_classes``: with the default
-  switch-penalty table, phi_pre = 2 and 3 give the same step; only leaving mode 1 costs an
-  engine start) are evaluated once: 2 evaluations per (E_r, theta, u) instead of 3.
+* phi_pre codes that behave identically are evaluated once (``DPProblem.eval_classes``:
+  with the default switch-penalty table, phi_pre = 2 and 3 give the same step; only
+  leaving mode 1 costs an engine start): 2 model evaluations per (E_r, theta, u) instead of 3.
+* A dwell lock only removes the controls that would start or stop the engine; the other
+  controls of a locked code cost what they cost from the free code of its mode. So the
+  locked codes (``DPProblem.mode_prev_classes``) reuse their group's evaluations, and
+  each successor is located on the grid once for all the classes that reach it; a class
+  adds only its blends (a locked engine-off class: one control).
 * What the controls of a state share is computed once per state (each mode's power flows
   up to sigma), what the states of a stage share once per stage (the road load, mode 3's
   engine operating point per temperature), what the grid shares once per solve (rotor and
@@ -41,7 +48,7 @@ import numba
 import numpy as np
 from numba import get_thread_id, njit, prange
 
-from mhems.model.interp import Q_INF, interp
+from mhems.model.interp import Q_INF, blend, locate
 from mhems.model.jit import register_dependent
 from mhems.model.plant import control_table, grid_terms, kernel_args, stage_terms, step_controls
 from mhems_offline.errors import ProblemError, SolverError
@@ -51,7 +58,7 @@ from mhems_offline.result import DPResult
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
 
 #: Bumped whenever a change to the solver can change its results (part of cache keys).
-SOLVER_VERSION = "2.0.0"
+SOLVER_VERSION = "3.0.0"  # 3: phi_pre codes with dwell locks, one cost-to-go row per class
 
 #: Kernel flags (``_backward``'s ``what``): the full recursion, or model evaluation only
 #: (no interpolation, no argmin bookkeeping; for the time breakdown of the benchmark).
@@ -59,18 +66,22 @@ FULL, MODEL_ONLY = 0, 1
 
 @njit(parallel=True, cache=True, _nrt=False)
 def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, spin, mu_e, mu_t, p_a,
-              cls_rep, cls_of_pre, counts, c_mode, c_sig, c_idx, has_mode, P, tq_w, tq_t, map_w, map_t, map_f,
-              pen, J, full, U, Q, q_off, q_scale, dead, op, bufs, dead_s, what):
+              ev_rep, ev_lo, ev_hi, succ, counts, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f,
+              pen, J, full, U, Q, q_off, q_scale, dead, op, bufs, locs_i, locs_f, dead_s, what):
     """Stages k_hi-1 down to k_lo: fill J[k], U[k], dead[k] from J[k+1], and the quantised
     J_k into Q[k-1] (the cost-to-go the lookahead of step k-1 reads).
 
-    J : float64 (n+1, nE, 3, nT) when ``full``, else (2, nE, 3, nT) used as a ring (stage k
-    in J[k & 1]); U : (n, nE, 3, nT) uint8; the phi_pre axis is indexed by phi_pre - 1 (rows
-    of phi_pre values that are not states stay +inf / NO_CONTROL). Q : (n, nE, n_class, nT)
-    uint16 with ``q_off``/``q_scale`` per row (``_quantise``).
+    J : float64 (n+1, nE, nK, nT) when ``full``, else (2, nE, nK, nT) used as a ring (stage k
+    in J[k & 1]); U : (n, nE, nK, nT) uint8; the third axis is the phi_pre class
+    (``DPProblem.mode_prev_classes``). Q : (n, nE, nK, nT) uint16 with ``q_off``/``q_scale``
+    per row (``_quantise``).
+    The model is evaluated once per evaluation group (``ev_rep``: its phi_pre code, lock 0);
+    classes ``ev_lo[v]..ev_hi[v]-1`` share group v's evaluations, and ``succ[c, j]`` is the
+    successor class of control j from class c (-1: the dwell lock forbids it). A successor
+    is located on the grid once and blended from the rows of every class that reaches it.
     ``e0, w_p0, spin`` and ``mu_e, mu_t, p_a`` are ``plant.grid_terms`` of the grids,
-    ``c_mode, c_sig, has_mode`` a ``plant.control_table``; ``op`` (nT, 5), ``bufs`` (threads, classes x
-    controls, 3) and ``dead_s`` (states) are work arrays.
+    ``c_mode, c_sig, has_mode`` a ``plant.control_table``; ``op`` (nT, 5), ``bufs`` (threads,
+    groups x controls, 3), ``bests`` (threads, 2, classes) and ``dead_s`` (states) are work arrays.
 
     Compiled without reference counting (``_nrt=False``, as the model): the kernel
     allocates nothing, and the atomic increments and decrements numba would emit around
@@ -80,64 +91,86 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
     nE = E.shape[0]
     nT = T.shape[0]
     nC = c_mode.shape[0]
-    nK = cls_rep.shape[0]
+    nV = ev_rep.shape[0]
+    nK = succ.shape[0]
     nS = nE * nT
     for k in range(k_hi - 1, k_lo - 1, -1):
-        p_w, w_out, p_out = stage_terms(v_arr[k], a_arr[k], mu_t, P, tq_w, tq_t, map_w, map_t, map_f, op)
+        v = v_arr[k]
+        a = a_arr[k]
+        p_w, w_out, p_out = stage_terms(v, a, mu_t, P, tq_w, tq_t, map_w, map_t, map_f, op)
         Jn = J[k + 1] if full else J[(k + 1) & 1]
         Jk = J[k] if full else J[k & 1]
         Uk = U[k]
         for si in prange(nS):
             ie = si // nT
             it = si - ie * nT
-            buf = bufs[get_thread_id()]
-            step_controls(buf, e0[ie], T[it], mu_e[it], mu_t[it], p_a[it], w_p0[ie], spin[ie], p_w, w_out, p_out,
-                          op[it], cls_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen)
+            tid = get_thread_id()
+            buf = bufs[tid]
+            li = locs_i[tid]
+            lf = locs_f[tid]
+            step_controls(buf, e0[ie], T[it], mu_e[it], mu_t[it], p_a[it], w_p0[ie], spin[ie], v, a, p_w, w_out,
+                          p_out, op[it], ev_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen)
             nd = 0
-            for c in range(nK):
-                best = math.inf
-                bu = NO_CONTROL
-                for j in range(nC):
-                    r = c * nC + j
-                    g = buf[r, 2]
-                    if g == math.inf:
-                        continue
-                    if what == 0:
-                        cost = g + interp(Jn, c_idx[j], buf[r, 0], buf[r, 1], E, e_uni, de, T, t_uni, dtk)
-                    else:
-                        cost = g
-                    if cost < best:
-                        best = cost
-                        bu = j
-                if bu == NO_CONTROL:
-                    nd += counts[c]
-                for p in range(3):
-                    if cls_of_pre[p] == c:
-                        Jk[ie, p, it] = best
-                        Uk[ie, p, it] = bu
+            for ev in range(nV):
+                lo = ev_lo[ev]
+                hi = ev_hi[ev]
+                for c in range(lo, hi):
+                    best = math.inf
+                    bu = NO_CONTROL
+                    for j in range(nC):
+                        sc = succ[c, j]
+                        if sc < 0:
+                            continue
+                        r = ev * nC + j
+                        g = buf[r, 2]
+                        if g == math.inf:
+                            continue
+                        if what == 0:
+                            if c == lo:  # the group's free class (lock 0) allows every control: locate here
+                                i0, i1, fe = locate(E, buf[r, 0], e_uni, de)
+                                j0, j1, ft = locate(T, buf[r, 1], t_uni, dtk)
+                                if hi - lo > 1:  # and keep it for the group's locked classes
+                                    li[r, 0] = i0
+                                    li[r, 1] = i1
+                                    li[r, 2] = j0
+                                    li[r, 3] = j1
+                                    lf[r, 0] = fe
+                                    lf[r, 1] = ft
+                            else:
+                                i0, i1, j0, j1 = li[r, 0], li[r, 1], li[r, 2], li[r, 3]
+                                fe, ft = lf[r, 0], lf[r, 1]
+                            cost = g + blend(Jn, sc, i0, i1, fe, j0, j1, ft)
+                        else:
+                            cost = g
+                        if cost < best:
+                            best = cost
+                            bu = j
+                    Jk[ie, c, it] = best
+                    Uk[ie, c, it] = bu
+                    if bu == NO_CONTROL:
+                        nd += counts[c]
             dead_s[si] = nd
         nd = 0
         for si in range(nS):  # a plain loop: dead_s.sum() would become a parallel reduction that allocates
             nd += dead_s[si]
         dead[k] = nd
         if k >= 1:
-            _quantise(Jk, cls_rep, Q[k - 1], q_off, q_scale, k - 1)
+            _quantise(Jk, Q[k - 1], q_off, q_scale, k - 1)
 
 
 @njit(cache=True, _nrt=False)
-def _quantise(Jk, cls_rep, Qr, q_off, q_scale, r):
-    """J_k (float64, phi_pre rows) -> Qr (uint16, one row per phi_pre class):
+def _quantise(Jk, Qr, q_off, q_scale, r):
+    """J_k (float64, one row per phi_pre class) -> Qr (uint16, the same rows):
     ``offset + scale * q`` with offset the stage's least finite cost and 65534 steps up to its
     largest; +inf -> Q_INF. The step is (max - min) / 65534 of the stage (1.5 mg for a 100 g
     spread): well below the DP's own interpolation error."""
-    nE, nT = Jk.shape[0], Jk.shape[2]
+    nE, nK, nT = Jk.shape[0], Jk.shape[1], Jk.shape[2]
     lo = math.inf
     hi = -math.inf
-    for c in range(cls_rep.shape[0]):
-        ip = cls_rep[c] - 1
-        for i in range(nE):
+    for i in range(nE):
+        for c in range(nK):
             for t in range(nT):
-                x = Jk[i, ip, t]
+                x = Jk[i, c, t]
                 if x < math.inf:
                     if x < lo:
                         lo = x
@@ -152,11 +185,10 @@ def _quantise(Jk, cls_rep, Qr, q_off, q_scale, r):
     q_off[r] = lo
     q_scale[r] = scale
     inv = 1.0 / scale
-    for c in range(cls_rep.shape[0]):
-        ip = cls_rep[c] - 1
-        for i in range(nE):
+    for i in range(nE):
+        for c in range(nK):
             for t in range(nT):
-                x = Jk[i, ip, t]
+                x = Jk[i, c, t]
                 if x < math.inf:
                     q = int((x - lo) * inv + 0.5)
                     Qr[i, c, t] = min(q, Q_INF - 1)
@@ -178,34 +210,38 @@ def kernel_inputs(problem: DPProblem) -> dict:
     e_uni, de = _uniform_step(E)
     t_uni, dtk = _uniform_step(T)
     classes = problem.mode_prev_classes
-    cls_rep = np.array([c[0] for c in classes], dtype=np.int64)
-    cls_of_pre = np.full(3, -1, dtype=np.int64)
-    for i, c in enumerate(classes):
-        for p in c:
-            cls_of_pre[p - 1] = i
+    ev_of = np.array(problem.class_eval, dtype=np.int64)  # classes are ordered by evaluation group
+    assert np.all(np.diff(ev_of) >= 0)
+    ev_rep = np.array([g[0] for g in problem.eval_classes], dtype=np.int64)  # a plain mode: lock 0
+    ev_lo = np.array([int(np.searchsorted(ev_of, v, "left")) for v in range(ev_rep.size)], dtype=np.int64)
+    ev_hi = np.array([int(np.searchsorted(ev_of, v, "right")) for v in range(ev_rep.size)], dtype=np.int64)
     counts = np.array([len(c) for c in classes], dtype=np.int64)
+    succ = np.ascontiguousarray(problem.successor_class)
+    # the kernel locates successors in each group's first class: it must allow every control
+    assert all(np.all(succ[lo] >= 0) for lo in ev_lo), "the first class of a group must be its free one"
     kargs = kernel_args(problem.plant)  # float64, contiguous, shapes checked (layout.pack)
     rotor, temp = grid_terms(E, T, kargs)
     c_mode, c_sig, has_mode = control_table(problem.controls, problem.hybrid)  # valid by construction (DPProblem)
     return dict(
         v=np.ascontiguousarray(problem.cycle.step_speed_m_s, dtype=np.float64),
         a=np.ascontiguousarray(problem.cycle.step_accel_m_s2, dtype=np.float64),
-        E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, cls_rep=cls_rep, cls_of_pre=cls_of_pre,
-        c_mode=c_mode, c_sig=c_sig, c_idx=c_mode - 1, has_mode=has_mode,
+        E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, ev_rep=ev_rep, ev_lo=ev_lo, ev_hi=ev_hi,
+        succ=succ, c_mode=c_mode, c_sig=c_sig, has_mode=has_mode,
         kargs=kargs, rotor=rotor, temp=temp, counts=counts,
     )
 
 
 def memory_estimate_bytes(problem: DPProblem, *, keep_cost_to_go: bool = False) -> int:
-    """Bytes a solve of ``problem`` holds at its peak: the control map (uint8), the quantised
-    cost-to-go of every stage (uint16 per phi_pre class), the float64 cost-to-go (two stages,
-    or every stage with ``keep_cost_to_go``), and the forward simulation's arrays."""
+    """Bytes a solve of ``problem`` holds at its peak: the control map (uint8) and the
+    quantised cost-to-go (uint16) of every stage, one row per phi_pre class, the float64
+    cost-to-go (two stages, or every stage with ``keep_cost_to_go``), and the forward
+    simulation's arrays."""
     n = problem.n_steps
     nE, nT = problem.energy_axis_j.size, problem.temp_axis_c.size
     ncls = len(problem.mode_prev_classes)
-    stage = nE * nT
+    stage = nE * nT * ncls
     j_stages = (n + 1) if keep_cost_to_go else 2
-    return int(n * stage * 3 + n * stage * ncls * 2 + j_stages * stage * 3 * 8 + n * 8 * 40 + 64 * 2**20)
+    return int(n * stage + n * stage * 2 + j_stages * stage * 8 + n * 8 * 40 + 64 * 2**20)
 
 
 def memory_limit_bytes() -> int:
@@ -242,8 +278,8 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
     Parameters
     ----------
     keep_cost_to_go
-        Keep J of every stage in float64 (``J`` of shape (n+1, nE, 3, nT)); else only J_0
-        and the quantised history ``Q`` (a solve of a long cycle then fits in memory).
+        Keep J of every stage in float64 (``J`` of shape (n+1, nE, n_class, nT)); else only
+        J_0 and the quantised history ``Q`` (a solve of a long cycle then fits in memory).
 
     Returns
     -------
@@ -257,10 +293,10 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
     ki = kernel_inputs(problem)
     n = problem.n_steps
     nE, nT = ki["E"].size, ki["T"].size
-    ncls = ki["cls_rep"].size
-    J = np.full(((n + 1) if keep_cost_to_go else 2, nE, 3, nT), np.inf)
+    ncls = ki["succ"].shape[0]
+    J = np.full(((n + 1) if keep_cost_to_go else 2, nE, ncls, nT), np.inf)
     J[n if keep_cost_to_go else n & 1] = 0.0
-    U = np.full((n, nE, 3, nT), NO_CONTROL, dtype=np.uint8)
+    U = np.full((n, nE, ncls, nT), NO_CONTROL, dtype=np.uint8)
     Q = np.empty((n, nE, ncls, nT), dtype=np.uint16)
     q_off = np.zeros(n)
     q_scale = np.ones(n)
@@ -269,11 +305,12 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
     n_buf = numba.config.NUMBA_NUM_THREADS  # get_thread_id() < NUMBA_NUM_THREADS, whatever set_num_threads says
     # one scratch buffer per thread, 16 rows (384 bytes) longer than needed so that no
     # cache line holds the rows of two threads (false sharing)
-    work = (np.zeros((nT, 5)), np.empty((n_buf, ncls * ki["c_mode"].size + 16, 3)),
-            np.zeros(nE * nT, dtype=np.int64))
+    rows = ki["ev_rep"].size * ki["c_mode"].size + 16
+    work = (np.zeros((nT, 5)), np.empty((n_buf, rows, 3)), np.zeros((n_buf, rows, 4), dtype=np.int64),
+            np.zeros((n_buf, rows, 2)), np.zeros(nE * nT, dtype=np.int64))
     args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
-            *ki["temp"], ki["cls_rep"], ki["cls_of_pre"], ki["counts"], ki["c_mode"], ki["c_sig"], ki["c_idx"],
-            ki["has_mode"], *ki["kargs"], J, keep_cost_to_go, U, Q, q_off, q_scale, dead, *work, what)
+            *ki["temp"], ki["ev_rep"], ki["ev_lo"], ki["ev_hi"], ki["succ"], ki["counts"], ki["c_mode"],
+            ki["c_sig"], ki["has_mode"], *ki["kargs"], J, keep_cost_to_go, U, Q, q_off, q_scale, dead, *work, what)
     # an empty sweep compiles the kernel (or loads it from numba's cache) outside the timing
     tc = time.perf_counter()
     _backward(n, n, *args)
@@ -292,7 +329,8 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
     J0 = J[0].copy() if not keep_cost_to_go else J[0]
     return {"J0": J0, "J": J if keep_cost_to_go else None, "U": U, "Q": Q, "q_off": q_off, "q_scale": q_scale,
             "dead": dead, "solve_s": elapsed, "compile_s": compile_s,
-            "evaluations": n * problem.evaluations_per_stage, "memory_bytes": need}
+            "evaluations": n * problem.evaluations_per_stage,
+            "model_evaluations": n * problem.model_evaluations_per_stage, "memory_bytes": need}
 
 
 def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = None,

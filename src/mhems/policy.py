@@ -5,7 +5,7 @@ A policy is the optimal-control map u*(k, E_r, phi_pre[, theta_p]) of one DP sol
 ``Policy.lookup`` on every step, so a lookup is pure Python arithmetic on precomputed
 constants: no file I/O, no numpy call, no allocation beyond the returned tuple.
 
-File format (version 2; docs/DP.md)
+File format (version 3; docs/DP.md)
 -----------------------------------
 A ZIP archive in numpy ``.npz`` layout (members ``<name>.npy``; readable with
 ``numpy.load(path, allow_pickle=False)``). The map and the small members are
@@ -15,12 +15,16 @@ LZMA-compressed, the map and the cost-to-go deflated (LZMA would take longer tha
 member              dtype     content
 ==================  ========  =============================================================
 ``metadata``        str (0-d) JSON object, keys below
-``control_map``     uint8     (n_steps, n_E, n_pre, n_theta) with theta, (n_steps, n_E, n_pre)
-                              without; index into the control table, 255 = no feasible control
+``control_map``     uint8     (n_steps, n_E, n_class, n_theta) with theta, (n_steps, n_E,
+                              n_class) without; index into the control table, 255 = no
+                              feasible control
 ``control_mode``    uint8     (n_ctrl,) mode phi of each control (1, 2, 3)
 ``control_sigma``   float64   (n_ctrl,) power split sigma of each control
 ``energy_axis_j``   float64   (n_E,) rotor-energy grid [J], strictly increasing
-``mode_prev_axis``  uint8     (n_pre,) phi_pre values of the map's third axis
+``mode_prev_axis``  uint8     (n_pre,) the phi_pre codes that are states (the previous mode,
+                              + 3 x a dwell lock: ``mhems.model.comfort``)
+``mode_prev_class`` uint8     (n_pre,) the row of each code on the class axis of the map and
+                              of the cost-to-go (codes with the same cost-to-go share a row)
 ``temp_axis_c``     float64   (n_theta,) temperature grid [degC] (without theta: [theta_op])
 ==================  ========  =============================================================
 
@@ -32,16 +36,19 @@ With the cost-to-go (every policy ``mhems solve`` writes; ``lookup`` = "lookahea
                                   axis modulo 2^16 (smooth in E, so it deflates 3-4x)
 ``cost_offset_g``        float64  (n_steps,) J = offset + scale * q [g]; q = 65535 is +inf
 ``cost_scale_g``         float64  (n_steps,) the quantisation step of each row [g]
-``cost_class_of_mode``   int8     (3,) row of the class axis for phi_pre = 1, 2, 3 (-1: none)
 ``step_speed_m_s``       float64  (n_steps,) the cycle's step-mean speed the DP used
 ``step_accel_m_s2``      float64  (n_steps,) the cycle's step acceleration
 =======================  =======  ========================================================
 
-Metadata keys: ``format`` ("mhems-policy"), ``format_version`` (1), ``setting``,
+Metadata keys: ``format`` ("mhems-policy"), ``format_version`` (3), ``setting``,
 ``powertrain``, ``with_theta``, ``cycle``, ``cycle_sha256``, ``cycle_n_steps``,
-``params_sha256``, ``params_source``, ``grids``, ``lookup`` ("nearest"), ``solver``,
-``solver_version``, ``created_utc``, ``dp_fuel_g`` and, when the solver ran its forward
-simulation, ``summary`` (its figures).
+``params_sha256``, ``params_source``, ``grids``, ``comfort`` (the constraints solved with;
+the parameter hash covers them), ``lookup`` ("nearest"), ``solver``, ``solver_version``,
+``created_utc``, ``dp_fuel_g`` and, when the solver ran its forward simulation, ``summary``
+(its figures).
+
+Version 3 (comfort constraints) replaced v2's ``cost_class_of_mode`` by ``mode_prev_class``
+and put the map on the class axis; a file of another version is refused, naming both.
 
 Decision rules
 --------------
@@ -88,15 +95,14 @@ import numpy as np
 from mhems.errors import PolicyError
 
 FORMAT = "mhems-policy"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 NO_CONTROL = 255
 LOOKUPS = ("lookahead", "nearest")
 #: Control returned where the map holds NO_CONTROL: engine driving.
 FALLBACK_CONTROL = (3, 0.0)
 _MEMBERS = ("metadata", "control_map", "control_mode", "control_sigma", "energy_axis_j",
-            "mode_prev_axis", "temp_axis_c")
-_COST_MEMBERS = ("cost_to_go_delta", "cost_offset_g", "cost_scale_g", "cost_class_of_mode", "step_speed_m_s",
-                 "step_accel_m_s2")
+            "mode_prev_axis", "mode_prev_class", "temp_axis_c")
+_COST_MEMBERS = ("cost_to_go_delta", "cost_offset_g", "cost_scale_g", "step_speed_m_s", "step_accel_m_s2")
 _REQUIRED_META = ("format", "format_version", "setting", "powertrain", "with_theta", "cycle",
                   "cycle_sha256", "cycle_n_steps", "params_sha256", "grids", "solver_version",
                   "created_utc")
@@ -137,51 +143,42 @@ class CostToGo:
     Parameters
     ----------
     q : ndarray of uint16
-        (n_steps, n_E, n_class, n_theta); row k holds J_{k+1}; 65535 is +inf.
+        (n_steps, n_E, n_class, n_theta); row k holds J_{k+1}; 65535 is +inf. The class axis
+        is the policy's (``Policy.mode_prev_class``).
     offset_g, scale_g : ndarray of float64
         (n_steps,): J = offset + scale * q [g].
-    class_of_mode : ndarray of int8
-        (3,): the class row of the successor phi_pre = 1, 2, 3 (-1 where it is no state).
     step_speed_m_s, step_accel_m_s2 : ndarray of float64
         (n_steps,): the cycle's exogenous inputs the DP solved with.
     """
 
-    __slots__ = ("q", "offset_g", "scale_g", "class_of_mode", "step_speed_m_s", "step_accel_m_s2")
+    __slots__ = ("q", "offset_g", "scale_g", "step_speed_m_s", "step_accel_m_s2")
 
-    def __init__(self, q, offset_g, scale_g, class_of_mode, step_speed_m_s, step_accel_m_s2):
+    def __init__(self, q, offset_g, scale_g, step_speed_m_s, step_accel_m_s2):
         self.q = np.ascontiguousarray(q)
         self.offset_g = np.ascontiguousarray(offset_g, dtype=np.float64)
         self.scale_g = np.ascontiguousarray(scale_g, dtype=np.float64)
-        self.class_of_mode = np.ascontiguousarray(class_of_mode, dtype=np.int8)
         self.step_speed_m_s = np.ascontiguousarray(step_speed_m_s, dtype=np.float64)
         self.step_accel_m_s2 = np.ascontiguousarray(step_accel_m_s2, dtype=np.float64)
-        for a in (self.q, self.offset_g, self.scale_g, self.class_of_mode, self.step_speed_m_s,
-                  self.step_accel_m_s2):
+        for a in (self.q, self.offset_g, self.scale_g, self.step_speed_m_s, self.step_accel_m_s2):
             a.flags.writeable = False
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The file members (``cost_to_go_delta`` not yet delta-coded: see ``_delta``)."""
         return {"cost_offset_g": self.offset_g, "cost_scale_g": self.scale_g,
-                "cost_class_of_mode": self.class_of_mode, "step_speed_m_s": self.step_speed_m_s,
-                "step_accel_m_s2": self.step_accel_m_s2}
+                "step_speed_m_s": self.step_speed_m_s, "step_accel_m_s2": self.step_accel_m_s2}
 
-    def validate(self, where: str, n_steps: int, n_e: int, n_theta: int, modes: set[int]) -> None:
+    def validate(self, where: str, n_steps: int, n_e: int, n_class: int, n_theta: int) -> None:
         q = self.q
-        if q.dtype != np.uint16 or q.ndim != 4 or q.shape[0] != n_steps or q.shape[1] != n_e \
-                or q.shape[3] != n_theta or not 1 <= q.shape[2] <= 3:
+        want = (n_steps, n_e, n_class, n_theta)
+        if q.dtype != np.uint16 or q.shape != want:
             raise PolicyError(f"{where}: cost_to_go has shape {q.shape} ({q.dtype}); the map needs uint16 "
-                              f"({n_steps}, {n_e}, 1..3, {n_theta})")
+                              f"{want}")
         for name in ("offset_g", "scale_g", "step_speed_m_s", "step_accel_m_s2"):
             a = getattr(self, name)
             if a.shape != (n_steps,) or not np.all(np.isfinite(a)):
                 raise PolicyError(f"{where}: {name} must hold {n_steps} finite values")
         if np.any(self.scale_g <= 0.0):
             raise PolicyError(f"{where}: cost_scale_g must be positive")
-        com = self.class_of_mode
-        if com.shape != (3,) or np.any(com < -1) or np.any(com >= q.shape[2]):
-            raise PolicyError(f"{where}: cost_class_of_mode must be 3 values in -1..{q.shape[2] - 1}")
-        if any(com[m - 1] < 0 for m in modes):
-            raise PolicyError(f"{where}: cost_class_of_mode has no row for a mode of the control table")
 
 
 def _delta(q: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -207,17 +204,20 @@ class Policy:
     Parameters
     ----------
     control_map : ndarray of uint8
-        (n_steps, n_E, n_pre, n_theta) with theta, (n_steps, n_E, n_pre) without.
+        (n_steps, n_E, n_class, n_theta) with theta, (n_steps, n_E, n_class) without.
     control_mode, control_sigma : ndarray
         The control table: (mode, sigma) of each index.
     energy_axis_j, mode_prev_axis, temp_axis_c : ndarray
-        Grid axes of the map (``temp_axis_c`` is informative when without theta).
+        Grid axes of the map (``temp_axis_c`` is informative when without theta);
+        ``mode_prev_axis`` lists the phi_pre codes that are states.
     metadata : dict
         See the module docstring; ``with_theta`` must agree with the map's rank.
     sha256 : str, optional
         Hash of the file bytes (set by ``load_policy`` and ``save``).
     cost_to_go : CostToGo, optional
         For the lookahead (``decider``); a policy without it offers ``lookup`` only.
+    mode_prev_class : ndarray, optional
+        (n_pre,) the class row of each code of ``mode_prev_axis`` (default: one row per code).
 
     Raises
     ------
@@ -228,12 +228,14 @@ class Policy:
     def __init__(self, control_map: np.ndarray, control_mode: np.ndarray, control_sigma: np.ndarray,
                  energy_axis_j: np.ndarray, mode_prev_axis: np.ndarray, temp_axis_c: np.ndarray,
                  metadata: dict[str, Any], sha256: str | None = None, *, where: str = "policy",
-                 cost_to_go: CostToGo | None = None):
+                 cost_to_go: CostToGo | None = None, mode_prev_class: np.ndarray | None = None):
         self.control_map = np.ascontiguousarray(control_map)
         self.control_mode = np.asarray(control_mode, dtype=np.uint8)
         self.control_sigma = np.asarray(control_sigma, dtype=np.float64)
         self.energy_axis_j = np.asarray(energy_axis_j, dtype=np.float64)
         self.mode_prev_axis = np.asarray(mode_prev_axis, dtype=np.uint8)
+        self.mode_prev_class = (np.arange(self.mode_prev_axis.size, dtype=np.uint8) if mode_prev_class is None
+                                else np.asarray(mode_prev_class, dtype=np.uint8))
         self.temp_axis_c = np.asarray(temp_axis_c, dtype=np.float64)
         self.metadata = dict(metadata)
         self._sha256 = sha256
@@ -249,10 +251,14 @@ class Policy:
         self._buf = memoryview(m.reshape(-1))
         self._e = _Axis(self.energy_axis_j)
         self._t = _Axis(self.temp_axis_c)
-        pre = [-1] * 4
-        for i, p in enumerate(self.mode_prev_axis):
-            pre[int(p)] = i * self._s_p
+        pre = [-1] * 256
+        cls = np.full(256, -1, dtype=np.int64)  # the class row of every code, -1: not a state
+        for p, c in zip(self.mode_prev_axis, self.mode_prev_class):
+            pre[int(p)] = int(c) * self._s_p
+            cls[int(p)] = int(c)
         self._pre_off = tuple(pre)
+        self._class_of_code = cls
+        cls.flags.writeable = False
         table = [FALLBACK_CONTROL] * 256
         for i, (md, sg) in enumerate(zip(self.control_mode, self.control_sigma)):
             table[i] = (int(md), float(sg))
@@ -367,7 +373,7 @@ class Policy:
                               f"(solve it again with this mhems)")
         self.check(expect_params_sha256=params.sha256, expect_powertrain=params.powertrain, where=where)
         kargs = kernel_args(params)
-        q, off, scale, com = ctg.q, ctg.offset_g, ctg.scale_g, ctg.class_of_mode
+        q, off, scale, com = ctg.q, ctg.offset_g, ctg.scale_g, self._class_of_code
         v_arr, a_arr = ctg.step_speed_m_s, ctg.step_accel_m_s2
         c_mode = self.control_mode.astype(np.int64)
         c_sig = self.control_sigma
@@ -451,7 +457,8 @@ class Policy:
             "metadata": np.array(json.dumps(self.metadata, sort_keys=True)),
             "control_map": self.control_map, "control_mode": self.control_mode,
             "control_sigma": self.control_sigma, "energy_axis_j": self.energy_axis_j,
-            "mode_prev_axis": self.mode_prev_axis, "temp_axis_c": self.temp_axis_c,
+            "mode_prev_axis": self.mode_prev_axis, "mode_prev_class": self.mode_prev_class,
+            "temp_axis_c": self.temp_axis_c,
         }
         names = list(_MEMBERS)
         if self.cost_to_go is not None:
@@ -485,7 +492,7 @@ class Policy:
                         out.write(_delta(part, buf[:part.shape[0]]).tobytes())
 
     def to_bytes(self) -> bytes:
-        """The policy file's bytes (format version 2)."""
+        """The policy file's bytes (format version 3)."""
         buf = io.BytesIO()
         self._write(buf)
         return buf.getvalue()
@@ -541,8 +548,13 @@ def _validate(p: Policy, where: str) -> None:
         if a.ndim != 1 or a.size < 1 or not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0):
             raise PolicyError(f"{where}: {name} must be a non-empty, finite, strictly increasing 1-d array")
     pre = p.mode_prev_axis
-    if pre.ndim != 1 or pre.size < 1 or not set(pre.tolist()) <= {1, 2, 3} or len(set(pre.tolist())) != pre.size:
-        raise PolicyError(f"{where}: mode_prev_axis must list distinct modes of 1, 2, 3, got {pre.tolist()}")
+    if pre.ndim != 1 or pre.size < 1 or min(pre.tolist()) < 1 or len(set(pre.tolist())) != pre.size:
+        raise PolicyError(f"{where}: mode_prev_axis must list distinct phi_pre codes >= 1, got {pre.tolist()[:12]}")
+    pc = p.mode_prev_class
+    n_class = int(pc.max()) + 1 if pc.size else 0
+    if pc.shape != pre.shape or set(pc.tolist()) != set(range(n_class)):
+        raise PolicyError(f"{where}: mode_prev_class must give each of the {pre.size} phi_pre codes a class row, "
+                          f"using every row 0..n-1, got {pc.tolist()[:12]}")
     nc = p.control_mode.size
     if p.control_mode.ndim != 1 or p.control_sigma.shape != (nc,) or not 1 <= nc < NO_CONTROL:
         raise PolicyError(f"{where}: control_mode and control_sigma must be 1-d of equal length in 1..254, "
@@ -551,7 +563,7 @@ def _validate(p: Policy, where: str) -> None:
         raise PolicyError(f"{where}: control_mode values must be 1, 2 or 3")
     if not (np.all(np.isfinite(p.control_sigma)) and np.all((p.control_sigma >= 0) & (p.control_sigma <= 1))):
         raise PolicyError(f"{where}: control_sigma values must lie in [0, 1]")
-    shape = (int(md["cycle_n_steps"]), p.energy_axis_j.size, pre.size)
+    shape = (int(md["cycle_n_steps"]), p.energy_axis_j.size, n_class)
     if md["with_theta"]:
         shape += (p.temp_axis_c.size,)
     if m.shape != shape:
@@ -567,7 +579,7 @@ def _validate(p: Policy, where: str) -> None:
         raise PolicyError(f"{where}: unknown lookup {lookup!r} in the metadata; expected one of {LOOKUPS}")
     if p.cost_to_go is not None:
         n_theta = p.temp_axis_c.size if md["with_theta"] else 1
-        p.cost_to_go.validate(where, shape[0], p.energy_axis_j.size, n_theta, set(p.control_mode.tolist()))
+        p.cost_to_go.validate(where, shape[0], p.energy_axis_j.size, n_class, n_theta)
     elif lookup == "lookahead":
         raise PolicyError(f"{where}: metadata says lookup 'lookahead' but the file carries no cost-to-go")
 
@@ -614,12 +626,25 @@ def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
     return pol
 
 
+def _check_version(meta: np.ndarray, where: str) -> None:
+    """Refuse a file of another format version (its metadata readable or not: then later)."""
+    try:
+        md = json.loads(str(meta[()]))
+    except (ValueError, TypeError, IndexError):
+        return
+    if isinstance(md, dict) and "format" in md and md.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
+        raise PolicyError(f"{where}: policy format version {md['format_version']!r}; this mhems reads "
+                          f"version {FORMAT_VERSION} (solve the policy again)")
+
+
 def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
     """Parse and validate policy file bytes (see ``load_policy``)."""
     sha = hashlib.sha256(data).hexdigest()
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             names = set(z.files)
+            if "metadata" in names:  # another format version has other members: say so first
+                _check_version(z["metadata"], where)
             missing = [n for n in _MEMBERS if n not in names]
             if missing:
                 raise PolicyError(f"{where}: not a policy file (member {missing[0]!r} missing)")
@@ -649,11 +674,11 @@ def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
         d = arrays["cost_to_go_delta"]
         if d.dtype != np.uint16 or d.ndim != 4:
             raise PolicyError(f"{where}: cost_to_go_delta must be 4-d uint16, got {d.ndim}-d {d.dtype}")
-        ctg = CostToGo(_undelta(d), arrays["cost_offset_g"], arrays["cost_scale_g"], arrays["cost_class_of_mode"],
+        ctg = CostToGo(_undelta(d), arrays["cost_offset_g"], arrays["cost_scale_g"],
                        arrays["step_speed_m_s"], arrays["step_accel_m_s2"])
     return Policy(arrays["control_map"], arrays["control_mode"], arrays["control_sigma"],
                   arrays["energy_axis_j"], arrays["mode_prev_axis"], arrays["temp_axis_c"], md, sha,
-                  where=where, cost_to_go=ctg)
+                  where=where, cost_to_go=ctg, mode_prev_class=arrays["mode_prev_class"])
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:

@@ -10,10 +10,18 @@ reproduce the optimum to round-off.
 A second check compares the compiled solver with a slow pure-Python DP (``step`` on
 scalars, bilinear interpolation written out) on tiny uniform grids: same cost-to-go, same
 control map.
+
+Both are repeated under every comfort constraint (``modes`` of the plant parameters:
+switch penalties, minimum engine-on / engine-off times, no mode 1 above a speed, no switch
+while accelerating). The exhaustive search applies them only through ``step`` (its
+feasibility, its cost and the phi_pre code it returns), so the DP's classes, dwell locks
+and successor table are checked against the model itself. Each case is chosen so that the
+constraint changes the optimum (asserted).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -66,6 +74,11 @@ def exhaustive(cycle, plant, x0, controls, warm_model: bool = False):
     return float(cost[i]), seqs[i], np.unique(np.concatenate(reached_e)), np.unique(np.concatenate(reached_t)), cost.size
 
 
+def with_modes(params, **modes):
+    """``params`` with comfort constraints (fields of ``ModeParams``) replaced."""
+    return dataclasses.replace(params, modes=dataclasses.replace(params.modes, **modes))
+
+
 CASES = [
     # (name, setting, window, with_theta): windows where fuel and flywheel trade off
     ("low energy, cold, launch", Setting("bf-a", "hybrid", 1, 0.05, "ambient"), (11, 14), True),
@@ -81,8 +94,51 @@ CASES = [
 ]
 
 
+PEN_START = ((0.0, 0.4, 0.4), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+PEN_MIXED = ((0.0, 0.2, 0.3), (0.1, 0.0, 0.05), (0.02, 0.05, 0.0))
+COMFORT_CASES = [
+    # (name, setting, window, with_theta, modes): each constraint binds (the optimum changes).
+    # Mostly warm starts: the temperature then stays at one grid point, and the reachable
+    # grids of a cold start with these many feasible sequences would be slow to solve.
+    ("per-start penalty, launch, warm", Setting("bf-p", "hybrid", 1, 0.05, "operating"), (11, 16), True,
+     dict(switch_penalty_g=PEN_START)),
+    ("penalty on every switch, cold", Setting("bf-q", "hybrid", 3, 0.1, "ambient"), (57, 61), True,
+     dict(switch_penalty_g=PEN_MIXED)),
+    ("engine on >= 3 s, off >= 2 s, cold", Setting("bf-r", "hybrid", 3, 0.1, "ambient"), (58, 62), True,
+     dict(engine_on_min_s=3.0, engine_off_min_s=2.0)),
+    ("engine on >= 3 s, off >= 2 s, warm", Setting("bf-r2", "hybrid", 3, 0.1, "operating"), (56, 62), True,
+     dict(engine_on_min_s=3.0, engine_off_min_s=2.0)),
+    ("engine on >= 3 s, off >= 3 s, warm, from engine off", Setting("bf-s", "hybrid", 1, 0.05, "operating"),
+     (11, 17), True, dict(engine_on_min_s=3.0, engine_off_min_s=3.0)),
+    ("engine on >= 4 s, off >= 2 s, warm", Setting("bf-t", "hybrid", 1, 0.1, "operating"), (56, 62), True,
+     dict(engine_on_min_s=4.0, engine_off_min_s=2.0)),
+    ("no mode 1 above 12 km/h, braking, warm", Setting("bf-u", "hybrid", 1, 0.05, "operating"), (21, 27), True,
+     dict(mode1_speed_max_kmh=12.0)),
+    ("no switch above 0.5 m/s2, launch, cold", Setting("bf-v", "hybrid", 2, 0.1, "ambient"), (48, 54), True,
+     dict(switch_accel_max_m_s2=0.5)),
+    ("everything, warm model", Setting("bf-w", "hybrid", 3, 0.1, "ambient"), (56, 62), False,
+     dict(switch_penalty_g=PEN_START, engine_on_min_s=3.0, engine_off_min_s=2.0, mode1_speed_max_kmh=30.0,
+          switch_accel_max_m_s2=1.0)),
+]
+
+
 @pytest.mark.parametrize("name,setting,window,with_theta", CASES, ids=[c[0] for c in CASES])
 def test_dp_equals_exhaustive_search(params, nedc, name, setting, window, with_theta):
+    _check_dp_against_exhaustive(params, nedc, setting, window, with_theta)
+
+
+@pytest.mark.parametrize("name,setting,window,with_theta,modes", COMFORT_CASES, ids=[c[0] for c in COMFORT_CASES])
+def test_dp_equals_exhaustive_search_under_comfort_constraints(params, nedc, name, setting, window, with_theta,
+                                                                modes):
+    constrained = with_modes(params, **modes)
+    best = _check_dp_against_exhaustive(constrained, nedc, setting, window, with_theta)
+    plant = setting.plant(params)
+    free = exhaustive(nedc.window(*window), plant, setting.initial_state(plant), _controls("hybrid"),
+                      warm_model=not with_theta)[0]
+    assert best > free + 1e-6  # the constraint binds: the case tests it
+
+
+def _check_dp_against_exhaustive(params, nedc, setting, window, with_theta) -> float:
     cycle = nedc.window(*window)
     plant = setting.plant(params)
     x0 = setting.initial_state(plant)
@@ -102,6 +158,7 @@ def test_dp_equals_exhaustive_search(params, nedc, name, setting, window, with_t
         # the policy's forward simulation stays on grid points: it reproduces the optimum
         np.testing.assert_allclose(res.forward_cost_g, best, rtol=1e-12, atol=1e-12)
         assert res.infeasible_steps == []
+    return best
 
 
 def _lin(axis, x):
@@ -120,25 +177,27 @@ def _lin(axis, x):
 
 
 def reference_dp(prob: DPProblem):
-    """Slow, obviously-correct DP: python loops over grid states and controls, ``step`` on scalars."""
+    """Slow, obviously-correct DP: python loops over grid states (every phi_pre code, no
+    classes) and controls, ``step`` on scalars (its next phi_pre code picks the row of J)."""
     E, T = prob.energy_axis_j, prob.temp_axis_c
     n = prob.n_steps
-    J = np.full((n + 1, E.size, 3, T.size), np.inf)
+    codes = list(prob.mode_prev_axis)
+    J = np.full((n + 1, E.size, len(codes), T.size), np.inf)
     J[n] = 0.0
-    U = np.full((n, E.size, 3, T.size), NO_CONTROL, dtype=np.uint8)
+    U = np.full((n, E.size, len(codes), T.size), NO_CONTROL, dtype=np.uint8)
     for k in range(n - 1, -1, -1):
         w = (prob.cycle.step_speed_m_s[k], prob.cycle.step_accel_m_s2[k])
         for ie, e in enumerate(E):
-            for p in prob.mode_prev_axis:
+            for ip, p in enumerate(codes):
                 for it, th in enumerate(T):
                     best, bu = math.inf, NO_CONTROL
                     for j, (m, s) in enumerate(prob.controls):
-                        (e1, _, t1), g, bad, _ = step((e, p, th), (m, s), w, prob.plant)
+                        (e1, p1, t1), g, bad, _ = step((e, p, th), (m, s), w, prob.plant)
                         if bad:
                             continue
                         i0, i1, fe = _lin(E, float(e1))
                         j0, j1, ft = _lin(T, float(t1))
-                        jn = J[k + 1, :, m - 1, :]
+                        jn = J[k + 1, :, codes.index(int(p1)), :]
                         val = 0.0
                         for (a, b, wt) in ((i0, j0, (1 - fe) * (1 - ft)), (i0, j1, (1 - fe) * ft),
                                            (i1, j0, fe * (1 - ft)), (i1, j1, fe * ft)):
@@ -147,23 +206,32 @@ def reference_dp(prob: DPProblem):
                         c = float(g) + val
                         if c < best:
                             best, bu = c, j
-                    J[k, ie, p - 1, it] = best
-                    U[k, ie, p - 1, it] = bu
+                    J[k, ie, ip, it] = best
+                    U[k, ie, ip, it] = bu
     return J, U
 
 
+REFERENCE_MODES = {
+    "none": {},
+    "dwell and penalties": dict(switch_penalty_g=PEN_MIXED, engine_on_min_s=3.0, engine_off_min_s=2.0),
+    "speed and acceleration rules": dict(mode1_speed_max_kmh=20.0, switch_accel_max_m_s2=0.2),
+}
+
+
+@pytest.mark.parametrize("modes", list(REFERENCE_MODES))
 @pytest.mark.parametrize("setting", ["hybrid-cold", "conventional-cold"])
-def test_solver_matches_python_reference(params, nedc, setting):
+def test_solver_matches_python_reference(params, nedc, setting, modes):
+    if setting.startswith("conventional") and modes != "none":
+        pytest.skip("the conventional car has no mode switch")
     grids = DPGrids.from_steps(50_000.0, 30.0, 0.5)  # 4 x 3 states, 5 controls
-    prob = DPProblem(nedc.window(20, 24), get_setting(setting), params, grids, True)
+    prob = DPProblem(nedc.window(20, 24) if modes != "speed and acceleration rules" else nedc.window(54, 58),
+                     get_setting(setting), with_modes(params, **REFERENCE_MODES[modes]), grids, True)
     res = solve(prob, simulate_forward=False, keep_cost_to_go=True)
     J, U = reference_dp(prob)
-    rows = [p - 1 for p in prob.mode_prev_axis]
-    np.testing.assert_allclose(res.cost_to_go[:, :, rows], J[:, :, rows], rtol=1e-12, atol=1e-12)
-    # where two controls tie to round-off the choice may differ; compare the rest
-    same = np.isclose(J[:-1, :, rows], J[:-1, :, rows])  # (always true; keeps the shape)
-    assert same.all()
-    np.testing.assert_array_equal(res.control_map[:, :, rows], U[:, :, rows])
+    rows = [res.class_of_code[c] for c in prob.mode_prev_axis]  # each code's row of the solver's classes
+    assert np.isfinite(J[0]).any()
+    np.testing.assert_allclose(res.cost_to_go[:, :, rows], J, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(res.control_map[:, :, rows], U)
 
 
 def test_exhaustive_helper_sanity(params, nedc):

@@ -87,7 +87,7 @@ def test_problem_errors(params, nedc, default_grids):
 
 def test_penalty_rows_split_the_classes(params, nedc, default_grids):
     pen = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, 0.0))
-    p2 = dataclasses.replace(params, modes=ModeParams(switch_penalty_g=pen))
+    p2 = dataclasses.replace(params, modes=dataclasses.replace(params.modes, switch_penalty_g=pen))
     prob = DPProblem(nedc, get_setting("hybrid-cold"), p2, default_grids, True)
     assert prob.mode_prev_classes == ((1,), (2,), (3,))
 

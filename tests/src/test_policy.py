@@ -180,7 +180,7 @@ def test_wrong_version_and_inconsistent_shapes(tmp_path):
     pol = _policy(True)
     data = pol.to_bytes()
     md = dict(pol.metadata, format_version=99)
-    with pytest.raises(PolicyError, match="policy format version 99; this mhems reads version 2"):
+    with pytest.raises(PolicyError, match=f"policy format version 99; this mhems reads version {FORMAT_VERSION}"):
         policy_from_bytes(_rewrite(data, metadata=md))
     with pytest.raises(PolicyError, match=r"control_map has shape \(6, 4, 3, 2\), but the axes .* need \(6, 4, 3, 3\)"):
         policy_from_bytes(_rewrite(data, control_map=pol.control_map[..., :2].copy()))
@@ -212,3 +212,50 @@ def test_controller_drives_simulate():
     for k in range(N_STEPS):
         want = pol.lookup(k, tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
         assert (tr.mode[k], tr.sigma[k]) == want
+
+
+def test_version_2_file_is_refused_with_its_version(tmp_path):
+    """A v2 file (no mode_prev_class, a cost_class_of_mode member) is refused by its version,
+    not as a file with a member missing."""
+    assert FORMAT_VERSION == 3
+    pol = _policy(True)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(pol.to_bytes())) as src, zipfile.ZipFile(buf, "w") as dst:
+        for info in src.infolist():
+            if info.filename == "mode_prev_class.npy":
+                continue
+            if info.filename == "metadata.npy":
+                b = io.BytesIO()
+                np.save(b, np.array(json.dumps(dict(pol.metadata, format_version=2))))
+                dst.writestr(info.filename, b.getvalue())
+            else:
+                dst.writestr(info.filename, src.read(info.filename))
+        b = io.BytesIO()
+        np.save(b, np.array([0, 1, 1], dtype=np.int8))
+        dst.writestr("cost_class_of_mode.npy", b.getvalue())
+    (tmp_path / "v2.npz").write_bytes(buf.getvalue())
+    with pytest.raises(PolicyError, match=r"v2\.npz: policy format version 2; this mhems reads version 3 "
+                                          r"\(solve the policy again\)"):
+        load_policy(tmp_path / "v2.npz")
+
+
+def test_phi_pre_codes_share_class_rows():
+    """With dwell locks the map's third axis is the class: codes 2 and 3 share row 1, the
+    locked code 5 (mode 2, 1 step left) has row 2; lookups follow the code's row."""
+    shape = (N_STEPS, E_AXIS.size, 3, T_AXIS.size)
+    cmap = np.zeros(shape, dtype=np.uint8)
+    cmap[:, :, 0] = 0   # class 0 (code 1): flywheel driving
+    cmap[:, :, 1] = 4   # class 1 (codes 2, 3): engine driving
+    cmap[:, :, 2] = 3   # class 2 (code 5): hybrid, sigma 1
+    base = _policy(True)
+    pol = Policy(cmap, base.control_mode, base.control_sigma, E_AXIS, np.array([1, 2, 3, 5]), T_AXIS,
+                 base.metadata, mode_prev_class=np.array([0, 1, 1, 2]))
+    assert [pol.lookup(0, 60e3, c, 50.0) for c in (1, 2, 3, 5)] == [(1, 0.0), (3, 0.0), (3, 0.0), (2, 1.0)]
+    back = policy_from_bytes(pol.to_bytes())
+    np.testing.assert_array_equal(back.mode_prev_class, [0, 1, 1, 2])
+    assert back.lookup(3, 60e3, 5, 50.0) == (2, 1.0)
+    with pytest.raises(PolicyError, match="previous mode 4 is not on the policy's phi_pre axis"):
+        pol.lookup(0, 60e3, 4, 50.0)
+    with pytest.raises(PolicyError, match="mode_prev_class must give each of the 4 phi_pre codes a class row"):
+        Policy(cmap, base.control_mode, base.control_sigma, E_AXIS, np.array([1, 2, 3, 5]), T_AXIS,
+               base.metadata, mode_prev_class=np.array([0, 1, 1, 3]))

@@ -60,6 +60,13 @@ def interp(J, ip, e, t, E, e_uni, de, T, t_uni, dtk):
     """Bilinear interpolation of float64 ``J[:, ip, :]`` at (e, t); zero weights never touch +inf."""
     i0, i1, fe = locate(E, e, e_uni, de)
     j0, j1, ft = locate(T, t, t_uni, dtk)
+    return blend(J, ip, i0, i1, fe, j0, j1, ft)
+
+
+@model_inline
+def blend(J, ip, i0, i1, fe, j0, j1, ft):
+    """``interp`` from the ``locate`` results of both axes: the DP locates a successor once
+    and blends the rows of every phi_pre class that shares it."""
     if fe == 0.0:
         if ft == 0.0:
             return J[i0, ip, j0]

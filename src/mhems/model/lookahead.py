@@ -16,18 +16,21 @@ from __future__ import annotations
 
 import math
 
+from mhems.model.comfort import next_code
 from mhems.model.interp import interp_q
 from mhems.model.jit import model_kernel
 from mhems.model.plant import step_one
 
 
 @model_kernel
-def best_control(e0, pre, theta0, theta_cost, v, a, c_mode, c_sig, Q, off, scale, cls_of_mode,
+def best_control(e0, pre, theta0, theta_cost, v, a, c_mode, c_sig, Q, off, scale, cls_of_code,
                  E, e_uni, de, T, t_uni, dtk, P, tq_w, tq_t, map_w, map_t, map_f, pen, s):
     """Index of the best feasible control and its cost (-1, +inf when none is feasible).
 
     ``Q`` is J_{k+1} quantised, ``(n_E, n_class, n_theta)``, with ``off``/``scale``; the
-    successor's phi_pre is the control's mode, whose class row is ``cls_of_mode[m - 1]``.
+    successor's phi_pre code is ``comfort.next_code(pre, m)`` (the control's mode, with its
+    dwell lock), whose class row is ``cls_of_code[code]`` (-1: not a state of the policy).
+    ``pre`` is the actual state's code: ``step_one`` refuses what its dwell lock forbids.
     ``s`` is a scratch signal vector (length NSIG).
     """
     best = math.inf
@@ -44,7 +47,8 @@ def best_control(e0, pre, theta0, theta_cost, v, a, c_mode, c_sig, Q, off, scale
             if not badw:  # else: feasible on the real plant only; its real cost stands in
                 e1, g = e1w, gw
             t1 = theta_cost
-        c = cls_of_mode[m - 1]
+        nxt = int(next_code(pre, float(m), P))
+        c = cls_of_code[nxt] if 0 <= nxt < cls_of_code.shape[0] else -1
         if c < 0:
             continue
         total = g + interp_q(Q, c, e1, t1, off, scale, E, e_uni, de, T, t_uni, dtk)
