@@ -10,7 +10,7 @@ import numpy as np
 from scipy.optimize import OptimizeResult
 
 from mhems.drivability import KEYS as DRIVABILITY_KEYS
-from mhems.model.comfort import mode_of
+from mhems.model.comfort import lock_of, mode_of
 from mhems.model.interp import interp
 from mhems.policy import CostToGo, Policy, make_metadata
 from mhems.settings import Setting
@@ -24,6 +24,15 @@ def _uniform(axis: np.ndarray) -> tuple[bool, float]:
         return True, 1.0
     d = np.diff(axis)
     return bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0)), float(d[0])
+
+
+def _class_table(class_of_code: dict[int, int]) -> np.ndarray:
+    """phi_pre code -> class row as an array indexed by the code (-1: not a state)."""
+    out = np.full(max(class_of_code) + 1, -1, dtype=np.int64)
+    for code, c in class_of_code.items():
+        out[code] = c
+    out.flags.writeable = False
+    return out
 
 
 def cost_at(problem: DPProblem, J0: np.ndarray, x) -> float:
@@ -59,8 +68,8 @@ class DPResult(OptimizeResult):
         J_0 in float64, shape (n_E, n_class, n_theta).
     control_map : ndarray of uint8
         u* as indices into ``controls``, shape (n_steps, n_E, n_class, n_theta); 255 = none.
-    class_of_code : dict of int to int
-        The row of each phi_pre code (``grids["mode_prev"]``) in the class axis.
+    class_of_code : ndarray of int
+        Indexed by phi_pre code: its row in the class axis (-1 where the code is no state).
     policy : mhems.policy.Policy
         The lookup policy built from ``control_map`` (``policy.save(path)`` writes it).
     trajectory : mhems.simulate.Trajectory or None
@@ -72,8 +81,11 @@ class DPResult(OptimizeResult):
     states_per_stage, evaluations_per_stage, controls : int
         Grid states per stage, model evaluations per stage, number of controls.
     dead_states_per_stage : ndarray of int
-        Per stage, the grid states where no control has a finite cost (not counting the
-        ``unreachable_states``).
+        Per stage, the grid states (without a dwell lock) where no control has a finite cost
+        (not counting the ``unreachable_states``).
+    locked_dead_states_per_stage : ndarray of int
+        Per stage, the grid states with a dwell lock where no control the lock allows has a
+        finite cost: dead ends the DP steers clear of (not a failure of the problem).
     unreachable_states : int
         Grid states (over all stages) that no run can be in: phi_pre = 1 with a rotor below
         the restart energy when the flywheel restarts the engine.
@@ -125,15 +137,26 @@ class DPResult(OptimizeResult):
         # mode 1 needs that energy at the end of its step. Such grid states have no feasible
         # control (the engine can neither stay off nor be restarted); they are not dead ends
         # of the problem, and are counted apart.
+        # A locked code (a dwell lock running) with no feasible control is a dead end the DP
+        # steers clear of (its cost-to-go is +inf, so no optimal run enters it): e.g. the
+        # engine just stopped with a rotor that cannot keep the car going for the minimum
+        # engine-off time. Counted apart too (``locked_dead_states_per_stage``).
         eng = problem.plant.engine
+        rows = (problem.energy_axis_j < eng.restart_energy_j if problem.hybrid and eng.restart_source == "flywheel"
+                else np.zeros(problem.energy_axis_j.size, dtype=bool))
         unreachable = np.zeros_like(dead)
-        if problem.hybrid and eng.restart_source == "flywheel":
-            rows = problem.energy_axis_j < eng.restart_energy_j
-            for c, group in enumerate(problem.mode_prev_classes):
-                if rows.any() and mode_of(group[0]) == 1:  # engine off, with or without a dwell lock
-                    unreachable = unreachable + len(group) * np.count_nonzero(
-                        U[:, rows, c, :] == NO_CONTROL, axis=(1, 2)).astype(dead.dtype)
-        dead = dead - unreachable
+        dead = np.zeros_like(dead)
+        locked_dead = np.zeros_like(dead)
+        for c, group in enumerate(problem.mode_prev_classes):
+            none = np.count_nonzero(U[:, :, c, :] == NO_CONTROL, axis=(1, 2)).astype(dead.dtype) * len(group)
+            if rows.any() and mode_of(group[0]) == 1:  # engine off, with or without a dwell lock
+                u = len(group) * np.count_nonzero(U[:, rows, c, :] == NO_CONTROL, axis=(1, 2)).astype(dead.dtype)
+                unreachable += u
+                none -= u
+            if lock_of(group[0]) > 0:
+                locked_dead += none
+            else:
+                dead += none
         n_dead = int(dead.sum())
         ok = math.isfinite(dp_cost)
         msgs = ["optimal cost found" if ok else
@@ -148,10 +171,11 @@ class DPResult(OptimizeResult):
             cost_to_go=backward.get("J"), cost_to_go_0=J0, control_map=U, policy=policy, problem=problem,
             grids={"energy_j": problem.energy_axis_j, "temp_c": problem.temp_axis_c,
                    "sigma": problem.grids.sigma, "mode_prev": problem.mode_prev_axis},
-            class_of_code=dict(code_cls),
+            class_of_code=_class_table(code_cls),
             solve_s=backward["solve_s"], states_per_stage=problem.states_per_stage,
             evaluations_per_stage=problem.evaluations_per_stage, controls=problem.n_controls,
-            dead_states_per_stage=dead, unreachable_states=int(unreachable.sum()), trajectory=None, forward_s=0.0, fuel_g=math.nan,
+            dead_states_per_stage=dead, unreachable_states=int(unreachable.sum()),
+            locked_dead_states_per_stage=locked_dead, trajectory=None, forward_s=0.0, fuel_g=math.nan,
             fuel_l_per_100km=math.nan, infeasible_steps=[], feasible=None, warmup_s=None, lookup=lookup,
             stats={"compile_s": backward.get("compile_s", 0.0), "evaluations": backward.get("evaluations"),
                    "model_evaluations": backward.get("model_evaluations"),
@@ -251,6 +275,7 @@ class DPResult(OptimizeResult):
             **(self.trajectory.drivability() if self.trajectory is not None else dict.fromkeys(DRIVABILITY_KEYS)),
             "comfort": comfort_dict(p.plant),
             "dead_states": int(np.sum(self.dead_states_per_stage)),
-            "unreachable_states": getattr(self, "unreachable_states", 0), "warmup_s": self.warmup_s,
+            "unreachable_states": getattr(self, "unreachable_states", 0),
+            "locked_dead_states": int(np.sum(self.locked_dead_states_per_stage)), "warmup_s": self.warmup_s,
             "cycle_sha256": p.cycle.sha256, "params_sha256": p.plant.sha256,
         }

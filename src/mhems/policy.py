@@ -33,7 +33,10 @@ With the cost-to-go (every policy ``mhems solve`` writes; ``lookup`` = "lookahea
 =======================  =======  ========================================================
 ``cost_to_go_delta``     uint16   (n_steps, n_E, n_class, n_theta): row k is J_{k+1}
                                   quantised (``q``), stored as differences along the E
-                                  axis modulo 2^16 (smooth in E, so it deflates 3-4x)
+                                  axis modulo 2^16 (smooth in E, so it deflates 3-4x; the
+                                  classes stay interleaved, so deflate matches a locked
+                                  class's row against its free class's, 62 bytes before:
+                                  subtracting them first makes the file larger)
 ``cost_offset_g``        float64  (n_steps,) J = offset + scale * q [g]; q = 65535 is +inf
 ``cost_scale_g``         float64  (n_steps,) the quantisation step of each row [g]
 ``step_speed_m_s``       float64  (n_steps,) the cycle's step-mean speed the DP used

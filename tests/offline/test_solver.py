@@ -115,7 +115,7 @@ def test_without_theta_runs_warm_policy_on_cold_plant(coarse_nedc):
     nt = coarse_nedc[("hybrid-cold", False)]
     wt = coarse_nedc[("hybrid-cold", True)]
     assert not nt.policy.with_theta and nt.policy.control_map.ndim == 3
-    assert nt.states_per_stage == nt.problem.energy_axis_j.size * 3
+    assert nt.states_per_stage == nt.problem.energy_axis_j.size * len(nt.problem.mode_prev_axis)
     tr = nt.trajectory
     assert tr.temp_powertrain_c[0] == 20.0 and tr.signals["mu_e"][0] > 1.0  # the real, cold plant
     extra = (nt.fuel_g - wt.fuel_g) / wt.fuel_g
@@ -144,7 +144,11 @@ def test_dead_states_are_counted_and_reported(params, default_grids):
     p = res.problem
     per_stage = int(np.sum(p.energy_axis_j < p.plant.engine.restart_energy_j)) * p.temp_axis_c.size
     assert per_stage > 0 and res.unreachable_states >= per_stage
-    assert res.dead_states_per_stage[1] + per_stage == res.states_per_stage
+    # (with dwell times, the codes of every lock too; the locked mode-1 codes below the restart
+    # energy are unreachable as well)
+    per_stage *= sum(1 for c in p.mode_prev_axis if c % 3 == 1)
+    assert (res.dead_states_per_stage[1] + res.locked_dead_states_per_stage[1] + per_stage
+            == res.states_per_stage)
     assert "no feasible control" in res.message and "first at stage 0" in res.message
     assert res.infeasible_steps  # the forward simulation ran anyway and lists the step
     assert 1 in res.infeasible_steps
@@ -168,7 +172,7 @@ def test_reference_problem_default_grids(params, nedc, default_grids, tmp_path):
     path = cold.policy.save(tmp_path / "nedc-hybrid-cold.npz")
     size = path.stat().st_size
     print(f"policy file {size} bytes for a map of {cold.policy.control_map.nbytes} bytes")
-    assert size < 20e6
+    assert size < 5e6 * len(cold.problem.mode_prev_classes)  # 4.2 MB per phi_pre class at the default grids
     pol = load_policy(path, nedc.sha256, cold.problem.plant.sha256, cycle_name="nedc")
     assert pol.metadata["dp_fuel_g"] == pytest.approx(cold.dp_fuel_g)
     assert pol.metadata["summary"]["fuel_g"] == pytest.approx(cold.fuel_g, abs=1e-4)
