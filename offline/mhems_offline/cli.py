@@ -1,4 +1,5 @@
-"""``mhems solve`` and ``mhems paper`` (dispatched here by the top-level ``mhems`` command).
+"""``mhems solve``, ``paper``, ``converge`` and ``tradeoff`` (dispatched here by the top-level
+``mhems`` command).
 
 Bad input (unknown cycle or setting, bad parameter or grid file) ends with exit code 2 and
 one line on stderr naming the culprit; no traceback.
@@ -268,12 +269,98 @@ def converge_main(argv: Sequence[str] | None = None) -> int:
     return _guard(run)
 
 
+def _floats(text: str, what: str) -> list[float]:
+    from mhems.errors import ParameterError
+
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        vals = []
+    if not vals:
+        raise ParameterError(f"--{what}: expected comma-separated numbers, got {text!r}")
+    return vals
+
+
+def tradeoff_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mhems tradeoff",
+                                 description="Fuel against drivability: DP solves over a range of per-start "
+                                             "penalties (and minimum engine-off / engine-on times), the Pareto "
+                                             "front in (fuel, engine starts), and the free optimum for reference.")
+    ap.add_argument("--cycle", required=True, help="cycle name (cycles/) or CSV path")
+    ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
+    ap.add_argument("--no-theta", action="store_true", help="the warm model without the temperature state")
+    ap.add_argument("--penalties", default="0,1,2,5,10", metavar="G,...",
+                    help="per-start penalties [g] (phi_pre 1 -> 2, 3 of modes.switch_penalty_g; default 0,1,2,5,10)")
+    ap.add_argument("--off-dwells", metavar="S,...",
+                    help="minimum engine-off times [s] to sweep as well (default: the parameters' own)")
+    ap.add_argument("--on-dwells", metavar="S,...",
+                    help="minimum engine-on times [s] to sweep as well (default: the parameters' own)")
+    _grid_args(ap)
+    ap.add_argument("--json", action="store_true", help="print the table as JSON")
+    ap.add_argument("--plot", metavar="FILE.png", help="write fuel against engine starts as a PNG")
+    return ap
+
+
+def tradeoff_main(argv: Sequence[str] | None = None) -> int:
+    """``mhems tradeoff ...``; exit 1 if a point is infeasible or fails."""
+    args = _parse(tradeoff_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
+
+    def run() -> int:
+        from mhems.cycles import load_cycle
+        from mhems.errors import ParameterError
+        from mhems.params import load_plant_params
+        from mhems.settings import get_setting
+        from mhems_offline.problem import DPProblem
+        from mhems_offline.tradeoff import plot_tradeoff, run_tradeoff
+
+        setting = get_setting(args.setting)
+        if setting.powertrain != "hybrid":
+            raise ParameterError(f"--setting: {setting.name} is {setting.powertrain}: it never switches modes "
+                                 f"(use a hybrid setting)")
+        problem = DPProblem(load_cycle(args.cycle), setting, load_plant_params(args.params), _grids(args),
+                            not args.no_theta)
+        res = run_tradeoff(problem, _floats(args.penalties, "penalties"),
+                           off_dwells_s=_floats(args.off_dwells, "off-dwells") if args.off_dwells else None,
+                           on_dwells_s=_floats(args.on_dwells, "on-dwells") if args.on_dwells else None,
+                           progress=Progress("tradeoff solves"))
+        out = res.to_json()
+        if args.plot:
+            out["plot_file"] = str(plot_tradeoff(args.plot, res))
+        if args.json:
+            print(json.dumps(out, indent=2))
+        else:
+            f = lambda x, n: "-" if x is None else f"{x:.{n}f}"  # noqa: E731
+            print(f"{out['cycle']} {out['setting']}{'' if out['with_theta'] else ' (no theta)'}: fuel against "
+                  f"engine starts (other comfort constraints as in the parameters)")
+            print(f"{'constraint':<34} {'fuel g':>9} {'cost g':>7} {'cost %':>7} {'starts':>6} {'/km':>6} "
+                  f"{'switches':>8} {'min on s':>8} {'min off s':>9} {'pareto':>6}")
+            r = out["reference"]
+            print(f"{r['label']:<34} {f(r['fuel_g'], 2):>9} {'':>7} {'':>7} {r['engine_starts']:>6} "
+                  f"{f(r['engine_starts_per_km'], 2):>6} {r['mode_switches']:>8} {f(r['min_engine_on_s'], 0):>8} "
+                  f"{f(r['min_engine_off_s'], 0):>9}")
+            for p in out["points"]:
+                print(f"{p['label']:<34} {f(p['fuel_g'], 2):>9} {f(p['fuel_cost_g'], 2):>7} "
+                      f"{f(p['fuel_cost_pct'], 2):>7} {p['engine_starts']:>6} {f(p['engine_starts_per_km'], 2):>6} "
+                      f"{p['mode_switches']:>8} {f(p['min_engine_on_s'], 0):>8} {f(p['min_engine_off_s'], 0):>9} "
+                      f"{'yes' if p['pareto'] else '':>6}")
+            if args.plot:
+                print(f"wrote {out['plot_file']}")
+        if res.infeasible:
+            print("mhems tradeoff: a point is infeasible or has no finite optimum", file=sys.stderr)
+            return 1
+        return 0
+
+    return _guard(run)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m mhems_offline.cli solve|paper|converge ...`` (the same as ``mhems ...``)."""
+    """``python -m mhems_offline.cli solve|paper|converge|tradeoff ...`` (the same as ``mhems ...``)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = {"solve": solve_main, "paper": paper_main, "converge": converge_main}
+    commands = {"solve": solve_main, "paper": paper_main, "converge": converge_main, "tradeoff": tradeoff_main}
     if not argv or argv[0] not in commands:
-        print("usage: python -m mhems_offline.cli {solve,paper,converge} ...", file=sys.stderr)
+        print("usage: python -m mhems_offline.cli {solve,paper,converge,tradeoff} ...", file=sys.stderr)
         return 2
     return commands[argv[0]](argv[1:])
 

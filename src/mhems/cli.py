@@ -1,7 +1,7 @@
 """The ``mhems`` command line.
 
-Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper`` (offline DP,
-``mhems_offline.cli``); ``identify`` (thermal coefficients from rig data,
+Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper``, ``converge``,
+``tradeoff`` (offline DP, ``mhems_offline.cli``); ``identify`` (thermal coefficients from rig data,
 ``mhems_offline.identify_cli``); ``bag`` (``mhems.bag.cli``); ``emulate``, ``policy`` (ROS 2 loop,
 ``mhems_ros.cli``, started as its own interpreter so that this library never imports rclpy).
 
@@ -24,6 +24,7 @@ OFFLINE_COMMANDS = {
     "solve": "mhems_offline.cli:solve_main",
     "paper": "mhems_offline.cli:paper_main",
     "converge": "mhems_offline.cli:converge_main",
+    "tradeoff": "mhems_offline.cli:tradeoff_main",
     "identify": "mhems_offline.identify_cli:main",
 }
 
@@ -112,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, hlp in (("solve", "DP-optimal policy for a cycle and setting"),
                       ("paper", "reproduce the paper's Section VI"),
                       ("converge", "grid convergence of the DP, Richardson extrapolation"),
+                      ("tradeoff", "fuel against engine starts over a range of comfort constraints"),
                       ("identify", "fit the thermal coefficients to rig data (paper Sec. II.D)"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),
