@@ -69,19 +69,24 @@ thermal:
 modes:
   # Comfort constraints (paper Sec. III: "comfort-related constraints apply to driving modes
   # and driving mode switches that are expected to be uncomfortable"). Those of [24] are
-  # unknown: every value here is assumed (docs/DP.md sec. 7 has the choice and its fuel cost).
+  # unknown: every value here is assumed, chosen with `mhems tradeoff` so that hybrid-cold
+  # NEDC has about one engine start per stop plus a few (24 starts, 13 stops; 107 without
+  # constraints) at +3 % fuel (docs/DP.md sec. 7 has the study and the cost per cycle).
   # Penalty in g of fuel per switch phi_pre -> phi (rows phi_pre = 1, 2, 3; columns phi =
-  # 1, 2, 3), paid in the DP's objective, not in the fuel; .inf forbids the switch.
+  # 1, 2, 3), charged in the DP's objective, not in the fuel; .inf forbids the switch.
+  # Assumed: 0.5 g per engine start (leaving mode 1), about 5 s of warm idling fuel.
   switch_penalty_g:
-    - [0.0, 0.0, 0.0]
+    - [0.0, 0.5, 0.5]
     - [0.0, 0.0, 0.0]
     - [0.0, 0.0, 0.0]
   # Minimum dwell: once started (left mode 1) the engine runs for at least engine_on_min_s,
   # once stopped (entered mode 1) it stays off for at least engine_off_min_s [s]; 0: none.
-  # Rounded up to whole steps; at most 60 s. Assumed.
-  engine_on_min_s: 0.0
-  engine_off_min_s: 0.0
-  # Forbidden by the driving condition (.inf or null: no rule). Assumed.
+  # Rounded up to whole steps; at most 60 s. Assumed: 3 s each, no 1-2 s engine runs or
+  # stops (their fuel cost is within the DP's discretisation error).
+  engine_on_min_s: 3.0
+  engine_off_min_s: 3.0
+  # Forbidden by the driving condition (.inf or null: no rule). Assumed: none by default
+  # (both cost several % of fuel for few engine starts: docs/DP.md sec. 7).
   mode1_speed_max_kmh: .inf         # no flywheel driving (engine off) above this step-mean speed [km/h]
   switch_accel_max_m_s2: .inf       # no mode switch while the car accelerates harder than this [m/s2]
 simulation:

@@ -32,6 +32,7 @@ from mhems.model import step
 from mhems.settings import Setting, get_setting
 from mhems_offline.problem import NO_CONTROL, DPGrids, DPProblem
 from mhems_offline.solver import solve
+from mhems_offline.tradeoff import without_comfort
 
 SIGMA = np.array([0.0, 0.5, 1.0])  # 5 hybrid controls: (1,0) (2,0) (2,.5) (2,1) (3,0)
 
@@ -122,20 +123,28 @@ COMFORT_CASES = [
 ]
 
 
+@pytest.fixture(scope="module")
+def free(params):
+    """The plant parameters without any comfort constraint."""
+    return without_comfort(params)
+
+
 @pytest.mark.parametrize("name,setting,window,with_theta", CASES, ids=[c[0] for c in CASES])
-def test_dp_equals_exhaustive_search(params, nedc, name, setting, window, with_theta):
-    _check_dp_against_exhaustive(params, nedc, setting, window, with_theta)
+def test_dp_equals_exhaustive_search(free, nedc, name, setting, window, with_theta):
+    _check_dp_against_exhaustive(free, nedc, setting, window, with_theta)
 
 
-@pytest.mark.parametrize("name,setting,window,with_theta,modes", COMFORT_CASES, ids=[c[0] for c in COMFORT_CASES])
-def test_dp_equals_exhaustive_search_under_comfort_constraints(params, nedc, name, setting, window, with_theta,
-                                                                modes):
-    constrained = with_modes(params, **modes)
+@pytest.mark.parametrize("name,setting,window,with_theta,modes", COMFORT_CASES + [
+    ("the default constraints (params/plant.yaml)", Setting("bf-x", "hybrid", 1, 0.05, "operating"), (11, 17),
+     True, None)], ids=[c[0] for c in COMFORT_CASES] + ["the default constraints"])
+def test_dp_equals_exhaustive_search_under_comfort_constraints(params, free, nedc, name, setting, window,
+                                                                with_theta, modes):
+    constrained = params if modes is None else with_modes(free, **modes)
     best = _check_dp_against_exhaustive(constrained, nedc, setting, window, with_theta)
-    plant = setting.plant(params)
-    free = exhaustive(nedc.window(*window), plant, setting.initial_state(plant), _controls("hybrid"),
-                      warm_model=not with_theta)[0]
-    assert best > free + 1e-6  # the constraint binds: the case tests it
+    plant = setting.plant(free)
+    best_free = exhaustive(nedc.window(*window), plant, setting.initial_state(plant), _controls("hybrid"),
+                           warm_model=not with_theta)[0]
+    assert best > best_free + 1e-6  # the constraint binds: the case tests it
 
 
 def _check_dp_against_exhaustive(params, nedc, setting, window, with_theta) -> float:
@@ -220,12 +229,12 @@ REFERENCE_MODES = {
 
 @pytest.mark.parametrize("modes", list(REFERENCE_MODES))
 @pytest.mark.parametrize("setting", ["hybrid-cold", "conventional-cold"])
-def test_solver_matches_python_reference(params, nedc, setting, modes):
+def test_solver_matches_python_reference(free, nedc, setting, modes):
     if setting.startswith("conventional") and modes != "none":
         pytest.skip("the conventional car has no mode switch")
     grids = DPGrids.from_steps(50_000.0, 30.0, 0.5)  # 4 x 3 states, 5 controls
     prob = DPProblem(nedc.window(20, 24) if modes != "speed and acceleration rules" else nedc.window(54, 58),
-                     get_setting(setting), with_modes(params, **REFERENCE_MODES[modes]), grids, True)
+                     get_setting(setting), with_modes(free, **REFERENCE_MODES[modes]), grids, True)
     res = solve(prob, simulate_forward=False, keep_cost_to_go=True)
     J, U = reference_dp(prob)
     rows = [res.class_of_code[c] for c in prob.mode_prev_axis]  # each code's row of the solver's classes
@@ -234,7 +243,8 @@ def test_solver_matches_python_reference(params, nedc, setting, modes):
     np.testing.assert_array_equal(res.control_map[:, :, rows], U)
 
 
-def test_exhaustive_helper_sanity(params, nedc):
+def test_exhaustive_helper_sanity(free, nedc):
+    params = free
     """The brute force itself: 5 controls, 3 steps -> at most 125 sequences, best is among them."""
     setting = Setting("bf-c", "hybrid", 1, 0.5, "operating")
     plant = setting.plant(params)

@@ -59,13 +59,18 @@ def test_with_steps(default_grids):
         default_grids.with_steps(7000.0)
 
 
+def no_dwell(params):
+    return dataclasses.replace(params, modes=dataclasses.replace(params.modes, engine_on_min_s=0.0,
+                                                                 engine_off_min_s=0.0))
+
+
 def test_problem_shapes(params, nedc, default_grids):
-    hy = DPProblem(nedc, get_setting("hybrid-cold"), params, default_grids, True)
+    hy = DPProblem(nedc, get_setting("hybrid-cold"), no_dwell(params), default_grids, True)
     assert hy.n_controls == 23 and hy.controls[0] == (1, 0.0) and hy.controls[-1] == (3, 0.0)
     assert hy.states_per_stage == 301 * 3 * 31 == 27993
-    assert hy.mode_prev_classes == ((1,), (2, 3))
-    assert hy.evaluations_per_stage == 301 * 31 * 2 * 23
-    nt = DPProblem(nedc, get_setting("hybrid-cold"), params, default_grids, False)
+    assert hy.mode_prev_axis == (1, 2, 3) and hy.mode_prev_classes == ((1,), (2, 3))
+    assert hy.evaluations_per_stage == hy.model_evaluations_per_stage == 301 * 31 * 2 * 23
+    nt = DPProblem(nedc, get_setting("hybrid-cold"), no_dwell(params), default_grids, False)
     assert nt.states_per_stage == 301 * 3 and list(nt.temp_axis_c) == [80.0]
     cv = DPProblem(nedc, get_setting("conventional-cold"), params, default_grids, True)
     assert cv.controls == ((3, 0.0),) and cv.mode_prev_axis == (3,) and list(cv.energy_axis_j) == [0.0]
@@ -87,9 +92,42 @@ def test_problem_errors(params, nedc, default_grids):
 
 def test_penalty_rows_split_the_classes(params, nedc, default_grids):
     pen = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.5), (0.0, 0.0, 0.0))
-    p2 = dataclasses.replace(params, modes=dataclasses.replace(params.modes, switch_penalty_g=pen))
+    p2 = dataclasses.replace(params, modes=dataclasses.replace(no_dwell(params).modes, switch_penalty_g=pen))
     prob = DPProblem(nedc, get_setting("hybrid-cold"), p2, default_grids, True)
     assert prob.mode_prev_classes == ((1,), (2,), (3,))
+
+
+def test_dwell_codes_classes_and_successors(params, nedc, default_grids):
+    """Minimum engine-on 3 s / engine-off 3 s: codes m + 3 lock (lock 0..2); codes of modes 2
+    and 3 with the same lock share a class; a locked class allows only its engine state's
+    controls, and every control leads to the class the model's next code is in."""
+    from mhems.model.comfort import next_code
+
+    p = dataclasses.replace(params, modes=dataclasses.replace(params.modes, engine_on_min_s=3.0,
+                                                              engine_off_min_s=3.0))
+    hy = DPProblem(nedc, get_setting("hybrid-cold"), p, default_grids, True)
+    assert hy.mode_prev_axis == tuple(range(1, 10))
+    assert hy.eval_classes == ((1,), (2, 3))
+    assert hy.mode_prev_classes == ((1,), (4,), (7,), (2, 3), (5, 6), (8, 9))
+    succ = hy.successor_class
+    modes = np.array([m for m, _ in hy.controls])
+    cls = hy.class_of_code
+    for c, group in enumerate(hy.mode_prev_classes):
+        code = group[0]
+        locked = code > 3
+        for j, m in enumerate(modes):
+            if locked and (code % 3 == 1) != (m == 1):
+                assert succ[c, j] == -1
+            else:
+                assert succ[c, j] == cls[int(next_code(float(code), float(m), p.packed.scalars))]
+    assert cls[1] == 0 and succ[0, 1] == cls[2 + 3 * 2]  # a start from free mode 1 locks the engine on for 2 more steps
+    # per grid point: 2 free classes x 23 controls, 2 locked-off x 1, 2 locked-on x 22
+    assert hy.evaluations_per_stage == 301 * 31 * (2 * 23 + 2 * 1 + 2 * 22)
+    assert hy.model_evaluations_per_stage == 301 * 31 * 2 * 23
+    assert hy.states_per_stage == 301 * 9 * 31
+    # the acceleration rule makes modes 2 and 3 differ (a switch between them is a switch)
+    pa = dataclasses.replace(p, modes=dataclasses.replace(p.modes, switch_accel_max_m_s2=1.0))
+    assert DPProblem(nedc, get_setting("hybrid-cold"), pa, default_grids, True).eval_classes == ((1,), (2,), (3,))
 
 
 def test_mode_prev_merge_matches_the_kernel(params, nedc):

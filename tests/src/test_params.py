@@ -50,11 +50,11 @@ def _write(tmp_path, text):
     ("  gear_ratio: 3.33", "  # gear_ratio removed", r"flywheel\.gear_ratio: missing key"),
     ("simulation:", "simulaton:", r"simulaton: unknown section"),
     ("    - [0.0, 0.0, 0.0]\n  # Minimum dwell", "  # Minimum dwell", r"modes\.switch_penalty_g: must be a 3 x 3"),
-    ("  engine_off_min_s: 0.0", "  engine_off_min_s: -1.0", r"modes\.engine_off_min_s: must be >= 0"),
-    ("  engine_on_min_s: 0.0", "  engine_on_min_s: 61.0", r"modes\.engine_on_min_s: must be <= 60"),
-    ("  engine_on_min_s: 0.0", "  engine_on_min_s: .inf", r"modes\.engine_on_min_s: must be finite"),
+    ("  engine_off_min_s: 3.0", "  engine_off_min_s: -1.0", r"modes\.engine_off_min_s: must be >= 0"),
+    ("  engine_on_min_s: 3.0", "  engine_on_min_s: 61.0", r"modes\.engine_on_min_s: must be <= 60"),
+    ("  engine_on_min_s: 3.0", "  engine_on_min_s: .inf", r"modes\.engine_on_min_s: must be finite"),
     ("  mode1_speed_max_kmh: .inf", "  mode1_speed_max_kmh: -5.0", r"modes\.mode1_speed_max_kmh: must be >= 0"),
-    ("  engine_off_min_s: 0.0", "  # engine_off_min_s removed", r"modes\.engine_off_min_s: missing key"),
+    ("  engine_off_min_s: 3.0", "  # engine_off_min_s removed", r"modes\.engine_off_min_s: missing key"),
 ])
 def test_bad_yaml_names_file_and_key(tmp_path, plant_yaml_text, old, new, match):
     assert old in plant_yaml_text
@@ -71,7 +71,7 @@ def test_unparsable_and_missing_file(tmp_path):
 
 
 def test_forbidden_switch_is_allowed_value(tmp_path, plant_yaml_text):
-    text = plant_yaml_text.replace("    - [0.0, 0.0, 0.0]\n", "    - [0.0, .inf, 0.5]\n", 1)
+    text = plant_yaml_text.replace("    - [0.0, 0.5, 0.5]\n", "    - [0.0, .inf, 0.5]\n", 1)
     p = load_plant_params(_write(tmp_path, text))
     assert p.modes.switch_penalty_g[0] == (0.0, math.inf, 0.5)
     assert p.sha256 != load_plant_params().sha256

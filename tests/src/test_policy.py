@@ -204,7 +204,8 @@ def test_wrong_version_and_inconsistent_shapes(tmp_path):
 
 def test_controller_drives_simulate():
     """A policy's controller runs in ``simulate``; every step gets the looked-up control."""
-    params = load_plant_params().with_powertrain("hybrid")
+    # without dwell times the synthetic map's phi_pre axis [1, 2, 3] covers every state
+    params = load_plant_params(overrides={"modes.engine_on_min_s": 0.0, "modes.engine_off_min_s": 0.0})
     cycle = load_cycle("nedc").window(0, N_STEPS)
     pol = _policy(True, cycle_sha=cycle.sha256, params_sha=params.sha256)
     x0 = get_setting("hybrid-cold").initial_state(params)

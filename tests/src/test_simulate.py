@@ -28,8 +28,11 @@ def test_hybrid_rule_based_saves_fuel():
 def test_cli_json_keys(capsys):
     assert main(["simulate", "--cycle", "nedc", "--powertrain", "hybrid", "--start", "warm", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    for key in ("fuel_g", "fuel_l_per_100km", "distance_km", "warmup_s", "infeasible_steps"):
+    for key in ("fuel_g", "fuel_l_per_100km", "distance_km", "warmup_s", "infeasible_steps", "engine_starts",
+                "engine_starts_per_km", "mode_switches", "min_engine_on_s", "min_engine_off_s"):
         assert key in out
+    assert out["infeasible_steps"] == 0 and out["engine_starts"] > 0  # the baseline keeps the default constraints
+    assert out["min_engine_on_s"] >= 3.0 and out["min_engine_off_s"] >= 3.0
     assert main(["cycles", "--json"]) == 0
     cyc = json.loads(capsys.readouterr().out)
     assert {r["name"] for r in cyc["cycles"]} >= {"nedc", "ftp75", "jc08", "wltc_class3b_lmh", "cadc_urban"}

@@ -47,7 +47,7 @@ def test_energy_balance_every_step_of_a_cycle(params, powertrain, mode):
     for key in ("p_brake_w", "p_cvt_loss_w", "p_clutch_loss_w", "p_final_drive_loss_w", "p_exhaust_w",
                 "p_spin_loss_w", "fuel_g"):
         assert s[key][ok].min() >= -1e-9, key
-    assert np.all(cost[ok] == s["fuel_g"][ok])
+    assert np.all(cost[ok] == s["fuel_g"][ok] + s["penalty_g"][ok])
 
 
 def test_rule_based_run_balances_and_no_infeasible_steps(params):
@@ -133,7 +133,7 @@ def test_engine_off_needs_the_restart_energy(params, v_a):
 def test_switch_penalty_table(tmp_path, plant_yaml_text):
     from mhems.params import load_plant_params
 
-    text = plant_yaml_text.replace("    - [0.0, 0.0, 0.0]\n", "    - [0.0, .inf, 0.5]\n", 1)
+    text = plant_yaml_text.replace("    - [0.0, 0.5, 0.5]\n", "    - [0.0, .inf, 0.5]\n", 1)
     (tmp_path / "p.yaml").write_text(text)
     p = load_plant_params(tmp_path / "p.yaml")
     _, cost, bad, s = step((75e3, 1, 80.0), (np.array([2, 3]), 0.0), (10.0, 0.2), p)
