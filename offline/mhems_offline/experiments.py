@@ -6,6 +6,13 @@ conventional with theta (-> conventional-cold, conventional-warm) and the hybrid
 without theta, whose policy is run on the cold plant from the cold start. The solves run in
 parallel processes (one numba thread each when several run at once).
 
+With comfort constraints in the plant parameters (``modes``: switch penalties, minimum
+engine-on / -off times, forbidden modes; docs/DP.md sec. 7) the hybrid runs with theta are
+solved a second time without any (the "free" runs, at the table's grids only), so that the
+table states what the constraints cost in fuel, the drivability they buy (engine starts,
+mode switches, shortest engine-on / -off times) and the savings with and without them
+beside the paper's. The conventional car never switches modes: its runs are the same.
+
 Outputs (``run_paper``): ``results.csv``, ``results.md`` (ours beside the paper's figures),
 ``fig6.png`` and ``fig7.png``.
 """
@@ -54,6 +61,7 @@ class Task:
     cost: float = 0.0
     grids: Any = None  # the task's own grids (a coarser level of the error estimate), else the run's
     level: int = 0     # 0: the table's grids; l > 0: E and theta steps 2^l times coarser
+    comfort: bool = True  # False: every comfort constraint off (the free runs)
 
 
 @dataclass
@@ -65,16 +73,21 @@ class PaperResult:
     files: dict[str, str] = field(default_factory=dict)
     error_runs: list[dict[str, Any]] = field(default_factory=list)  # the coarser grids' runs
     grids_note: str = ""
+    free_runs: list[dict[str, Any]] = field(default_factory=list)  # hybrid runs without comfort constraints
+    comfort: dict[str, Any] = field(default_factory=dict)  # the constraints of the table's runs
 
     def to_json(self) -> dict[str, Any]:
         return {"runs": self.runs, "per_cycle": self.per_cycle, "overall": self.overall,
                 "paper": PAPER, "wall_s": round(self.wall_s, 3), "files": self.files,
+                "comfort": self.comfort, "free_runs": self.free_runs,
                 "infeasible_runs": self.infeasible_runs(), "feasible": not self.infeasible_runs()}
 
     def infeasible_runs(self) -> list[str]:
-        """The table's runs with a step where no control was feasible ("cycle setting[, no theta]")."""
+        """The table's runs (and the free runs) with a step where no control was feasible
+        ("cycle setting[, no theta][, no comfort constraints]")."""
         return [f"{r['cycle']} {r['setting']}{'' if r['with_theta'] else ', no theta'}"
-                for r in self.runs if r.get("infeasible_steps")]
+                f"{'' if r.get('comfort', 'default') == 'default' else ', no comfort constraints'}"
+                for r in [*self.runs, *self.free_runs] if r.get("infeasible_steps")]
 
 
 def error_grids(grids, levels: int) -> list:
@@ -91,7 +104,7 @@ def error_grids(grids, levels: int) -> list:
     return out
 
 
-def _tasks(cycles: tuple[str, ...], grids, levels: int = 0) -> list[Task]:
+def _tasks(cycles: tuple[str, ...], grids, levels: int = 0, free: bool = False) -> list[Task]:
     out = []
     for lv, g in enumerate([grids] + error_grids(grids, levels)):
         n_e, n_t, n_s = g.energy_j.size, g.temp_c.size, g.sigma.size
@@ -100,7 +113,18 @@ def _tasks(cycles: tuple[str, ...], grids, levels: int = 0) -> list[Task]:
             out.append(Task(c, "hybrid", True, ("hybrid-cold", "hybrid-warm"), n * n_e * n_t * (n_s + 2) * 2, g, lv))
             out.append(Task(c, "conventional", True, ("conventional-cold", "conventional-warm"), n * n_t, g, lv))
             out.append(Task(c, "hybrid", False, ("hybrid-cold",), n * n_e * (n_s + 2) * 2, g, lv))
+            if free and lv == 0:
+                out.append(Task(c, "hybrid", True, ("hybrid-cold", "hybrid-warm"), n * n_e * n_t * (n_s + 2) * 2,
+                                g, lv, comfort=False))
     return sorted(out, key=lambda t: -t.cost)  # longest first: better load balance
+
+
+def has_comfort(params) -> bool:
+    """True when ``params`` have any comfort constraint (a penalty, a dwell time, a rule)."""
+    md = params.modes
+    return (any(x != 0.0 for row in md.switch_penalty_g for x in row) or md.engine_on_min_s > 0.0
+            or md.engine_off_min_s > 0.0
+            or any(x is not None and math.isfinite(x) for x in (md.mode1_speed_max_kmh, md.switch_accel_max_m_s2)))
 
 
 def _trace(tr) -> dict[str, list]:
@@ -120,12 +144,15 @@ def _run_task(task: Task, params_path: str | None, grids, store_cache: bool, wan
     from mhems_offline import cache
     from mhems_offline.problem import DPProblem
     from mhems_offline.solver import solve
+    from mhems_offline.tradeoff import without_comfort
 
     params = load_plant_params(params_path)
+    if not task.comfort:
+        params = without_comfort(params)
     cycle = load_cycle(task.cycle)
     grids = task.grids if task.grids is not None else grids
-    store_cache = store_cache and task.level == 0
-    want_traces = want_traces and task.level == 0
+    store_cache = store_cache and task.level == 0 and task.comfort
+    want_traces = want_traces and task.level == 0 and task.comfort
     first = DPProblem(cycle, get_setting(task.settings[0]), params, grids, task.with_theta)
     res0 = solve(first)
     out = []
@@ -135,6 +162,7 @@ def _run_task(task: Task, params_path: str | None, grids, store_cache: bool, wan
         out_res.append(res)
         rec = res.summary()
         rec["grid_level"] = task.level
+        rec["comfort"] = "default" if task.comfort else "none"
         tr = res.trajectory
         rec["engine_only_s"] = _first_rotor_traction_s(tr)
         rec["first_engine_off_s"] = _first_engine_off_s(tr)
@@ -186,9 +214,22 @@ def _saving(conv: float | None, hyb: float | None) -> float | None:
     return 100.0 * (conv - hyb) / conv
 
 
-def _derive(runs: list[dict], cycles: tuple[str, ...], n_steps: dict[str, int]) -> tuple[list[dict], dict]:
-    """Per-cycle figures (``cycles``: the cycles' names, as in the runs) and their ranges."""
+DRIVABILITY = ("engine_starts", "engine_starts_per_km", "mode_switches", "min_engine_on_s", "min_engine_off_s")
+
+
+def cycle_stops(cycle) -> int:
+    """Stops of a cycle: standstill periods entered from motion (the initial one not counted)."""
+    v = np.asarray(cycle.speed_kmh) < 0.1
+    return int(np.count_nonzero(v[1:] & ~v[:-1]))
+
+
+def _derive(runs: list[dict], cycles: tuple[str, ...], n_steps: dict[str, int],
+            free_runs: list[dict] | None = None, n_stops: dict[str, int] | None = None) -> tuple[list[dict], dict]:
+    """Per-cycle figures (``cycles``: the cycles' names, as in the runs) and their ranges;
+    with ``free_runs`` (the hybrid runs without comfort constraints) also the constraints'
+    fuel cost, the drivability with and without them, and the savings without them."""
     by = {(r["cycle"], r["setting"], r["with_theta"]): r for r in runs}
+    free = {(r["cycle"], r["setting"]): r for r in (free_runs or [])}
     rows = []
     for c in cycles:
         f = {s: by.get((c, s, True), {}).get("fuel_g") for s in SETTINGS}
@@ -208,7 +249,7 @@ def _derive(runs: list[dict], cycles: tuple[str, ...], n_steps: dict[str, int]) 
             "first_engine_off_s": by.get((c, "hybrid-cold", True), {}).get("first_engine_off_s"),
             "infeasible_steps": sum(int(r.get("infeasible_steps") or 0) for r in runs if r["cycle"] == c),
             "e_mean_abs_diff_vs_warm_kj": by.get((c, "hybrid-cold", True), {}).get("e_mean_abs_diff_vs_warm_kj"),
-            "n_steps": n_steps[c],
+            "n_steps": n_steps[c], "n_stops": (n_stops or {}).get(c),
             "fuel_g[hybrid-cold, no theta]": nt.get("fuel_g"),
             "no_theta_extra_pct": _pct(nt.get("fuel_g"), f["hybrid-cold"]),
             "no_theta_extra_vs_dp_pct": _pct(nt.get("fuel_g"), by.get((c, "hybrid-cold", True), {}).get("dp_fuel_g")),
@@ -217,6 +258,18 @@ def _derive(runs: list[dict], cycles: tuple[str, ...], n_steps: dict[str, int]) 
             row["saving_lost_points"] = row["saving_warm_pct"] - row["saving_cold_pct"]
         else:
             row["saving_lost_points"] = None
+        for s in ("hybrid-cold", "hybrid-warm"):
+            run = by.get((c, s, True), {})
+            fr = free.get((c, s)) or run  # no free runs: the constraints are none, the runs are free
+            for k in DRIVABILITY:
+                row[f"{k}[{s}]"] = run.get(k)
+                row[f"{k}[{s}, free]"] = fr.get(k)
+            row[f"fuel_g[{s}, free]"] = fr.get("fuel_g")
+            row[f"comfort_cost_g[{s}]"] = (None if run.get("fuel_g") is None or fr.get("fuel_g") is None
+                                           else run["fuel_g"] - fr["fuel_g"])
+            row[f"comfort_cost_pct[{s}]"] = _pct(run.get("fuel_g"), fr.get("fuel_g"))
+        row["saving_warm_pct_free"] = _saving(f["conventional-warm"], row["fuel_g[hybrid-warm, free]"])
+        row["saving_cold_pct_free"] = _saving(f["conventional-cold"], row["fuel_g[hybrid-cold, free]"])
         rows.append(row)
 
     def rng(key: str, sub: tuple[str, ...] | None = None) -> list[float] | None:
@@ -226,6 +279,13 @@ def _derive(runs: list[dict], cycles: tuple[str, ...], n_steps: dict[str, int]) 
     overall = {k: rng(k) for k in FIGURES}
     overall["saving_warm_pct_urban"] = rng("saving_warm_pct", PAPER_URBAN)
     overall["saving_warm_pct_other"] = rng("saving_warm_pct", tuple(c for c in cycles if c not in PAPER_URBAN))
+    for k in ("saving_warm_pct_free", "saving_cold_pct_free", "comfort_cost_pct[hybrid-cold]",
+              "comfort_cost_pct[hybrid-warm]", "engine_starts_per_km[hybrid-cold]",
+              "engine_starts_per_km[hybrid-cold, free]"):
+        overall[k] = rng(k)
+    overall["saving_warm_pct_free_urban"] = rng("saving_warm_pct_free", PAPER_URBAN)
+    overall["saving_warm_pct_free_other"] = rng("saving_warm_pct_free",
+                                                tuple(c for c in cycles if c not in PAPER_URBAN))
     return rows, overall
 
 
@@ -269,10 +329,10 @@ def _fmt_rng(r: list[float] | None, nd: int = 1, unit: str = " %") -> str:
 
 
 def write_csv(path: Path, runs: list[dict]) -> None:
-    cols = ["cycle", "setting", "powertrain", "with_theta", "fuel_g", "fuel_l_per_100km", "dp_model", "dp_fuel_g",
-            "forward_minus_dp_pct", "warmup_s", "engine_only_s", "solve_s", "states_per_stage", "controls",
-            "feasible", "infeasible_steps", "infeasible_at", "dead_states", "energy_balance_rel", "lookup",
-            "distance_km", "grid_level"]
+    cols = ["cycle", "setting", "powertrain", "with_theta", "comfort", "fuel_g", "fuel_l_per_100km", "dp_model",
+            "dp_fuel_g", "forward_minus_dp_pct", "warmup_s", "engine_only_s", *DRIVABILITY, "solve_s",
+            "states_per_stage", "controls", "feasible", "infeasible_steps", "infeasible_at", "dead_states",
+            "energy_balance_rel", "lookup", "distance_km", "grid_level"]
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
@@ -293,6 +353,8 @@ def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> Non
           if bad else "Every run met the cycle's demand in every step (no infeasible step)."), "",
          (f"Grids: {res.grids_note}. ± is the discretisation error of each figure at these grids, "
           f"estimated from grids twice as coarse (first order, `mhems converge`)." if res.grids_note else ""), "",
+         f"Comfort constraints (hybrid): {_comfort_text(res.comfort)} (the runs without them: section "
+         f"\"Comfort constraints and drivability\").", "",
          "## Fuel per run", "",
          "| cycle | conv. cold | conv. warm | hybrid cold | hybrid warm | hybrid cold, no theta |",
          "|---|---|---|---|---|---|"]
@@ -325,6 +387,7 @@ def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> Non
                  f"| {e('no_theta_extra_pct', 2)} |")
     for m in MISSING:
         L.append(f"| {LABELS.get(m, m)} | " + " | ".join(["not public"] * 10) + " |")
+    L += _comfort_markdown(res, rows, ov)
     L += ["", "| figure | ours | paper |", "|---|---|---|",
           f"| cold-start fuel increase, conventional | {_fmt_rng(ov['cold_increase_conventional_pct'])} "
           f"| {PAPER['cold_increase_conventional_pct']} |",
@@ -355,6 +418,64 @@ def write_markdown(path: Path, res: PaperResult, cycles: tuple[str, ...]) -> Non
           f"EHV ({MISSING.get('ehv', 'missing')}): not public, not reproduced.", "",
           f"Wall time of all solves: {res.wall_s:.1f} s.", ""]
     path.write_text("\n".join(L))
+
+
+def _comfort_text(c: dict[str, Any]) -> str:
+    """The comfort constraints of ``comfort_dict`` in words."""
+    if not c:
+        return "none"
+    pen = c["switch_penalty_g"]
+    start = {pen[0][1], pen[0][2]}
+    others = [(i, j, pen[i][j]) for i in range(3) for j in range(3) if i != j and not (i == 0 and j > 0)
+              and pen[i][j] not in (0.0, None)]
+    parts = []
+    if start != {0.0}:
+        parts.append("engine start (phi_pre 1 -> 2, 3) " + " / ".join(f"{x:g}" if x != "inf" else "forbidden"
+                                                                      for x in sorted(start, key=str)) + " g")
+    parts += [f"switch {i + 1} -> {j + 1} {x if x == 'inf' else f'{x:g} g'}" for i, j, x in others]
+    if c["engine_on_min_s"]:
+        parts.append(f"engine on >= {c['engine_on_min_s']:g} s")
+    if c["engine_off_min_s"]:
+        parts.append(f"engine off >= {c['engine_off_min_s']:g} s")
+    if c["mode1_speed_max_kmh"] is not None:
+        parts.append(f"no mode 1 above {c['mode1_speed_max_kmh']:g} km/h")
+    if c["switch_accel_max_m_s2"] is not None:
+        parts.append(f"no switch above {c['switch_accel_max_m_s2']:g} m/s2")
+    return "; ".join(parts) or "none"
+
+
+def _comfort_markdown(res: "PaperResult", rows: list[dict], ov: dict) -> list[str]:
+    """The drivability table and the savings with and without the comfort constraints."""
+    L = ["", "## Comfort constraints and drivability", "",
+         f"Comfort constraints of the runs above (params/plant.yaml `modes`, assumed; docs/DP.md sec. 7): "
+         f"**{_comfort_text(res.comfort)}**. \"free\": the same hybrid runs without any comfort constraint. "
+         f"Engine start = a step that leaves mode 1; on / off = the shortest complete engine-on / engine-off "
+         f"interval. Fuel cost = fuel with the constraints - fuel without (forward simulations).", "",
+         "| cycle | stops | engine starts, hybrid cold (free) | per km (free) | mode switches (free) "
+         "| shortest on / off [s] (free) | fuel cost, hybrid cold | fuel cost, hybrid warm |",
+         "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        k = "hybrid-cold"
+        d = lambda key, nd=0: (f"{_fmt(r.get(f'{key}[{k}]'), nd)} ({_fmt(r.get(f'{key}[{k}, free]'), nd)})")  # noqa: E731
+        onoff = (f"{_fmt(r.get(f'min_engine_on_s[{k}]'), 0)} / {_fmt(r.get(f'min_engine_off_s[{k}]'), 0)} "
+                 f"({_fmt(r.get(f'min_engine_on_s[{k}, free]'), 0)} / {_fmt(r.get(f'min_engine_off_s[{k}, free]'), 0)})")
+        cost = lambda s: (f"{_fmt(r.get(f'comfort_cost_g[{s}]'), 1)} g ({_fmt(r.get(f'comfort_cost_pct[{s}]'), 1, ' %')})")  # noqa: E731
+        L.append(f"| {LABELS.get(r['cycle'], r['cycle'])} | {_fmt(r.get('n_stops'), 0)} | {d('engine_starts')} "
+                 f"| {d('engine_starts_per_km', 2)} | {d('mode_switches')} | {onoff} | {cost('hybrid-cold')} "
+                 f"| {cost('hybrid-warm')} |")
+    L += ["", "| figure | ours, with the comfort constraints | ours, free (none) | paper |", "|---|---|---|---|",
+          f"| fuel saving, warm start | {_fmt_rng(ov['saving_warm_pct'])} (JC08, CADC "
+          f"{_fmt_rng(ov['saving_warm_pct_urban'])}; others {_fmt_rng(ov['saving_warm_pct_other'])}) "
+          f"| {_fmt_rng(ov.get('saving_warm_pct_free'))} (JC08, CADC {_fmt_rng(ov.get('saving_warm_pct_free_urban'))}; "
+          f"others {_fmt_rng(ov.get('saving_warm_pct_free_other'))}) | {PAPER['saving_warm_pct']} |",
+          f"| fuel saving, cold start | {_fmt_rng(ov['saving_cold_pct'])} | {_fmt_rng(ov.get('saving_cold_pct_free'))} "
+          f"| {PAPER['saving_cold_pct']} |",
+          f"| fuel cost of the comfort constraints, hybrid cold / warm "
+          f"| {_fmt_rng(ov.get('comfort_cost_pct[hybrid-cold]'))} / {_fmt_rng(ov.get('comfort_cost_pct[hybrid-warm]'))} "
+          f"| - | - (the paper's DP has constraints of [24], unpublished) |",
+          f"| engine starts per km, hybrid cold | {_fmt_rng(ov.get('engine_starts_per_km[hybrid-cold]'), 2, '')} "
+          f"| {_fmt_rng(ov.get('engine_starts_per_km[hybrid-cold, free]'), 2, '')} | - |"]
+    return L
 
 
 def plot_fig6(path: Path, rows: list[dict]) -> None:
@@ -445,7 +566,7 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
     CycleError, ParameterError, ProblemError
         Before any solve starts, for a bad cycle, parameter or grid.
     """
-    from mhems_offline.problem import DPProblem, load_dp_grids
+    from mhems_offline.problem import DPProblem, comfort_dict, load_dp_grids
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -455,7 +576,8 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
         cy = load_cycle(c)
         for s in SETTINGS:
             DPProblem(cy, get_setting(s), params, grids, True)
-    tasks = _tasks(tuple(cycles), grids, error_levels)
+    free = has_comfort(params)  # the free runs differ from the table's only when there are constraints
+    tasks = _tasks(tuple(cycles), grids, error_levels, free=free)
     cores = os.cpu_count() or 1
     jobs = max(1, min(jobs or cores, len(tasks)))
     t0 = time.perf_counter()
@@ -483,16 +605,19 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
     order = {c: i for i, c in enumerate(names)}
     runs.sort(key=lambda r: (r["grid_level"], order[r["cycle"]], not r["with_theta"], SETTINGS.index(r["setting"])))
     coarse = [r for r in runs if r["grid_level"] == 1]
-    runs = [r for r in runs if r["grid_level"] == 0]
-    rows, overall = _derive(runs, names, n_steps)
+    free_runs = [r for r in runs if r["grid_level"] == 0 and r["comfort"] == "none"]
+    runs = [r for r in runs if r["grid_level"] == 0 and r["comfort"] == "default"]
+    n_stops = {c.name: cycle_stops(c) for c in loaded}
+    rows, overall = _derive(runs, names, n_steps, free_runs, n_stops)
     if coarse:
         add_errors(rows, _derive(coarse, names, n_steps)[0])
     g = grids.to_dict()
     note = (f"E_r step {g['energy_j']['step']:g} J, theta step {g['temp_c']['step']:g} K, sigma step "
             f"{g['sigma']['step']:g}")
-    res = PaperResult(runs, rows, overall, wall, error_runs=coarse, grids_note=note)
+    res = PaperResult(runs, rows, overall, wall, error_runs=coarse, grids_note=note, free_runs=free_runs,
+                      comfort=comfort_dict(params))
     files = {"csv": out / "results.csv", "md": out / "results.md", "fig6": out / "fig6.png", "fig7": out / "fig7.png"}
-    write_csv(files["csv"], runs)
+    write_csv(files["csv"], runs + free_runs)
     write_markdown(files["md"], res, names)
     plot_fig6(files["fig6"], rows)
     sel = {k: traces[k] for k in ("hybrid-cold", "hybrid-warm", "conventional-cold") if k in traces}

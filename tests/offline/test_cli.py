@@ -32,9 +32,12 @@ def test_solve_json(short_csv, tmp_path, capsys):
     assert rc == 0
     d = json.loads(capsys.readouterr().out)
     for key in ("fuel_g", "fuel_l_per_100km", "solve_s", "states_per_stage", "controls", "infeasible_steps",
-                "warmup_s", "dp_fuel_g", "policy_file", "policy_bytes"):
+                "warmup_s", "dp_fuel_g", "policy_file", "policy_bytes", "engine_starts", "engine_starts_per_km",
+                "mode_switches", "min_engine_on_s", "min_engine_off_s", "comfort"):
         assert key in d, key
-    assert d["states_per_stage"] == 16 * 3 * 7 and d["controls"] == 5
+    # phi_pre codes: modes 1..3 and, with the default 3 s dwell times, locks 1 and 2 of each
+    assert d["states_per_stage"] == 16 * 9 * 7 and d["controls"] == 5 and d["phi_pre_classes"] == 6
+    assert d["min_engine_on_s"] is None or d["min_engine_on_s"] >= 3.0
     assert d["policy_bytes"] == out.stat().st_size
     pol = load_policy(out)
     assert pol.with_theta and pol.setting == "hybrid-cold" and pol.cycle_name == "short"
@@ -48,7 +51,7 @@ def test_solve_no_theta_and_separate_steps(short_csv, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "(no theta)" in text and "policy" in text
     pol = load_policy(out)
-    assert not pol.with_theta and pol.control_map.shape == (60, 16, 3)
+    assert not pol.with_theta and pol.control_map.shape == (60, 16, int(pol.mode_prev_class.max()) + 1)
 
 
 @pytest.mark.parametrize("args,match", [
@@ -118,7 +121,13 @@ def test_paper_coarse(tmp_path, capsys, monkeypatch):
     assert "EHV" in md and "not public" in md and "5.0 - 12.0 %" in md
     with (out / "results.csv").open() as f:
         rows_csv = list(csv.DictReader(f))
-    assert len(rows_csv) == 10 + 1  # 10 runs + the EHV row
+    # 10 runs, the 4 hybrid runs without comfort constraints, the EHV row
+    assert len(rows_csv) == 10 + 4 + 1
+    assert sorted(r["comfort"] for r in rows_csv if r["comfort"]) == ["default"] * 10 + ["none"] * 4
+    assert "## Comfort constraints and drivability" in md and "engine start (phi_pre 1 -> 2, 3) 0.5 g" in md
+    for r in rows.values():  # the constraints cost fuel and buy drivability
+        assert r["engine_starts[hybrid-cold]"] <= r["engine_starts[hybrid-cold, free]"]
+        assert r["saving_cold_pct_free"] >= r["saving_cold_pct"] - 0.5
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 10
 
 
