@@ -5,3 +5,4 @@ rule-based:
   rotor_target_j: 90000.0           # hybrid driving charges the rotor below this energy
   flywheel_power_max_w: 12000.0     # flywheel driving only below this wheel power
   sigma_charge: 0.3                 # power split of hybrid driving while charging [-]
+  drive_efficiency: 0.8             # rotor -> wheel efficiency assumed when reserving energy for a minimum engine-off time [-]

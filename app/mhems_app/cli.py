@@ -1,7 +1,7 @@
 """The ``mhems`` command line (the application layer: it may import every package below it).
 
 Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper``, ``converge``,
-``identify``, ``sweep`` (offline, ``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
+``identify``, ``sweep``, ``tradeoff`` (offline, ``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
 ``policy`` (ROS 2 loop, ``mhems_ros.cli``, imported only when one of them runs: the other
 commands start without rclpy).
 
@@ -24,6 +24,7 @@ OFFLINE_COMMANDS = {
     "solve": "mhems_offline.cli:solve_main",
     "paper": "mhems_offline.cli:paper_main",
     "converge": "mhems_offline.cli:converge_main",
+    "tradeoff": "mhems_offline.cli:tradeoff_main",
     "identify": "mhems_offline.identify_cli:main",
     "sweep": "mhems_offline.sweep_cli:sweep_main",
 }
@@ -97,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, hlp in (("solve", "DP-optimal policy for a cycle and setting"),
                       ("paper", "reproduce the paper's Section VI"),
                       ("converge", "grid convergence of the DP, Richardson extrapolation"),
+                      ("tradeoff", "fuel against engine starts over a range of comfort constraints"),
                       ("identify", "fit the thermal coefficients to rig data (paper Sec. II.D)"),
                       ("sweep", "design-space sweep of DP solves on Dask (resumable)"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),

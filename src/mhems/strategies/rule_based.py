@@ -7,12 +7,19 @@ Hybrid, per step, first feasible of an ordered candidate list:
 
 1. braking or standstill: flywheel driving (mode 1: engine off, the rotor recuperates);
 2. traction with a rotor above ``rotor_min_j`` and a wheel power below
-   ``flywheel_power_max_w``: flywheel driving;
+   ``flywheel_power_max_w``: flywheel driving (to stop the engine under a minimum
+   engine-off time, the rotor must also hold that many steps of ``flywheel_power_max_w``
+   (or the wheel power, if higher) at ``drive_efficiency``: once stopped, the engine cannot
+   help);
 3. traction with a rotor below ``rotor_target_j``: hybrid driving (mode 2) with
    ``sigma_charge`` of the spare torque to the rotor;
 4. otherwise, and as the fallback of every rule: engine driving (mode 3).
 
-Feasibility of a candidate is checked with the model's own ``step``.
+Feasibility of a candidate is checked with the model's own ``step``, so the comfort
+constraints of the parameters (``modes``: dwell locks, forbidden modes, forbidden switches)
+hold as they do for the DP. When no rule's candidate is feasible, the first feasible of:
+the previous mode (staying is never a switch), engine driving, hybrid driving, flywheel
+driving; (3, 0.0) when none is (the step is then infeasible and reported).
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import os
 from dataclasses import dataclass
 
 from mhems.model import State, step
+from mhems.model.comfort import dwell_steps, mode_of
 from mhems.model.layout import packed
 from mhems.model.vehicle import wheel_power_w
 from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_section, read_yaml
@@ -36,6 +44,7 @@ class RuleBasedParams:
     rotor_target_j: float = field_spec("J", ge=0.0)
     flywheel_power_max_w: float = field_spec("W", ge=0.0)
     sigma_charge: float = field_spec("-", ge=0.0, le=1.0)
+    drive_efficiency: float = field_spec("-", gt=0.0, le=1.0)
 
 
 def load_rule_based_params(path: str | os.PathLike | None = None) -> RuleBasedParams:
@@ -75,13 +84,20 @@ class RuleBased:
         r = self.rules
         p_w = wheel_power_w(v, a, packed(self.params).scalars)
         cands: list[tuple[int, float]] = []
+        m_pre = mode_of(x.mode_prev)
         if p_w <= 0.0:
             cands.append((1, 0.0))
         else:
-            if x.rotor_energy_j > r.rotor_min_j and p_w < r.flywheel_power_max_w:
+            reserve = r.rotor_min_j
+            if m_pre != 1:  # an engine stop: the rotor alone drives for the minimum engine-off time
+                md, dt = self.params.modes, self.params.simulation.time_step_s
+                p_max = max(p_w, r.flywheel_power_max_w)  # the car may accelerate meanwhile
+                reserve += (dwell_steps(md.engine_off_min_s, dt) - 1) * p_max * dt / r.drive_efficiency
+            if x.rotor_energy_j > reserve and p_w < r.flywheel_power_max_w:
                 cands.append((1, 0.0))
             if x.rotor_energy_j < r.rotor_target_j:
                 cands.append((2, r.sigma_charge))
+        cands += [(m_pre, r.sigma_charge if m_pre == 2 else 0.0), (3, 0.0), (2, r.sigma_charge), (1, 0.0)]
         for u in cands:
             _, _, bad, _ = step(x, u, (v, a), self.params)
             if not bad:
