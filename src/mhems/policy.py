@@ -674,6 +674,23 @@ def _parse_metadata(arr: np.ndarray, where: str) -> dict[str, Any]:
     return md
 
 
+def _peek_version(data: bytes, where: str) -> None:
+    """Refuse a file of another format version by its metadata (read alone, at most 1 MB), before
+    its members are checked against this version's layout; unreadable metadata: left to later."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            info = zf.getinfo("metadata.npy")
+            if info.file_size > 1 << 20:
+                return
+            raw = zf.read(info)
+        md = json.loads(str(np.load(io.BytesIO(raw), allow_pickle=False)[()]))
+    except Exception:  # noqa: BLE001 - a damaged member is reported by the strict read that follows
+        return
+    if isinstance(md, dict) and "format" in md and md.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
+        raise PolicyError(f"{where}: policy format version {md['format_version']!r}; this mhems reads "
+                          f"version {FORMAT_VERSION} (solve the policy again)")
+
+
 def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
     """Parse and validate policy file bytes (see ``load_policy``).
 

@@ -12,7 +12,7 @@ import pytest
 from mhems.model.comfort import dwell_steps, lock_of, mode_of
 from mhems.simulate import simulate
 from mhems.settings import get_setting
-from mhems.strategy import RuleBased
+from mhems.strategies.rule_based import RuleBased
 from mhems_offline.problem import DPProblem
 from mhems_offline.solver import solve
 
