@@ -100,3 +100,36 @@ def test_checker_sees_violations(params, nedc):
     strict = with_modes(plant, **STRICT)
     bad = [w for _, w in violations(tr, strict)]
     assert any("mode 1 at" in b for b in bad) and any("engine" in b for b in bad)
+
+
+def test_scalar_loop_of_the_plant_node_reproduces_simulate(params, nedc, coarse_grids):
+    """What the ROS plant and EMS nodes do per step, without ROS: ``step_one`` on scalars, the
+    next state's code from ``comfort.next_code``, the EMS's lookahead on the code it is sent,
+    and the plant's ``DrivabilityCounter``: the same run as ``simulate``, to the bit."""
+    from mhems.drivability import DrivabilityCounter
+    from mhems.model.comfort import next_code
+    from mhems.model.layout import NSIG
+    from mhems.model.plant import kernel_args, step_one
+
+    res = solve(DPProblem(nedc, get_setting("hybrid-cold"), params, coarse_grids, True))
+    plant = res.problem.plant
+    decide = res.policy.decider(plant)
+    args = kernel_args(plant)
+    sig = np.empty(NSIG)
+    x = res.problem.initial_state
+    counter = DrivabilityCounter(x.mode_prev, plant.simulation.time_step_s)
+    fuel = 0.0
+    tr = res.trajectory
+    for k in range(nedc.n_steps):
+        m, s, ok = decide(k, x[0], x[1], x[2])
+        assert ok and x[1] == tr.mode_prev[k]
+        v, a = nedc.step_speed_m_s[k], nedc.step_accel_m_s2[k]
+        e1, t1, _c, bad = step_one(float(x[0]), float(x[1]), float(x[2]), float(m), float(s), v, a, *args, sig)
+        assert not bad
+        x = (e1, int(next_code(float(x[1]), float(m), args[0])), t1)
+        counter.update(m, v)
+        fuel += sig[0]
+    assert fuel == pytest.approx(res.fuel_g, rel=1e-12)
+    d = counter.summary(nedc.distance_km)
+    assert d == tr.drivability()
+    assert counter.summary()["engine_starts_per_km"] == pytest.approx(d["engine_starts_per_km"], rel=1e-3)

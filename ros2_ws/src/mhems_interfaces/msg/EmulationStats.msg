@@ -11,4 +11,9 @@ uint32 fallback_steps         # steps that applied the fallback command
 uint32 infeasible_steps       # steps the model flagged infeasible (the demand was not met)
 uint32 policy_swaps           # accepted policy swaps
 float64 fuel_g                # fuel so far [g]
+uint32 engine_starts          # steps that left mode 1 (mhems.drivability)
+float64 engine_starts_per_km  # engine starts per km driven so far [1/km]
+uint32 mode_switches          # steps whose mode differs from the previous one
+float64 min_engine_on_s       # shortest complete engine-on interval [s]; NaN: none yet
+float64 min_engine_off_s      # shortest complete engine-off interval [s]; NaN: none yet
 bool finished                 # true when the cycle has finished

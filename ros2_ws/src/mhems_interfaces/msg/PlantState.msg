@@ -4,7 +4,9 @@ uint32 step                   # k: index of the next step to take (state x(k))
 uint32 n_steps                # steps in the cycle
 float64 time_s                # t_k [s]
 float64 rotor_energy_j        # E_r, flywheel rotor kinetic energy [J]
-uint8 mode_prev               # phi_pre, mode of the previous step (1..3)
+uint8 mode_prev               # phi_pre, the state's previous-mode code: mode of the previous step (1..3)
+                              # + 3 x steps left of a minimum engine-on/off time (mhems.model.comfort;
+                              # = the mode when no dwell time is set)
 float64 temp_powertrain_c     # theta_p, powertrain temperature [degC]
 float64 fuel_total_g          # fuel used since the start [g]
 bool done                     # true when the cycle is finished

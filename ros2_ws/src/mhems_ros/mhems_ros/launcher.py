@@ -534,6 +534,7 @@ class Launcher:
             "fallback_steps": int(s.fallback_steps) if s is not None else None,
             "infeasible_steps": int(s.infeasible_steps) if s is not None else None,
             "feasible": (s is not None and int(s.infeasible_steps) == 0),
+            **_drivability(s),
             "offline_infeasible_steps": getattr(self, "offline_infeasible_steps", None),
             "lookup": self.req.lookup,
             "policy_swaps": int(s.policy_swaps) if s is not None else len(swaps_ok),
@@ -578,6 +579,17 @@ def _tail(path: Path, n: int = 15) -> list[str]:
         return []
 
 
+def _drivability(s: Any) -> dict[str, Any]:
+    """The drivability figures of the plant's ``EmulationStats`` (mhems.drivability; None: unknown)."""
+    if s is None:
+        return dict.fromkeys(("engine_starts", "engine_starts_per_km", "mode_switches", "min_engine_on_s",
+                              "min_engine_off_s"))
+    nan_none = lambda x: None if x != x else float(x)  # noqa: E731  (NaN: no complete interval)
+    return {"engine_starts": int(s.engine_starts), "engine_starts_per_km": float(s.engine_starts_per_km),
+            "mode_switches": int(s.mode_switches), "min_engine_on_s": nan_none(s.min_engine_on_s),
+            "min_engine_off_s": nan_none(s.min_engine_off_s)}
+
+
 def format_summary(s: dict[str, Any]) -> str:
     """The human-readable table of ``mhems emulate``."""
     def f(x: Any, fmt: str) -> str:
@@ -597,6 +609,9 @@ def format_summary(s: dict[str, Any]) -> str:
         ("fallback steps", f(s["fallback_steps"], "d")),
         ("infeasible steps", f(s["infeasible_steps"], "d") + ("" if not s["infeasible_steps"] else
                                                               "  INFEASIBLE: the demand was not met")),
+        ("engine starts", f"{f(s['engine_starts'], 'd')}  ({f(s['engine_starts_per_km'], '.2f')} per km; mode "
+                          f"switches {f(s['mode_switches'], 'd')}; shortest engine on / off "
+                          f"{f(s['min_engine_on_s'], 'g')} / {f(s['min_engine_off_s'], 'g')} s)"),
         ("policy swaps", f(s["policy_swaps"], "d")),
         ("policy", f"{s['policy']} (sha256 {s['policy_sha256'][:12]})"),
         ("record", s["record"] or "off"),

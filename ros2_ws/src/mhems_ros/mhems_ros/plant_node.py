@@ -43,8 +43,10 @@ from rosgraph_msgs.msg import Clock
 
 import numpy as np
 
+from mhems.drivability import DrivabilityCounter
 from mhems.errors import MhemsError
 from mhems.model import SIGNALS, State
+from mhems.model.comfort import next_code
 from mhems.model.layout import NSIG
 from mhems.model.plant import kernel_args, step_one
 from mhems.params import PlantParams, load_plant_params
@@ -86,10 +88,11 @@ class ScalarPlant:
         self(State(0.0, 3, params.thermal.temp_ambient_c), (3, 0.0), 0.0, 0.0)
 
     def __call__(self, x: State, u: tuple[int, float], v: float, a: float) -> tuple[State, bool]:
-        """x(k+1) and the infeasible flag; the step's signals are left in ``self.signals``."""
+        """x(k+1) and the infeasible flag; the step's signals are left in ``self.signals``.
+        x(k+1)'s phi_pre is the model's next previous-mode code (the mode, with its dwell lock)."""
         e1, t1, _cost, bad = step_one(float(x[0]), float(x[1]), float(x[2]), float(u[0]), float(u[1]),
                                       v, a, *self._args, self.signals)
-        return State(e1, int(round(float(u[0]))), t1), bool(bad)
+        return State(e1, int(next_code(float(x[1]), float(u[0]), self._args[0])), t1), bool(bad)
 
 _SLICE_S = 0.1  # longest single wait, so liveliness and shutdown are looked at often
 
@@ -194,6 +197,7 @@ class PlantNode(Node):
         self.k = 0
         self.x = self.x0
         self.fuel_g = 0.0
+        self.drivability = DrivabilityCounter(self.x0.mode_prev, self.dt_s)  # engine starts, mode switches
         self.deadline_misses = 0
         self.fallback_steps = 0
         self.infeasible_steps = 0
@@ -344,6 +348,12 @@ class PlantNode(Node):
         with self._swap_lock:
             s.policy_swaps = self._swaps
         s.fuel_g = self.fuel_g
+        d = self.drivability.summary()
+        s.engine_starts = d["engine_starts"]
+        s.engine_starts_per_km = d["engine_starts_per_km"] or 0.0
+        s.mode_switches = d["mode_switches"]
+        s.min_engine_on_s = math.nan if d["min_engine_on_s"] is None else d["min_engine_on_s"]
+        s.min_engine_off_s = math.nan if d["min_engine_off_s"] is None else d["min_engine_off_s"]
         s.finished = finished
         return s
 
@@ -379,6 +389,7 @@ class PlantNode(Node):
             self.get_logger().error(f"step {self.k}: command (mode {cmd[0]}, sigma {cmd[1]:.3f}) is infeasible at "
                                     f"the plant's state: the cycle's demand is not met "
                                     f"({self.infeasible_steps} infeasible steps)", throttle_duration_sec=2.0)
+        self.drivability.update(cmd[0], ref.speed_m_s)
         sig = self._step.signals.tolist()
         fuel = sig[_FUEL_SLOT]
         self.fuel_g += fuel
@@ -477,7 +488,8 @@ class PlantNode(Node):
                 f"cycle finished: {final.steps} steps, fuel {final.fuel_g:.6f} g, rtf {final.rtf:.1f}, "
                 f"latency p50/p99/max {final.latency_ms_p50:.3f}/{final.latency_ms_p99:.3f}/"
                 f"{final.latency_ms_max:.3f} ms, deadline misses {final.deadline_misses}, fallback steps "
-                f"{final.fallback_steps}, infeasible steps {final.infeasible_steps}, policy swaps {final.policy_swaps}, stale commands "
+                f"{final.fallback_steps}, infeasible steps {final.infeasible_steps}, engine starts {final.engine_starts}, "
+                f"mode switches {final.mode_switches}, policy swaps {final.policy_swaps}, stale commands "
                 f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}")
             self._pub_stats.wait_for_all_acked(Duration(seconds=2.0))
             self._pub_state.wait_for_all_acked(Duration(seconds=2.0))
