@@ -66,7 +66,8 @@ FULL, MODEL_ONLY = 0, 1
 
 @njit(parallel=True, cache=True, _nrt=False)
 def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, spin, mu_e, mu_t, p_a,
-              ev_rep, ev_lo, ev_hi, succ, counts, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w, map_t, map_f,
+              ev_rep, ev_lo, ev_hi, succ, ctl_ptr, ctl_j, counts, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w,
+              map_t, map_f,
               pen, J, full, U, Q, q_off, q_scale, dead, op, bufs, locs_i, locs_f, dead_s, what):
     """Stages k_hi-1 down to k_lo: fill J[k], U[k], dead[k] from J[k+1], and the quantised
     J_k into Q[k-1] (the cost-to-go the lookahead of step k-1 reads).
@@ -77,7 +78,8 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
     per row (``_quantise``).
     The model is evaluated once per evaluation group (``ev_rep``: its phi_pre code, lock 0);
     classes ``ev_lo[v]..ev_hi[v]-1`` share group v's evaluations, and ``succ[c, j]`` is the
-    successor class of control j from class c (-1: the dwell lock forbids it). A successor
+    successor class of control j from class c (-1: the dwell lock forbids it); the controls a
+    class allows are ``ctl_j[ctl_ptr[c]:ctl_ptr[c + 1]]`` (ascending). A successor
     is located on the grid once and blended from the rows of every class that reaches it.
     ``e0, w_p0, spin`` and ``mu_e, mu_t, p_a`` are ``plant.grid_terms`` of the grids,
     ``c_mode, c_sig, has_mode`` a ``plant.control_table``; ``op`` (nT, 5), ``bufs`` (threads,
@@ -114,32 +116,48 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
             for ev in range(nV):
                 lo = ev_lo[ev]
                 hi = ev_hi[ev]
-                for c in range(lo, hi):
+                share = hi - lo > 1
+                # the group's free class (lock 0) allows every control: it locates each successor
+                # on the grid, and keeps the result for the group's locked classes
+                best = math.inf
+                bu = NO_CONTROL
+                for j in range(nC):
+                    r = ev * nC + j
+                    g = buf[r, 2]
+                    if g == math.inf:
+                        continue
+                    if what == 0:
+                        i0, i1, fe = locate(E, buf[r, 0], e_uni, de)
+                        j0, j1, ft = locate(T, buf[r, 1], t_uni, dtk)
+                        if share:
+                            li[r, 0] = i0
+                            li[r, 1] = i1
+                            li[r, 2] = j0
+                            li[r, 3] = j1
+                            lf[r, 0] = fe
+                            lf[r, 1] = ft
+                        cost = g + blend(Jn, succ[lo, j], i0, i1, fe, j0, j1, ft)
+                    else:
+                        cost = g
+                    if cost < best:
+                        best = cost
+                        bu = j
+                Jk[ie, lo, it] = best
+                Uk[ie, lo, it] = bu
+                if bu == NO_CONTROL:
+                    nd += counts[lo]
+                for c in range(lo + 1, hi):  # a locked class visits only the controls it allows
                     best = math.inf
                     bu = NO_CONTROL
-                    for j in range(nC):
-                        sc = succ[c, j]
-                        if sc < 0:
-                            continue
+                    for q in range(ctl_ptr[c], ctl_ptr[c + 1]):
+                        j = ctl_j[q]
                         r = ev * nC + j
                         g = buf[r, 2]
                         if g == math.inf:
                             continue
                         if what == 0:
-                            if c == lo:  # the group's free class (lock 0) allows every control: locate here
-                                i0, i1, fe = locate(E, buf[r, 0], e_uni, de)
-                                j0, j1, ft = locate(T, buf[r, 1], t_uni, dtk)
-                                if hi - lo > 1:  # and keep it for the group's locked classes
-                                    li[r, 0] = i0
-                                    li[r, 1] = i1
-                                    li[r, 2] = j0
-                                    li[r, 3] = j1
-                                    lf[r, 0] = fe
-                                    lf[r, 1] = ft
-                            else:
-                                i0, i1, j0, j1 = li[r, 0], li[r, 1], li[r, 2], li[r, 3]
-                                fe, ft = lf[r, 0], lf[r, 1]
-                            cost = g + blend(Jn, sc, i0, i1, fe, j0, j1, ft)
+                            cost = g + blend(Jn, succ[c, j], li[r, 0], li[r, 1], lf[r, 0], li[r, 2], li[r, 3],
+                                             lf[r, 1])
                         else:
                             cost = g
                         if cost < best:
@@ -219,6 +237,9 @@ def kernel_inputs(problem: DPProblem) -> dict:
     succ = np.ascontiguousarray(problem.successor_class)
     # the kernel locates successors in each group's first class: it must allow every control
     assert all(np.all(succ[lo] >= 0) for lo in ev_lo), "the first class of a group must be its free one"
+    allowed = [np.flatnonzero(row >= 0) for row in succ]
+    ctl_ptr = np.concatenate([[0], np.cumsum([a.size for a in allowed])]).astype(np.int64)
+    ctl_j = np.concatenate(allowed).astype(np.int64)
     kargs = kernel_args(problem.plant)  # float64, contiguous, shapes checked (layout.pack)
     rotor, temp = grid_terms(E, T, kargs)
     c_mode, c_sig, has_mode = control_table(problem.controls, problem.hybrid)  # valid by construction (DPProblem)
@@ -226,7 +247,7 @@ def kernel_inputs(problem: DPProblem) -> dict:
         v=np.ascontiguousarray(problem.cycle.step_speed_m_s, dtype=np.float64),
         a=np.ascontiguousarray(problem.cycle.step_accel_m_s2, dtype=np.float64),
         E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, ev_rep=ev_rep, ev_lo=ev_lo, ev_hi=ev_hi,
-        succ=succ, c_mode=c_mode, c_sig=c_sig, has_mode=has_mode,
+        succ=succ, ctl_ptr=ctl_ptr, ctl_j=ctl_j, c_mode=c_mode, c_sig=c_sig, has_mode=has_mode,
         kargs=kargs, rotor=rotor, temp=temp, counts=counts,
     )
 
@@ -309,7 +330,8 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
     work = (np.zeros((nT, 5)), np.empty((n_buf, rows, 3)), np.zeros((n_buf, rows, 4), dtype=np.int64),
             np.zeros((n_buf, rows, 2)), np.zeros(nE * nT, dtype=np.int64))
     args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
-            *ki["temp"], ki["ev_rep"], ki["ev_lo"], ki["ev_hi"], ki["succ"], ki["counts"], ki["c_mode"],
+            *ki["temp"], ki["ev_rep"], ki["ev_lo"], ki["ev_hi"], ki["succ"], ki["ctl_ptr"], ki["ctl_j"],
+            ki["counts"], ki["c_mode"],
             ki["c_sig"], ki["has_mode"], *ki["kargs"], J, keep_cost_to_go, U, Q, q_off, q_scale, dead, *work, what)
     # an empty sweep compiles the kernel (or loads it from numba's cache) outside the timing
     tc = time.perf_counter()

@@ -62,6 +62,24 @@ REFERENCE = textwrap.dedent(r"""
         out["estimate_bytes"] = memory_estimate_bytes(prob)
         res = solve(prob)
         out.update(res.summary())
+    elif what == "dwell":  # the same grid with and without the dwell state, interleaved, best of 2
+        import dataclasses
+        base = prob.params
+        cfgs = {"no dwell": (0.0, 0.0), "default: on 3 s, off 3 s": (3.0, 3.0), "on 5 s, off 5 s": (5.0, 5.0),
+                "on 10 s, off 10 s": (10.0, 10.0), "off 10 s only": (0.0, 10.0)}
+        rows = {}
+        for rep in range(2):
+            for name, (on, off) in cfgs.items():
+                p = dataclasses.replace(base, modes=dataclasses.replace(base.modes, engine_on_min_s=on,
+                                                                        engine_off_min_s=off))
+                q = DPProblem(cycle, prob.setting, p, prob.grids, True)
+                o = run_backward(q)
+                r = rows.setdefault(name, {"solve_s": [], "classes": len(q.mode_prev_classes),
+                                           "codes": len(q.mode_prev_axis),
+                                           "pairs_per_stage": q.evaluations_per_stage,
+                                           "model_per_stage": q.model_evaluations_per_stage})
+                r["solve_s"].append(o["solve_s"])
+        out["dwell"] = rows
     elif what == "breakdown":
         full = run_backward(prob)
         model = run_backward(prob, what=MODEL_ONLY)
@@ -120,6 +138,19 @@ def test_bench_three_hour_cycle_memory():
     print(f"\n3-hour cycle (10 800 steps, default grids): peak RSS {d['peak_rss_mb']:.0f} MiB = "
           f"{d['peak_rss_mb'] / 4096:.2f} x the 4 GB goal (estimate {d['estimate_bytes'] / 2**20:.0f} MiB), "
           f"solve {d['solve_s']:.1f} s, fuel {d['fuel_g']:.1f} g, infeasible steps {d['infeasible_steps']}")
+
+
+def test_bench_dwell_state():
+    """The DP with the dwell state against the same grid without it (goal: at most 2x)."""
+    d = _run("dwell")["dwell"]
+    t0 = min(d["no dwell"]["solve_s"])
+    print(f"\nhybrid-cold NEDC, default grids, per-start penalty as in params/plant.yaml, best of 2 (interleaved):")
+    print(f"  {'dwell times':<26} {'codes':>5} {'classes':>7} {'pairs/stage':>11} {'model/stage':>11} {'solve s':>8} "
+          f"{'ratio':>6}")
+    for name, r in d.items():
+        t = min(r["solve_s"])
+        print(f"  {name:<26} {r['codes']:>5} {r['classes']:>7} {r['pairs_per_stage']:>11} {r['model_per_stage']:>11} "
+              f"{t:>8.2f} {t / t0:>5.2f}x")
 
 
 def test_bench_breakdown():

@@ -89,6 +89,20 @@ def forbidden(code, m, v, a, P):
 
 
 @model_inline
+def allowed_modes(code, v, a, P):
+    """(mode 1, mode 2, mode 3) not ``forbidden`` from ``code`` at (v, a), decoded once (the
+    DP's per-state entry, ``plant.step_controls``)."""
+    if P[HYBRID] < 0.5:
+        return True, True, True
+    m_pre, lock = decode(code)
+    switch_ok = not (a > P[AMAX])
+    ok1 = (switch_ok or m_pre == 1) and not (v > P[V1MAX]) and (lock == 0 or m_pre == 1)
+    ok2 = (switch_ok or m_pre == 2) and (lock == 0 or m_pre != 1)
+    ok3 = (switch_ok or m_pre == 3) and (lock == 0 or m_pre != 1)
+    return ok1, ok2, ok3
+
+
+@model_inline
 def next_code_int(code, m, P):
     """The code after a step with mode ``m`` from ``code`` (both ints)."""
     if P[HYBRID] < 0.5:

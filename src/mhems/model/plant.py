@@ -396,10 +396,11 @@ def step_controls(buf, e0, theta0, mu_e, mu_t, p_a, w_p0, spin, v, a, p_w, w_out
     for c in range(cls_rep.shape[0]):
         code = cls_rep[c]
         m_pre = comfort.decode(code)[0]
-        # the comfort rules depend on (code, mode, v, a), not on sigma: once per mode
-        ok1c = ok1 and not comfort.forbidden(code, 1, v, a, P)
-        ok2c = ok2 and not comfort.forbidden(code, 2, v, a, P)
-        ok3c = ok3 and not comfort.forbidden(code, 3, v, a, P)
+        # the comfort rules depend on (code, mode, v, a), not on sigma: once per class
+        f1, f2, f3 = comfort.allowed_modes(code, v, a, P)
+        ok1c = ok1 and f1
+        ok2c = ok2 and f2
+        ok3c = ok3 and f3
         for j in range(nC):
             m = c_mode[j]
             r = c * nC + j
