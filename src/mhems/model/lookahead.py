@@ -7,9 +7,12 @@ control that ``step_one`` flags infeasible at x is never chosen, so the applied 
 feasible whenever any control is: the nearest-grid lookup of the control map cannot promise
 that, since the map's control was feasible at the grid point, not at x.
 
-Without theta as a state (the warm model's policy), the stage cost and the successor are
-those of the warm model (theta = ``theta_cost``, the operating temperature), and feasibility
-is that of the real plant at its real temperature.
+Without theta as a state (the warm model's policy), the stage cost is the warm model's
+(theta = ``theta_cost``, the operating temperature) and J_{k+1} is the warm model's, read at
+the successor rotor energy of the real plant; feasibility is the real plant's. Reading J at the
+warm model's successor instead let the EMS stop the engine under a minimum engine-off time
+on a rotor that the cold CVT drains faster than the warm model says, into a state with no
+feasible control (JC08 hybrid-cold, step 65).
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ def best_control(e0, pre, theta0, theta_cost, v, a, c_mode, c_sig, Q, off, scale
             e1w, t1w, gw, badw = step_one(e0, pre, theta_cost, m, c_sig[j], v, a, P, tq_w, tq_t, map_w, map_t,
                                           map_f, pen, s)
             if not badw:  # else: feasible on the real plant only; its real cost stands in
-                e1, g = e1w, gw
+                g = gw
             t1 = theta_cost
         nxt = int(next_code(pre, float(m), P))
         c = cls_of_code[nxt] if 0 <= nxt < cls_of_code.shape[0] else -1
