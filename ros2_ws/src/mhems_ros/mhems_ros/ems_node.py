@@ -196,6 +196,13 @@ class EmsNode(Node):
                            f"the EMS was configured for {self.cycle_name or 'a cycle'} (sha256 "
                            f"{self.cycle_sha256[:12]})")
         self._reference_seen.set()
+        # Checked once: drop the subscription, which would wake this executor for every
+        # reference. Only here, in the executor's own thread: after each wait the executor
+        # reads the handle of every subscription of the node, so a destroy from the loop
+        # thread raced it (InvalidHandle "destruction was requested" killed the EMS at start).
+        sub, self._ref_sub = self._ref_sub, None
+        if sub is not None:
+            self.destroy_subscription(sub)
         if self._poller is not None:
             self._poller.wake()
 
@@ -337,9 +344,6 @@ class EmsNode(Node):
             if self._fatal:
                 self.get_logger().fatal(f"refusing the policy: {self._fatal}")
                 return T.EXIT_CONFIG
-            if self._ref_sub is not None and self._reference_seen.is_set():
-                self.destroy_subscription(self._ref_sub)  # checked once; spare the wake-ups
-                self._ref_sub = None
             ready = poller.wait(0.5)
             if spinner.error is not None:
                 raise spinner.error
