@@ -31,10 +31,8 @@ Fixtures:
 from __future__ import annotations
 
 import atexit
-import fcntl
 import itertools
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -207,62 +205,20 @@ def spawn_peer(ros_domain_id):
 
 
 # --- Fast DDS shared memory hygiene (pitfall: SIGKILLed peers leave segments) --------
+# One cleaner for the launcher and the tests: mhems_ros.shm (installed with the workspace;
+# without it no ROS test runs, so there is nothing to clean).
 SHM_DIR = Path("/dev/shm")
-_SHM_LOCK_RE = re.compile(r"^(fastrtps_(?:port\d{1,5}|[0-9a-z]{16}))_(?:el|sl)$")
 _SHM_MIN_AGE_S = 5.0  # never touch files younger than this (owner may be starting up)
 
 
-def _lock_is_free(path: Path) -> bool:
-    """True if nobody holds an flock on path (we take it exclusively and let go)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return False
-    finally:
-        os.close(fd)  # closing releases our flock
-    return True
-
-
 def clean_stale_fastdds_shm(shm_dir: Path = SHM_DIR, min_age_s: float = _SHM_MIN_AGE_S) -> list[str]:
-    """Remove Fast DDS segments/ports in shm_dir whose lock files no process holds.
-
-    A live owner keeps an flock on <name>_el (exclusive) or <name>_sl (shared), so a
-    segment all of whose lock files we can take exclusively belongs to dead processes.
-    Files younger than min_age_s are left alone. Returns the removed file names.
-    """
-    removed: list[str] = []
+    """Remove Fast DDS segments/ports in shm_dir whose lock files no process holds
+    (``mhems_ros.shm.clean_stale``); files younger than min_age_s are left alone."""
     try:
-        names = os.listdir(shm_dir)
-    except OSError:
-        return removed
-    locks: dict[str, list[Path]] = {}
-    for name in names:
-        match = _SHM_LOCK_RE.match(name)
-        if match:
-            locks.setdefault(match.group(1), []).append(shm_dir / name)
-    now = time.time()
-    for base, lock_files in locks.items():
-        try:
-            if any(now - lock.stat().st_mtime < min_age_s for lock in lock_files):
-                continue
-        except OSError:
-            continue
-        if not all(_lock_is_free(lock) for lock in lock_files):
-            continue
-        victims = [shm_dir / base, *lock_files]
-        if base.startswith("fastrtps_port"):
-            victims.append(shm_dir / f"sem.{base}_mutex")
-        for victim in victims:
-            try:
-                victim.unlink()
-            except OSError:
-                continue
-            removed.append(victim.name)
-    return removed
+        from mhems_ros.shm import clean_stale
+    except ImportError:
+        return []
+    return clean_stale(None, shm_dir, min_age_s)
 
 
 @pytest.fixture
