@@ -6,8 +6,8 @@
 
     mhems emulate --cycle NAME --setting SETTING --policy FILE --clock lockstep|realtime
                   [--rtf X] [--params FILE] [--json] [--domain-id N]
-                  [--record FILE | --no-record] [--replay BAG]
-    mhems policy load --policy FILE [--domain-id N] [--timeout S]
+                  [--record FILE | --no-record] [--replay BAG] [--run-id ID] [--max-misses N]
+    mhems policy load --policy FILE [--domain-id N] [--run-id ID] [--timeout S]
     mhems bag pause|resume [--domain-id N] [--timeout S]   (here: bag pause|resume)
 
 Exit codes: 0 ok, 1 a node failed or the run did not finish (``emulate``) / the policy was
@@ -63,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--nodes-params", dest="nodes_file", help="node defaults YAML (default params/nodes.yaml)")
     e.add_argument("--json", action="store_true", help="print the summary as JSON")
     e.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the run (default: the environment's)")
+    e.add_argument("--run-id", help="the run's id: its nodes, topics and services live under /mhems/RUN_ID "
+                                    "(default: a fresh random id; runs in one domain never mix)")
+    e.add_argument("--max-misses", type=int, help="exit 1 if the run has more deadline misses than this "
+                                                  "(default: realtime.max_deadline_misses of params/nodes.yaml, 0)")
     rec = e.add_mutually_exclusive_group()
     rec.add_argument("--record", metavar="FILE", help="record the run to this MCAP file "
                                                       "(default: bags/<timestamp>_<cycle>_<setting>.mcap)")
@@ -80,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl = psub.add_parser("load", help="validate a policy file and swap it in at the next step")
     pl.add_argument("--policy", required=True, help="policy file")
     pl.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the emulation")
+    pl.add_argument("--run-id", help="the emulation's run id (default: the only one running in the domain)")
     pl.add_argument("--timeout", type=float, default=10.0, help="wait this long for the EMS [s]")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=_cmd_policy_load)
@@ -103,7 +108,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         setting=args.setting, policy=args.policy, clock=args.clock, cycle=args.cycle, replay=args.replay,
         rtf=args.rtf, params=args.params, nodes_file=args.nodes_file, domain_id=args.domain_id,
         record=args.record, no_record=args.no_record, timeout_s=args.timeout_s, log_dir=args.log_dir,
-        log_level=args.log_level, lookup=args.lookup,
+        log_level=args.log_level, lookup=args.lookup, run_id=args.run_id, max_misses=args.max_misses,
         node_params=node_params)
     launcher = Launcher(req)  # validates: raises MhemsError (exit 2)
     summary = launcher.run()
@@ -117,7 +122,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 def _cmd_policy_load(args: argparse.Namespace) -> int:
     from mhems_ros.policy_client import request_policy_load
 
-    r = request_policy_load(args.policy, domain_id=args.domain_id, timeout_s=args.timeout)
+    r = request_policy_load(args.policy, domain_id=args.domain_id, timeout_s=args.timeout, run_id=args.run_id)
     if args.json:
         print(json.dumps(r.__dict__, indent=2))
     elif r.success:

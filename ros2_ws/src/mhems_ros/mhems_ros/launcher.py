@@ -20,7 +20,6 @@ can still finish the cycle (a dead EMS: the plant falls back), and the launcher 
 from __future__ import annotations
 
 import datetime as _dt
-import fcntl
 import json
 import math
 import os
@@ -87,6 +86,10 @@ class EmulationRequest:
     lookup: str = "lookahead"
     #: extra ROS parameters per role, e.g. {"ems": {"delay_ms": 50.0}}
     node_params: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: the run's id (its ROS namespace /mhems/<run_id>); None: a fresh random one
+    run_id: str | None = None
+    #: the run fails (exit 1) above this many deadline misses; None: realtime.max_deadline_misses
+    max_misses: int | None = None
 
 
 @dataclass
@@ -146,63 +149,25 @@ class _SeriesCycle:
         self.distance_km = float(np.sum(self.step_speed_m_s) * series.dt_s / 1000.0)
 
 
-# --- shared memory ----------------------------------------------------------------------
-_SHM = Path("/dev/shm")
-_SHM_LOCK_RE = re.compile(r"^(fastrtps_(?:port\d{1,5}|[0-9a-z]{16}))_(?:el|sl)$")
-
-
+# --- shared memory (mhems_ros.shm) ------------------------------------------------------
 def _shm_names() -> set[str]:
-    try:
-        return {n for n in os.listdir(_SHM) if n.startswith(("fastrtps_", "sem.fastrtps_"))}
-    except OSError:
-        return set()
+    from mhems_ros.shm import shm_names
 
-
-def _lock_free(path: Path) -> bool:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return False
-    finally:
-        os.close(fd)
-    return True
+    return shm_names()
 
 
 def stale_shm(created: set[str]) -> list[Path]:
-    """The Fast DDS files among ``created`` (names in /dev/shm) that no process holds.
+    """The Fast DDS files among ``created`` (names in /dev/shm) that no process holds."""
+    from mhems_ros.shm import stale_segments
 
-    A process killed with SIGKILL leaves ``/dev/shm/fastrtps_<guid>`` (+ ``_el``/``_sl``
-    lock files, ``port`` segments and their semaphores); a live owner holds a lock on them.
-    """
-    locks: dict[str, list[Path]] = {}
-    for name in created:
-        m = _SHM_LOCK_RE.match(name)
-        if m:
-            locks.setdefault(m.group(1), []).append(_SHM / name)
-    out: list[Path] = []
-    for base, files in locks.items():
-        if not all(_lock_free(f) for f in files):
-            continue
-        out += [_SHM / base, *files]
-        if base.startswith("fastrtps_port"):
-            out.append(_SHM / f"sem.{base}_mutex")
-    return out
+    return stale_segments(created)
 
 
-def clean_shm(created: set[str]) -> list[str]:
-    """Remove :func:`stale_shm` of ``created``; returns the names removed."""
-    removed = []
-    for v in stale_shm(created):
-        try:
-            v.unlink()
-            removed.append(v.name)
-        except OSError:
-            pass
-    return removed
+def clean_shm(created: set[str] | None, min_age_s: float = 0.0) -> list[str]:
+    """Remove the stale Fast DDS files among ``created`` (None: all of /dev/shm)."""
+    from mhems_ros.shm import clean_stale
+
+    return clean_stale(created, min_age_s=min_age_s)
 
 
 # --- the launcher ---------------------------------------------------------------------------
@@ -236,6 +201,12 @@ class Launcher:
         if unknown:
             raise LaunchError(f"--set: unknown node {unknown[0]!r}; expected one of {', '.join(ROLES)}")
         self.cfg = T.load_node_config(req.nodes_file)
+        from mhems_ros.run_id import check_run_id, new_run_id
+
+        self.run_id = check_run_id(req.run_id) if req.run_id else new_run_id()
+        if req.max_misses is not None and req.max_misses < 0:
+            raise LaunchError(f"--max-misses: must be >= 0, got {req.max_misses}")
+        self.max_misses = req.max_misses if req.max_misses is not None else self.cfg.realtime_max_deadline_misses
         self.setting = get_setting(req.setting)
         self.params = self.setting.plant(load_plant_params(req.params))
         if req.replay:
@@ -289,6 +260,7 @@ class Launcher:
     def run_metadata(self) -> dict[str, Any]:
         md = {
             "tool": "mhems emulate",
+            "run_id": self.run_id,
             "setting": self.setting.name,
             "powertrain": self.setting.powertrain,
             "clock": self.req.clock,
@@ -352,10 +324,20 @@ class Launcher:
         name = {"recorder": T.NODE_RECORDER, "ems": T.NODE_EMS, "player": T.NODE_PLAYER,
                 "plant": T.NODE_PLANT}[role]
         pfile = run_dir / f"{role}.params.yaml"
-        pfile.write_text(yaml.safe_dump({name: {"ros__parameters": params}}, sort_keys=True))
+        from mhems_ros.run_id import run_namespace
+
+        # keyed by the fully qualified name: the node lives in the run's namespace
+        pfile.write_text(yaml.safe_dump({f"{run_namespace(self.run_id)}/{name}": {"ros__parameters": params}},
+                                        sort_keys=True))
         log_path = run_dir / f"{role}.log"
+        if role in ("plant", "ems") and self.req.clock == "realtime" and self.cfg.realtime_sched_priority > 0:
+            from mhems_ros.sched import ENV
+
+            env = {**env, ENV: str(self.cfg.realtime_sched_priority)}
+        from mhems_ros.run_id import remap_args
+
         cmd = [sys.executable, "-m", MODULES[role], "--ros-args", "-r", f"__node:={name}",
-               "--params-file", str(pfile)]
+               *remap_args(self.run_id), "--params-file", str(pfile)]
         if self.req.log_level:
             cmd += ["--log-level", self.req.log_level]
         with open(log_path, "wb") as log:
@@ -404,11 +386,17 @@ class Launcher:
 
         from mhems_interfaces.msg import EmulationStats, PolicyEvent
         from mhems_ros import topics as T
+        from mhems_ros.run_id import run_name, run_namespace
 
         offline = self.offline_fuel_g()
         run_dir = Path(self.req.log_dir) if self.req.log_dir else Path(tempfile.mkdtemp(prefix="mhems-emulate-"))
         run_dir.mkdir(parents=True, exist_ok=True)
         env = self._env()
+        # Segments left by processes killed earlier (an EMS or a launcher SIGKILLed in another
+        # run): only those no process holds and old enough that no owner is still starting.
+        from mhems_ros.shm import DEFAULT_MIN_AGE_S
+
+        self.shm_removed_at_start = clean_shm(None, min_age_s=DEFAULT_MIN_AGE_S)
         shm_before = _shm_names()
         old = {s: signal.signal(s, self._signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
         ctx = rclpy.Context()
@@ -417,12 +405,16 @@ class Launcher:
         try:
             domain = self.req.domain_id if self.req.domain_id is not None else int(env.get("ROS_DOMAIN_ID", "0") or 0)
             rclpy.init(context=ctx, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
-            node = rclpy.create_node("mhems_launcher", context=ctx, start_parameter_services=False)
-            node.create_subscription(EmulationStats, T.TOPIC_STATS, self._on_stats, T.latched_qos(1))
-            node.create_subscription(PolicyEvent, T.TOPIC_POLICY_EVENTS, self.events.append,
+            node = rclpy.create_node("mhems_launcher", context=ctx, start_parameter_services=False,
+                                     namespace=run_namespace(self.run_id))
+            node.create_subscription(EmulationStats, run_name(T.TOPIC_STATS, self.run_id), self._on_stats,
+                                     T.latched_qos(1))
+            node.create_subscription(PolicyEvent, run_name(T.TOPIC_POLICY_EVENTS, self.run_id), self.events.append,
                                      T.latched_qos(self.cfg.qos_event_depth))
             executor = SingleThreadedExecutor(context=ctx)
             executor.add_node(node)
+            if self.req.run_id:  # a chosen id may be taken: a fresh random one cannot be
+                self._refuse_live_run_id(node, domain)
             params = self.node_parameters()
             for role in ROLES:
                 if role in params:
@@ -437,14 +429,66 @@ class Launcher:
                 rclpy.try_shutdown(context=ctx)
             except Exception:  # noqa: BLE001 - shutting down anyway
                 pass
-            removed = clean_shm(_shm_names() - shm_before)
+            # the segments of this run's killed children (every child has exited by now)
+            removed = clean_shm(_shm_names() - shm_before, min_age_s=1.0)
             for s, h in old.items():
                 signal.signal(s, h)
+        self.recording = self._recording_result()
         summary = self._summary(outcome, offline, run_dir, removed)
         if not self.req.log_dir and summary["exit_code"] == EXIT_OK:
             shutil.rmtree(run_dir, ignore_errors=True)
             summary["log_dir"] = None
         return summary
+
+    def _recording_result(self) -> dict[str, Any] | None:
+        """What the recorder received and lost per topic (from the bag it closed), and whether
+        the recording is complete: nothing lost and every step of the reference and the state
+        there. None when not recording."""
+        if self.record_path is None:
+            return None
+        from mhems.bag.errors import BagError
+        from mhems_ros import topics as T
+        from mhems_ros.recording import read_recording
+
+        out: dict[str, Any] = {"received": {}, "lost": {}, "complete": False, "problem": None}
+        rec = self.children.get("recorder")
+        try:
+            out.update(read_recording(self.record_path))
+        except (BagError, KeyError, ValueError) as exc:
+            out["problem"] = f"the recorder left no account of the recording ({type(exc).__name__}: {exc})"
+            return out
+        problems = []
+        lost = {t: n for t, n in out["lost"].items() if n}
+        if lost:
+            problems.append("lost " + ", ".join(f"{n} on {t}" for t, n in sorted(lost.items())))
+        s = self.stats
+        steps = int(s.steps) if s is not None else 0
+        expected = {T.TOPIC_REFERENCE: self.series.n_steps if s is not None and s.finished else 0,
+                    T.TOPIC_STATE: steps + 1 if s is not None else 0}
+        for topic, n in expected.items():
+            got = int(out["received"].get(topic, 0))
+            if got < n:
+                problems.append(f"{topic} has {got} of {n} messages")
+                out["lost"][topic] = max(int(out["lost"].get(topic, 0)), n - got)
+        if rec is not None and rec.code not in (0, None):
+            problems.append(f"the recorder exited with {_describe(rec.code)}")
+        out["problem"] = "; ".join(problems) or None
+        out["complete"] = not problems
+        return out
+
+    def _refuse_live_run_id(self, node: Any, domain: int, discovery_s: float = 1.5) -> None:
+        """LaunchError if nodes of another run with this id are live in the domain (looked for
+        during ``discovery_s``, the time DDS discovery of local participants takes here)."""
+        from mhems_ros.run_id import live_nodes
+
+        deadline = time.monotonic() + discovery_s
+        while time.monotonic() < deadline:
+            live = live_nodes(node, self.run_id)
+            if live:
+                raise LaunchError(
+                    f"--run-id {self.run_id}: another run with this id is live on ROS domain {domain} "
+                    f"(nodes {', '.join(live[:4])}); choose another id or leave --run-id out for a fresh one")
+            time.sleep(0.1)
 
     def _cpu_times(self) -> dict[str, float | None]:
         """CPU seconds (user + system) each node has used so far (psutil; None if gone)."""
@@ -511,6 +555,7 @@ class Launcher:
         out: dict[str, Any] = {
             "outcome": outcome,
             "finished": finished,
+            "run_id": self.run_id,
             "clock": self.req.clock,
             "rtf_requested": self.req.rtf if self.req.clock == "realtime" else None,
             "setting": self.setting.name,
@@ -540,18 +585,33 @@ class Launcher:
             "policy_events": [{"step": int(e.step), "path": e.path, "policy_sha256": e.policy_sha256,
                                "accepted": bool(e.accepted), "reason": e.reason} for e in self.events],
             "record": str(self.record_path) if self.record_path else None,
+            "record_complete": None if self.recording is None else self.recording["complete"],
+            "record_received": None if self.recording is None else self.recording["received"],
+            "record_lost": None if self.recording is None else self.recording["lost"],
+            "record_problem": None if self.recording is None else self.recording["problem"],
+            "max_misses": self.max_misses,
             "exit_status": status,
             "cpu_s": getattr(self, "_cpu", {}),
             "failed_nodes": failed,
             "forced_stop": {c.node_name: c.forced for c in self.children.values() if c.forced},
             "shm_segments_removed": len(shm_removed),
+            "shm_segments_removed_at_start": len(getattr(self, "shm_removed_at_start", [])),
             "domain_id": self.req.domain_id,
             "log_dir": str(run_dir),
         }
+        problems = []
+        if s is not None and int(s.infeasible_steps) > 0:
+            problems.append(f"{int(s.infeasible_steps)} infeasible steps")  # the demand was not met
+        if s is not None and int(s.deadline_misses) > self.max_misses:
+            problems.append(f"{int(s.deadline_misses)} deadline misses (more than --max-misses {self.max_misses}; "
+                            f"achieved rtf {float(s.rtf):.1f})")
+        if self.recording is not None and not self.recording["complete"]:
+            problems.append(f"incomplete recording: {self.recording['problem']}")
+        out["problems"] = problems
         if outcome.startswith("interrupted"):
             code = EXIT_INTERRUPTED
-        elif not finished or failed or (s is not None and int(s.infeasible_steps) > 0):
-            code = EXIT_FAILED  # an infeasible step did not meet the cycle's demand: not a valid run
+        elif not finished or failed or problems:
+            code = EXIT_FAILED
         else:
             code = EXIT_OK
         out["exit_code"] = code
@@ -599,12 +659,15 @@ def format_summary(s: dict[str, Any]) -> str:
                                                               "  INFEASIBLE: the demand was not met")),
         ("policy swaps", f(s["policy_swaps"], "d")),
         ("policy", f"{s['policy']} (sha256 {s['policy_sha256'][:12]})"),
-        ("record", s["record"] or "off"),
+        ("record", (s["record"] or "off") + ("" if s.get("record_complete") in (None, True) else
+                                             f"  INCOMPLETE: {s['record_problem']}")),
         ("nodes", ", ".join(f"{k} {_describe(v)}" for k, v in s["exit_status"].items())),
     ]
     for e in s["policy_events"]:
         rows.append(("policy event", f"step {e['step']}: {'accepted' if e['accepted'] else 'refused'} "
                                      f"{e['path']}" + ("" if e["accepted"] else f" ({e['reason']})")))
+    for p in s.get("problems", []):
+        rows.append(("FAILED", p))
     if s["failed_nodes"]:
         rows.append(("FAILED", ", ".join(s["failed_nodes"]) + (f"; logs in {s['log_dir']}" if s["log_dir"] else "")))
     w = max(len(r[0]) for r in rows)

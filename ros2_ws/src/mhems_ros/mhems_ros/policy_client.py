@@ -19,11 +19,13 @@ class LoadResult:
 
 
 def request_policy_load(path: str | os.PathLike, *, domain_id: int | None = None,
-                        timeout_s: float = 10.0) -> LoadResult:
+                        timeout_s: float = 10.0, run_id: str | None = None) -> LoadResult:
     """Ask the EMS of a running emulation to validate and swap in the policy ``path``.
 
     The path is made absolute here (the EMS may run in another directory). The EMS
     validates the file; a refusal comes back as ``success=False`` with the reason.
+    ``run_id``: the emulation's (``/mhems/<run_id>/ems/load_policy``); None: the only
+    load_policy service in the domain (several: an error naming their run ids).
 
     Raises
     ------
@@ -31,10 +33,12 @@ def request_policy_load(path: str | os.PathLike, *, domain_id: int | None = None
         If no EMS service answers within ``timeout_s``.
     """
     from mhems_interfaces.srv import LoadPolicy
+    from mhems_ros.run_id import LOAD_POLICY_SERVICE_RE, run_name
     from mhems_ros.topics import SERVICE_LOAD_POLICY
 
     abs_path = str(Path(path).expanduser().resolve())
-    r = call_service(LoadPolicy, SERVICE_LOAD_POLICY, LoadPolicy.Request(path=abs_path),
+    name = run_name(SERVICE_LOAD_POLICY, run_id) if run_id else LOAD_POLICY_SERVICE_RE
+    r = call_service(LoadPolicy, name, LoadPolicy.Request(path=abs_path),
                      node_name="mhems_policy_client", server="running emulation",
                      domain_id=domain_id, timeout_s=timeout_s)
     return LoadResult(bool(r.success), str(r.message), str(r.policy_sha256), int(r.effective_step), abs_path)

@@ -51,6 +51,7 @@ from rclpy.qos import (
 )
 
 from mhems.bag.errors import BagError
+from mhems_ros.recording import RECORDING_METADATA_NAME, GapCounter
 from mhems_ros.topics import NODE_RECORDER, PolledGroup, die_with_parent
 from mhems.bag.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
@@ -64,9 +65,11 @@ from mhems.bag.writer import (
 
 NODE_NAME = NODE_RECORDER  # "mhems_recorder"
 COMPRESSIONS = ("zstd", "lz4", "none")
-# history depth of the recording subscriptions: deep enough that a burst is queued, not
-# overwritten, while the writer catches up
-SUBSCRIPTION_DEPTH = 1000
+# The recording subscriptions are KEEP_ALL: a reader never overwrites a sample it has not
+# taken (a KEEP_LAST 1000 reader lost samples while the recorder was starved of CPU); when
+# its history is full it stops acknowledging and the reliable writers (KEEP_ALL, see
+# mhems_ros.recording) keep them and send them again.
+SUBSCRIPTION_DEPTH = 1000  # nominal only (KEEP_ALL ignores it); kept in the QoS dicts
 # never start with less free space than this (or than 4 chunks)
 MIN_FREE_BYTES = 16 * 1024 * 1024
 IGNORED_TOPICS = ("/rosout", "/parameter_events")
@@ -109,7 +112,7 @@ def adapted_qos(offered: list[QoSProfile]) -> QoSProfile:
     reliable = bool(offered) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
     transient = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
+        history=HistoryPolicy.KEEP_ALL,
         depth=SUBSCRIPTION_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE,
@@ -157,6 +160,12 @@ class RecorderNode(Node):
         self.output = p["output"]
         self.topics: list[str] = p["topics"]
         self.record_all = "*" in self.topics
+        # The launcher puts a run under its own namespace with remapping rules
+        # (mhems_ros.run_id): the topics are given by their canonical names, subscribed to
+        # under the run's names, and stored under the canonical ones, which the bag tools
+        # and --replay read.
+        self._canonical = {} if self.record_all else {self.resolve_topic_name(t): t for t in self.topics}
+        self.gaps = GapCounter()
         check_output(self.output, p["chunk_size_bytes"])
         if self.output.exists():
             self.get_logger().warning(f"overwriting {self.output}")
@@ -178,6 +187,7 @@ class RecorderNode(Node):
                     "start_time_ns": str(time.time_ns()),
                     "host": socket.gethostname(),
                     "ros_domain_id": os.environ.get("ROS_DOMAIN_ID", "0"),
+                    "ros_topics": json.dumps({c: a for a, c in self._canonical.items() if a != c}),
                 },
             )
         except BagError as exc:
@@ -284,7 +294,7 @@ class RecorderNode(Node):
             return False
         if self.record_all:
             return topic not in IGNORED_TOPICS
-        return topic in self.topics
+        return topic in self._canonical
 
     def discover(self) -> None:
         """Subscribe to wanted topics that have publishers now."""
@@ -307,7 +317,7 @@ class RecorderNode(Node):
             hashes = {str(i.topic_type_hash) for i in infos} - {"INVALID"}
             try:
                 channel = self.writer.add_topic(
-                    topic,
+                    self._canonical.get(topic, topic),
                     type_name,
                     qos_profiles=[qos_to_dict(i.qos_profile) for i in infos],
                     type_hash=hashes.pop() if len(hashes) == 1 else "",
@@ -321,7 +331,7 @@ class RecorderNode(Node):
                 callback_group=self._group, raw=True,
             )
             self._recording[topic] = sub
-            self._polled.append((sub, channel))
+            self._polled.append((sub, channel, self._canonical.get(topic, topic)))
             self._waitset = None  # rebuilt with the new subscription
             self.get_logger().info(f"recording {topic} [{type_name}]")
 
@@ -341,12 +351,13 @@ class RecorderNode(Node):
                 self._waitset = _rclpy.WaitSet(len(self._polled), 0, 0, 0, 0, 0, self.context.handle)
         ws = self._waitset
         ws.clear_entities()
-        for sub, _channel in self._polled:
+        for sub, _channel, _name in self._polled:
             ws.add_subscription(sub.handle)
         ws.wait(max(0, int(timeout_s * 1e9)))
         write = self.writer.write
+        count = self.gaps.add
         n = 0
-        for i, (sub, channel) in enumerate(self._polled):
+        for i, (sub, channel, name) in enumerate(self._polled):
             if not ws.is_ready("subscription", i):
                 continue
             handle, msg_type = sub.handle, sub.msg_type
@@ -356,6 +367,7 @@ class RecorderNode(Node):
                     break
                 data, info = taken
                 write(channel, data, info["received_timestamp"], info["source_timestamp"])
+                count(name, info.get("publication_sequence_number"))
                 n += 1
         if n:
             self._pending = True
@@ -376,11 +388,17 @@ class RecorderNode(Node):
     def close(self) -> None:
         """Write the last chunk, the indexes and the summary (idempotent)."""
         if getattr(self, "writer", None) is not None and not self.writer.closed:
+            gaps = getattr(self, "gaps", None)
+            if gaps is not None:
+                self.writer.add_metadata(RECORDING_METADATA_NAME, gaps.metadata())
             self.writer.close()
             counts = self.writer.topic_counts()
             summary = ", ".join(f"{t}: {n}" for t, n in counts.items()) or "no topics"
+            lost = {t: n for t, n in (gaps.lost if gaps else {}).items() if n}
             print(
-                f"[{NODE_NAME}] closed {self.output}: {self.writer.message_count} messages ({summary})",
+                f"[{NODE_NAME}] closed {self.output}: {self.writer.message_count} messages ({summary}); "
+                + (f"LOST {sum(lost.values())} ({', '.join(f'{t}: {n}' for t, n in lost.items())})"
+                   if lost else "nothing lost"),
                 file=sys.stderr,
             )
 
