@@ -11,6 +11,13 @@ realtime:
   # plant: a command must arrive within this fraction of the step period after the state
   # it answers was published (1.0 = by the next tick, when the plant takes the step).
   deadline_fraction: 1.0
+  # launcher: a run with more deadline misses than this exits 1 (mhems emulate --max-misses N
+  # overrides). 0: any miss fails the run, which reports the achieved rtf and the misses.
+  max_deadline_misses: 0
+  # launcher: SCHED_FIFO priority of the plant and EMS processes in real time (every thread,
+  # DDS's included), so that the loop is not queued behind other work on a loaded machine;
+  # 0 = normal scheduling. Refused by the OS (no CAP_SYS_NICE): a warning, normal scheduling.
+  sched_priority: 10
 fallback:
   # command the plant applies when the EMS misses a deadline or times out:
   #   hold-last  the last applied command if `step` finds it feasible for the current

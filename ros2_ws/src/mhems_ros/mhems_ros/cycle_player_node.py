@@ -39,6 +39,7 @@ from mhems.cycles import Cycle, load_cycle
 from mhems.errors import MhemsError
 from mhems_interfaces.msg import DriveReference
 from mhems_ros import topics as T
+from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,10 @@ class CyclePlayerNode(Node):
         self.lookahead = int(g("lookahead_steps").value)
         self.wait_for_nodes = T.node_list(g("wait_for_nodes").value)
         self.exit_when_done = bool(g("exit_when_done").value)
-        self._pub = self.create_publisher(DriveReference, T.TOPIC_REFERENCE, T.reference_qos(cfg))
+        # the whole cycle stays in the writer (transient local): no reference is overwritten
+        # before every reader, the recorder included, has it (mhems_ros.recording)
+        self._pub = self.create_publisher(DriveReference, T.TOPIC_REFERENCE,
+                                          T.reference_qos(cfg, depth=self.series.n_steps))
         self._sub_clock = T.polled_subscription(
             self, Clock, T.TOPIC_CLOCK, QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
             T.PolledGroup())
@@ -244,6 +248,7 @@ def main(args: list[str] | None = None) -> int:
             try:
                 code = node.run()
             finally:
+                flush(node, FLUSH_TIMEOUT_S)  # the recorder must have everything before we leave DDS
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

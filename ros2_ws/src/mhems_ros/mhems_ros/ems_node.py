@@ -55,6 +55,8 @@ from rclpy.serialization import deserialize_message
 from mhems_interfaces.msg import DriveReference, EmsCommand, PlantState, PolicyEvent
 from mhems_interfaces.srv import LoadPolicy
 from mhems_ros import topics as T
+from mhems_ros.sched import apply_from_env as apply_sched_from_env
+from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
 
 
 class EmsNode(Node):
@@ -303,7 +305,8 @@ class EmsNode(Node):
             if time.monotonic() - t0 > 10.0:
                 t0 = time.monotonic()
                 log.info(f"waiting for a plant on {T.TOPIC_STATE}")
-        self._pub_cmd = self.create_publisher(EmsCommand, T.TOPIC_COMMAND, T.command_qos(self.cfg))
+        # KEEP_ALL: no command is overwritten before the recorder has it (mhems_ros.recording)
+        self._pub_cmd = self.create_publisher(EmsCommand, T.TOPIC_COMMAND, keep_all(T.command_qos(self.cfg)))
         if not T.wait_until(lambda: self._pub_cmd.get_subscription_count() >= 1, timeout, context=self.context):
             log.fatal(f"the plant never subscribed to {T.TOPIC_COMMAND}")
             return False
@@ -398,7 +401,8 @@ class EmsNode(Node):
             cmd.sigma = sigma
             cmd.policy_sha256 = self.policy.sha256
             cmd.compute_time_ms = compute_ms
-            pub.publish(cmd)
+            if not publish_or_wait(pub, cmd, 2.0):  # a full history: the recorder is far behind
+                self.get_logger().error(f"step {k}: command dropped: writer history full", throttle_duration_sec=2.0)
             self.commands += 1
 
 
@@ -425,9 +429,12 @@ def _file_sha(path: str) -> str:
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``mhems_ems`` / ``python -m mhems_ros.ems_node``."""
     T.die_with_parent()
+    sched = apply_sched_from_env()  # before rclpy.init: the DDS threads inherit it
     code = 0
     try:
         with T.ros_init(args=args):
+            if sched:
+                rclpy.logging.get_logger(T.NODE_EMS).info(f"scheduling: {sched}")
             try:
                 node = EmsNode()
             except (MhemsError, ParameterException) as exc:
@@ -436,6 +443,7 @@ def main(args: list[str] | None = None) -> int:
             try:
                 code = node.run()
             finally:
+                flush(node, FLUSH_TIMEOUT_S)  # the recorder must have everything before we leave DDS
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

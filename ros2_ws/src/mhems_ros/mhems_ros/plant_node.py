@@ -51,6 +51,8 @@ from mhems.params import PlantParams, load_plant_params
 from mhems.settings import get_setting
 from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent
 from mhems_ros import topics as T
+from mhems_ros.sched import apply_from_env as apply_sched_from_env
+from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
 
 #: Model signals published under the same name in PlantState (fuel_g -> fuel_step_g;
 #: penalty_g is a DP cost, not a physical flow, and is not published).
@@ -160,11 +162,15 @@ class PlantNode(Node):
         self.clock_mode = g("clock_mode").value
         self.wait_for_nodes = T.node_list(g("wait_for_nodes").value)
         self.start_timeout_s = float(g("start_timeout_s").value)
+        # lockstep waits for a lagging recorder (flow control), real time never does
+        self._publish_wait_s = self.start_timeout_s if self.clock_mode == "lockstep" else 0.0
         self._read_runtime_params()
 
-        self._pub_state = self.create_publisher(PlantState, T.TOPIC_STATE, T.state_qos(cfg))
-        self._pub_clock = self.create_publisher(Clock, T.TOPIC_CLOCK, T.clock_qos())
-        self._pub_stats = self.create_publisher(EmulationStats, T.TOPIC_STATS, T.latched_qos(1))
+        # KEEP_ALL: no sample is overwritten before the recorder has it (mhems_ros.recording);
+        # the statistics, latched, keep their last qos.event_depth for late joiners
+        self._pub_state = self.create_publisher(PlantState, T.TOPIC_STATE, keep_all(T.state_qos(cfg)))
+        self._pub_clock = self.create_publisher(Clock, T.TOPIC_CLOCK, keep_all(T.clock_qos()))
+        self._pub_stats = self.create_publisher(EmulationStats, T.TOPIC_STATS, T.latched_qos(cfg.qos_event_depth))
         group = T.PolledGroup()
         self._sub_cmd = T.polled_subscription(
             self, EmsCommand, T.TOPIC_COMMAND, T.command_qos(cfg), group,
@@ -201,6 +207,7 @@ class PlantNode(Node):
         self.stale_commands = 0
         self.reference_stalls = 0
         self.overruns = 0
+        self.publish_failures = 0  # real time: samples that found the writer history full
         self._t_start = 0.0
         self._t0_sim = 0.0
         self._t_end: float | None = None
@@ -320,10 +327,19 @@ class PlantNode(Node):
                 else:
                     setattr(data, name, v)
         self._pub_time[k] = time.perf_counter()
-        self._pub_state.publish(data)
+        self._publish(self._pub_state, data)
         if k % self.clock_every == 0 or k >= self.n_steps:
             T.stamp(self._clock_msg.clock, t)
-            self._pub_clock.publish(self._clock_msg)
+            self._publish(self._pub_clock, self._clock_msg)
+
+    def _publish(self, pub: Any, msg: Any) -> None:
+        """Publish; a full writer history (the recorder 5000 samples behind) stalls a lockstep
+        loop until it has caught up (flow control) and is counted in real time."""
+        if not publish_or_wait(pub, msg, self._publish_wait_s):
+            self.publish_failures += 1
+            self.get_logger().error(f"step {self.k}: {pub.topic_name}: writer history full (a reader, the "
+                                    f"recorder, is far behind): sample dropped ({self.publish_failures} so far)",
+                                    throttle_duration_sec=2.0)
 
     def _stats(self, finished: bool) -> EmulationStats:
         s = EmulationStats()
@@ -478,9 +494,9 @@ class PlantNode(Node):
                 f"latency p50/p99/max {final.latency_ms_p50:.3f}/{final.latency_ms_p99:.3f}/"
                 f"{final.latency_ms_max:.3f} ms, deadline misses {final.deadline_misses}, fallback steps "
                 f"{final.fallback_steps}, infeasible steps {final.infeasible_steps}, policy swaps {final.policy_swaps}, stale commands "
-                f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}")
-            self._pub_stats.wait_for_all_acked(Duration(seconds=2.0))
-            self._pub_state.wait_for_all_acked(Duration(seconds=2.0))
+                f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}, "
+                f"publish failures {self.publish_failures}")
+            flush(self, FLUSH_TIMEOUT_S)
             if self.exit_when_done:
                 return 0
             while True:  # stay (answering parameter calls) until SIGINT
@@ -578,9 +594,12 @@ class PlantNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``mhems_plant`` / ``python -m mhems_ros.plant_node``."""
     T.die_with_parent()
+    sched = apply_sched_from_env()  # before rclpy.init: the DDS threads inherit it
     code = 0
     try:
         with T.ros_init(args=args):
+            if sched:
+                rclpy.logging.get_logger(T.NODE_PLANT).info(f"scheduling: {sched}")
             try:
                 node = PlantNode()
             except (MhemsError, ParameterException) as exc:
@@ -589,6 +608,7 @@ def main(args: list[str] | None = None) -> int:
             try:
                 code = node.run()
             finally:
+                flush(node, FLUSH_TIMEOUT_S)  # the recorder must have everything before we leave DDS
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

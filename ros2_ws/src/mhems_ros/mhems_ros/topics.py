@@ -103,6 +103,8 @@ class NodeConfig:
     lockstep_command_timeout_s: float = field_spec(gt=0.0, le=3600.0)
     realtime_rtf: float = field_spec(gt=0.0, le=1e6)
     realtime_deadline_fraction: float = field_spec(gt=0.0, le=1.0)
+    realtime_max_deadline_misses: int = field_spec(ge=0, le=100000000)
+    realtime_sched_priority: int = field_spec(ge=0, le=99)
     fallback_rule: str = field_spec(choices=FALLBACK_RULES)
     start_timeout_s: float = field_spec(gt=0.0, le=3600.0)
     qos_reference_depth: int = field_spec(ge=2, le=100000)
@@ -172,9 +174,10 @@ def load_node_config(path: str | os.PathLike | None = None) -> NodeConfig:
 
 
 # --- QoS ----------------------------------------------------------------------------
-def reference_qos(cfg: NodeConfig) -> QoSProfile:
-    """Reliable, transient local: a late subscriber still gets the references ahead."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.qos_reference_depth,
+def reference_qos(cfg: NodeConfig, depth: int = 0) -> QoSProfile:
+    """Reliable, transient local: a late subscriber still gets the references ahead
+    (``depth``: at least that deep; the player keeps the whole cycle)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(cfg.qos_reference_depth, depth),
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -523,15 +526,30 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 
 
 
 # --- processes ------------------------------------------------------------------------
+def _interrupt(_signum: int, _frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 @contextlib.contextmanager
 def ros_init(args: list[str] | None = None):
     """``with ros_init(args=args):`` -- what ``with rclpy.init(args=args):`` does in newer
-    rclpy (Jazzy's ``rclpy.init`` returns None): init the default context, shut it down after."""
-    rclpy.init(args=args)
+    rclpy (Jazzy's ``rclpy.init`` returns None): init the default context, shut it down after.
+
+    SIGINT and SIGTERM raise KeyboardInterrupt in the main thread instead of going to
+    rclpy's handler, which shuts the context down at once: a node must still be able to
+    flush its writers (``mhems_ros.recording.flush``) before it leaves, or the recorder
+    loses what it had not acknowledged yet.
+    """
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    old = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
         rclpy.try_shutdown()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 PR_SET_PDEATHSIG = 1
