@@ -291,8 +291,11 @@ class Launcher:
         out = {
             "ems": {**common, "policy_path": self.policy_path, "setting": self.setting.name, "lookup": self.req.lookup,
                     "params_file": params_file, "cycle_sha256": self.series.cycle_sha256,
-                    "use_sim_time": True},
-            "player": {**common, "use_sim_time": True,
+                    # no ROS clock in the EMS and the player: rclpy's TimeSource would wake their
+                    # executor thread on every /clock (~0.4 ms of Python holding the GIL the EMS
+                    # loop needs); neither uses the node clock (stamps come from the data)
+                    "use_sim_time": False},
+            "player": {**common, "use_sim_time": False,
                        **({"replay_bag": str(Path(r.replay).resolve())} if r.replay else {"cycle": self.cycle_arg})},
             "plant": {**common, "setting": self.setting.name, "params_file": params_file,
                       "clock_mode": r.clock, "wait_for_nodes": wait,

@@ -276,17 +276,29 @@ class PlantNode(Node):
     def _drain(self, ready: list[bool]) -> None:
         now = time.perf_counter()
         if ready[0]:
-            for c in self._poller.take_all(self._sub_cmd):
+            sub = self._sub_cmd
+            take = sub.handle.take_message
+            wall_ns = time.time_ns()
+            while True:
+                taken = take(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                c, info = taken
+                # Arrival = when DDS received the command (its reader thread stamps it), not when
+                # this loop took it: a plant thread held up by the machine must not turn a command
+                # that came in time into a deadline miss. Same clock as perf_counter via the lag.
+                rx = info.get("received_timestamp", 0)
+                arrival = now - min(max(wall_ns - rx, 0), 10**9) * 1e-9 if rx > 0 else now
                 k = int(c.step)
                 if k < self.k or k in self._cmds:
                     self.stale_commands += 1
                     if k in self._pub_time and k not in self._cmds:
-                        self._latency_ms.append((now - self._pub_time[k]) * 1e3)
+                        self._latency_ms.append((arrival - self._pub_time[k]) * 1e3)
                     continue
-                self._cmds[k] = (int(c.mode), float(c.sigma), now)
+                self._cmds[k] = (int(c.mode), float(c.sigma), arrival)
                 t_pub = self._pub_time.get(k)
                 if t_pub is not None and k > 0:  # step 0: start handshake, not counted
-                    self._latency_ms.append((now - t_pub) * 1e3)
+                    self._latency_ms.append((arrival - t_pub) * 1e3)
         if ready[1]:
             for m in self._poller.take_all(self._sub_ref):
                 if self._cycle is None:
@@ -564,7 +576,9 @@ class PlantNode(Node):
                 base_t, base_k = self._pub_time[k], k
                 self.get_logger().info(f"rtf now {self.rtf:g} (period {period * 1e3:.3f} ms) from step {k}")
             tick_k = base_t + (k - base_k) * period
-            deadline = tick_k + self.deadline_fraction * period
+            # The EMS gets its fraction of a period from when x(k) went out: a plant that
+            # published late (held up by the machine) does not shorten the EMS's time.
+            deadline = max(tick_k, self._pub_time.get(k, tick_k)) + self.deadline_fraction * period
             tick_next = tick_k + period
             while True:
                 remaining = tick_next - time.perf_counter()
@@ -573,6 +587,11 @@ class PlantNode(Node):
                 self._drain(self._poller.wait(min(remaining, _SLICE_S)))
             # one more non-blocking look, for a command that came with the tick
             self._drain(self._poller.wait(0.0))
+            while k not in self._cmds:  # x(k) went out late: its deadline is after the tick
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                self._drain(self._poller.wait(min(remaining, _SLICE_S)))
             c = self._cmds.get(k)
             cmd = None
             if c is not None and c[2] <= deadline:
