@@ -178,6 +178,17 @@ class EmsNode(Node):
         decide(0, 0.0, int(pol.mode_prev_axis[-1]), float(pol.temp_axis_c[0]))  # compile/load before the loop
         return pol, decide
 
+    def _prepare_swap(self, path: str) -> tuple[Policy, Any]:
+        """What :meth:`_validate` does, for a swap while the loop runs: the file is loaded and
+        checked in a child process and mapped here (``mhems_ros.policy_prep``), since
+        loading it in this process held the GIL the loop needs for up to 0.7 s."""
+        from mhems_ros.policy_prep import PrepareRequest, prepare_decider
+
+        req = PrepareRequest(path=path, cycle_sha256=self.cycle_sha256, cycle_name=self.cycle_name,
+                             params_file=self.get_parameter("params_file").value or None,
+                             powertrain=self.powertrain, setting=self.setting_name, lookup=self.lookup_rule)
+        return prepare_decider(req, self._params, self.get_logger().warning)
+
     def _on_reference(self, msg: DriveReference) -> None:
         if self._reference_seen.is_set():
             return
@@ -240,7 +251,7 @@ class EmsNode(Node):
         try:
             if not path:
                 raise PolicyError("empty path")
-            pol, decide = self._validate(path)
+            pol, decide = self._prepare_swap(path)
         except PolicyError as exc:
             self._refuse(path or req.path, str(exc))
             resp.success = False
@@ -264,7 +275,7 @@ class EmsNode(Node):
                 try:
                     if not path:
                         raise PolicyError("policy_path: empty path")
-                    self._param_policy = (self._validate(path), path)
+                    self._param_policy = (self._prepare_swap(path), path)
                 except PolicyError as exc:
                     self._refuse(path or p.value, str(exc))
                     return T.reject(str(exc))
@@ -330,6 +341,9 @@ class EmsNode(Node):
             if not self._wait_for_start():
                 return T.EXIT_PEERS
             T.freeze_gc()
+            # a policy swap prepares its decision function in another thread: hand the GIL
+            # back to the loop within 0.5 ms of its asking, not Python's default 5 ms
+            sys.setswitchinterval(0.0005)
             return self._loop(spinner)
         finally:
             spinner.stop()
