@@ -65,9 +65,11 @@ def run_emulate(args: list[str], domain_id: int, timeout_s: float = 120.0) -> tu
     return p.returncode, summary, p.stderr + p.stdout
 
 
-def start_emulate(args: list[str], domain_id: int) -> subprocess.Popen:
-    """``mhems emulate ARGS --json`` in the background (its own session)."""
-    return subprocess.Popen(emulate_cmd(*args, "--json", "--domain-id", str(domain_id)), stdout=subprocess.PIPE,
+def start_emulate(args: list[str], domain_id: int, run_id: str | None = None) -> subprocess.Popen:
+    """``mhems emulate ARGS --json`` in the background (its own session); ``run_id``: the run's
+    ``--run-id`` (its topics are then ``/mhems/<run_id>/...``, see :class:`StatsWatcher`)."""
+    extra = ["--run-id", run_id] if run_id else []
+    return subprocess.Popen(emulate_cmd(*args, *extra, "--json", "--domain-id", str(domain_id)), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=child_env(domain_id), cwd=REPO,
                             start_new_session=True)
 
@@ -82,16 +84,18 @@ def finish(proc: subprocess.Popen, timeout_s: float = 120.0) -> tuple[int, dict 
 
 
 class StatsWatcher:
-    """The test's own subscription to ``/mhems/stats`` (latched) on a test context."""
+    """The test's own subscription to the run's ``/mhems/<run_id>/stats`` (latched) on a test
+    context (``run_id`` None: ``/mhems/stats``, nodes started without the launcher)."""
 
-    def __init__(self, node: Any) -> None:
+    def __init__(self, node: Any, run_id: str | None = None) -> None:
         from rclpy.executors import SingleThreadedExecutor
 
         from mhems_interfaces.msg import EmulationStats
         from mhems_ros import topics as T
+        from mhems_ros.run_id import run_name
 
         self.last: Any = None
-        node.create_subscription(EmulationStats, T.TOPIC_STATS, self._on, T.latched_qos(1))
+        node.create_subscription(EmulationStats, run_name(T.TOPIC_STATS, run_id), self._on, T.latched_qos(1))
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
 

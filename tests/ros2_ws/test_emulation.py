@@ -242,12 +242,13 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
 
     old, new = load_policy(work["hc_theta"]), load_policy(work["hc_notheta"])
     bag = tmp_path / "swap.mcap"
+    rid = "swaptest"  # the run's nodes are /mhems/swaptest/mhems_ems, ...
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--record", str(bag),
-                          "--set", "ems.delay_ms=60"], ros_domain_id)
+                          "--set", "ems.delay_ms=60"], ros_domain_id, run_id=rid)
     try:
         node = ros_node("swap_test")
-        watch = StatsWatcher(node)
+        watch = StatsWatcher(node, rid)
         watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
         # 1. corrupt file through the service: refused, with the reason
         r = request_policy_load(work["corrupt"], domain_id=ros_domain_id, timeout_s=30.0)
@@ -260,7 +261,7 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
         assert "takes effect at step" in p.stdout
         eff = int(p.stdout.rsplit("step", 1)[1].strip())
         # 3. a policy of another cycle through the parameter: rejected with the reason
-        client = AsyncParameterClient(node, "/mhems_ems")
+        client = AsyncParameterClient(node, f"/mhems/{rid}/mhems_ems")
         assert client.wait_for_services(timeout_sec=30.0)
         fut = client.set_parameters([Parameter("policy_path", value=str(work["other_cycle"]))])
         watch.executor.spin_until_future_complete(fut, timeout_sec=30.0)
@@ -272,7 +273,7 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
         fut = client.set_parameters([Parameter("delay_ms", value=0.0)])  # finish quickly
         watch.executor.spin_until_future_complete(fut, timeout_sec=30.0)
         assert fut.result().results[0].successful
-        plant = AsyncParameterClient(node, "/mhems_plant")
+        plant = AsyncParameterClient(node, f"/mhems/{rid}/mhems_plant")
         assert plant.wait_for_services(timeout_sec=30.0)
         fut = plant.set_parameters([Parameter("fallback", value="coin-toss")])
         watch.executor.spin_until_future_complete(fut, timeout_sec=30.0)
@@ -338,8 +339,8 @@ def simulate_with(cycle: Path, plant, controller):
 # --- real time ----------------------------------------------------------------------------------
 def test_realtime_at_high_rtf_reports_statistics(work, ros_domain_id):
     code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
-                                str(work["hc_theta"]), "--clock", "realtime", "--rtf", "50", "--no-record"],
-                               ros_domain_id)
+                                str(work["hc_theta"]), "--clock", "realtime", "--rtf", "50", "--no-record",
+                                "--max-misses", "199"], ros_domain_id)
     assert code == 0, log
     assert s["finished"] and s["steps"] == 200
     assert 25.0 < s["rtf"] <= 51.0, s["rtf"]  # paced by the wall clock, not as fast as possible
@@ -350,28 +351,34 @@ def test_realtime_at_high_rtf_reports_statistics(work, ros_domain_id):
 
 
 def test_realtime_slow_ems_misses_deadlines_without_hanging(work, ros_domain_id):
+    """A 45 ms EMS at a 20 ms period: the run finishes on the fallback, reports the misses and
+    the achieved rtf, and fails (exit 1) because the misses exceed --max-misses (default 0)."""
     t0 = time.monotonic()
-    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
-                                str(work["hc_theta"]), "--clock", "realtime", "--rtf", "50", "--no-record",
-                                "--set", "ems.delay_ms=45"], ros_domain_id)
-    assert code == 0, log
-    assert s["finished"] and s["steps"] == 200
+    args = ["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy", str(work["hc_theta"]),
+            "--clock", "realtime", "--rtf", "50", "--no-record", "--set", "ems.delay_ms=45"]
+    code, s, log = run_emulate(args, ros_domain_id)
+    assert code == 1, log
+    assert s["finished"] and s["steps"] == 200 and s["max_misses"] == 0
     assert s["deadline_misses"] > 100 and s["fallback_steps"] == s["deadline_misses"]
+    assert any("deadline misses (more than --max-misses 0; achieved rtf" in p for p in s["problems"]), s["problems"]
+    assert s["rtf"] > 0 and not s["failed_nodes"]
     assert time.monotonic() - t0 < 60
     assert s["fuel_g"] != s["offline_fuel_g"]
+    code, s, log = run_emulate([*args, "--max-misses", "200"], ros_domain_id)  # a bound it stays within
+    assert code == 0 and s["deadline_misses"] <= 200 and s["problems"] == [], log
 
 
 # --- failures -----------------------------------------------------------------------------------
 def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
-                          str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=15"],
-                         ros_domain_id)
+                          str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=15",
+                          "--max-misses", "200"], ros_domain_id, run_id="killtest")
     from mhems_ros.launcher import _shm_names, stale_shm
 
     kids = []
     shm_before = _shm_names()
     try:
-        watch = StatsWatcher(ros_node("kill_test"))
+        watch = StatsWatcher(ros_node("kill_test"), "killtest")
         ems = _wait_for_child(proc, "mhems_ros.ems_node")
         watch.wait_for(lambda m: m.steps >= 10, 90.0, proc)
         kids = _children(proc)
@@ -445,9 +452,9 @@ def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domai
 def test_sigkill_of_the_launcher_leaves_no_node_running(work, ros_domain_id, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=20"],
-                         ros_domain_id)
+                         ros_domain_id, run_id="sigkilltest")
     try:
-        watch = StatsWatcher(ros_node("sigkill_test"))
+        watch = StatsWatcher(ros_node("sigkill_test"), "sigkilltest")
         watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
         kids = _children(proc)
         assert len(kids) >= 3
@@ -460,10 +467,10 @@ def test_sigkill_of_the_launcher_leaves_no_node_running(work, ros_domain_id, ros
 def test_sigint_to_the_launcher_stops_everything(work, ros_domain_id, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--set", "ems.delay_ms=20",
-                          "--record", str(work["dir"] / "interrupted.mcap")], ros_domain_id)
+                          "--record", str(work["dir"] / "interrupted.mcap")], ros_domain_id, run_id="siginttest")
     kids = []
     try:
-        watch = StatsWatcher(ros_node("sigint_test"))
+        watch = StatsWatcher(ros_node("sigint_test"), "siginttest")
         watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
         kids = _children(proc)
         assert len(kids) >= 4
