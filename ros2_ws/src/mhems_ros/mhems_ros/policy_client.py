@@ -33,15 +33,36 @@ def request_policy_load(path: str | os.PathLike, *, domain_id: int | None = None
         If no EMS service answers within ``timeout_s``.
     """
     from mhems_interfaces.srv import LoadPolicy
-    from mhems_ros.run_id import LOAD_POLICY_SERVICE_RE, run_name
+    from mhems_ros.run_id import run_name
     from mhems_ros.topics import SERVICE_LOAD_POLICY
 
     abs_path = str(Path(path).expanduser().resolve())
-    name = run_name(SERVICE_LOAD_POLICY, run_id) if run_id else LOAD_POLICY_SERVICE_RE
+    name = run_name(SERVICE_LOAD_POLICY, run_id) if run_id else running_ems_services
     r = call_service(LoadPolicy, name, LoadPolicy.Request(path=abs_path),
                      node_name="mhems_policy_client", server="running emulation",
                      domain_id=domain_id, timeout_s=timeout_s)
     return LoadResult(bool(r.success), str(r.message), str(r.policy_sha256), int(r.effective_step), abs_path)
 
 
-__all__ = ["LoadResult", "ServiceClientError", "request_policy_load"]
+def running_ems_services(node) -> set[str]:
+    """The load_policy services of the EMSs ``node`` sees: by service name, and by EMS node
+    (``mhems_ems`` in ``/mhems/<run_id>``, or in ``/`` when started by hand), since node names
+    are discovered well before a loaded machine has announced every service endpoint."""
+    from mhems_ros.run_id import LOAD_POLICY_SERVICE_RE, run_name
+    from mhems_ros.topics import NODE_EMS, SERVICE_LOAD_POLICY
+
+    found = {n for n, _types in node.get_service_names_and_types() if LOAD_POLICY_SERVICE_RE.match(n)}
+    for name, ns in node.get_node_names_and_namespaces():
+        if name != NODE_EMS:
+            continue
+        if ns == "/":
+            found.add(SERVICE_LOAD_POLICY)
+        elif ns.startswith("/mhems/") and ns.count("/") == 2:
+            try:
+                found.add(run_name(SERVICE_LOAD_POLICY, ns.split("/")[2]))
+            except ValueError:
+                continue
+    return found
+
+
+__all__ = ["LoadResult", "ServiceClientError", "request_policy_load", "running_ems_services"]

@@ -4,9 +4,8 @@
 from __future__ import annotations
 
 import os
-import re
 import time
-from typing import Any
+from typing import Any, Callable
 
 from mhems.errors import MhemsError
 
@@ -15,12 +14,13 @@ class ServiceClientError(MhemsError):
     """No server answered (service not found, timeout)."""
 
 
-def call_service(srv_type: Any, name: str | re.Pattern, request: Any, *, node_name: str, server: str,
-                 domain_id: int | None = None, timeout_s: float = 10.0) -> Any:
+def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: Any, *, node_name: str,
+                 server: str, domain_id: int | None = None, timeout_s: float = 10.0) -> Any:
     """Call service ``name`` once and return its response.
 
-    ``name`` may be a compiled pattern: the one service in the domain whose name matches
-    it (e.g. the load_policy service of whichever run is there); several are an error.
+    ``name`` may be a function of the client node that returns the names of the candidate
+    services it sees (e.g. the load_policy service of whichever run is there): the one
+    candidate is called; several are an error.
 
     ``server`` names what should be answering, for the error message (e.g. "running
     emulation"). ``domain_id`` defaults to ``ROS_DOMAIN_ID`` (0 if unset).
@@ -41,7 +41,7 @@ def call_service(srv_type: Any, name: str | re.Pattern, request: Any, *, node_na
     rclpy.init(context=ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = rclpy.create_node(node_name, context=ctx, start_parameter_services=False)
-        if isinstance(name, re.Pattern):
+        if callable(name):
             name = _find_service(node, name, server, domain_id, timeout_s)
         client = node.create_client(srv_type, name)
         executor = SingleThreadedExecutor(context=ctx)
@@ -63,21 +63,25 @@ def call_service(srv_type: Any, name: str | re.Pattern, request: Any, *, node_na
         rclpy.try_shutdown(context=ctx)
 
 
-def _find_service(node: Any, pattern: re.Pattern, server: str, domain_id: int, timeout_s: float) -> str:
-    """The one service name matching ``pattern`` (waiting up to ``timeout_s`` for one)."""
-    deadline = time.monotonic() + timeout_s
+#: a single match is trusted only after this long: discovery of the other participants of the
+#: domain takes about a second here, and a second server seen late must not be missed
+DISCOVERY_SETTLE_S = 1.5
+
+
+def _find_service(node: Any, candidates: Callable[[Any], set[str]], server: str, domain_id: int,
+                  timeout_s: float) -> str:
+    """The one candidate service (waiting up to ``timeout_s`` for one)."""
+    t0 = time.monotonic()
+    deadline = t0 + timeout_s
     while True:
-        found = sorted(n for n, _types in node.get_service_names_and_types() if pattern.match(n))
-        if len(found) == 1:
-            return found[0]
+        found = sorted(candidates(node))
         if len(found) > 1:
-            time.sleep(0.3)  # let discovery settle, then say which ones
-            found = sorted(n for n, _types in node.get_service_names_and_types() if pattern.match(n))
             raise ServiceClientError(f"several {server}s on ROS domain {domain_id} ({', '.join(found)}): "
                                      f"name one (--run-id)")
+        if len(found) == 1 and time.monotonic() - t0 >= min(DISCOVERY_SETTLE_S, timeout_s):
+            return found[0]
         if time.monotonic() >= deadline:
-            raise ServiceClientError(f"no {server} on ROS domain {domain_id}: no service matching "
-                                     f"{pattern.pattern} after {timeout_s:g} s")
+            raise ServiceClientError(f"no {server} on ROS domain {domain_id} after {timeout_s:g} s")
         time.sleep(0.05)
 
 
