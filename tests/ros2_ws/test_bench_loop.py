@@ -2,7 +2,8 @@
 
 * lockstep: real-time factor (cycle s per wall s of the stepping loop), loop time, command
   latency; goal >= 1000x (1180 s of cycle in < 1.2 s of loop time);
-* real time at rtf 100: deadline misses (goal 0) and the command latency p50/p99.
+* real time at rtf 100, 200, 500: deadline misses (goal 0 up to 200), achieved rtf, fuel
+  against offline, exit code, and the command latency p50/p99.
 
 Prints the figures (``make bench`` runs pytest with ``-s``) with the CPU seconds each node
 used and the machine's load average, which these figures depend on.
@@ -58,11 +59,16 @@ def test_bench_lockstep_nedc_recorded(nedc_policy, ros_domain_id, tmp_path):
     print(f"\n== lockstep NEDC with the recorder (4 processes; load {os.getloadavg()[0]:.2f}):\n   " + _line(s))
 
 
-def test_bench_realtime_rtf100_nedc(nedc_policy, ros_domain_id):
+@pytest.mark.parametrize("rtf", [100, 200, 500])
+def test_bench_realtime_nedc(nedc_policy, ros_domain_id, rtf):
+    """Real time at rtf 100 / 200 / 500 with the default miss bound (0): misses, achieved rtf,
+    fuel against the offline simulation and the exit code (1 when there was a miss)."""
     code, s, log = run_emulate(["--cycle", "nedc", "--setting", "hybrid-cold", "--policy", str(nedc_policy),
-                                "--clock", "realtime", "--rtf", "100", "--no-record"], ros_domain_id,
+                                "--clock", "realtime", "--rtf", str(rtf), "--no-record"], ros_domain_id,
                                timeout_s=300)
-    assert code == 0, log
-    assert s["steps"] == 1180
-    print(f"\n== real time rtf 100, NEDC (period 10 ms; load {os.getloadavg()[0]:.2f}):\n   " + _line(s)
-          + f"\n   deadline misses {s['deadline_misses']} of 1180 (goal 0), fallback steps {s['fallback_steps']}")
+    assert s is not None and s["steps"] == 1180, log
+    assert code == (0 if s["deadline_misses"] == 0 else 1), log  # the bound: realtime.max_deadline_misses = 0
+    fuel = 100 * (s["fuel_g"] - s["offline_fuel_g"]) / s["offline_fuel_g"]
+    print(f"\n== real time rtf {rtf}, NEDC (period {1000 / rtf:g} ms; load {os.getloadavg()[0]:.2f}):\n   "
+          + _line(s) + f"\n   misses {s['deadline_misses']} of 1180 (goal 0), achieved rtf {s['rtf']:.1f}, "
+          f"fuel {fuel:+.3f} % vs offline, exit {code}")
