@@ -72,3 +72,22 @@ def test_bench_realtime_nedc(nedc_policy, ros_domain_id, rtf):
     print(f"\n== real time rtf {rtf}, NEDC (period {1000 / rtf:g} ms; load {os.getloadavg()[0]:.2f}):\n   "
           + _line(s) + f"\n   misses {s['deadline_misses']} of 1180 (goal 0), achieved rtf {s['rtf']:.1f}, "
           f"fuel {fuel:+.3f} % vs offline, exit {code}")
+
+
+def test_bench_platform_jitter():
+    """What the machine itself allows: a SCHED_FIFO thread sleeping 1 ms for 6 s, the overshoot.
+    On this 2-core VM (loaded by other jobs, 1-3 % steal) it reached 23-28 ms a few times per
+    6 s: a real-time period shorter than that cannot be met every time, whatever the loop does."""
+    import subprocess
+    import sys
+
+    code = ("import os, time\n"
+            "try:\n    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\nexcept OSError:\n    pass\n"
+            "w = []\nt_end = time.perf_counter() + 6\n"
+            "while time.perf_counter() < t_end:\n"
+            "    t = time.perf_counter(); time.sleep(0.001); w.append(time.perf_counter() - t - 0.001)\n"
+            "w.sort()\n"
+            "print(f'{len(w)} sleeps: overshoot p99 {w[int(len(w) * 0.99)] * 1e3:.3f} ms, max {w[-1] * 1e3:.2f} ms, '\n"
+            "      f'> 2 ms {sum(x > 0.002 for x in w)}, > 5 ms {sum(x > 0.005 for x in w)}')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60).stdout
+    print(f"\n== platform: SCHED_FIFO 1 ms sleeps (load {os.getloadavg()[0]:.2f}): {out.strip()}")

@@ -15,8 +15,10 @@ A mismatch ends the node with exit code 2 and a message naming it.
 
 Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPolicy``) or
 a new value of the ``policy_path`` parameter: the file is validated against the run
-(same cycle and parameter hashes, readable, right format version, same powertrain) in the
-service/parameter thread; a good one replaces the running policy at the next step
+(same cycle and parameter hashes, readable, right format version, same powertrain) and
+prepared in a child process whose decoded arrays are mapped here (``mhems_ros.policy_prep``:
+loading in this process held the GIL the loop needs for up to 0.7 s); the service /
+parameter thread waits for it. A good one replaces the running policy at the next step
 boundary (the ``effective_step`` of the reply), which is logged with the step index and
 published as ``PolicyEvent`` on ``/mhems/policy_events``; a bad one is refused with its
 reason (reply / ``SetParametersResult`` / a refused ``PolicyEvent``) and the old policy

@@ -15,6 +15,12 @@ matched and (when recording) the recorder has subscribed to every topic of the r
 
 A node that exits on its own before the end is reported; the run goes on while the plant
 can still finish the cycle (a dead EMS: the plant falls back), and the launcher exits 1.
+
+Every run has an id and its nodes live under ``/mhems/<run_id>`` (``mhems_ros.run_id``), so
+runs in one ROS domain never mix. A finished run still fails (exit 1, ``problems``) on an
+infeasible step, more deadline misses than ``--max-misses`` (default
+``realtime.max_deadline_misses``), or an incomplete recording (``mhems_ros.recording``).
+Stale Fast DDS segments are removed at start as well as at stop (``mhems_ros.shm``).
 """
 
 from __future__ import annotations
