@@ -15,8 +15,10 @@ A mismatch ends the node with exit code 2 and a message naming it.
 
 Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPolicy``) or
 a new value of the ``policy_path`` parameter: the file is validated against the run
-(same cycle and parameter hashes, readable, right format version, same powertrain) in the
-service/parameter thread; a good one replaces the running policy at the next step
+(same cycle and parameter hashes, readable, right format version, same powertrain) and
+prepared in a child process whose decoded arrays are mapped here (``mhems_ros.policy_prep``:
+loading in this process held the GIL the loop needs for up to 0.7 s); the service /
+parameter thread waits for it. A good one replaces the running policy at the next step
 boundary (the ``effective_step`` of the reply), which is logged with the step index and
 published as ``PolicyEvent`` on ``/mhems/policy_events``; a bad one is refused with its
 reason (reply / ``SetParametersResult`` / a refused ``PolicyEvent``) and the old policy
@@ -55,6 +57,8 @@ from rclpy.serialization import deserialize_message
 from mhems_interfaces.msg import DriveReference, EmsCommand, PlantState, PolicyEvent
 from mhems_interfaces.srv import LoadPolicy
 from mhems_ros import topics as T
+from mhems_ros.sched import apply_from_env as apply_sched_from_env
+from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
 
 
 class EmsNode(Node):
@@ -176,6 +180,17 @@ class EmsNode(Node):
         decide(0, 0.0, int(pol.mode_prev_axis[-1]), float(pol.temp_axis_c[0]))  # compile/load before the loop
         return pol, decide
 
+    def _prepare_swap(self, path: str) -> tuple[Policy, Any]:
+        """What :meth:`_validate` does, for a swap while the loop runs: the file is loaded and
+        checked in a child process and mapped here (``mhems_ros.policy_prep``), since
+        loading it in this process held the GIL the loop needs for up to 0.7 s."""
+        from mhems_ros.policy_prep import PrepareRequest, prepare_decider
+
+        req = PrepareRequest(path=path, cycle_sha256=self.cycle_sha256, cycle_name=self.cycle_name,
+                             params_file=self.get_parameter("params_file").value or None,
+                             powertrain=self.powertrain, setting=self.setting_name, lookup=self.lookup_rule)
+        return prepare_decider(req, self._params, self.get_logger().warning)
+
     def _on_reference(self, msg: DriveReference) -> None:
         if self._reference_seen.is_set():
             return
@@ -196,6 +211,13 @@ class EmsNode(Node):
                            f"the EMS was configured for {self.cycle_name or 'a cycle'} (sha256 "
                            f"{self.cycle_sha256[:12]})")
         self._reference_seen.set()
+        # Checked once: drop the subscription, which would wake this executor for every
+        # reference. Only here, in the executor's own thread: after each wait the executor
+        # reads the handle of every subscription of the node, so a destroy from the loop
+        # thread raced it (InvalidHandle "destruction was requested" killed the EMS at start).
+        sub, self._ref_sub = self._ref_sub, None
+        if sub is not None:
+            self.destroy_subscription(sub)
         if self._poller is not None:
             self._poller.wake()
 
@@ -231,7 +253,7 @@ class EmsNode(Node):
         try:
             if not path:
                 raise PolicyError("empty path")
-            pol, decide = self._validate(path)
+            pol, decide = self._prepare_swap(path)
         except PolicyError as exc:
             self._refuse(path or req.path, str(exc))
             resp.success = False
@@ -255,7 +277,7 @@ class EmsNode(Node):
                 try:
                     if not path:
                         raise PolicyError("policy_path: empty path")
-                    self._param_policy = (self._validate(path), path)
+                    self._param_policy = (self._prepare_swap(path), path)
                 except PolicyError as exc:
                     self._refuse(path or p.value, str(exc))
                     return T.reject(str(exc))
@@ -296,7 +318,8 @@ class EmsNode(Node):
             if time.monotonic() - t0 > 10.0:
                 t0 = time.monotonic()
                 log.info(f"waiting for a plant on {T.TOPIC_STATE}")
-        self._pub_cmd = self.create_publisher(EmsCommand, T.TOPIC_COMMAND, T.command_qos(self.cfg))
+        # KEEP_ALL: no command is overwritten before the recorder has it (mhems_ros.recording)
+        self._pub_cmd = self.create_publisher(EmsCommand, T.TOPIC_COMMAND, keep_all(T.command_qos(self.cfg)))
         if not T.wait_until(lambda: self._pub_cmd.get_subscription_count() >= 1, timeout, context=self.context):
             log.fatal(f"the plant never subscribed to {T.TOPIC_COMMAND}")
             return False
@@ -320,6 +343,9 @@ class EmsNode(Node):
             if not self._wait_for_start():
                 return T.EXIT_PEERS
             T.freeze_gc()
+            # a policy swap prepares its decision function in another thread: hand the GIL
+            # back to the loop within 0.5 ms of its asking, not Python's default 5 ms
+            sys.setswitchinterval(0.0005)
             return self._loop(spinner)
         finally:
             spinner.stop()
@@ -337,9 +363,6 @@ class EmsNode(Node):
             if self._fatal:
                 self.get_logger().fatal(f"refusing the policy: {self._fatal}")
                 return T.EXIT_CONFIG
-            if self._ref_sub is not None and self._reference_seen.is_set():
-                self.destroy_subscription(self._ref_sub)  # checked once; spare the wake-ups
-                self._ref_sub = None
             ready = poller.wait(0.5)
             if spinner.error is not None:
                 raise spinner.error
@@ -394,7 +417,8 @@ class EmsNode(Node):
             cmd.sigma = sigma
             cmd.policy_sha256 = self.policy.sha256
             cmd.compute_time_ms = compute_ms
-            pub.publish(cmd)
+            if not publish_or_wait(pub, cmd, 2.0):  # a full history: the recorder is far behind
+                self.get_logger().error(f"step {k}: command dropped: writer history full", throttle_duration_sec=2.0)
             self.commands += 1
 
 
@@ -421,9 +445,12 @@ def _file_sha(path: str) -> str:
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``mhems_ems`` / ``python -m mhems_ros.ems_node``."""
     T.die_with_parent()
+    sched = apply_sched_from_env()  # before rclpy.init: the DDS threads inherit it
     code = 0
     try:
         with T.ros_init(args=args):
+            if sched:
+                rclpy.logging.get_logger(T.NODE_EMS).info(f"scheduling: {sched}")
             try:
                 node = EmsNode()
             except (MhemsError, ParameterException) as exc:
@@ -432,6 +459,7 @@ def main(args: list[str] | None = None) -> int:
             try:
                 code = node.run()
             finally:
+                flush(node, FLUSH_TIMEOUT_S)  # the recorder must have everything before we leave DDS
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -53,6 +53,8 @@ from mhems.params import PlantParams, load_plant_params
 from mhems.settings import get_setting
 from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent
 from mhems_ros import topics as T
+from mhems_ros.sched import apply_from_env as apply_sched_from_env
+from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
 
 #: Model signals published under the same name in PlantState (fuel_g -> fuel_step_g;
 #: penalty_g is a DP cost, not a physical flow, and is not published).
@@ -163,11 +165,15 @@ class PlantNode(Node):
         self.clock_mode = g("clock_mode").value
         self.wait_for_nodes = T.node_list(g("wait_for_nodes").value)
         self.start_timeout_s = float(g("start_timeout_s").value)
+        # lockstep waits for a lagging recorder (flow control), real time never does
+        self._publish_wait_s = self.start_timeout_s if self.clock_mode == "lockstep" else 0.0
         self._read_runtime_params()
 
-        self._pub_state = self.create_publisher(PlantState, T.TOPIC_STATE, T.state_qos(cfg))
-        self._pub_clock = self.create_publisher(Clock, T.TOPIC_CLOCK, T.clock_qos())
-        self._pub_stats = self.create_publisher(EmulationStats, T.TOPIC_STATS, T.latched_qos(1))
+        # KEEP_ALL: no sample is overwritten before the recorder has it (mhems_ros.recording);
+        # the statistics, latched, keep their last qos.event_depth for late joiners
+        self._pub_state = self.create_publisher(PlantState, T.TOPIC_STATE, keep_all(T.state_qos(cfg)))
+        self._pub_clock = self.create_publisher(Clock, T.TOPIC_CLOCK, keep_all(T.clock_qos()))
+        self._pub_stats = self.create_publisher(EmulationStats, T.TOPIC_STATS, T.latched_qos(cfg.qos_event_depth))
         group = T.PolledGroup()
         self._sub_cmd = T.polled_subscription(
             self, EmsCommand, T.TOPIC_COMMAND, T.command_qos(cfg), group,
@@ -205,6 +211,7 @@ class PlantNode(Node):
         self.stale_commands = 0
         self.reference_stalls = 0
         self.overruns = 0
+        self.publish_failures = 0  # real time: samples that found the writer history full
         self._t_start = 0.0
         self._t0_sim = 0.0
         self._t_end: float | None = None
@@ -273,17 +280,29 @@ class PlantNode(Node):
     def _drain(self, ready: list[bool]) -> None:
         now = time.perf_counter()
         if ready[0]:
-            for c in self._poller.take_all(self._sub_cmd):
+            sub = self._sub_cmd
+            take = sub.handle.take_message
+            wall_ns = time.time_ns()
+            while True:
+                taken = take(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                c, info = taken
+                # Arrival = when DDS received the command (its reader thread stamps it), not when
+                # this loop took it: a plant thread held up by the machine must not turn a command
+                # that came in time into a deadline miss. Same clock as perf_counter via the lag.
+                rx = info.get("received_timestamp", 0)
+                arrival = now - min(max(wall_ns - rx, 0), 10**9) * 1e-9 if rx > 0 else now
                 k = int(c.step)
                 if k < self.k or k in self._cmds:
                     self.stale_commands += 1
                     if k in self._pub_time and k not in self._cmds:
-                        self._latency_ms.append((now - self._pub_time[k]) * 1e3)
+                        self._latency_ms.append((arrival - self._pub_time[k]) * 1e3)
                     continue
-                self._cmds[k] = (int(c.mode), float(c.sigma), now)
+                self._cmds[k] = (int(c.mode), float(c.sigma), arrival)
                 t_pub = self._pub_time.get(k)
                 if t_pub is not None and k > 0:  # step 0: start handshake, not counted
-                    self._latency_ms.append((now - t_pub) * 1e3)
+                    self._latency_ms.append((arrival - t_pub) * 1e3)
         if ready[1]:
             for m in self._poller.take_all(self._sub_ref):
                 if self._cycle is None:
@@ -324,10 +343,19 @@ class PlantNode(Node):
                 else:
                     setattr(data, name, v)
         self._pub_time[k] = time.perf_counter()
-        self._pub_state.publish(data)
+        self._publish(self._pub_state, data)
         if k % self.clock_every == 0 or k >= self.n_steps:
             T.stamp(self._clock_msg.clock, t)
-            self._pub_clock.publish(self._clock_msg)
+            self._publish(self._pub_clock, self._clock_msg)
+
+    def _publish(self, pub: Any, msg: Any) -> None:
+        """Publish; a full writer history (the recorder 5000 samples behind) stalls a lockstep
+        loop until it has caught up (flow control) and is counted in real time."""
+        if not publish_or_wait(pub, msg, self._publish_wait_s):
+            self.publish_failures += 1
+            self.get_logger().error(f"step {self.k}: {pub.topic_name}: writer history full (a reader, the "
+                                    f"recorder, is far behind): sample dropped ({self.publish_failures} so far)",
+                                    throttle_duration_sec=2.0)
 
     def _stats(self, finished: bool) -> EmulationStats:
         s = EmulationStats()
@@ -490,9 +518,9 @@ class PlantNode(Node):
                 f"{final.latency_ms_max:.3f} ms, deadline misses {final.deadline_misses}, fallback steps "
                 f"{final.fallback_steps}, infeasible steps {final.infeasible_steps}, engine starts {final.engine_starts}, "
                 f"mode switches {final.mode_switches}, policy swaps {final.policy_swaps}, stale commands "
-                f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}")
-            self._pub_stats.wait_for_all_acked(Duration(seconds=2.0))
-            self._pub_state.wait_for_all_acked(Duration(seconds=2.0))
+                f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}, "
+                f"publish failures {self.publish_failures}")
+            flush(self, FLUSH_TIMEOUT_S)
             if self.exit_when_done:
                 return 0
             while True:  # stay (answering parameter calls) until SIGINT
@@ -560,7 +588,9 @@ class PlantNode(Node):
                 base_t, base_k = self._pub_time[k], k
                 self.get_logger().info(f"rtf now {self.rtf:g} (period {period * 1e3:.3f} ms) from step {k}")
             tick_k = base_t + (k - base_k) * period
-            deadline = tick_k + self.deadline_fraction * period
+            # The EMS gets its fraction of a period from when x(k) went out: a plant that
+            # published late (held up by the machine) does not shorten the EMS's time.
+            deadline = max(tick_k, self._pub_time.get(k, tick_k)) + self.deadline_fraction * period
             tick_next = tick_k + period
             while True:
                 remaining = tick_next - time.perf_counter()
@@ -569,6 +599,11 @@ class PlantNode(Node):
                 self._drain(self._poller.wait(min(remaining, _SLICE_S)))
             # one more non-blocking look, for a command that came with the tick
             self._drain(self._poller.wait(0.0))
+            while k not in self._cmds:  # x(k) went out late: its deadline is after the tick
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                self._drain(self._poller.wait(min(remaining, _SLICE_S)))
             c = self._cmds.get(k)
             cmd = None
             if c is not None and c[2] <= deadline:
@@ -590,9 +625,12 @@ class PlantNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``mhems_plant`` / ``python -m mhems_ros.plant_node``."""
     T.die_with_parent()
+    sched = apply_sched_from_env()  # before rclpy.init: the DDS threads inherit it
     code = 0
     try:
         with T.ros_init(args=args):
+            if sched:
+                rclpy.logging.get_logger(T.NODE_PLANT).info(f"scheduling: {sched}")
             try:
                 node = PlantNode()
             except (MhemsError, ParameterException) as exc:
@@ -601,6 +639,7 @@ def main(args: list[str] | None = None) -> int:
             try:
                 code = node.run()
             finally:
+                flush(node, FLUSH_TIMEOUT_S)  # the recorder must have everything before we leave DDS
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
