@@ -173,8 +173,9 @@ def test_plan_grids_follow_the_flywheel_and_baselines_are_shared(spec_dir):
         assert e[-1] == r.values["flywheel.energy_max_j"] and e[1] - e[0] == step
         assert r.baseline_key == next(b.key for b in base if b.setting.temp_initial == r.setting.temp_initial)
     n_t = load_dp_grids().temp_c.size
+    n_pre = len(pts[0].problem.mode_prev_axis)  # phi_pre codes (modes, and dwell locks when set)
     assert [r.problem.states_per_stage for r in pts[::2]] == [
-        (int(round(c / step)) + 1) * 3 * n_t for c in (50000, 150000, 600000)]
+        (int(round(c / step)) + 1) * n_pre * n_t for c in (50000, 150000, 600000)]
     cold, warm = pts[0], pts[1]
     assert cold.warm_key == warm.key and warm.warm_key is None and cold.solve_key == warm.solve_key
     # the default point has the policy cache key of `mhems solve` (cache shared with it)
