@@ -17,16 +17,9 @@ from mhems.errors import FileFormatError, PolicyError
 from mhems.npz import MemberSpec, read_npz, read_npz_arrays, read_npz_headers
 from mhems.policy import Policy, make_metadata
 
-#: The members of a policy file (format version 1, src/mhems/policy.py) as MemberSpecs.
-POLICY_MEMBERS = {
-    "metadata": MemberSpec("U", None, (0,)),
-    "control_map": MemberSpec("u", (1,), (3, 4)),
-    "control_mode": MemberSpec("u", (1,), (1,)),
-    "control_sigma": MemberSpec("f", (8,), (1,)),
-    "energy_axis_j": MemberSpec("f", (8,), (1,)),
-    "mode_prev_axis": MemberSpec("u", (1,), (1,)),
-    "temp_axis_c": MemberSpec("f", (8,), (1,)),
-}
+#: The members of a policy file (without cost-to-go), as mhems.policy reads them.
+from mhems.policy import _SPECS as POLICY_MEMBERS  # noqa: E402
+
 MiB = 1 << 20
 
 
