@@ -22,8 +22,23 @@ pytestmark = pytest.mark.ros
 def two_policies(tmp_path_factory):
     d = tmp_path_factory.mktemp("isolation")
     cyc = write_cycle_window(d, "nedc", 200)
-    return cyc, {"a": solve_policy(cyc, "hybrid-cold", True, d / "a.npz"),
-                 "b": solve_policy(cyc, "hybrid-cold", False, d / "b.npz")}
+    return cyc, {"a": solve_policy(cyc, "hybrid-warm", True, d / "a.npz"),
+                 "b": _coarse_sigma_policy(cyc, d / "b.npz")}
+
+
+def _coarse_sigma_policy(cyc, out):
+    """Another policy of the same problem: the warm model on a coarser grid (10 kJ, sigma 0.5),
+    so that its fuel differs from the test grid's (with the comfort constraints, nearby grids
+    take the same decisions over this window)."""
+    from mhems.cycles import load_cycle
+    from mhems.params import load_plant_params
+    from mhems.settings import get_setting
+    from mhems_offline import DPProblem, load_dp_grids, solve
+
+    res = solve(DPProblem(load_cycle(cyc), get_setting("hybrid-warm"), load_plant_params(),
+                          load_dp_grids().with_steps(10000.0, 10.0, 0.5), False), simulate_forward=False)
+    res.policy.save(out)
+    return out
 
 
 def test_run_id_names_and_rules():
@@ -47,7 +62,7 @@ def test_two_runs_in_one_domain_give_their_solo_results(two_policies, ros_domain
     from mhems.policy import load_policy
 
     cyc, pols = two_policies
-    common = ["--cycle", str(cyc), "--setting", "hybrid-cold", "--clock", "lockstep"]
+    common = ["--cycle", str(cyc), "--setting", "hybrid-warm", "--clock", "lockstep"]
     solo = {}
     for key, pol in pols.items():
         code, s, log = run_emulate([*common, "--policy", str(pol), "--no-record"], ros_domain_id)
@@ -55,9 +70,10 @@ def test_two_runs_in_one_domain_give_their_solo_results(two_policies, ros_domain
         solo[key] = s["fuel_g"]
     assert solo["a"] != solo["b"], "the test needs two policies with different fuels"
 
-    # together, in the same domain; a few ms per command so that the two loops overlap for sure
+    # together, in the same domain; 25 ms per command (5 s a run) so that the two loops overlap even
+    # when one starts seconds after the other on a loaded machine
     procs = {key: start_emulate([*common, "--policy", str(pol), "--record", str(tmp_path / f"{key}.mcap"),
-                                 "--set", "ems.delay_ms=5"], ros_domain_id) for key, pol in pols.items()}
+                                 "--set", "ems.delay_ms=25"], ros_domain_id) for key, pol in pols.items()}
     runs = {key: finish(p) for key, p in procs.items()}
     windows = {}
     for key, (code, s, log) in runs.items():
@@ -87,7 +103,7 @@ def test_two_runs_in_one_domain_give_their_solo_results(two_policies, ros_domain
 
 def test_a_live_run_id_is_refused_and_policy_load_names_the_runs(two_policies, ros_domain_id, ros_node):
     cyc, pols = two_policies
-    args = ["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(pols["a"]), "--clock", "lockstep",
+    args = ["--cycle", str(cyc), "--setting", "hybrid-warm", "--policy", str(pols["a"]), "--clock", "lockstep",
             "--no-record"]
     first = start_emulate([*args, "--set", "ems.delay_ms=80"], ros_domain_id, run_id="dup")  # 16 s of loop
     second = None
@@ -99,12 +115,12 @@ def test_a_live_run_id_is_refused_and_policy_load_names_the_runs(two_policies, r
         # a second run under another id: `mhems policy load` without --run-id cannot tell them apart
         second = start_emulate([*args, "--set", "ems.delay_ms=30"], ros_domain_id, run_id="other")
         StatsWatcher(ros_node("other_watch"), "other").wait_for(lambda m: m.steps >= 3, 90.0, second)
-        p = subprocess.run([sys.executable, "-m", "mhems.cli", "policy", "load", "--policy", str(pols["a"]),
+        p = subprocess.run([sys.executable, "-m", "mhems_app.cli", "policy", "load", "--policy", str(pols["a"]),
                             "--domain-id", str(ros_domain_id), "--timeout", "20"], capture_output=True, text=True,
                            timeout=60, env=child_env(ros_domain_id))
         assert p.returncode != 0 and "/mhems/dup/ems/load_policy" in p.stderr \
             and "/mhems/other/ems/load_policy" in p.stderr and "--run-id" in p.stderr, p.stderr
-        p = subprocess.run([sys.executable, "-m", "mhems.cli", "policy", "load", "--policy", str(pols["b"]),
+        p = subprocess.run([sys.executable, "-m", "mhems_app.cli", "policy", "load", "--policy", str(pols["b"]),
                             "--domain-id", str(ros_domain_id), "--run-id", "other", "--timeout", "30"],
                            capture_output=True, text=True, timeout=90, env=child_env(ros_domain_id))
         assert p.returncode == 0 and "takes effect at step" in p.stdout, p.stderr

@@ -42,7 +42,8 @@ from mhems.errors import PolicyError
 
 _ALIGN = 64
 _POLICY_ARRAYS = ("control_map", "control_mode", "control_sigma", "energy_axis_j", "mode_prev_axis", "temp_axis_c")
-_COST_ARRAYS = ("q", "offset_g", "scale_g", "class_of_mode", "step_speed_m_s", "step_accel_m_s2")
+_EXTRA_ARRAYS = ("mode_prev_class",)  # keyword arguments of Policy (format 3)
+_COST_ARRAYS = ("q", "offset_g", "scale_g", "step_speed_m_s", "step_accel_m_s2")
 _BIG = ("control_map", "q")  # mapped read-only; the small ones are copied (writeable, as load_policy's)
 _SHM = Path("/dev/shm")
 
@@ -99,7 +100,7 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
     if req.setting and pol.setting != req.setting:
         warning = (f"{req.path}: policy solved for setting {pol.setting!r}, the run uses {req.setting!r} "
                    f"(same powertrain and cycle: allowed, e.g. a warm policy on a cold start)")
-    arrays = {k: getattr(pol, k) for k in _POLICY_ARRAYS}
+    arrays = {k: getattr(pol, k) for k in (*_POLICY_ARRAYS, *_EXTRA_ARRAYS)}
     if pol.cost_to_go is not None:
         arrays.update({f"ctg.{k}": getattr(pol.cost_to_go, k) for k in _COST_ARRAYS})
     name, layout = _write_arrays(arrays, directory if directory.is_dir() else Path(tempfile.gettempdir()))
@@ -211,7 +212,8 @@ def load_prepared(manifest: dict[str, Any]) -> Any:
         ctg = CostToGo(*(arrays[f"ctg.{k}"] for k in _COST_ARRAYS))
     with _prevalidated():
         return Policy(*(arrays[k] for k in _POLICY_ARRAYS), manifest["metadata"], manifest["sha256"],
-                      where=manifest.get("path", "policy"), cost_to_go=ctg)
+                      where=manifest.get("path", "policy"), cost_to_go=ctg,
+                      **{k: arrays[k] for k in _EXTRA_ARRAYS if k in arrays})
 
 
 def prepare_decider(req: PrepareRequest, params: Any, log_warning: Callable[[str], None] | None = None):
