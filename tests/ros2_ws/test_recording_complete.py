@@ -49,7 +49,7 @@ def test_paused_recorder_counts_what_it_lost(ros_node, spawn_peer, tmp_path):
     smaller burst through): the samples it never got are counted per topic, written to the bag."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from mhems.bag.record import recorder_command
+    from mhems_ros.commands import recorder_command
     from mhems_interfaces.msg import PlantState
     from mhems_ros.recording import read_recording
 
