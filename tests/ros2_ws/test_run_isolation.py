@@ -105,7 +105,7 @@ def test_a_live_run_id_is_refused_and_policy_load_names_the_runs(two_policies, r
     cyc, pols = two_policies
     args = ["--cycle", str(cyc), "--setting", "hybrid-warm", "--policy", str(pols["a"]), "--clock", "lockstep",
             "--no-record"]
-    first = start_emulate([*args, "--set", "ems.delay_ms=80"], ros_domain_id, run_id="dup")  # 16 s of loop
+    first = start_emulate([*args, "--set", "ems.delay_ms=200"], ros_domain_id, run_id="dup")  # 40 s of loop: still live under load
     second = None
     try:
         StatsWatcher(ros_node("dup_watch"), "dup").wait_for(lambda m: m.steps >= 3, 90.0, first)
@@ -113,7 +113,7 @@ def test_a_live_run_id_is_refused_and_policy_load_names_the_runs(two_policies, r
         assert code == 2 and s is None, log
         assert "--run-id dup: another run with this id is live on ROS domain" in log, log
         # a second run under another id: `mhems policy load` without --run-id cannot tell them apart
-        second = start_emulate([*args, "--set", "ems.delay_ms=30"], ros_domain_id, run_id="other")
+        second = start_emulate([*args, "--set", "ems.delay_ms=100"], ros_domain_id, run_id="other")
         StatsWatcher(ros_node("other_watch"), "other").wait_for(lambda m: m.steps >= 3, 90.0, second)
         p = subprocess.run([sys.executable, "-m", "mhems_app.cli", "policy", "load", "--policy", str(pols["a"]),
                             "--domain-id", str(ros_domain_id), "--timeout", "20"], capture_output=True, text=True,

@@ -485,9 +485,10 @@ class Launcher:
         out["complete"] = not problems
         return out
 
-    def _refuse_live_run_id(self, node: Any, domain: int, discovery_s: float = 1.5) -> None:
+    def _refuse_live_run_id(self, node: Any, domain: int, discovery_s: float = 5.0) -> None:
         """LaunchError if nodes of another run with this id are live in the domain (looked for
-        during ``discovery_s``, the time DDS discovery of local participants takes here)."""
+        during ``discovery_s``: DDS discovery of local participants takes about 1 s on an idle
+        machine, several on a loaded one; only a chosen ``--run-id`` pays this wait)."""
         from mhems_ros.run_id import live_nodes
 
         deadline = time.monotonic() + discovery_s

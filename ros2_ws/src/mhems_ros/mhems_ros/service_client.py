@@ -65,7 +65,7 @@ def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: 
 
 #: a single match is trusted only after this long: discovery of the other participants of the
 #: domain takes about a second here, and a second server seen late must not be missed
-DISCOVERY_SETTLE_S = 1.5
+DISCOVERY_SETTLE_S = 3.0  # a loaded machine discovers a second server later than an idle one (1 s)
 
 
 def _find_service(node: Any, candidates: Callable[[Any], set[str]], server: str, domain_id: int,
