@@ -57,8 +57,9 @@ Decision rules
 --------------
 ``lookahead`` (the default, ``Policy.decider``): at the actual state, the feasible control
 of least stage cost + interpolated J_{k+1}, evaluated with the plant's own ``step_one``
-(``mhems.model.lookahead``); when no control is feasible, engine driving (3, 0.0) and the
-step is reported infeasible.
+(``mhems.model.lookahead``; an engine stop whose minimum engine-off time the rotor cannot
+hold over the cycle's next steps counts as infeasible); when no control is feasible, engine
+driving (3, 0.0) and the step is reported infeasible.
 
 ``nearest`` (``Policy.lookup``, for comparison): nearest grid point in E_r and in theta_p (a
 state half-way between two points takes the upper one), phi_pre exact, states beyond a grid
@@ -402,7 +403,7 @@ class Policy:
                 raise PolicyError(f"previous mode {mode_prev!r} is not on the policy's phi_pre axis {axis}")
             theta = float(temp_c)
             j, _cost = best_control(float(rotor_energy_j), float(mode_prev), theta,
-                                    theta if theta_fixed is None else theta_fixed, v_arr[k], a_arr[k], c_mode, c_sig,
+                                    theta if theta_fixed is None else theta_fixed, k, v_arr, a_arr, c_mode, c_sig,
                                     q[k], off[k], scale[k], com, E, e_uni, de, T, t_uni, dtk, *kargs, scratch)
             if j < 0:
                 return FALLBACK_CONTROL[0], FALLBACK_CONTROL[1], False

@@ -133,3 +133,14 @@ def test_scalar_loop_of_the_plant_node_reproduces_simulate(params, nedc, coarse_
     d = counter.summary(nedc.distance_km)
     assert d == tr.drivability()
     assert counter.summary()["engine_starts_per_km"] == pytest.approx(d["engine_starts_per_km"], rel=1e-3)
+
+
+def test_warm_model_policy_keeps_out_of_engine_off_dead_ends(params, default_grids):
+    """The warm model's policy on the cold plant (JC08): at step 63 its cost-to-go (warm CVT)
+    sees a stop the cold rotor cannot hold for the 3 s engine-off time; the lookahead follows
+    the lock with the real plant and does not stop there, so no step is infeasible."""
+    from mhems.cycles import load_cycle
+
+    res = solve(DPProblem(load_cycle("jc08"), get_setting("hybrid-cold"), params, default_grids, False))
+    assert res.feasible, res.infeasible_steps
+    assert violations(res.trajectory, res.problem.plant) == []
