@@ -290,7 +290,8 @@ def tradeoff_parser() -> argparse.ArgumentParser:
     ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
     ap.add_argument("--no-theta", action="store_true", help="the warm model without the temperature state")
     ap.add_argument("--penalties", default="0,1,2,5,10", metavar="G,...",
-                    help="per-start penalties [g] (phi_pre 1 -> 2, 3 of modes.switch_penalty_g; default 0,1,2,5,10)")
+                    help="per-start penalties [g] (phi_pre 1 -> 2, 3 of modes.switch_penalty_g; default 0,1,2,5,10; "
+                         "the parameters' own penalty is added)")
     ap.add_argument("--off-dwells", metavar="S,...",
                     help="minimum engine-off times [s] to sweep as well (default: the parameters' own)")
     ap.add_argument("--on-dwells", metavar="S,...",

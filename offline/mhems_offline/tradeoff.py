@@ -4,8 +4,9 @@
 (g of fuel-equivalent charged in the DP's objective for each step that leaves mode 1: the
 entries phi_pre = 1 -> phi = 2, 3 of ``modes.switch_penalty_g``) and, optionally, minimum
 engine-off / engine-on times, every other comfort constraint as in the plant parameters.
-Each point reports the forward-simulated fuel (penalties excluded) and the drivability
-figures (``mhems.drivability``); the Pareto front is the set of points that no other point
+The parameters' own per-start penalty joins the sweep (marked ``default``), so the
+defaults show on the front. Each point reports the forward-simulated fuel (penalties
+excluded) and the drivability figures (``mhems.drivability``); the Pareto front is the set of points that no other point
 beats in both fuel and engine starts. A reference point without any comfort constraint
 (the DP's free optimum) is solved too, so that each point's fuel cost is stated.
 
@@ -120,7 +121,13 @@ def run_tradeoff(problem: DPProblem, penalties_g: Sequence[float] = DEFAULT_PENA
                 raise ParameterError(f"--{name}: values must be finite and >= 0, got {v!r}")
             if name != "penalties" and v > DWELL_MAX_S:
                 raise ParameterError(f"--{name}: at most {DWELL_MAX_S:g} s, got {v!r}")
-    combos = list(itertools.product(penalties_g, offs, ons))
+    pen0 = md.switch_penalty_g[0]
+    default_g = float(pen0[1]) if pen0[1] == pen0[2] and math.isfinite(pen0[1]) else None
+    pens = [float(g) for g in penalties_g]
+    if default_g is not None and default_g not in pens:
+        pens.append(default_g)
+    pens.sort()
+    combos = list(itertools.product(pens, offs, ons))
     probs = []
     for g, off, on in combos:
         p = with_start_penalty(base, g, engine_off_min_s=off, engine_on_min_s=on)
@@ -137,7 +144,9 @@ def run_tradeoff(problem: DPProblem, penalties_g: Sequence[float] = DEFAULT_PENA
     points = []
     for i, ((g, off, on), q) in enumerate(probs):
         pt = _point(solve(q), penalty_g=float(g), engine_off_min_s=float(off), engine_on_min_s=float(on))
-        pt["label"] = f"{g:g} g/start" + (f", off >= {off:g} s" if off else "") + (f", on >= {on:g} s" if on else "")
+        pt["default"] = (g == default_g and off == md.engine_off_min_s and on == md.engine_on_min_s)
+        pt["label"] = (f"{g:g} g/start" + (f", off >= {off:g} s" if off else "") + (f", on >= {on:g} s" if on else "")
+                       + (" (default)" if pt["default"] else ""))
         f0 = ref["fuel_g"]
         pt["fuel_cost_g"] = None if f0 is None or pt["fuel_g"] is None else round(pt["fuel_g"] - f0, 4)
         pt["fuel_cost_pct"] = None if not f0 or pt["fuel_g"] is None else round(100.0 * (pt["fuel_g"] - f0) / f0, 4)
@@ -166,11 +175,28 @@ def plot_tradeoff(path: str | os.PathLike, res: TradeoffResult) -> Path:
     pts = [p for p in res.points if p["fuel_g"] is not None]
     ax.scatter([p["fuel_g"] for p in pts], [p["engine_starts"] for p in pts], c="tab:blue", zorder=3,
                label="comfort constraints")
-    labels: dict[tuple[float, int], list[str]] = {}  # points that coincide share one label
+    # the dwell times every point shares go to the title; points closer than 2 % of the axes
+    # share one label
+    dwell = {(p["engine_off_min_s"], p["engine_on_min_s"]) for p in pts}
+    common = ""
+    if len(dwell) == 1:
+        off, on = dwell.pop()
+        common = (f", off >= {off:g} s" if off else "") + (f", on >= {on:g} s" if on else "")
+    xs = [p["fuel_g"] for p in pts] + ([res.reference["fuel_g"]] if res.reference["fuel_g"] is not None else [])
+    ys = [p["engine_starts"] for p in pts] + [res.reference["engine_starts"] or 0]
+    dx = max(max(xs) - min(xs), 1e-9) * 0.02 if xs else 1.0
+    dy = max(max(ys) - min(ys), 1e-9) * 0.02 if ys else 1.0
+    groups: list[tuple[float, float, list[str]]] = []
     for p in pts:
-        labels.setdefault((round(p["fuel_g"], 3), p["engine_starts"]), []).append(p["label"])
-    for (fuel, starts), names in labels.items():
-        ax.annotate(" = ".join(names), (fuel, starts), textcoords="offset points", xytext=(5, 4), fontsize=7)
+        name = p["label"].replace(common, "") if common else p["label"]
+        for g in groups:
+            if abs(g[0] - p["fuel_g"]) <= dx and abs(g[1] - p["engine_starts"]) <= dy:
+                g[2].append(name)
+                break
+        else:
+            groups.append((p["fuel_g"], p["engine_starts"], [name]))
+    for fuel, starts, names in groups:
+        ax.annotate(", ".join(names), (fuel, starts), textcoords="offset points", xytext=(5, 4), fontsize=7)
     front = [res.points[i] for i in res.pareto]
     if front:
         ax.plot([p["fuel_g"] for p in front], [p["engine_starts"] for p in front], "-", c="tab:blue", lw=1,
@@ -179,9 +205,15 @@ def plot_tradeoff(path: str | os.PathLike, res: TradeoffResult) -> Path:
     if r["fuel_g"] is not None:
         ax.scatter([r["fuel_g"]], [r["engine_starts"]], marker="x", c="tab:red", zorder=3, s=50,
                    label=f"no comfort constraint ({r['engine_starts']} starts)")
+    dflt = [p for p in pts if p.get("default")]
+    if dflt:
+        ax.scatter([p["fuel_g"] for p in dflt], [p["engine_starts"] for p in dflt], marker="*", s=160,
+                   c="tab:orange", zorder=4, label="the parameters' defaults")
+    ax.margins(x=0.18, y=0.08)  # room for the labels
     ax.set_xlabel("fuel (forward simulation) [g]")
     ax.set_ylabel("engine starts [-]")
-    ax.set_title(f"{res.cycle}, {res.setting}: fuel against engine starts")
+    ax.set_title(f"{res.cycle}, {res.setting}: fuel against engine starts\n(per-start penalty{common}; other "
+                 f"constraints as in the parameters)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

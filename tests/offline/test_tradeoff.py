@@ -45,6 +45,7 @@ def test_tradeoff_cli_on_a_short_cycle(short_csv, tmp_path, capsys):
     assert rc == 0
     d = json.loads(capsys.readouterr().out)
     assert len(d["points"]) == 6 and not d["infeasible"]
+    assert not any(p["default"] for p in d["points"])  # the sweep's dwell times are not the parameters' 3 s
     ref = d["reference"]
     assert ref["label"] == "no comfort constraint" and ref["engine_starts"] > 0
     by = {(p["penalty_g"], p["engine_off_min_s"]): p for p in d["points"]}
@@ -69,6 +70,7 @@ def test_tradeoff_text_table(short_csv, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     assert "no comfort constraint" in out and "1 g/start" in out and "pareto" in out
+    assert "0.5 g/start, off >= 3 s, on >= 3 s (default)" in out  # the defaults join the sweep
 
 
 @pytest.mark.parametrize("args,match", [
