@@ -5,8 +5,8 @@ control) pair; the forward simulation and the EMS node choose, at the actual off
 state, the control that minimises stage cost + J_{k+1} (``mhems.model.lookahead``). Both
 use these functions, so a decision at a grid point is the DP's own.
 
-Two storages of J: float64 ``(n_E, 3, n_theta)`` per stage (the DP's working array, phi_pre
-axis indexed by phi_pre - 1) and the quantised uint16 ``(n_E, n_class, n_theta)`` of the
+Two storages of J: float64 ``(n_E, n_class, n_theta)`` per stage (the DP's working array,
+one row per phi_pre class) and the quantised uint16 ``(n_E, n_class, n_theta)`` of the
 policy file (``value = offset + scale * q``, ``q == Q_INF`` is +inf; see mhems.policy).
 """
 
