@@ -148,7 +148,8 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
                   f"{out['fuel_g']:.2f} g = {out['fuel_l_per_100km']:.3f} l/100 km (DP optimum "
                   f"{'-' if dp is None else f'{dp:.2f}'} g), solve {out['solve_s']:.2f} s, "
                   f"{out['states_per_stage']} states x {out['controls']} controls per stage, infeasible steps "
-                  f"{out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}; "
+                  f"{out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}, engine starts "
+                  f"{out['engine_starts']} ({out['mode_switches']} mode switches); "
                   + (f"policy {path} ({out['policy_bytes']} bytes)" if path else out["policy_not_written"]))
         if not good:
             print(f"mhems solve: {'FAILED' if not res.success else 'INFEASIBLE'}: {res.message}", file=sys.stderr)
