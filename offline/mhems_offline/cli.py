@@ -148,7 +148,8 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
                   f"{out['fuel_g']:.2f} g = {fmt(out['fuel_l_per_100km'], 3)} l/100 km (DP optimum "
                   f"{fmt(out['dp_fuel_g'], 2)} g), solve {out['solve_s']:.2f} s, "
                   f"{out['states_per_stage']} states x {out['controls']} controls per stage, infeasible steps "
-                  f"{out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}; "
+                  f"{out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}, engine starts "
+                  f"{out['engine_starts']} ({out['mode_switches']} mode switches); "
                   + (f"policy {path} ({out['policy_bytes']} bytes)" if path else out["policy_not_written"]))
         if not good:
             print(f"mhems solve: {'FAILED' if not res.success else 'INFEASIBLE'}: {res.message}", file=sys.stderr)
@@ -299,7 +300,8 @@ def tradeoff_parser() -> argparse.ArgumentParser:
     ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
     ap.add_argument("--no-theta", action="store_true", help="the warm model without the temperature state")
     ap.add_argument("--penalties", default="0,1,2,5,10", metavar="G,...",
-                    help="per-start penalties [g] (phi_pre 1 -> 2, 3 of modes.switch_penalty_g; default 0,1,2,5,10)")
+                    help="per-start penalties [g] (phi_pre 1 -> 2, 3 of modes.switch_penalty_g; default 0,1,2,5,10; "
+                         "the parameters' own penalty is added)")
     ap.add_argument("--off-dwells", metavar="S,...",
                     help="minimum engine-off times [s] to sweep as well (default: the parameters' own)")
     ap.add_argument("--on-dwells", metavar="S,...",
