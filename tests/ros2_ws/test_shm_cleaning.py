@@ -70,7 +70,9 @@ def test_segments_of_a_sigkilled_launcher_go_at_the_next_start(short_run, ros_do
     time.sleep(5.5)  # older than the start-up clean's minimum age
     code, s, log = run_emulate(short_run, ros_domain_id)
     assert code == 0, log
-    still = [n for n in left if (SHM / n).exists()]
+    # port segments (fastrtps_port<N>, and their semaphores) are named by the DDS port: the next
+    # run's own participants open the same names again, so only per-participant files count
+    still = [n for n in left if (SHM / n).exists() and "fastrtps_port" not in n]
     assert not still, f"segments of the killed launcher survived the next start: {still}"
     print(f"\nSIGKILLed launcher left {len(left)} files; the next start removed "
           f"{s['shm_segments_removed_at_start']}")
