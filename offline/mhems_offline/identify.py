@@ -601,20 +601,15 @@ def replace_atomically(path: str | os.PathLike, write: Callable[[Path], None]) -
     IdentificationError
         If the file cannot be written (naming it); errors of ``write`` itself pass through.
     """
+    from mhems.atomic import atomic_path
+
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:  # e.g. the parent is not a directory: there is no temp file either
-            pass
-        if isinstance(exc, OSError):
-            raise IdentificationError(f"{path}: cannot write: {exc}") from None
-        raise
+        with atomic_path(path, fsync=False) as tmp:
+            write(tmp)
+    except OSError as exc:
+        raise IdentificationError(f"{path}: cannot write: {exc}") from None
     return path
 
 

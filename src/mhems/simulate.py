@@ -172,15 +172,12 @@ def write_trace_csv(path: str | os.PathLike, tr: Trajectory) -> Path:
         else:
             step_, sig = [""] * 3, [""] * len(SIGNALS)
         lines.append(",".join(head + step_ + state + sig))
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    from mhems.atomic import atomic_path
+
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text("\n".join(lines) + "\n")
-        os.replace(tmp, path)
+        with atomic_path(path, fsync=False) as tmp:
+            tmp.write_text("\n".join(lines) + "\n")
     except OSError as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:  # e.g. the parent is not a directory: there is no temp file either
-            pass
         raise MhemsError(f"{path}: cannot write the trace: {exc}") from None
     return path
