@@ -7,7 +7,7 @@
 # Capacity 50..600 kJ (the paper's car: 150 kJ). flywheel.speed_max_rpm stays at
 # 20 000 rpm, so the rotor inertia scales with the capacity (J = 2 E_max / w_max^2); the
 # flywheel system's mass (vehicle.flywheel_system_mass_kg, 27 kg) is kept: this is the
-# value of capacity alone. The energy grid follows the capacity in the 1 kJ step of
+# value of capacity alone. The energy grid follows the capacity in the 500 J step of
 # params/dp.yaml, so a 600 kJ point has 4x the states of a 150 kJ one.
 name: flywheel_capacity
 cycles: [nedc, jc08]
