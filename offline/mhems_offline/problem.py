@@ -32,13 +32,12 @@ from mhems.errors import ParameterError
 from mhems.model import comfort
 from mhems.model.layout import packed
 from mhems.model.plant import State
-from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_section, read_yaml
+from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_sections, read_yaml
+from mhems.policy import NO_CONTROL  # uint8 control index: "no feasible control" in the map
 from mhems.settings import Setting
 from mhems_offline.errors import ProblemError
 
 DEFAULT_DP_FILE = PARAMS_DIR / "dp.yaml"
-#: uint8 control index that marks "no feasible control" in the optimal-control map.
-NO_CONTROL = 255
 
 
 @dataclass(frozen=True)
@@ -105,11 +104,12 @@ class DPGrids:
             raise ProblemError(f"grid sigma: values must lie in [0, 1], got {self.sigma[0]}..{self.sigma[-1]}")
 
     @classmethod
-    def from_steps(cls, energy_step_j: float = 1000.0, temp_step_k: float = 2.0, sigma_step: float = 0.05,
-                   *, energy_max_j: float = 150_000.0, temp_min_c: float = 20.0, temp_max_c: float = 80.0,
+    def from_steps(cls, energy_step_j: float, temp_step_k: float, sigma_step: float,
+                   *, energy_max_j: float, temp_min_c: float, temp_max_c: float,
                    energy_min_j: float = 0.0, sigma_min: float = 0.0, sigma_max: float = 1.0,
                    source: str = "code") -> "DPGrids":
-        """Uniform grids from ranges and steps.
+        """Uniform grids from ranges and steps (the ranges of a plant: E_r 0..E_max, theta
+        from the ambient to theta_op; ``load_dp_grids`` takes them from ``params/``).
 
         Raises
         ------
@@ -162,11 +162,7 @@ def load_dp_grids(path: str | os.PathLike | None = None) -> DPGrids:
         Naming the file and the dotted key of the first problem found.
     """
     path = Path(path) if path is not None else DEFAULT_DP_FILE
-    raw = read_yaml(path)
-    if not isinstance(raw, dict) or set(raw) != {"grids"}:
-        got = sorted(raw) if isinstance(raw, dict) else raw
-        raise ParameterError(f"{path}: expected exactly one section 'grids', got {got!r}")
-    g = load_section(path, "grids", GridParams, raw["grids"])
+    g = load_sections(path, read_yaml(path), {"grids": GridParams})["grids"]
     return DPGrids(
         _uniform_axis(f"{path}: grids.rotor_energy_step_j", g.rotor_energy_min_j, g.rotor_energy_max_j,
                       g.rotor_energy_step_j),

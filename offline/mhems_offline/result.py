@@ -199,9 +199,8 @@ class DPResult(OptimizeResult):
         self.forward_s = time.perf_counter() - t0
         self.trajectory = tr
         self.fuel_g = tr.fuel_g
-        dist = p.cycle.distance_km
-        self.fuel_l_per_100km = (tr.fuel_g / 1000.0 / p.plant.engine.fuel_density_kg_l / dist * 100.0
-                                 if dist > 0 else math.nan)
+        lpk = tr.fuel_l_per_100km
+        self.fuel_l_per_100km = math.nan if lpk is None else lpk
         self.infeasible_steps = tr.infeasible_steps
         self.feasible = not self.infeasible_steps
         if not self.feasible:

@@ -329,13 +329,22 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
     rows = ki["ev_rep"].size * ki["c_mode"].size + 16
     work = (np.zeros((nT, 5)), np.empty((n_buf, rows, 3)), np.zeros((n_buf, rows, 4), dtype=np.int64),
             np.zeros((n_buf, rows, 2)), np.zeros(nE * nT, dtype=np.int64))
-    args = (ki["v"], ki["a"], ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
-            *ki["temp"], ki["ev_rep"], ki["ev_lo"], ki["ev_hi"], ki["succ"], ki["ctl_ptr"], ki["ctl_j"],
-            ki["counts"], ki["c_mode"],
-            ki["c_sig"], ki["has_mode"], *ki["kargs"], J, keep_cost_to_go, U, Q, q_off, q_scale, dead, *work, what)
+    # by name: the kernel's 46 arguments cannot be passed out of order (numba binds keywords
+    # once per call, of which a solve makes n / block)
+    e0, w_p0, spin = ki["rotor"]
+    mu_e, mu_t, p_a = ki["temp"]
+    P, tq_w, tq_t, map_w, map_t, map_f, pen = ki["kargs"]
+    op, bufs, locs_i, locs_f, dead_s = work
+    kw = dict(v_arr=ki["v"], a_arr=ki["a"], E=ki["E"], e_uni=ki["e_uni"], de=ki["de"], T=ki["T"],
+              t_uni=ki["t_uni"], dtk=ki["dtk"], e0=e0, w_p0=w_p0, spin=spin, mu_e=mu_e, mu_t=mu_t, p_a=p_a,
+              ev_rep=ki["ev_rep"], ev_lo=ki["ev_lo"], ev_hi=ki["ev_hi"], succ=ki["succ"], ctl_ptr=ki["ctl_ptr"],
+              ctl_j=ki["ctl_j"], counts=ki["counts"], c_mode=ki["c_mode"], c_sig=ki["c_sig"],
+              has_mode=ki["has_mode"], P=P, tq_w=tq_w, tq_t=tq_t, map_w=map_w, map_t=map_t, map_f=map_f, pen=pen,
+              J=J, full=keep_cost_to_go, U=U, Q=Q, q_off=q_off, q_scale=q_scale, dead=dead, op=op, bufs=bufs,
+              locs_i=locs_i, locs_f=locs_f, dead_s=dead_s, what=what)
     # an empty sweep compiles the kernel (or loads it from numba's cache) outside the timing
     tc = time.perf_counter()
-    _backward(n, n, *args)
+    _backward(n, n, **kw)
     compile_s = time.perf_counter() - tc
     t0 = time.perf_counter()
     k_hi = n
@@ -343,7 +352,7 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
         progress(0, n)
     while k_hi > 0:
         k_lo = max(0, k_hi - block)
-        _backward(k_lo, k_hi, *args)
+        _backward(k_lo, k_hi, **kw)
         k_hi = k_lo
         if progress is not None:
             progress(n - k_hi, n)

@@ -272,7 +272,10 @@ def _check_value(where: str, meta: dict, value: float) -> None:
 
 
 def check_value(where: str, tp: Any, meta: dict, value: Any) -> Any:
-    """Check one YAML value against its annotation and metadata; return the typed value."""
+    """Check one YAML value against its annotation and metadata; return the typed value
+    (``typing.Any``: returned as it is, for the caller to check)."""
+    if tp is typing.Any:
+        return value
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -308,6 +311,41 @@ def check_value(where: str, tp: Any, meta: dict, value: Any) -> Any:
     raise TypeError(f"no converter for {tp}")  # programming error, not user input
 
 
+def check_sections(path: Path, raw: Any, names: typing.Iterable[str], *, missing_hint: str = "") -> None:
+    """``raw`` is a mapping with exactly the sections ``names``; else ParameterError naming
+    the file and the first unknown or missing section (``missing_hint`` appended)."""
+    names = list(names)
+    if not isinstance(raw, dict):
+        raise ParameterError(f"{path}: expected a mapping of sections {names}")
+    _exact_keys(f"{path}: ", raw, names, "section", missing_hint)
+
+
+def _exact_keys(prefix: str, raw: dict, names: list[str], what: str, missing_hint: str = "") -> None:
+    """ParameterError ``<prefix><key>: unknown <what>`` / ``missing <what>`` unless the keys
+    of ``raw`` are exactly ``names``."""
+    unknown = sorted(set(raw) - set(names), key=str)
+    if unknown:
+        raise ParameterError(f"{prefix}{unknown[0]}: unknown {what} (known: {', '.join(names)})")
+    missing = [n for n in names if n not in raw]
+    if missing:
+        raise ParameterError(f"{prefix}{missing[0]}: missing {what}{missing_hint}")
+
+
+def load_sections(path: Path, raw: Any, sections: typing.Mapping[str, type]) -> dict[str, Any]:
+    """The one loader of every sectioned YAML file of ``params/`` (plant, nodes, dp,
+    strategies, ...): ``raw`` must hold exactly the sections of ``sections`` (name ->
+    dataclass of ``field_spec`` fields), each checked by :func:`load_section`.
+
+    Raises
+    ------
+    ParameterError
+        ``"<path>: <section>[.<key>]: ..."`` for an unknown or missing section or key, or a
+        bad value.
+    """
+    check_sections(path, raw, sections)
+    return {name: load_section(path, name, cls, raw[name]) for name, cls in sections.items()}
+
+
 def load_section(path: Path, name: str, cls: type, raw: Any) -> Any:
     """Check the mapping ``raw`` of section ``name`` against the dataclass ``cls``; return it.
 
@@ -320,13 +358,7 @@ def load_section(path: Path, name: str, cls: type, raw: Any) -> Any:
     if not isinstance(raw, dict):
         raise ParameterError(f"{path}: {name}: expected a mapping, got {short_repr(raw)}")
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in fields(cls)]
-    unknown = sorted(set(raw) - set(names), key=str)
-    if unknown:
-        raise ParameterError(f"{path}: {name}.{unknown[0]}: unknown key (known: {', '.join(names)})")
-    missing = [n for n in names if n not in raw]
-    if missing:
-        raise ParameterError(f"{path}: {name}.{missing[0]}: missing key")
+    _exact_keys(f"{path}: {name}.", raw, [f.name for f in fields(cls)], "key")
     values = {f.name: check_value(f"{path}: {name}.{f.name}", hints[f.name], dict(f.metadata), raw[f.name])
               for f in fields(cls)}
     return cls(**values)
@@ -448,16 +480,9 @@ def load_plant_params(path: ParamsPaths = None, *,
         paths = [Path(p) for p in path] or [DEFAULT_PLANT_FILE]
     first = paths[0]
     raw = read_yaml(first)
-    if not isinstance(raw, dict):
-        raise ParameterError(f"{first}: expected a mapping of sections {list(SECTIONS)}")
-    unknown = sorted(set(raw) - set(SECTIONS), key=str)
-    if unknown:
-        raise ParameterError(f"{first}: {unknown[0]}: unknown section (known: {', '.join(SECTIONS)})")
-    missing = [s for s in SECTIONS if s not in raw]
-    if missing:
-        hint = " (an overlay goes after a complete file: --params plant.yaml --params overlay.yaml)" \
-            if PROVENANCE_KEY in raw or len(raw) < len(SECTIONS) else ""
-        raise ParameterError(f"{first}: {missing[0]}: missing section{hint}")
+    hint = " (an overlay goes after a complete file: --params plant.yaml --params overlay.yaml)" \
+        if isinstance(raw, dict) and (PROVENANCE_KEY in raw or len(raw) < len(SECTIONS)) else ""
+    check_sections(first, raw, SECTIONS, missing_hint=hint)
     raw = {name: dict(sec) if isinstance(sec, dict) else sec for name, sec in raw.items()}
     origin: dict[str, Path] = {}
     for p in paths[1:]:
@@ -467,7 +492,7 @@ def load_plant_params(path: ParamsPaths = None, *,
         apply_overrides(raw, overrides)
         label += " + overrides"
     where = Path(label)
-    sec = {name: load_section(where, name, cls, raw[name]) for name, cls in SECTIONS.items()}
+    sec = load_sections(where, raw, SECTIONS)
     _check_cross(where, sec)
     fuel_map = None
     eng: EngineParams = sec["engine"]

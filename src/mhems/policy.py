@@ -101,6 +101,7 @@ from mhems.npz import MemberSpec, read_npz_arrays, read_npz_headers
 
 FORMAT = "mhems-policy"
 FORMAT_VERSION = 3
+#: uint8 control index that marks "no feasible control" in the optimal-control map
 NO_CONTROL = 255
 LOOKUPS = ("lookahead", "nearest")
 #: Control returned where the map holds NO_CONTROL: engine driving.
@@ -312,7 +313,7 @@ class Policy:
                 f"map={self.control_map.shape}, sha256={_short(self._sha256)})")
 
     # --- the hot path ---------------------------------------------------------------
-    def lookup(self, k: int, rotor_energy_j: float, mode_prev: int, temp_c: float = 80.0) -> tuple[int, float]:
+    def lookup(self, k: int, rotor_energy_j: float, mode_prev: int, temp_c: float) -> tuple[int, float]:
         """Optimal (mode, sigma) at step ``k`` for the state (E_r, phi_pre, theta_p).
 
         Nearest grid point in E_r and theta_p (clamped), phi_pre exact; ``temp_c`` is not

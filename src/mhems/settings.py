@@ -5,13 +5,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mhems.errors import SettingError, short_repr
 from mhems.model.plant import State
-from mhems.params import PARAMS_DIR, POWERTRAINS, ParameterError, PlantParams, read_yaml
+from mhems.params import PARAMS_DIR, POWERTRAINS, ParameterError, PlantParams, field_spec, load_section, read_yaml
 
 DEFAULT_SETTINGS_FILE = PARAMS_DIR / "settings.yaml"
-_KEYS = ("powertrain", "mode_initial", "rotor_energy_fraction_initial", "temp_initial")
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,17 @@ def load_settings(path: str | os.PathLike | None = None) -> dict[str, Setting]:
     return {str(name): parse_setting(name, row, str(path)) for name, row in raw.items()}
 
 
+@dataclass(frozen=True)
+class _SettingRow:
+    """One mapping of ``params/settings.yaml`` (checked by ``mhems.params.load_section``)."""
+
+    powertrain: str = field_spec("-", choices=POWERTRAINS)
+    mode_initial: int = field_spec("-", ge=1, le=3)
+    rotor_energy_fraction_initial: float = field_spec("-", ge=0.0, le=1.0)
+    #: "ambient", "operating" or a temperature [degC]
+    temp_initial: Any = field_spec("degC")
+
+
 def parse_setting(name: str, row: object, where: str) -> Setting:
     """Validate one setting's mapping (as in ``params/settings.yaml``) and build it.
 
@@ -73,30 +84,19 @@ def parse_setting(name: str, row: object, where: str) -> Setting:
     ParameterError
         Naming ``where``, the setting and the key of a wrong or missing value.
     """
-    where = f"{where}: {name}"
-    if not isinstance(row, dict):
-        raise ParameterError(f"{where}: expected a mapping with keys {_KEYS}")
-    unknown = sorted(set(row) - set(_KEYS), key=str)
-    if unknown:
-        raise ParameterError(f"{where}.{unknown[0]}: unknown key (known: {', '.join(_KEYS)})")
-    for k in _KEYS:
-        if k not in row:
-            raise ParameterError(f"{where}.{k}: missing key")
-    if row["powertrain"] not in POWERTRAINS:
-        raise ParameterError(f"{where}.powertrain: unknown value {short_repr(row['powertrain'])}; expected one of {POWERTRAINS}")
-    if row["mode_initial"] not in (1, 2, 3) or isinstance(row["mode_initial"], bool):
-        raise ParameterError(f"{where}.mode_initial: must be 1, 2 or 3, got {short_repr(row['mode_initial'])}")
-    if row["powertrain"] == "conventional" and row["mode_initial"] != 3:
-        raise ParameterError(f"{where}.mode_initial: the conventional car has mode 3 only")
-    f = row["rotor_energy_fraction_initial"]
-    if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 <= f <= 1.0:
-        raise ParameterError(f"{where}.rotor_energy_fraction_initial: must be a number in [0, 1], got {short_repr(f)}")
-    t = row["temp_initial"]
+    if isinstance(row, dict) and isinstance(row.get("mode_initial"), int) and row["mode_initial"] not in (1, 2, 3) \
+            and not isinstance(row["mode_initial"], bool):
+        raise ParameterError(f"{where}: {name}.mode_initial: must be 1, 2 or 3, got {short_repr(row['mode_initial'])}")
+    r = load_section(where, str(name), _SettingRow, row)
+    if r.powertrain == "conventional" and r.mode_initial != 3:
+        raise ParameterError(f"{where}: {name}.mode_initial: the conventional car has mode 3 only")
+    t = r.temp_initial
     if not (t in ("ambient", "operating") or (isinstance(t, (int, float)) and not isinstance(t, bool)
                                                and -273.15 <= t < 1e4)):
-        raise ParameterError(f"{where}.temp_initial: 'ambient', 'operating' or degC (a finite number), "
+        raise ParameterError(f"{where}: {name}.temp_initial: 'ambient', 'operating' or degC (a finite number), "
                              f"got {short_repr(t)}")
-    return Setting(str(name), row["powertrain"], int(row["mode_initial"]), float(f), t)
+    return Setting(str(name), r.powertrain, r.mode_initial, r.rotor_energy_fraction_initial,
+                   t if isinstance(t, str) else float(t))
 
 
 def get_setting(name: str, path: str | os.PathLike | None = None) -> Setting:

@@ -37,8 +37,10 @@ class Trajectory:
     sigma: np.ndarray
     infeasible: np.ndarray
     signals: dict[str, np.ndarray] = field(repr=False)
-    temp_operating_c: float = 80.0
-    fuel_density_kg_l: float = 0.749
+    #: theta_op [degC] of the plant (for ``warmup_s``)
+    temp_operating_c: float
+    #: fuel density [kg/l] of the plant (for ``fuel_l_per_100km``)
+    fuel_density_kg_l: float
 
     @property
     def fuel_g(self) -> float:

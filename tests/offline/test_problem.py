@@ -43,7 +43,7 @@ def test_default_grids(default_grids):
     (("  temp_min_c: 20.0\n", ""), r"grids.temp_min_c: missing key"),
     (("sigma_step: 0.05", "sigma_step: 0.05\n  extra_key: 1"), r"grids.extra_key: unknown key"),
     (("rotor_energy_step_j: 1000.0", "rotor_energy_step_j: fast"), r"grids.rotor_energy_step_j: expected a number"),
-    (("grids:", "grid:"), r"expected exactly one section 'grids'"),
+    (("grids:", "grid:"), r"grid: unknown section \(known: grids\)"),
 ])
 def test_grid_file_errors_name_file_and_key(tmp_path, edit, match):
     p = tmp_path / "dp.yaml"
@@ -80,15 +80,15 @@ def test_problem_shapes(params, nedc, default_grids):
 
 def test_problem_errors(params, nedc, default_grids):
     with pytest.raises(ProblemError, match=r"energy grid 0..200000 J lies outside the rotor's range 0..150000 J"):
-        DPProblem(nedc, get_setting("hybrid-cold"), params, DPGrids.from_steps(energy_max_j=200_000.0), True)
+        DPProblem(nedc, get_setting("hybrid-cold"), params, DPGrids.from_steps(1000.0, 2.0, 0.05, energy_max_j=200_000.0, temp_min_c=20.0, temp_max_c=80.0), True)
     with pytest.raises(ProblemError, match=r"temperature grid 0..80 C lies outside 20..80 C"):
-        DPProblem(nedc, get_setting("hybrid-cold"), params, DPGrids.from_steps(temp_min_c=0.0, temp_step_k=4.0), True)
+        DPProblem(nedc, get_setting("hybrid-cold"), params, DPGrids.from_steps(1000.0, 4.0, 0.05, energy_max_j=150_000.0, temp_min_c=0.0, temp_max_c=80.0), True)
     with pytest.raises(ProblemError, match=r"initial rotor energy 75000 J of setting 'hybrid-warm' is outside"):
-        DPProblem(nedc, get_setting("hybrid-warm"), params, DPGrids.from_steps(energy_max_j=50_000.0), True)
+        DPProblem(nedc, get_setting("hybrid-warm"), params, DPGrids.from_steps(1000.0, 2.0, 0.05, energy_max_j=50_000.0, temp_min_c=20.0, temp_max_c=80.0), True)
     with pytest.raises(ProblemError, match="DPProblem.cycle: expected Cycle"):
         DPProblem("nedc", get_setting("hybrid-cold"), params, default_grids, True)
     with pytest.raises(ProblemError, match="at most 254 fit the uint8 control map"):
-        DPProblem(nedc, get_setting("hybrid-cold"), params, DPGrids.from_steps(sigma_step=0.002), True)
+        DPProblem(nedc, get_setting("hybrid-cold"), params, DPGrids.from_steps(1000.0, 2.0, 0.002, energy_max_j=150_000.0, temp_min_c=20.0, temp_max_c=80.0), True)
 
 
 def test_penalty_rows_split_the_classes(params, nedc, default_grids):

@@ -49,7 +49,7 @@ def test_trajectory_summary_carries_the_figures():
     n = cyc.n_steps
     mode = np.array([3, 1, 1, 2, 2, 1])
     tr = Trajectory(cyc, np.zeros(n + 1), np.r_[3, mode], np.full(n + 1, 80.0), mode, np.zeros(n),
-                    np.zeros(n, dtype=bool), {"fuel_g": np.zeros(n)})
+                    np.zeros(n, dtype=bool), {"fuel_g": np.zeros(n)}, temp_operating_c=80.0, fuel_density_kg_l=0.749)
     d = tr.summary()
     assert (d["engine_starts"], d["mode_switches"], d["min_engine_on_s"], d["min_engine_off_s"]) == (1, 3, 2.0, 2.0)
     assert d["engine_starts_per_km"] == pytest.approx(1 / cyc.distance_km, rel=1e-4)

@@ -28,7 +28,7 @@ from mhems.npz import read_npz
 from mhems.params import DEFAULT_PLANT_FILE, PARAMS_DIR
 
 REPO = Path(__file__).resolve().parents[2]
-SECONDS = 15.0  # per command: catches hangs and blow-ups (0.01-0.3 s idle), with room for a loaded machine
+SECONDS = 60.0  # per command: catches hangs and blow-ups (0.01-0.3 s idle; 26 s seen with a sweep and a DP running beside it)
 # one place for the budget: derandomized (reproducible in CI), no example database
 FUZZ = dict(derandomize=True, database=None, deadline=None, print_blob=False,
             suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,

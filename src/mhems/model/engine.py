@@ -4,7 +4,7 @@ import math
 
 from mhems.model import cvt
 from mhems.model.jit import model_inline, model_kernel
-from mhems.model.layout import NCAND, RMIN, TFRIC, USEMAP, WE, WMAX, WMIN
+from mhems.model.layout import NCAND, RMIN, TFRIC, USEMAP, WILLANS_EFF, WMAX, WMIN
 
 
 @model_kernel
@@ -53,7 +53,7 @@ def fuel_power_nominal_w(p_e_w: float, w_rad_s: float, P, map_w, map_t, map_f) -
         f10 = map_f[i + 1, j]
         f11 = map_f[i + 1, j + 1]
         return (1 - fi) * ((1 - fj) * f00 + fj * f01) + fi * ((1 - fj) * f10 + fj * f11)
-    return (p_e_w + P[TFRIC] * w_rad_s) / P[WE]
+    return (p_e_w + P[TFRIC] * w_rad_s) / P[WILLANS_EFF]
 
 
 @model_kernel

@@ -3,7 +3,7 @@
 import math
 
 from mhems.model.jit import model_kernel
-from mhems.model.layout import C1, C2, JFLY
+from mhems.model.layout import JFLY, SPIN_LIN, SPIN_QUAD
 
 
 @model_kernel
@@ -15,4 +15,4 @@ def speed_rad_s(energy_j: float, P) -> float:
 @model_kernel
 def spin_loss_w(w_rad_s: float, P) -> float:
     """Bearing and air losses of the rotor [W]."""
-    return P[C1] * w_rad_s + P[C2] * w_rad_s * w_rad_s
+    return P[SPIN_LIN] * w_rad_s + P[SPIN_QUAD] * w_rad_s * w_rad_s

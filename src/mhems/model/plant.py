@@ -41,7 +41,7 @@ import numpy as np
 from mhems.model import clutch, comfort, cvt, engine, flywheel, thermal, vehicle
 from mhems.model.jit import model_inline, model_kernel
 from mhems.model.layout import (
-    CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, IF, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
+    CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, FLY_GEAR_RATIO, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
     RESTART_FLY, RESTART_MIN, RW, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
     S_PSPIN, S_PSTART, S_PT, S_PW, S_PX, S_RATIO, S_TE, S_WE, S_WF, SIGNALS, STARTEFF, WIDLE,
     WMAX, WMIN, packed,
@@ -86,7 +86,7 @@ def _recuperate(p_avail_w, w_out, w_p0, e0, spin_w, mu_t, P):
     p_prim = p_avail_w - cvt.loss_w(w_in, p_avail_w, ratio, mu_t, P)
     if p_prim <= 0.0:
         return 0.0, 0.0, 0.0, 0.0, 0.0
-    j_p = P[JFLY] * P[IF] * P[IF]  # rotor inertia seen on the primary shaft
+    j_p = P[JFLY] * P[FLY_GEAR_RATIO] * P[FLY_GEAR_RATIO]  # rotor inertia seen on the primary shaft
     t, gain, slip_j = clutch.charge_slow_rotor(p_prim / w_in, w_in, w_p0, j_p, cap_j, dt)
     if t <= 0.0:
         return 0.0, 0.0, 0.0, 0.0, 0.0
@@ -120,7 +120,7 @@ def temp_terms(theta0, P):
 def rotor_terms(e0, hybrid, P):
     """(rotor speed, its speed on the primary shaft, spin loss [W]) at rotor energy ``e0``."""
     w_f0 = flywheel.speed_rad_s(e0, P) if hybrid else 0.0
-    w_p0 = w_f0 / P[IF]
+    w_p0 = w_f0 / P[FLY_GEAR_RATIO]
     spin = flywheel.spin_loss_w(w_f0, P) if hybrid else 0.0
     spin = min(spin, e0 / P[DT])  # an idling rotor cannot lose more than it holds
     return w_f0, w_p0, spin

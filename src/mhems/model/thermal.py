@@ -3,7 +3,7 @@
 import math
 
 from mhems.model.jit import model_inline, model_kernel
-from mhems.model.layout import CAMB, CAP, CX1, CX2, TAMB, TOP
+from mhems.model.layout import CAMB, CX1, CX2, HEAT_CAPACITY, TAMB, TOP
 
 
 @model_kernel
@@ -32,5 +32,5 @@ def next_temp_c(temp_c: float, p_heat_w: float, dt: float, P) -> float:
     """Forward Euler of d(theta)/dt = P_heat / C_p, 0 at theta_op, kept in [theta_amb, theta_op]."""
     if temp_c >= P[TOP]:
         return P[TOP]
-    t = temp_c + p_heat_w * dt / P[CAP]
+    t = temp_c + p_heat_w * dt / P[HEAT_CAPACITY]
     return min(max(t, P[TAMB]), P[TOP])
