@@ -1,4 +1,5 @@
-"""The layers contract: mhems < mhems_offline < mhems_ros < mhems_app, and no import cycles.
+"""The layers contract: mhems < (mhems_offline | mhems_ros, independent) < mhems_app, the ROS
+package's plumbing below its nodes, and no import cycles.
 
 ``lint-imports`` (import-linter) reads the contracts in ``pyproject.toml``; grimp sees every
 import statement, function-level ones included. Exec'd or spawned modules are no imports, so
@@ -39,7 +40,7 @@ def _code_lines(path: Path):
 def test_no_lower_layer_names_an_upper_one():
     """No ``-m mhems_ros...`` command lines or string imports of an upper layer below it."""
     uppers = {"src": ("mhems_offline", "mhems_ros", "mhems_app"), "offline": ("mhems_ros", "mhems_app"),
-              "ros2_ws/src/mhems_ros": ("mhems_app",)}
+              "ros2_ws/src/mhems_ros": ("mhems_offline", "mhems_app")}
     found = []
     for folder, names in uppers.items():
         for path in (REPO / folder).rglob("*.py"):

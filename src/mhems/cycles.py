@@ -105,6 +105,40 @@ class Cycle:
         return Cycle(f"{self.name}[{start}:{stop}]", self.path, t, self.speed_kmh[sl].copy())
 
 
+#: correlation time of the driver's speed error of ``perturb_speed`` [s]
+DRIVER_ERROR_TAU_S = 5.0
+
+
+def perturb_speed(cycle: Cycle, sigma_m_s: float, seed: int, tau_s: float = DRIVER_ERROR_TAU_S) -> Cycle:
+    """The cycle as a driver drives it who does not follow the trace exactly: the speed plus
+    a seeded first-order (Ornstein-Uhlenbeck) error of standard deviation ``sigma_m_s`` and
+    correlation time ``tau_s``, zero where the cycle stands still (the driver stops when the
+    trace does) and the speed kept >= 0. Deterministic in ``seed``; the name says it
+    (``nedc~0.5m/s#1``) and the sha256 changes with the samples.
+
+    Raises
+    ------
+    CycleError
+        For a negative or non-finite ``sigma_m_s`` or a non-positive ``tau_s``.
+    """
+    if not (math.isfinite(sigma_m_s) and sigma_m_s >= 0.0):
+        raise CycleError(f"speed noise: sigma must be a finite value >= 0 m/s, got {sigma_m_s}")
+    if not (math.isfinite(tau_s) and tau_s > 0.0):
+        raise CycleError(f"speed noise: the correlation time must be > 0 s, got {tau_s}")
+    if sigma_m_s == 0.0:
+        return cycle
+    rng = np.random.default_rng(seed)
+    dt = np.diff(cycle.time_s, prepend=cycle.time_s[0])
+    phi = np.exp(-dt / tau_s)
+    w = rng.standard_normal(len(cycle.time_s))
+    err = np.empty(len(cycle.time_s))
+    err[0] = sigma_m_s * w[0]
+    for i in range(1, len(err)):
+        err[i] = phi[i] * err[i - 1] + sigma_m_s * math.sqrt(1.0 - phi[i] ** 2) * w[i]
+    v = np.where(cycle.speed_kmh > 0.0, np.maximum(cycle.speed_m_s + err, 0.0), 0.0)
+    return Cycle(f"{cycle.name}~{sigma_m_s:g}m/s#{seed}", cycle.path, cycle.time_s.copy(), v / KMH)
+
+
 def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
     """Read and validate a cycle CSV.
 

@@ -91,11 +91,12 @@ class StatsWatcher:
         from rclpy.executors import SingleThreadedExecutor
 
         from mhems_interfaces.msg import EmulationStats
-        from mhems_ros import topics as T
+        from mhems.names import TOPIC_STATS
+        from mhems_ros.qos import latched_qos
         from mhems_ros.run_id import run_name
 
         self.last: Any = None
-        node.create_subscription(EmulationStats, run_name(T.TOPIC_STATS, run_id), self._on, T.latched_qos(1))
+        node.create_subscription(EmulationStats, run_name(TOPIC_STATS, run_id), self._on, latched_qos(1))
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
 

@@ -375,7 +375,7 @@ def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ro
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=15",
                           "--max-misses", "200"], ros_domain_id, run_id="killtest")
-    from mhems_ros.launcher import _shm_names, stale_shm
+    from mhems_ros.shm import shm_names as _shm_names, stale_segments as stale_shm
 
     kids = []
     shm_before = _shm_names()
@@ -407,13 +407,15 @@ def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domai
     from rclpy.executors import SingleThreadedExecutor
 
     from mhems_interfaces.msg import EmsCommand, PlantState
-    from mhems_ros import topics as T
+    from mhems.names import TOPIC_COMMAND, TOPIC_STATE
+    from mhems_ros.node_config import load_node_config
+    from mhems_ros.qos import command_qos, state_qos
 
-    cfg = T.load_node_config()
+    cfg = load_node_config()
     node = ros_node("test_ems")
     bad = {3: (2, math.nan), 4: (7, 0.0), 5: (2, 1.5)}  # step -> (mode, sigma)
     states: dict[int, object] = {}
-    pub = node.create_publisher(EmsCommand, T.TOPIC_COMMAND, T.command_qos(cfg))
+    pub = node.create_publisher(EmsCommand, TOPIC_COMMAND, command_qos(cfg))
 
     def on_state(m) -> None:
         states[int(m.step)] = m
@@ -421,7 +423,7 @@ def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domai
             mode, sigma = bad.get(int(m.step), (3, 0.0))
             pub.publish(EmsCommand(step=m.step, mode=mode, sigma=sigma))
 
-    node.create_subscription(PlantState, T.TOPIC_STATE, on_state, T.state_qos(cfg))
+    node.create_subscription(PlantState, TOPIC_STATE, on_state, state_qos(cfg))
     ex = SingleThreadedExecutor(context=node.context)
     ex.add_node(node)
     env = child_env(ros_domain_id)
@@ -442,7 +444,7 @@ def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domai
     n = max(states)
     assert states[n].done and n == states[n].n_steps == 200, (n, log[-2000:])
     for k, (mode, sigma) in bad.items():
-        assert f"step {k}: invalid command on {T.TOPIC_COMMAND} (mode {mode}, sigma {sigma})" in log, log
+        assert f"step {k}: invalid command on {TOPIC_COMMAND} (mode {mode}, sigma {sigma})" in log, log
         after = states[k + 1]  # the state after step k reports what step k applied
         assert after.fallback and after.mode_applied in (1, 2, 3) and 0.0 <= after.sigma_applied <= 1.0
     good = [states[k] for k in range(1, n + 1) if k - 1 not in bad]

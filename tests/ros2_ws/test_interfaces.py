@@ -140,9 +140,9 @@ def test_load_policy_service_type_round_trip():
     from mhems_interfaces.srv import LoadPolicy
     from rclpy.serialization import deserialize_message, serialize_message
 
-    request = LoadPolicy.Request(path="policies/nedc.npz")
+    request = LoadPolicy.Request(path="policies/nedc.npz", strategy="rule-based")
     back = deserialize_message(serialize_message(request), LoadPolicy.Request)
-    assert back.path == "policies/nedc.npz"
+    assert (back.path, back.strategy) == ("policies/nedc.npz", "rule-based")
 
     response = LoadPolicy.Response(
         success=True, message="scheduled", policy_sha256="ab" * 32, effective_step=17
@@ -154,7 +154,7 @@ def test_load_policy_service_type_round_trip():
         "ab" * 32,
         17,
     )
-    assert set(LoadPolicy.Request.get_fields_and_field_types()) == {"path"}
+    assert list(LoadPolicy.Request.get_fields_and_field_types()) == ["path", "strategy"]
     assert list(LoadPolicy.Response.get_fields_and_field_types()) == [
         "success",
         "message",

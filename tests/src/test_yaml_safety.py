@@ -34,8 +34,9 @@ def _load_dp(path: Path):
 
 
 def _load_nodes(path: Path):
-    topics = pytest.importorskip("mhems_ros.topics", reason="nodes.yaml is loaded by mhems_ros (needs rclpy)")
-    return topics.load_node_config(path)
+    from mhems_ros.node_config import load_node_config
+
+    return load_node_config(path)
 
 
 # (file, loader, a line to edit, its key): every YAML the project reads
@@ -191,7 +192,7 @@ def test_every_yaml_read_goes_through_the_strict_loader() -> None:
     # and the loaders of the project's files use read_yaml (which is load_strict)
     users = {str(p.relative_to(REPO)) for root in ("src", "offline", "ros2_ws/src")
              for p in (REPO / root).rglob("*.py") if "read_yaml(" in p.read_text(encoding="utf-8")}
-    assert users >= {"offline/mhems_offline/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/topics.py",
+    assert users >= {"offline/mhems_offline/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/node_config.py",
                      "src/mhems/params.py", "src/mhems/settings.py"}
 
 

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from mhems.bag.errors import BagError
+from mhems.names import TOPIC_STATE
 
 __all__ = ["COMMANDS", "add_commands", "build_parser", "main", "run"]
 
@@ -40,7 +41,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("plot", help="PNG of v, phi, sigma, E_r, theta_p and fuel (PlantState)")
     p.add_argument("file", type=Path)
     p.add_argument("--out", required=True, type=Path, help="output PNG file")
-    p.add_argument("--topic", default="/mhems/state", help="PlantState topic (default %(default)s)")
+    p.add_argument("--topic", default=TOPIC_STATE, help="PlantState topic (default %(default)s)")
 
     p = sub.add_parser("recover", help="salvage the good chunks of a truncated or damaged bag")
     p.add_argument("file", type=Path)

@@ -8,10 +8,11 @@ from typing import Any
 
 from mhems.bag.reader import iter_messages, read_metadata, read_summary
 from mhems.bag.reader import verify_bag
+from mhems.names import TOPIC_POLICY_EVENTS
 
 __all__ = ["POLICY_EVENTS_TOPIC", "bag_info", "format_info"]
 
-POLICY_EVENTS_TOPIC = "/mhems/policy_events"
+POLICY_EVENTS_TOPIC = TOPIC_POLICY_EVENTS
 
 
 def bag_info(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -11,10 +11,11 @@ import numpy as np
 from mhems.atomic import atomic_path
 from mhems.bag.errors import BagError
 from mhems.bag.reader import iter_messages
+from mhems.names import TOPIC_STATE
 
 __all__ = ["STATE_TOPIC", "plot_run"]
 
-STATE_TOPIC = "/mhems/state"
+STATE_TOPIC = TOPIC_STATE
 
 _PANELS = (
     ("speed_m_s", "v [m/s]", 1.0),

@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from mhems.bag.errors import SchemaNotFoundError
+from mhems.names import RUN_TOPICS
 
 __all__ = [
     "KNOWN_TOPIC_TYPES",
@@ -45,14 +46,7 @@ SEPARATOR = "=" * 80
 #: The type every mhems topic carries. A bag whose schema on one of these topics is
 #: another type (or lacks fields of ours) is refused when its messages are decoded,
 #: instead of failing later with an AttributeError in a consumer.
-KNOWN_TOPIC_TYPES: dict[str, str] = {
-    "/mhems/reference": "mhems_interfaces/msg/DriveReference",
-    "/mhems/state": "mhems_interfaces/msg/PlantState",
-    "/mhems/command": "mhems_interfaces/msg/EmsCommand",
-    "/mhems/stats": "mhems_interfaces/msg/EmulationStats",
-    "/mhems/policy_events": "mhems_interfaces/msg/PolicyEvent",
-    "/clock": "rosgraph_msgs/msg/Clock",
-}
+KNOWN_TOPIC_TYPES: dict[str, str] = dict(RUN_TOPICS)
 
 PRIMITIVE_TYPES = frozenset(
     {

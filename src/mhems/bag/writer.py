@@ -31,6 +31,7 @@ from mcap.writer import CompressionType, Writer
 from mhems.atomic import AtomicPath
 from mhems.bag.errors import BagError, BagWriteError
 from mhems.bag.schema import SCHEMA_ENCODING, normalize_type, schema_text
+from mhems.names import RUN_TOPICS
 
 __all__ = [
     "DEFAULT_CHUNK_SIZE_BYTES",
@@ -50,14 +51,7 @@ PROFILE = "ros2"
 MESSAGE_ENCODING = "cdr"
 RUN_METADATA_NAME = "mhems_run"
 # what the recorder records by default: all mhems topics and the sim clock
-DEFAULT_TOPICS = (
-    "/mhems/reference",
-    "/mhems/command",
-    "/mhems/state",
-    "/mhems/stats",
-    "/mhems/policy_events",
-    "/clock",
-)
+DEFAULT_TOPICS = tuple(RUN_TOPICS)
 RECORDER_METADATA_NAME = "mhems_recorder"
 DEFAULT_CHUNK_SIZE_BYTES = 64 * 1024
 ROS_DISTRO = "jazzy"

@@ -25,7 +25,9 @@ Strategy``, and one line in ``STRATEGIES``.
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import os
 from typing import Any, Callable, NamedTuple, Protocol
 
 from mhems.errors import StrategyError
@@ -51,6 +53,14 @@ class Strategy(Protocol):
     name: str
     #: the file it runs from (the policy of ``dp-policy``), or None
     source: str | None
+    #: sha256 of what it runs from (the file; for ``rule-based`` its thresholds file)
+    sha256: str
+    #: True when ``command`` uses the step's demand (v, a) it is given: a causal strategy,
+    #: which the EMS node feeds with the player's reference; False when the strategy carries
+    #: the cycle itself (``dp-policy``: its policy holds the DP's own inputs)
+    needs_demand: bool
+    #: the cycle (sha256) it may only run on, or None for any cycle
+    cycle_sha256: str | None
 
     def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
         """The command for step ``k`` at ``state`` = (E_r [J], phi_pre, theta_p [degC]) and
@@ -64,6 +74,22 @@ def strategy_names() -> tuple[str, ...]:
     return tuple(STRATEGIES)
 
 
+def check_name(name: str) -> str:
+    """``name`` if it is registered; else StrategyError listing the known names."""
+    if name not in STRATEGIES:
+        raise StrategyError(f"unknown strategy {name!r}; known: {', '.join(STRATEGIES)}")
+    return name
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 (hex) of a file's bytes; StrategyError naming the file if it cannot be read."""
+    try:
+        with open(path, "rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()
+    except OSError as exc:
+        raise StrategyError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
 def make_strategy(name: str, params: Any, *, policy: Any = None, **options: Any) -> Strategy:
     """The strategy ``name`` for the plant ``params`` (with the run's powertrain).
 
@@ -74,10 +100,7 @@ def make_strategy(name: str, params: Any, *, policy: Any = None, **options: Any)
     PolicyError
         For a policy file that does not fit (``dp-policy``).
     """
-    spec = STRATEGIES.get(name)
-    if spec is None:
-        raise StrategyError(f"unknown strategy {name!r}; known: {', '.join(STRATEGIES)}")
-    module, factory = spec.split(":")
+    module, factory = STRATEGIES[check_name(name)].split(":")
     return getattr(importlib.import_module(module), factory)(params, policy=policy, **options)
 
 
@@ -94,4 +117,5 @@ class ControllerAdapter:
         return c[0], c[1]
 
 
-__all__ = ["Command", "ControllerAdapter", "STRATEGIES", "Strategy", "make_strategy", "strategy_names"]
+__all__ = ["Command", "ControllerAdapter", "STRATEGIES", "Strategy", "check_name", "file_sha256", "make_strategy",
+           "strategy_names"]

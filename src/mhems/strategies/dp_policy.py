@@ -20,6 +20,7 @@ class DpPolicyStrategy:
     """A loaded policy, bound to the plant it runs on."""
 
     name = "dp-policy"
+    needs_demand = False
 
     def __init__(self, policy: Policy, params: Any, lookup: str = "lookahead", source: str | None = None):
         if lookup not in LOOKUPS:
@@ -29,6 +30,8 @@ class DpPolicyStrategy:
         self.policy = policy
         self.lookup = lookup
         self.source = source
+        self.sha256 = policy.sha256
+        self.cycle_sha256 = policy.cycle_sha256
         if lookup == "nearest":
             near = policy.lookup
             self._decide = lambda k, e, p, t: (*near(k, e, p, t), True)
@@ -44,14 +47,19 @@ class DpPolicyStrategy:
 
 
 def make(params: Any, *, policy: Policy | str | os.PathLike | None = None, lookup: str = "lookahead",
-         **options: Any) -> DpPolicyStrategy:
-    """``policy``: a ``Policy`` or the path of a policy file (required)."""
+         cycle_sha256: str | None = None, cycle_name: str | None = None, **options: Any) -> DpPolicyStrategy:
+    """``policy``: a ``Policy`` or the path of a policy file (required); ``cycle_sha256`` /
+    ``cycle_name``: the run's cycle, which the policy must have been solved for."""
     if options:
-        raise StrategyError(f"dp-policy: unknown option {sorted(options)[0]!r} (known: policy, lookup)")
+        raise StrategyError(f"dp-policy: unknown option {sorted(options)[0]!r} "
+                            f"(known: policy, lookup, cycle_sha256, cycle_name)")
     if policy is None:
         raise StrategyError("dp-policy needs a policy file (mhems solve --out FILE; --policy FILE)")
     source = None
     if not isinstance(policy, Policy):
         source = str(policy)
-        policy = load_policy(policy, expect_params_sha256=params.sha256, expect_powertrain=params.powertrain)
+        policy = load_policy(policy, expect_cycle_sha256=cycle_sha256, expect_params_sha256=params.sha256,
+                             cycle_name=cycle_name, expect_powertrain=params.powertrain)
+    elif cycle_sha256 is not None:
+        policy.check(cycle_sha256, cycle_name=cycle_name, where=source or "policy")
     return DpPolicyStrategy(policy, params, lookup, source)

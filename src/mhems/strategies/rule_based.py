@@ -5,7 +5,9 @@ Conventional car: engine driving (mode 3) throughout.
 
 Hybrid, per step, first feasible of an ordered candidate list:
 
-1. braking or standstill: flywheel driving (mode 1: engine off, the rotor recuperates);
+1. braking or standstill: flywheel driving (mode 1: engine off, the rotor recuperates); to
+   stop a running engine while the car still moves, the rotor must hold the reserve of a
+   minimum engine-off time (below);
 2. traction with a rotor above ``rotor_min_j`` and a wheel power below
    ``flywheel_power_max_w``: flywheel driving (to stop the engine under a minimum
    engine-off time, the rotor must also hold that many steps of ``flywheel_power_max_w``
@@ -26,12 +28,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 from mhems.model import State, step
 from mhems.model.comfort import dwell_steps, mode_of
 from mhems.model.layout import packed
 from mhems.model.vehicle import wheel_power_w
-from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_section, read_yaml
+from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_sections, read_yaml
 
 DEFAULT_STRATEGIES_FILE = PARAMS_DIR / "strategies.yaml"
 
@@ -55,15 +58,8 @@ def load_rule_based_params(path: str | os.PathLike | None = None) -> RuleBasedPa
     ParameterError
         Naming the file and the key.
     """
-    from pathlib import Path
-
-    from mhems.errors import ParameterError
-
     path = Path(path) if path is not None else DEFAULT_STRATEGIES_FILE
-    raw = read_yaml(path)
-    if not isinstance(raw, dict) or "rule-based" not in raw:
-        raise ParameterError(f"{path}: rule-based: missing section")
-    return load_section(path, "rule-based", RuleBasedParams, raw["rule-based"])
+    return load_sections(path, read_yaml(path), {"rule-based": RuleBasedParams})["rule-based"]
 
 
 @dataclass(frozen=True)
@@ -85,15 +81,19 @@ class RuleBased:
         p_w = wheel_power_w(v, a, packed(self.params).scalars)
         cands: list[tuple[int, float]] = []
         m_pre = mode_of(x.mode_prev)
+        # an engine stop: the rotor alone drives for the minimum engine-off time, and the car
+        # may accelerate meanwhile (a short braking of a driver off the trace is followed by
+        # traction: without the reserve there, a noisy driver ran the rotor dry while locked off)
+        stop_reserve = 0.0
+        if m_pre != 1:
+            md, dt = self.params.modes, self.params.simulation.time_step_s
+            p_max = max(p_w, r.flywheel_power_max_w)
+            stop_reserve = (dwell_steps(md.engine_off_min_s, dt) - 1) * p_max * dt / r.drive_efficiency
         if p_w <= 0.0:
-            cands.append((1, 0.0))
+            if m_pre == 1 or x.rotor_energy_j > stop_reserve or v <= 0.0:
+                cands.append((1, 0.0))
         else:
-            reserve = r.rotor_min_j
-            if m_pre != 1:  # an engine stop: the rotor alone drives for the minimum engine-off time
-                md, dt = self.params.modes, self.params.simulation.time_step_s
-                p_max = max(p_w, r.flywheel_power_max_w)  # the car may accelerate meanwhile
-                reserve += (dwell_steps(md.engine_off_min_s, dt) - 1) * p_max * dt / r.drive_efficiency
-            if x.rotor_energy_j > reserve and p_w < r.flywheel_power_max_w:
+            if x.rotor_energy_j > r.rotor_min_j + stop_reserve and p_w < r.flywheel_power_max_w:
                 cands.append((1, 0.0))
             if x.rotor_energy_j < r.rotor_target_j:
                 cands.append((2, r.sigma_charge))
@@ -109,11 +109,17 @@ class RuleBasedStrategy:
     """``RuleBased`` as a registry strategy (name ``rule-based``)."""
 
     name = "rule-based"
-    source = None
+    needs_demand = True
+    cycle_sha256 = None
 
-    def __init__(self, params: PlantParams, rules: RuleBasedParams | None = None):
+    def __init__(self, params: PlantParams, rules: RuleBasedParams | None = None,
+                 source: str | os.PathLike | None = None):
+        from mhems.strategies import file_sha256
+
         self._rule = RuleBased(params, rules)
         self.rules = self._rule.rules
+        self.source = str(source or DEFAULT_STRATEGIES_FILE)
+        self.sha256 = file_sha256(self.source)
 
     def command(self, k: int, state: State, speed_m_s: float, accel_m_s2: float):
         from mhems.strategies import Command
@@ -126,11 +132,17 @@ class RuleBasedStrategy:
 
 
 def make(params: PlantParams, *, policy=None, rules_file: str | os.PathLike | None = None, **options):
-    """``rules_file``: a strategies YAML (default ``params/strategies.yaml``); no policy."""
+    """``rules_file`` (or ``policy``, the EMS node's file argument): a strategies YAML with a
+    ``rule-based`` section (default ``params/strategies.yaml``)."""
     from mhems.errors import StrategyError
 
     if options:
         raise StrategyError(f"rule-based: unknown option {sorted(options)[0]!r} (known: rules_file)")
     if policy is not None:
-        raise StrategyError("rule-based takes no policy file")
-    return RuleBasedStrategy(params, load_rule_based_params(rules_file))
+        if rules_file is not None:
+            raise StrategyError("rule-based: give the thresholds file once (policy or rules_file)")
+        if str(policy).rsplit(".", 1)[-1].lower() not in ("yaml", "yml"):
+            raise StrategyError(f"rule-based takes no policy file, only a thresholds YAML "
+                                f"(a 'rule-based' section as in params/strategies.yaml), got {policy}")
+        rules_file = policy
+    return RuleBasedStrategy(params, load_rule_based_params(rules_file), rules_file)

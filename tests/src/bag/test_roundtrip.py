@@ -98,7 +98,7 @@ def _write_bag(path: Path, compression: str, n: int = 10, chunk_size_bytes: int 
             if k in (3, 6):
                 msgs["/mhems/policy_events"] = _make(EVENT, k * 10**9, step=k, path=f"p{k}.npz",
                                                      policy_sha256="cd" * 32, accepted=k == 3,
-                                                     reason="ok" if k == 3 else "grid mismatch")
+                                                     reason="ok" if k == 3 else "grid mismatch", strategy="dp-policy")
             for i, (topic, msg) in enumerate(msgs.items()):
                 data = bytes(STORE.serialize_cdr(msg, msg.__msgtype__))
                 bag.write(ch[topic], data, log_time_ns=t + i * 1000, publish_time_ns=t + i * 1000 - 500)

@@ -102,10 +102,11 @@ def test_every_read_path_checks_chunk_crcs(tmp_path: Path, capsys: pytest.Captur
 
 @pytest.mark.ros
 def test_replay_series_from_bag_refuses_a_flipped_chunk(tmp_path: Path) -> None:
-    player = pytest.importorskip("mhems_ros.cycle_player_node", reason="needs rclpy")
+    from mhems_ros.references import series_from_bag
+
     bad, offset = _flip_chunk(_bag(tmp_path), 2)
     with pytest.raises(BagError, match=f"chunk 2 at offset {offset}"):
-        player.series_from_bag(bad)
+        series_from_bag(bad)
 
 
 def test_export_keeps_existing_csv_on_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -292,9 +293,10 @@ def test_our_type_name_with_other_fields_is_an_error(tmp_path: Path) -> None:
 
 @pytest.mark.ros
 def test_replay_of_a_foreign_schema_is_an_error(tmp_path: Path) -> None:
-    player = pytest.importorskip("mhems_ros.cycle_player_node", reason="needs rclpy")
+    from mhems_ros.references import series_from_bag
+
     with pytest.raises(BagError, match="/mhems/reference has type std_msgs/msg/String"):
-        player.series_from_bag(_foreign(tmp_path / "foreign.mcap"))
+        series_from_bag(_foreign(tmp_path / "foreign.mcap"))
 
 
 def test_data_section_crc_covers_the_metadata(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -42,14 +42,12 @@ from rosgraph_msgs.msg import Clock
 from mhems.bag.errors import BagError
 from mhems.bag.reader import iter_messages, read_summary
 from mhems_interfaces.srv import SetPaused
+from mhems.names import TOPIC_CLOCK
+from mhems_ros.errors import PlayerConfigError
 
 NODE_NAME = "mhems_bag_player"
-CLOCK_TOPIC = "/clock"
+CLOCK_TOPIC = TOPIC_CLOCK
 SET_PAUSED_SERVICE = f"/{NODE_NAME}/set_paused"
-
-
-class PlayerConfigError(ValueError):
-    """A parameter is missing or invalid, or the bag cannot be read (at start-up)."""
 
 
 def message_class(type_name: str) -> type:

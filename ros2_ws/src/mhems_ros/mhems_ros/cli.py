@@ -4,10 +4,11 @@
 The application (``mhems_app.cli``, ``mhems_app.bag_cli``) calls ``main(argv)`` for them;
 ``python -m mhems_ros.cli <argv>`` works too.
 
-    mhems emulate --cycle NAME --setting SETTING --policy FILE --clock lockstep|realtime
-                  [--rtf X] [--params FILE] [--json] [--domain-id N]
+    mhems emulate --cycle NAME --setting SETTING [--strategy NAME] [--policy FILE]
+                  --clock lockstep|realtime [--rtf X] [--params FILE] [--json] [--domain-id N]
                   [--record FILE | --no-record] [--replay BAG] [--run-id ID] [--max-misses N]
-    mhems policy load --policy FILE [--domain-id N] [--run-id ID] [--timeout S]
+                  [--speed-noise SIGMA --seed N]
+    mhems policy load [--strategy NAME] [--policy FILE] [--domain-id N] [--run-id ID] [--timeout S]
     mhems bag pause|resume [--domain-id N] [--timeout S]   (here: bag pause|resume)
 
 Exit codes: 0 ok, 1 a node failed or the run did not finish (``emulate``) / the policy was
@@ -53,7 +54,16 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--cycle", help="cycle name (cycles/) or CSV path")
     src.add_argument("--replay", metavar="BAG", help="take the reference from a recorded MCAP bag")
     e.add_argument("--setting", required=True, help="setting of params/settings.yaml, e.g. hybrid-cold")
-    e.add_argument("--policy", required=True, help="policy file (mhems solve)")
+    from mhems.strategies import strategy_names
+
+    e.add_argument("--strategy", default="dp-policy", metavar="NAME",
+                   help=f"EMS strategy: {', '.join(strategy_names())} (default %(default)s)")
+    e.add_argument("--policy", help="the strategy's file: a policy (mhems solve) for dp-policy, a strategy file "
+                                    "(mhems train), a thresholds YAML for rule-based (default params/strategies.yaml)")
+    e.add_argument("--speed-noise", type=float, default=0.0, metavar="SIGMA", dest="speed_noise",
+                   help="driver speed error [m/s]: the player's reference deviates from the cycle by a seeded "
+                        "first-order error of this standard deviation (default 0)")
+    e.add_argument("--seed", type=int, default=0, help="seed of --speed-noise (default 0)")
     e.add_argument("--lookup", choices=("lookahead", "nearest"), default="lookahead",
                    help="EMS rule: the feasible control of least stage cost + cost-to-go at the actual state "
                         "(default), or the control map at the nearest grid point")
@@ -81,8 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=_cmd_emulate)
     p = sub.add_parser("policy", help="policy of a running emulation")
     psub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-    pl = psub.add_parser("load", help="validate a policy file and swap it in at the next step")
-    pl.add_argument("--policy", required=True, help="policy file")
+    pl = psub.add_parser("load", help="validate a policy / strategy file and swap it in at the next step")
+    pl.add_argument("--policy", default="", help="the file (a policy, a strategy file, a thresholds YAML; "
+                                                 "empty for rule-based: params/strategies.yaml)")
+    pl.add_argument("--strategy", default="", metavar="NAME",
+                    help="swap to this strategy of the registry (default: the running one)")
     pl.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the emulation")
     pl.add_argument("--run-id", help="the emulation's run id (default: the only one running in the domain)")
     pl.add_argument("--timeout", type=float, default=10.0, help="wait this long for the EMS [s]")
@@ -109,7 +122,8 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         rtf=args.rtf, params=args.params, nodes_file=args.nodes_file, domain_id=args.domain_id,
         record=args.record, no_record=args.no_record, timeout_s=args.timeout_s, log_dir=args.log_dir,
         log_level=args.log_level, lookup=args.lookup, run_id=args.run_id, max_misses=args.max_misses,
-        node_params=node_params)
+        node_params=node_params, strategy=args.strategy, speed_noise_m_s=args.speed_noise,
+        speed_noise_seed=args.seed)
     launcher = Launcher(req)  # validates: raises MhemsError (exit 2)
     summary = launcher.run()
     if args.json:
@@ -122,13 +136,21 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 def _cmd_policy_load(args: argparse.Namespace) -> int:
     from mhems_ros.policy_client import request_policy_load
 
-    r = request_policy_load(args.policy, domain_id=args.domain_id, timeout_s=args.timeout, run_id=args.run_id)
+    if not args.policy and not args.strategy:
+        raise MhemsError("policy load: give --policy FILE, --strategy NAME or both")
+    if args.strategy:
+        from mhems.strategies import check_name
+
+        check_name(args.strategy)
+    r = request_policy_load(args.policy, domain_id=args.domain_id, timeout_s=args.timeout, run_id=args.run_id,
+                            strategy=args.strategy)
     if args.json:
         print(json.dumps(r.__dict__, indent=2))
     elif r.success:
-        print(f"policy {r.path} (sha256 {r.policy_sha256[:12]}) accepted: takes effect at step {r.effective_step}")
+        print(f"{r.strategy or 'policy'} {r.path or '(defaults)'} (sha256 {r.policy_sha256[:12]}) accepted: "
+              f"takes effect at step {r.effective_step}")
     else:
-        print(f"policy {r.path} refused: {r.message}", file=sys.stderr)
+        print(f"{r.strategy or 'policy'} {r.path or '(defaults)'} refused: {r.message}", file=sys.stderr)
     return 0 if r.success else 1
 
 

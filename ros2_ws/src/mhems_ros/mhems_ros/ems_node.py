@@ -1,7 +1,14 @@
-"""EMS controller node: answers each plant state with the DP policy's command.
+"""EMS controller node: answers each plant state with the command of an EMS strategy.
 
-Subscribes to ``/mhems/state`` (x(k)); publishes ``EmsCommand`` (step k, mode, sigma) on
-``/mhems/command``. ``lookup`` "lookahead" (default): the feasible control of least stage cost
+Subscribes to ``/mhems/state`` (x(k)) and ``/mhems/reference`` (the driver's demand (v, a)
+of step k, which a causal strategy needs); publishes ``EmsCommand`` (step k, mode, sigma) on
+``/mhems/command``. ``strategy`` names one of the registry (``mhems.strategies``:
+``dp-policy``, the default, ``rule-based``, ...) and ``policy_path`` its file (a policy file
+for ``dp-policy``; a thresholds YAML for ``rule-based``, empty: ``params/strategies.yaml``).
+A strategy that carries its cycle (``dp-policy``) is checked against the run's cycle; a
+causal one runs on any cycle, on the demand of the reference of the step it answers.
+
+For ``dp-policy``, ``lookup`` "lookahead" (default): the feasible control of least stage cost
 + interpolated cost-to-go at the actual state (``Policy.decider``, the same rule as the offline
 forward simulation, so a lockstep run reproduces its fuel); "nearest": the control map at the
 nearest grid point (``Policy.lookup``). With or without theta, as the policy was solved. A
@@ -13,12 +20,14 @@ hash (``params_file``), the powertrain of ``setting`` and, when known, the cycle
 (``cycle`` or ``cycle_sha256``; else the hash carried by the first ``/mhems/reference``).
 A mismatch ends the node with exit code 2 and a message naming it.
 
-Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPolicy``) or
-a new value of the ``policy_path`` parameter: the file is validated against the run
-(same cycle and parameter hashes, readable, right format version, same powertrain) and
-prepared in a child process whose decoded arrays are mapped here (``mhems_ros.policy_prep``:
-loading in this process held the GIL the loop needs for up to 0.7 s); the service /
-parameter thread waits for it. A good one replaces the running policy at the next step
+Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPolicy``:
+``path`` and ``strategy``, empty: the running strategy) or a new value of the
+``policy_path`` parameter (same strategy): the file is validated against the run (same
+cycle and parameter hashes, readable, right format version, same powertrain). A policy file
+is prepared in a child process whose decoded arrays are mapped here
+(``mhems_ros.policy_prep``: loading in this process held the GIL the loop needs for up to
+0.7 s); another strategy is built in the service thread. The service / parameter thread
+waits for it. Strategies swap with each other as policies do. A good one replaces the running policy at the next step
 boundary (the ``effective_step`` of the reply), which is logged with the step index and
 published as ``PolicyEvent`` on ``/mhems/policy_events``; a bad one is refused with its
 reason (reply / ``SetParametersResult`` / a refused ``PolicyEvent``) and the old policy
@@ -29,7 +38,7 @@ reported as superseded.
 provoke deadline misses.
 
 Run on its own: ``python -m mhems_ros.ems_node --ros-args -p policy_path:=FILE
--p setting:=hybrid-cold`` (or the console script ``mhems_ems``).
+-p setting:=hybrid-cold [-p strategy:=NAME]`` (or the console script ``mhems_ems``).
 """
 
 from __future__ import annotations
@@ -40,25 +49,52 @@ import time
 from pathlib import Path
 from typing import Any
 
-import rclpy
-from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from mhems.cycles import load_cycle
-from mhems.errors import MhemsError, PolicyError
-from mhems.params import load_plant_params
-from mhems.policy import Policy, load_policy
-from mhems.settings import get_setting
 from builtin_interfaces.msg import Time
 from rclpy.serialization import deserialize_message
 
+from mhems.cycles import load_cycle
+from mhems.errors import MhemsError, PolicyError
+from mhems.names import NODE_EMS, SERVICE_LOAD_POLICY, TOPIC_COMMAND, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE
+from mhems.params import load_plant_params
+from mhems.policy import Policy, load_policy
+from mhems.settings import get_setting
+from mhems.strategies import check_name, make_strategy
+
 from mhems_interfaces.msg import DriveReference, EmsCommand, PlantState, PolicyEvent
 from mhems_interfaces.srv import LoadPolicy
-from mhems_ros import topics as T
-from mhems_ros.sched import apply_from_env as apply_sched_from_env
-from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
+from mhems_ros.cdr import FlatCodec
+from mhems_ros.node_config import load_node_config
+from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_STR, accept, descriptor, reject
+from mhems_ros.peers import missing_subscribers, node_list, wait_until
+from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
+from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS, freeze_gc, run_node
+from mhems_ros.qos import command_qos, latched_qos, reference_qos, state_qos
+from mhems_ros.recording import keep_all, publish_or_wait
+
+
+class Active:
+    """The strategy in use: ``decide(k, E_r, phi_pre, theta_p, v, a) -> (mode, sigma, feasible)``."""
+
+    __slots__ = ("name", "path", "sha256", "decide", "needs_demand", "policy")
+
+    def __init__(self, name: str, path: str, sha256: str, decide: Any, needs_demand: bool,
+                 policy: Policy | None = None) -> None:
+        self.name, self.path, self.sha256, self.decide = name, path, sha256, decide
+        self.needs_demand, self.policy = needs_demand, policy
+
+    @classmethod
+    def of_policy(cls, policy: Policy, decide: Any, path: str) -> "Active":
+        return cls("dp-policy", path, policy.sha256, lambda k, e, p, t, _v, _a: decide(k, e, p, t), False, policy)
+
+    @classmethod
+    def of_strategy(cls, strategy: Any, path: str) -> "Active":
+        command = strategy.command
+        return cls(strategy.name, path, strategy.sha256,
+                   lambda k, e, p, t, v, a: command(k, (e, p, t), v, a), bool(strategy.needs_demand))
 
 
 class EmsNode(Node):
@@ -66,40 +102,44 @@ class EmsNode(Node):
     for a policy that does not fit the run) or ParameterException on a bad configuration."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(T.NODE_EMS, **kwargs)
+        super().__init__(NODE_EMS, **kwargs)
         self._ready = False
         self._lock = threading.Lock()
-        d = T.descriptor
+        d = descriptor
         self.declare_parameter("nodes_file", "", d(
-            "node defaults YAML (empty: params/nodes.yaml)", T.P_STR, read_only=True))
-        self.cfg = cfg = T.load_node_config(self.get_parameter("nodes_file").value)
+            "node defaults YAML (empty: params/nodes.yaml)", P_STR, read_only=True))
+        self.cfg = cfg = load_node_config(self.get_parameter("nodes_file").value)
         self.add_on_set_parameters_callback(self._on_set)
         self.add_post_set_parameters_callback(self._post_set)
+        self.declare_parameter("strategy", "dp-policy", d(
+            "EMS strategy (mhems.strategies registry); swap it with the load_policy service",
+            P_STR, read_only=True))
         self.declare_parameter("policy_path", "", d(
-            "policy file (mhems solve); a new value is validated and swapped in at a step boundary",
-            T.P_STR))
+            "the strategy's file (dp-policy: a policy of mhems solve; rule-based: a thresholds YAML, "
+            "empty: params/strategies.yaml); a new value is validated and swapped in at a step boundary",
+            P_STR))
         self.declare_parameter("setting", "", d(
             "the run's setting (its powertrain must match the policy's); empty: the policy's",
-            T.P_STR, read_only=True))
+            P_STR, read_only=True))
         self.declare_parameter("params_file", "", d(
-            "plant parameter YAML the run uses (empty: params/plant.yaml)", T.P_STR, read_only=True))
+            "plant parameter YAML the run uses (empty: params/plant.yaml)", P_STR, read_only=True))
         self.declare_parameter("cycle", "", d(
             "cycle name or CSV the run plays (empty: learn the hash from the first reference)",
-            T.P_STR, read_only=True))
+            P_STR, read_only=True))
         self.declare_parameter("cycle_sha256", "", d(
-            "sha256 of the run's cycle samples (alternative to cycle)", T.P_STR, read_only=True))
+            "sha256 of the run's cycle samples (alternative to cycle)", P_STR, read_only=True))
         self.declare_parameter("lookup", "lookahead", d(
             "command rule: lookahead (cost-to-go at the actual state) or nearest (control map)",
-            T.P_STR, read_only=True))
+            P_STR, read_only=True))
         self.declare_parameter("delay_ms", 0.0, d(
-            "test: sleep this long before publishing each command [ms]", T.P_DOUBLE, lo=0.0, hi=60000.0))
+            "test: sleep this long before publishing each command [ms]", P_DOUBLE, lo=0.0, hi=60000.0))
         self.declare_parameter("wait_for_nodes", "", d(
             "comma-separated nodes (e.g. the recorder) that must subscribe to the command and policy "
-            "event topics before the EMS answers", T.P_STR, read_only=True))
-        self.declare_parameter("start_timeout_s", cfg.start_timeout_s, d(
-            "give up waiting for wait_for_nodes after this [s]", T.P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
+            "event topics before the EMS answers", P_STR, read_only=True))
+        self.declare_parameter("start_timeout_s", cfg.start.timeout_s, d(
+            "give up waiting for wait_for_nodes after this [s]", P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
         self.declare_parameter("exit_when_done", False, d(
-            "exit when the plant reports the cycle done (else stay until SIGINT)", T.P_BOOL))
+            "exit when the plant reports the cycle done (else stay until SIGINT)", P_BOOL))
 
         g = self.get_parameter
         self.lookup_rule = g("lookup").value
@@ -120,36 +160,45 @@ class EmsNode(Node):
                                   f"{self.cycle_sha256[:12]}")
             self.cycle_name, self.cycle_sha256 = c.name, c.sha256
         path = g("policy_path").value
-        if not path:
-            raise PolicyError("policy_path: no policy file given")
-        self.policy, self._decide = self._validate(path)
-        if self.powertrain is None:
-            self.powertrain = self.policy.powertrain
-        self.policy_path = str(Path(path).resolve())
+        name = check_name(g("strategy").value)
+        if not path and name == "dp-policy":
+            raise PolicyError("policy_path: no policy file given (strategy dp-policy)")
+        if name == "dp-policy":
+            pol, decide = self._validate(path)
+            if self.powertrain is None:
+                self.powertrain = pol.powertrain
+            self.active = Active.of_policy(pol, decide, str(Path(path).resolve()))
+        else:
+            if self.powertrain is None:
+                raise PolicyError(f"setting: required for strategy {name} (the run's powertrain)")
+            self.active = self._make(name, str(Path(path).resolve()) if path else "")
         self.delay_s = float(g("delay_ms").value) / 1000.0
         self.exit_when_done = bool(g("exit_when_done").value)
-        self.wait_for_nodes = T.node_list(g("wait_for_nodes").value)
+        self.wait_for_nodes = node_list(g("wait_for_nodes").value)
 
         self._pub_cmd = None  # created once the plant's state publisher is matched (see run)
-        self._pub_events = self.create_publisher(PolicyEvent, T.TOPIC_POLICY_EVENTS,
-                                                 T.latched_qos(cfg.qos_event_depth))
-        self._ref_sub = self.create_subscription(DriveReference, T.TOPIC_REFERENCE, self._on_reference,
-                                                 T.reference_qos(cfg))
-        self._srv = self.create_service(LoadPolicy, T.SERVICE_LOAD_POLICY, self._on_load_policy)
-        self._group = T.PolledGroup()
+        self._pub_events = self.create_publisher(PolicyEvent, TOPIC_POLICY_EVENTS,
+                                                 latched_qos(cfg.qos.event_depth))
+        self._srv = self.create_service(LoadPolicy, SERVICE_LOAD_POLICY, self._on_load_policy)
+        self._group = PolledGroup()
+        # the demand (v, a) of each step, for causal strategies; polled by the loop (a callback
+        # would wake the executor thread on every reference, holding the GIL the loop needs)
+        self._sub_ref = polled_subscription(self, DriveReference, TOPIC_REFERENCE, reference_qos(cfg),
+                                              self._group)
+        self._demand: dict[int, tuple[float, float]] = {}
         self._sub_state = None
-        self._poller: T.Poller | None = None
-        self._reference_seen = threading.Event()
+        self._poller: Poller | None = None
+        self._reference_seen = False
         self._fatal: str | None = None
-        self._pending: tuple[tuple[Policy, Any], str] | None = None
-        self._param_policy: tuple[tuple[Policy, Any], str] | None = None
+        self._pending: Active | None = None
+        self._param_policy: Active | None = None
         self.infeasible_decisions = 0
         self._last_step = -1
         self._stamp = PolicyEvent().header.stamp  # sim time of the last state answered
         self.swaps = 0
         self.commands = 0
         self._cmd = EmsCommand()
-        codec = T.FlatCodec(PlantState)
+        codec = FlatCodec(PlantState)
         problem = codec.verify()
         if problem:
             self.get_logger().warning(f"PlantState fast CDR disabled ({problem}); using rclpy deserialization")
@@ -157,10 +206,13 @@ class EmsNode(Node):
         self._slots = [codec.slot(n) for n in ("step", "rotor_energy_j", "mode_prev", "temp_powertrain_c", "done",
                                                  "header.sec", "header.nanosec")]
         self._ready = True
-        self.get_logger().info(
-            f"EMS ready: policy {self.policy_path} (sha256 {self.policy.sha256[:12]}, setting "
-            f"{self.policy.setting}, {'with' if self.policy.with_theta else 'without'} theta, cycle "
-            f"{self.policy.cycle_name})")
+        a = self.active
+        if a.policy is not None:
+            self.get_logger().info(
+                f"EMS ready: dp-policy {a.path} (sha256 {a.sha256[:12]}, setting {a.policy.setting}, "
+                f"{'with' if a.policy.with_theta else 'without'} theta, cycle {a.policy.cycle_name})")
+        else:
+            self.get_logger().info(f"EMS ready: {a.name} {a.path or '(defaults)'} (sha256 {a.sha256[:12]})")
 
     # --- validation ---------------------------------------------------------------------
     def _validate(self, path: str) -> tuple[Policy, Any]:
@@ -180,29 +232,50 @@ class EmsNode(Node):
         decide(0, 0.0, int(pol.mode_prev_axis[-1]), float(pol.temp_axis_c[0]))  # compile/load before the loop
         return pol, decide
 
-    def _prepare_swap(self, path: str) -> tuple[Policy, Any]:
-        """What :meth:`_validate` does, for a swap while the loop runs: the file is loaded and
-        checked in a child process and mapped here (``mhems_ros.policy_prep``), since
-        loading it in this process held the GIL the loop needs for up to 0.7 s."""
+    def _make(self, name: str, path: str) -> Active:
+        """A registry strategy other than dp-policy for this run (any cycle); raises
+        MhemsError naming what does not fit."""
+        strategy = make_strategy(name, self._params.with_powertrain(self.powertrain), policy=path or None)
+        if strategy.cycle_sha256 is not None and self.cycle_sha256 is not None \
+                and strategy.cycle_sha256 != self.cycle_sha256:
+            raise PolicyError(f"{path}: made for cycle sha256 {strategy.cycle_sha256[:12]}, the run plays "
+                              f"{self.cycle_sha256[:12]}")
+        return Active.of_strategy(strategy, path)
+
+    def _prepare_swap(self, name: str, path: str) -> Active:
+        """What the start does, for a swap while the loop runs. A policy file is loaded and
+        checked in a child process and mapped here (``mhems_ros.policy_prep``), since loading
+        it in this process held the GIL the loop needs for up to 0.7 s."""
+        if name != "dp-policy":
+            return self._make(name, path)
         from mhems_ros.policy_prep import PrepareRequest, prepare_decider
 
+        if not path:
+            raise PolicyError("dp-policy: empty path")
         req = PrepareRequest(path=path, cycle_sha256=self.cycle_sha256, cycle_name=self.cycle_name,
                              params_file=self.get_parameter("params_file").value or None,
                              powertrain=self.powertrain, setting=self.setting_name, lookup=self.lookup_rule)
-        return prepare_decider(req, self._params, self.get_logger().warning)
+        pol, decide = prepare_decider(req, self._params, self.get_logger().warning)
+        return Active.of_policy(pol, decide, path)
 
-    def _on_reference(self, msg: DriveReference) -> None:
-        if self._reference_seen.is_set():
+    def _on_references(self, msgs: list[DriveReference]) -> None:
+        """Keep each step's demand; check the cycle on the first reference (loop thread)."""
+        for msg in msgs:
+            self._demand[int(msg.step)] = (msg.speed_m_s, msg.accel_m_s2)
+        if self._reference_seen:
             return
+        self._reference_seen = True
+        msg = msgs[0]
+        pol = self.active.policy
         if self.cycle_sha256 is None:
-            try:
-                self.policy.check(msg.cycle_sha256, cycle_name=msg.cycle_name,
-                                  where=self.policy_path)
-            except PolicyError as exc:
-                self._fatal = str(exc)  # the cycle stays unknown: no command is ever sent
-            else:
-                with self._lock:
-                    self.cycle_name, self.cycle_sha256 = msg.cycle_name, msg.cycle_sha256
+            if pol is not None:
+                try:
+                    pol.check(msg.cycle_sha256, cycle_name=msg.cycle_name, where=self.active.path)
+                except PolicyError as exc:
+                    self._fatal = str(exc)  # the cycle stays unknown: no command is ever sent
+                    return
+            with self._lock:
+                self.cycle_name, self.cycle_sha256 = msg.cycle_name, msg.cycle_sha256
         elif msg.cycle_sha256 == self.cycle_sha256:
             if self.cycle_name is None:
                 self.cycle_name = msg.cycle_name
@@ -210,19 +283,9 @@ class EmsNode(Node):
             self._fatal = (f"the player plays cycle {msg.cycle_name!r} (sha256 {msg.cycle_sha256[:12]}) but "
                            f"the EMS was configured for {self.cycle_name or 'a cycle'} (sha256 "
                            f"{self.cycle_sha256[:12]})")
-        self._reference_seen.set()
-        # Checked once: drop the subscription, which would wake this executor for every
-        # reference. Only here, in the executor's own thread: after each wait the executor
-        # reads the handle of every subscription of the node, so a destroy from the loop
-        # thread raced it (InvalidHandle "destruction was requested" killed the EMS at start).
-        sub, self._ref_sub = self._ref_sub, None
-        if sub is not None:
-            self.destroy_subscription(sub)
-        if self._poller is not None:
-            self._poller.wake()
 
     # --- swaps ----------------------------------------------------------------------------
-    def _event(self, step: int, path: str, sha: str, accepted: bool, reason: str) -> None:
+    def _event(self, step: int, path: str, sha: str, accepted: bool, reason: str, strategy: str) -> None:
         ev = PolicyEvent()
         ev.header.stamp = self._stamp
         ev.step = max(step, 0)
@@ -230,43 +293,44 @@ class EmsNode(Node):
         ev.policy_sha256 = sha or ""
         ev.accepted = accepted
         ev.reason = reason
+        ev.strategy = strategy
         self._pub_events.publish(ev)
 
-    def _schedule(self, pol: tuple[Policy, Any], path: str) -> int:
-        """Make ``pol`` (policy, decision function) pending for the next step boundary; returns that step."""
+    def _schedule(self, new: Active) -> int:
+        """Make ``new`` pending for the next step boundary; returns that step."""
         with self._lock:
             old = self._pending
-            self._pending = (pol, path)
+            self._pending = new
             eff = self._last_step + 1
         if old is not None:
-            self._event(eff, old[1], old[0][0].sha256, False, f"superseded by {path} before step {eff}")
+            self._event(eff, old.path, old.sha256, False, f"superseded by {new.path} before step {eff}", old.name)
+        self.get_logger().info(f"{new.name} {new.path or '(defaults)'} (sha256 {new.sha256[:12]}) validated; "
+                               f"takes effect at step {eff}")
         return eff
 
-    def _refuse(self, path: str, reason: str) -> None:
+    def _refuse(self, path: str, reason: str, strategy: str) -> None:
         with self._lock:
             step = self._last_step + 1
-        self.get_logger().error(f"policy {path} refused (the running policy stays): {reason}")
-        self._event(step, path, _file_sha(path), False, reason)
+        self.get_logger().error(f"{strategy} {path} refused (the running strategy stays): {reason}")
+        self._event(step, path, _file_sha(path), False, reason, strategy)
 
     def _on_load_policy(self, req: LoadPolicy.Request, resp: LoadPolicy.Response) -> LoadPolicy.Response:
         path = str(Path(req.path).expanduser().resolve()) if req.path else ""
+        name = req.strategy or self.active.name
         try:
-            if not path:
-                raise PolicyError("empty path")
-            pol, decide = self._prepare_swap(path)
-        except PolicyError as exc:
-            self._refuse(path or req.path, str(exc))
+            new = self._prepare_swap(check_name(name), path)
+        except MhemsError as exc:
+            self._refuse(path or req.path, str(exc), name)
             resp.success = False
             resp.message = str(exc)
             resp.policy_sha256 = _file_sha(path) if path else ""
             with self._lock:
                 resp.effective_step = self._last_step + 1
             return resp
-        eff = self._schedule((pol, decide), path)
-        self.get_logger().info(f"policy {path} (sha256 {pol.sha256[:12]}) validated; takes effect at step {eff}")
+        eff = self._schedule(new)
         resp.success = True
         resp.message = f"validated; takes effect at step {eff}"
-        resp.policy_sha256 = pol.sha256
+        resp.policy_sha256 = new.sha256
         resp.effective_step = eff
         return resp
 
@@ -274,27 +338,23 @@ class EmsNode(Node):
         for p in params:
             if p.name == "policy_path" and self._ready:
                 path = str(Path(p.value).expanduser().resolve()) if p.value else ""
+                name = self.active.name
                 try:
-                    if not path:
-                        raise PolicyError("policy_path: empty path")
-                    self._param_policy = (self._prepare_swap(path), path)
-                except PolicyError as exc:
-                    self._refuse(path or p.value, str(exc))
-                    return T.reject(str(exc))
+                    self._param_policy = self._prepare_swap(name, path)
+                except MhemsError as exc:
+                    self._refuse(path or p.value, str(exc), name)
+                    return reject(str(exc))
             elif p.name == "use_sim_time":
                 pass
-        return T.accept()
+        return accept()
 
     def _post_set(self, params: list[Parameter]) -> None:
         if not self._ready:
             return
         for p in params:
             if p.name == "policy_path" and self._param_policy is not None:
-                pol, path = self._param_policy
-                self._param_policy = None
-                eff = self._schedule(pol, path)
-                self.get_logger().info(
-                    f"policy {path} (sha256 {pol[0].sha256[:12]}) validated; takes effect at step {eff}")
+                new, self._param_policy = self._param_policy, None
+                self._schedule(new)
             elif p.name == "delay_ms":
                 self.delay_s = float(p.value) / 1000.0
             elif p.name == "exit_when_done":
@@ -317,32 +377,32 @@ class EmsNode(Node):
             time.sleep(0.01)
             if time.monotonic() - t0 > 10.0:
                 t0 = time.monotonic()
-                log.info(f"waiting for a plant on {T.TOPIC_STATE}")
+                log.info(f"waiting for a plant on {TOPIC_STATE}")
         # KEEP_ALL: no command is overwritten before the recorder has it (mhems_ros.recording)
-        self._pub_cmd = self.create_publisher(EmsCommand, T.TOPIC_COMMAND, keep_all(T.command_qos(self.cfg)))
-        if not T.wait_until(lambda: self._pub_cmd.get_subscription_count() >= 1, timeout, context=self.context):
-            log.fatal(f"the plant never subscribed to {T.TOPIC_COMMAND}")
+        self._pub_cmd = self.create_publisher(EmsCommand, TOPIC_COMMAND, keep_all(command_qos(self.cfg)))
+        if not wait_until(lambda: self._pub_cmd.get_subscription_count() >= 1, timeout, context=self.context):
+            log.fatal(f"the plant never subscribed to {TOPIC_COMMAND}")
             return False
         if not self.wait_for_nodes:
             return True
-        topics = (T.TOPIC_COMMAND, T.TOPIC_POLICY_EVENTS)
-        ok = T.wait_until(lambda: not T.missing_subscribers(self, topics, self.wait_for_nodes),
+        topics = (TOPIC_COMMAND, TOPIC_POLICY_EVENTS)
+        ok = wait_until(lambda: not missing_subscribers(self, topics, self.wait_for_nodes),
                           timeout, context=self.context)
         if not ok:
-            log.fatal("still missing: " + "; ".join(T.missing_subscribers(self, topics, self.wait_for_nodes)))
+            log.fatal("still missing: " + "; ".join(missing_subscribers(self, topics, self.wait_for_nodes)))
         return ok
 
     def run(self) -> int:
         """Serve commands until SIGINT (or the end of the cycle with exit_when_done)."""
-        spinner = T.BackgroundSpinner(self).start()
+        spinner = BackgroundSpinner(self).start()
         try:
             # raw: the state is decoded by FlatCodec (1-3 us) instead of the generated class
-            self._sub_state = T.polled_subscription(self, PlantState, T.TOPIC_STATE, T.state_qos(self.cfg),
+            self._sub_state = polled_subscription(self, PlantState, TOPIC_STATE, state_qos(self.cfg),
                                                     self._group, raw=True)
-            self._poller = T.Poller(self, [self._sub_state])
+            self._poller = Poller(self, [self._sub_state, self._sub_ref])
             if not self._wait_for_start():
-                return T.EXIT_PEERS
-            T.freeze_gc()
+                return EXIT_PEERS
+            freeze_gc()
             # a policy swap prepares its decision function in another thread: hand the GIL
             # back to the loop within 0.5 ms of its asking, not Python's default 5 ms
             sys.setswitchinterval(0.0005)
@@ -352,55 +412,80 @@ class EmsNode(Node):
             if self._poller is not None:
                 self._poller.destroy()
 
-    def _loop(self, spinner: T.BackgroundSpinner) -> int:
+    def _loop(self, spinner: BackgroundSpinner) -> int:
         poller = self._poller
-        sub = self._sub_state
+        sub, sub_ref = self._sub_state, self._sub_ref
         pub = self._pub_cmd
         cmd = self._cmd
-        held: Any = None  # newest state not answered yet (waiting for the cycle check)
+        demand = self._demand
+        held: Any = None  # newest state not answered yet (waiting for the cycle check or its demand)
         done_logged = False
+        waiting_since = 0.0  # when a held state started waiting for its step's reference
         while True:
             if self._fatal:
-                self.get_logger().fatal(f"refusing the policy: {self._fatal}")
-                return T.EXIT_CONFIG
+                self.get_logger().fatal(f"refusing the {self.active.name}: {self._fatal}")
+                return EXIT_CONFIG
             ready = poller.wait(0.5)
             if spinner.error is not None:
                 raise spinner.error
-            if not ready[0]:
-                if held is None:
-                    continue
-            else:
+            if ready[1]:
+                refs = poller.take_all(sub_ref)
+                if refs:
+                    self._on_references(refs)
+                    if self._fatal is not None:
+                        continue
+            if ready[0]:
                 msgs = poller.take_all(sub)
                 if msgs:
                     held = msgs[-1]
-                if held is None:
-                    continue
+            if held is None:
+                continue
             if self.cycle_sha256 is None:
                 continue  # answer nothing before the cycle is known to match the policy
             k, e_r, mode_prev, temp_c, done, sec, nanosec = self._fields(held)
-            held = None
             if done:
+                held = None
                 if not done_logged:
                     done_logged = True
                     self.get_logger().info(
-                        f"cycle finished at step {k}: {self.commands} commands, {self.swaps} policy swaps")
+                        f"cycle finished at step {k}: {self.commands} commands, {self.swaps} strategy swaps")
                 if self.exit_when_done:
                     return 0
                 continue
             with self._lock:
                 pending, self._pending = self._pending, None
                 self._last_step = k
-            stamp = self._stamp = Time(sec=sec, nanosec=nanosec)
             if pending is not None:
-                (self.policy, self._decide), self.policy_path = pending
+                self.active = pending
                 self.swaps += 1
                 self.get_logger().info(
-                    f"policy swapped at step {k}: {self.policy_path} (sha256 {self.policy.sha256[:12]})")
-                self._event(k, self.policy_path, self.policy.sha256, True, "ok")
+                    f"{pending.name} swapped in at step {k}: {pending.path or '(defaults)'} "
+                    f"(sha256 {pending.sha256[:12]})")
+                self._event(k, pending.path, pending.sha256, True, "ok", pending.name)
+            active = self.active
+            va = demand.pop(k, None)
+            if va is None:
+                if active.needs_demand:
+                    # the player publishes ahead, so this is rare: wait for the step's reference
+                    now = time.monotonic()
+                    if waiting_since == 0.0:
+                        waiting_since = now
+                    elif now - waiting_since > 1.0:
+                        waiting_since = now
+                        self.get_logger().warning(f"step {k}: waiting for its reference (the demand) on "
+                                                  f"{TOPIC_REFERENCE}")
+                    continue
+                va = (0.0, 0.0)
+            waiting_since = 0.0
+            held = None
+            if len(demand) > 100_000:  # states skipped (a slow EMS in real time) left theirs behind
+                for old in [s for s in demand if s < k]:
+                    del demand[old]
+            stamp = self._stamp = Time(sec=sec, nanosec=nanosec)
             t0 = time.perf_counter()
             try:
-                mode, sigma, feasible = self._decide(k, e_r, mode_prev, temp_c)
-            except PolicyError as exc:
+                mode, sigma, feasible = active.decide(k, e_r, mode_prev, temp_c, va[0], va[1])
+            except MhemsError as exc:
                 self.get_logger().error(f"step {k}: no command: {exc}", throttle_duration_sec=5.0)
                 continue
             compute_ms = (time.perf_counter() - t0) * 1e3
@@ -415,12 +500,11 @@ class EmsNode(Node):
             cmd.step = k
             cmd.mode = mode
             cmd.sigma = sigma
-            cmd.policy_sha256 = self.policy.sha256
+            cmd.policy_sha256 = active.sha256
             cmd.compute_time_ms = compute_ms
             if not publish_or_wait(pub, cmd, 2.0):  # a full history: the recorder is far behind
                 self.get_logger().error(f"step {k}: command dropped: writer history full", throttle_duration_sec=2.0)
             self.commands += 1
-
 
     def _fields(self, raw: bytes) -> tuple:
         """(k, E_r, phi_pre, theta_p, done, stamp sec, stamp nanosec) of a raw PlantState."""
@@ -444,26 +528,7 @@ def _file_sha(path: str) -> str:
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``mhems_ems`` / ``python -m mhems_ros.ems_node``."""
-    T.die_with_parent()
-    sched = apply_sched_from_env()  # before rclpy.init: the DDS threads inherit it
-    code = 0
-    try:
-        with T.ros_init(args=args):
-            if sched:
-                rclpy.logging.get_logger(T.NODE_EMS).info(f"scheduling: {sched}")
-            try:
-                node = EmsNode()
-            except (MhemsError, ParameterException) as exc:
-                rclpy.logging.get_logger(T.NODE_EMS).fatal(f"refusing to start: {exc}")
-                return T.EXIT_CONFIG
-            try:
-                code = node.run()
-            finally:
-                flush(node, FLUSH_TIMEOUT_S)  # the recorder must have everything before we leave DDS
-                node.destroy_node()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    return code
+    return run_node(EmsNode, NODE_EMS, args)
 
 
 if __name__ == "__main__":

@@ -32,11 +32,7 @@ import threading
 import time
 from typing import Any
 
-import rclpy
-from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -44,16 +40,25 @@ from rosgraph_msgs.msg import Clock
 import numpy as np
 
 from mhems.drivability import DrivabilityCounter
-from mhems.errors import MhemsError
 from mhems.model import SIGNALS, State
 from mhems.model.comfort import next_code
 from mhems.model.layout import NSIG
 from mhems.model.plant import kernel_args, step_one
+from mhems.names import (
+    CLOCK_MODES, NODE_PLANT, RUN_TOPICS, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE,
+    TOPIC_STATE, TOPIC_STATS,
+)
 from mhems.params import PlantParams, load_plant_params
 from mhems.settings import get_setting
 from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent
-from mhems_ros import topics as T
-from mhems_ros.sched import apply_from_env as apply_sched_from_env
+from mhems_ros.cdr import FlatCodec
+from mhems_ros.node_config import ENGINE_COMMAND, FALLBACK_RULES, FallbackRule, load_node_config
+from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_INT, P_STR, accept, check_choice, descriptor, reject
+from mhems_ros.peers import missing_subscribers, node_list
+from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
+from mhems_ros.process import EXIT_PEERS, freeze_gc, run_node
+from mhems_ros.qos import clock_qos, command_qos, latched_qos, reference_qos, state_qos
+from mhems_ros.timing import percentile, stamp
 from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
 
 #: Model signals published under the same name in PlantState (fuel_g -> fuel_step_g;
@@ -116,45 +121,45 @@ class PlantNode(Node):
     ParameterException on a bad configuration."""
 
     def __init__(self, **kwargs: Any) -> None:
-        super().__init__(T.NODE_PLANT, **kwargs)
+        super().__init__(NODE_PLANT, **kwargs)
         self._ready = False
-        self.declare_parameter("nodes_file", "", T.descriptor(
-            "node defaults YAML (empty: params/nodes.yaml)", T.P_STR, read_only=True))
-        cfg = T.load_node_config(self.get_parameter("nodes_file").value)
+        self.declare_parameter("nodes_file", "", descriptor(
+            "node defaults YAML (empty: params/nodes.yaml)", P_STR, read_only=True))
+        cfg = load_node_config(self.get_parameter("nodes_file").value)
         self.cfg = cfg
         self.add_on_set_parameters_callback(self._on_set)
         self.add_post_set_parameters_callback(self._post_set)
-        d = T.descriptor
+        d = descriptor
         self.declare_parameter("setting", "hybrid-cold", d(
-            "simulation setting of params/settings.yaml (powertrain and x(0))", T.P_STR, read_only=True))
+            "simulation setting of params/settings.yaml (powertrain and x(0))", P_STR, read_only=True))
         self.declare_parameter("params_file", "", d(
-            "plant parameter YAML (empty: params/plant.yaml)", T.P_STR, read_only=True))
+            "plant parameter YAML (empty: params/plant.yaml)", P_STR, read_only=True))
         self.declare_parameter("clock_mode", "lockstep", d(
-            "lockstep | realtime", T.P_STR, read_only=True, choices=T.CLOCK_MODES))
-        self.declare_parameter("rtf", cfg.realtime_rtf, d(
-            "realtime: real-time factor, cycle s per wall s", T.P_DOUBLE, lo=1e-3, hi=1e6))
-        self.declare_parameter("deadline_fraction", cfg.realtime_deadline_fraction, d(
-            "realtime: the command must arrive within this fraction of the period", T.P_DOUBLE, lo=0.01, hi=1.0))
-        self.declare_parameter("command_timeout_s", cfg.lockstep_command_timeout_s, d(
+            "lockstep | realtime", P_STR, read_only=True, choices=CLOCK_MODES))
+        self.declare_parameter("rtf", cfg.realtime.rtf, d(
+            "realtime: real-time factor, cycle s per wall s", P_DOUBLE, lo=1e-3, hi=1e6))
+        self.declare_parameter("deadline_fraction", cfg.realtime.deadline_fraction, d(
+            "realtime: the command must arrive within this fraction of the period", P_DOUBLE, lo=0.01, hi=1.0))
+        self.declare_parameter("command_timeout_s", cfg.lockstep.command_timeout_s, d(
             "lockstep: wait at most this long for a command, then apply the fallback [s]",
-            T.P_DOUBLE, lo=1e-3, hi=3600.0))
-        self.declare_parameter("fallback", cfg.fallback_rule, d(
-            "fallback rule: hold-last | engine", T.P_STR, choices=T.FALLBACK_RULES))
-        self.declare_parameter("stats_period_s", cfg.stats_period_s, d(
-            "EmulationStats period [wall s]", T.P_DOUBLE, lo=1e-3, hi=3600.0))
-        every = cfg.clock_lockstep_every_steps if self.get_parameter("clock_mode").value == "lockstep" \
-            else cfg.clock_realtime_every_steps
+            P_DOUBLE, lo=1e-3, hi=3600.0))
+        self.declare_parameter("fallback", cfg.fallback.rule, d(
+            "fallback rule: hold-last | engine", P_STR, choices=FALLBACK_RULES))
+        self.declare_parameter("stats_period_s", cfg.stats.period_s, d(
+            "EmulationStats period [wall s]", P_DOUBLE, lo=1e-3, hi=3600.0))
+        every = cfg.clock.lockstep_every_steps if self.get_parameter("clock_mode").value == "lockstep" \
+            else cfg.clock.realtime_every_steps
         self.declare_parameter("clock_publish_every_steps", every, d(
             "/clock once per this many steps (and always at the last one); default by clock_mode "
-            "from params/nodes.yaml; at most half the player's lookahead", T.P_INT, lo=1, hi=1000000))
-        self.declare_parameter("start_timeout_s", cfg.start_timeout_s, d(
+            "from params/nodes.yaml; at most half the player's lookahead", P_INT, lo=1, hi=1000000))
+        self.declare_parameter("start_timeout_s", cfg.start.timeout_s, d(
             "give up waiting for EMS, reference and wait_for_nodes after this [s]",
-            T.P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
+            P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
         self.declare_parameter("wait_for_nodes", "", d(
             "comma-separated nodes (e.g. the recorder) that must subscribe to every topic of the run "
-            "before step 0", T.P_STR, read_only=True))
+            "before step 0", P_STR, read_only=True))
         self.declare_parameter("exit_when_done", False, d(
-            "exit after the cycle (else stay until SIGINT)", T.P_BOOL))
+            "exit after the cycle (else stay until SIGINT)", P_BOOL))
 
         g = self.get_parameter
         self.setting = get_setting(g("setting").value)
@@ -163,7 +168,7 @@ class PlantNode(Node):
         self._step = ScalarPlant(self.params)
         self.dt_s = self.params.simulation.time_step_s
         self.clock_mode = g("clock_mode").value
-        self.wait_for_nodes = T.node_list(g("wait_for_nodes").value)
+        self.wait_for_nodes = node_list(g("wait_for_nodes").value)
         self.start_timeout_s = float(g("start_timeout_s").value)
         # lockstep waits for a lagging recorder (flow control), real time never does
         self._publish_wait_s = self.start_timeout_s if self.clock_mode == "lockstep" else 0.0
@@ -171,26 +176,26 @@ class PlantNode(Node):
 
         # KEEP_ALL: no sample is overwritten before the recorder has it (mhems_ros.recording);
         # the statistics, latched, keep their last qos.event_depth for late joiners
-        self._pub_state = self.create_publisher(PlantState, T.TOPIC_STATE, keep_all(T.state_qos(cfg)))
-        self._pub_clock = self.create_publisher(Clock, T.TOPIC_CLOCK, keep_all(T.clock_qos()))
-        self._pub_stats = self.create_publisher(EmulationStats, T.TOPIC_STATS, T.latched_qos(cfg.qos_event_depth))
-        group = T.PolledGroup()
-        self._sub_cmd = T.polled_subscription(
-            self, EmsCommand, T.TOPIC_COMMAND, T.command_qos(cfg), group,
+        self._pub_state = self.create_publisher(PlantState, TOPIC_STATE, keep_all(state_qos(cfg)))
+        self._pub_clock = self.create_publisher(Clock, TOPIC_CLOCK, keep_all(clock_qos()))
+        self._pub_stats = self.create_publisher(EmulationStats, TOPIC_STATS, latched_qos(cfg.qos.event_depth))
+        group = PolledGroup()
+        self._sub_cmd = polled_subscription(
+            self, EmsCommand, TOPIC_COMMAND, command_qos(cfg), group,
             event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
-        self._sub_ref = T.polled_subscription(
-            self, DriveReference, T.TOPIC_REFERENCE, T.reference_qos(cfg), group)
+        self._sub_ref = polled_subscription(
+            self, DriveReference, TOPIC_REFERENCE, reference_qos(cfg), group)
         # liveliness of the EMS command publishers (and the usual incompatible-QoS warning),
         # taken by the hot loop's Poller, not by an executor (see topics.Poller)
         self._ems_alive = 0
         self._ems_seen = False
         handlers = SubscriptionEventCallbacks(liveliness=self._on_liveliness).create_event_handlers(
-            group, self._sub_cmd.handle, T.TOPIC_COMMAND)
+            group, self._sub_cmd.handle, TOPIC_COMMAND)
         self._swaps = 0
         self._swap_lock = threading.Lock()
-        self.create_subscription(PolicyEvent, T.TOPIC_POLICY_EVENTS, self._on_policy_event,
-                                 T.latched_qos(cfg.qos_event_depth))
-        self._poller = T.Poller(self, [self._sub_cmd, self._sub_ref], handlers)
+        self.create_subscription(PolicyEvent, TOPIC_POLICY_EVENTS, self._on_policy_event,
+                                 latched_qos(cfg.qos.event_depth))
+        self._poller = Poller(self, [self._sub_cmd, self._sub_ref], handlers)
 
         # run state
         self._refs: dict[int, _Reference] = {}
@@ -217,7 +222,7 @@ class PlantNode(Node):
         self._t_end: float | None = None
         self._next_stats = 0.0
         self._state_msg = PlantState()
-        codec = T.FlatCodec(PlantState)
+        codec = FlatCodec(PlantState)
         problem = codec.verify()
         if problem:
             self.get_logger().warning(f"PlantState fast CDR disabled ({problem}); using rclpy serialization")
@@ -233,16 +238,16 @@ class PlantNode(Node):
     def _on_set(self, params: list[Parameter]) -> Any:
         for p in params:
             if p.name == "fallback":
-                reason = T.check_choice("fallback", p.value, T.FALLBACK_RULES)
+                reason = check_choice("fallback", p.value, FALLBACK_RULES)
                 if reason:
-                    return T.reject(reason)
+                    return reject(reason)
             elif p.name == "clock_mode":
-                reason = T.check_choice("clock_mode", p.value, T.CLOCK_MODES)
+                reason = check_choice("clock_mode", p.value, CLOCK_MODES)
                 if reason:
-                    return T.reject(reason)
+                    return reject(reason)
             elif p.name == "use_sim_time" and p.value and self._ready:
-                return T.reject("use_sim_time: the plant is the /clock source and runs on wall time")
-        return T.accept()
+                return reject("use_sim_time: the plant is the /clock source and runs on wall time")
+        return accept()
 
     def _post_set(self, params: list[Parameter]) -> None:
         if self._ready:
@@ -258,7 +263,7 @@ class PlantNode(Node):
         self.rtf = float(g("rtf").value)
         self.deadline_fraction = float(g("deadline_fraction").value)
         self.command_timeout_s = float(g("command_timeout_s").value)
-        self.fallback = T.FallbackRule(g("fallback").value)
+        self.fallback = FallbackRule(g("fallback").value)
         self.stats_period_s = float(g("stats_period_s").value)
         self.clock_every = int(g("clock_publish_every_steps").value)
         self.exit_when_done = bool(g("exit_when_done").value)
@@ -345,7 +350,7 @@ class PlantNode(Node):
         self._pub_time[k] = time.perf_counter()
         self._publish(self._pub_state, data)
         if k % self.clock_every == 0 or k >= self.n_steps:
-            T.stamp(self._clock_msg.clock, t)
+            stamp(self._clock_msg.clock, t)
             self._publish(self._pub_clock, self._clock_msg)
 
     def _publish(self, pub: Any, msg: Any) -> None:
@@ -361,14 +366,14 @@ class PlantNode(Node):
         s = EmulationStats()
         now = time.perf_counter()
         end = self._t_end if self._t_end is not None else now
-        T.stamp(s.header.stamp, self._t0_sim + self.k * self.dt_s)
+        stamp(s.header.stamp, self._t0_sim + self.k * self.dt_s)
         s.steps = self.k
         s.n_steps = self.n_steps
         wall = end - self._t_start
         s.rtf = self.k * self.dt_s / wall if wall > 0 and self.k else 0.0
         lat = sorted(self._latency_ms)
-        s.latency_ms_p50 = T.percentile(lat, 50)
-        s.latency_ms_p99 = T.percentile(lat, 99)
+        s.latency_ms_p50 = percentile(lat, 50)
+        s.latency_ms_p99 = percentile(lat, 99)
         s.latency_ms_max = lat[-1] if lat else 0.0
         s.deadline_misses = self.deadline_misses
         s.fallback_steps = self.fallback_steps
@@ -393,18 +398,18 @@ class PlantNode(Node):
 
     # --- the step -----------------------------------------------------------------------
     def _fallback_command(self, ref: _Reference) -> tuple[int, float]:
-        if self.fallback is T.FallbackRule.HOLD_LAST and self._last_cmd is not None:
+        if self.fallback is FallbackRule.HOLD_LAST and self._last_cmd is not None:
             _, bad = self._step(self.x, self._last_cmd, ref.speed_m_s, ref.accel_m_s2)
             if not bad:
                 return self._last_cmd
-        return T.ENGINE_COMMAND
+        return ENGINE_COMMAND
 
     def _advance(self, cmd: tuple[int, float] | None, ref: _Reference) -> None:
         """Take step k with ``cmd`` (None: fallback), publish x(k+1)."""
         if cmd is not None and not (cmd[0] in (1, 2, 3) and 0.0 <= cmd[1] <= 1.0):  # NaN fails too
             self.invalid_commands += 1
             self.get_logger().error(
-                f"step {self.k}: invalid command on {T.TOPIC_COMMAND} (mode {cmd[0]}, sigma {cmd[1]}): "
+                f"step {self.k}: invalid command on {TOPIC_COMMAND} (mode {cmd[0]}, sigma {cmd[1]}): "
                 f"applying the fallback ({self.invalid_commands} invalid so far)")
             cmd = None
         fb = cmd is None
@@ -466,19 +471,19 @@ class PlantNode(Node):
                 # nothing the player sends from now on can be dropped for want of a match
                 # (which would cost a DDS heartbeat period, 3 s). Cycles start at t = 0.
                 next_hello = time.monotonic() + 0.05
-                T.stamp(self._clock_msg.clock, 0.0)
+                stamp(self._clock_msg.clock, 0.0)
                 self._pub_clock.publish(self._clock_msg)
             missing = []
             if 0 not in self._refs:
-                missing.append(f"the reference of step 0 on {T.TOPIC_REFERENCE} (player)")
+                missing.append(f"the reference of step 0 on {TOPIC_REFERENCE} (player)")
             if self._sub_cmd.get_publisher_count() < 1:
-                missing.append(f"a publisher on {T.TOPIC_COMMAND} (EMS)")
+                missing.append(f"a publisher on {TOPIC_COMMAND} (EMS)")
             if self._pub_state.get_subscription_count() < need_subs:
-                missing.append(f"{need_subs} subscriptions on {T.TOPIC_STATE} (EMS + wait_for_nodes)")
+                missing.append(f"{need_subs} subscriptions on {TOPIC_STATE} (EMS + wait_for_nodes)")
             # A recorder subscribes to a topic once it has seen its publisher, so its reader
             # is matched to that publisher from the start: seeing its subscription on every
             # topic of the run means nothing of step 0 on will be missed.
-            missing += T.missing_subscribers(self, T.RUN_TOPICS, self.wait_for_nodes)
+            missing += missing_subscribers(self, RUN_TOPICS, self.wait_for_nodes)
             if tuple(missing) != last_missing:  # --ros-args --log-level mhems_plant:=debug
                 last_missing = tuple(missing)
                 self.get_logger().debug("start: waiting for " + ("; ".join(missing) or "nothing"))
@@ -491,11 +496,11 @@ class PlantNode(Node):
     # --- loops ------------------------------------------------------------------------
     def run(self) -> int:
         """Wait for the peers, run the cycle, report; returns the exit code."""
-        spinner = T.BackgroundSpinner(self).start()
+        spinner = BackgroundSpinner(self).start()
         try:
             if not self._wait_for_start():
-                return T.EXIT_PEERS
-            T.freeze_gc()
+                return EXIT_PEERS
+            freeze_gc()
             name, sha = self._cycle
             self._t0_sim = self._refs[0].time_s
             self.get_logger().info(
@@ -624,26 +629,7 @@ class PlantNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``mhems_plant`` / ``python -m mhems_ros.plant_node``."""
-    T.die_with_parent()
-    sched = apply_sched_from_env()  # before rclpy.init: the DDS threads inherit it
-    code = 0
-    try:
-        with T.ros_init(args=args):
-            if sched:
-                rclpy.logging.get_logger(T.NODE_PLANT).info(f"scheduling: {sched}")
-            try:
-                node = PlantNode()
-            except (MhemsError, ParameterException) as exc:
-                rclpy.logging.get_logger(T.NODE_PLANT).fatal(f"refusing to start: {exc}")
-                return T.EXIT_CONFIG
-            try:
-                code = node.run()
-            finally:
-                flush(node, FLUSH_TIMEOUT_S)  # the recorder must have everything before we leave DDS
-                node.destroy_node()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    return code
+    return run_node(PlantNode, NODE_PLANT, args)
 
 
 if __name__ == "__main__":

@@ -111,7 +111,7 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """``python -m mhems_ros.policy_prep REQUEST_JSON RESULT_PATH``."""
     from mhems_ros.sched import normal_scheduling
-    from mhems_ros.topics import die_with_parent
+    from mhems_ros.process import die_with_parent
 
     normal_scheduling()
     die_with_parent()

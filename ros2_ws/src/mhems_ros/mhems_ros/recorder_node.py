@@ -52,7 +52,9 @@ from rclpy.qos import (
 
 from mhems.bag.errors import BagError
 from mhems_ros.recording import RECORDING_METADATA_NAME, GapCounter
-from mhems_ros.topics import NODE_RECORDER, PolledGroup, die_with_parent
+from mhems.names import NODE_RECORDER
+from mhems_ros.polling import PolledGroup
+from mhems_ros.process import die_with_parent
 from mhems.bag.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
     DEFAULT_TOPICS,
@@ -62,6 +64,7 @@ from mhems.bag.writer import (
     default_compression,
     qos_profile_dict,
 )
+from mhems_ros.errors import RecorderConfigError
 
 NODE_NAME = NODE_RECORDER  # "mhems_recorder"
 COMPRESSIONS = ("zstd", "lz4", "none")
@@ -81,10 +84,6 @@ SERVICE_PERIOD_S = 0.05
 
 def _never_called(_msg: Any) -> None:
     pass
-
-
-class RecorderConfigError(ValueError):
-    """A parameter is missing or invalid, or the output cannot be written (at start-up)."""
 
 
 def _enum_name(value: Any) -> str:

@@ -11,7 +11,7 @@ nodes with ROS remapping rules (:func:`remap_args`)::
     /clock           ->  /mhems/<id>/clock         the plant's clock and every sim-time node's
     /mhems/ems/load_policy -> /mhems/<id>/ems/load_policy
 
-The node code keeps the canonical names (``topics.TOPIC_*``): rcl applies the rules to
+The node code keeps the canonical names (``mhems.names``): rcl applies the rules to
 every publisher, subscription, service and graph query of the node (rclpy's TimeSource
 included). Messages of another run are therefore never delivered at all, there is nothing
 to refuse or count. The recorder stores the run's topics under their canonical names (the
@@ -26,25 +26,15 @@ from __future__ import annotations
 import re
 import secrets
 
-from mhems.errors import MhemsError
+from mhems.names import RUN_TOPICS, SERVICE_LOAD_POLICY
+from mhems_ros.errors import RunIdError
+
 
 #: topics and services of a run (canonical name -> name relative to the run's namespace)
-_RUN_NAMES = {
-    "/mhems/reference": "reference",
-    "/mhems/state": "state",
-    "/mhems/command": "command",
-    "/mhems/stats": "stats",
-    "/mhems/policy_events": "policy_events",
-    "/clock": "clock",
-    "/mhems/ems/load_policy": "ems/load_policy",
-}
+_RUN_NAMES = {name: name.removeprefix("/mhems/").lstrip("/") for name in (*RUN_TOPICS, SERVICE_LOAD_POLICY)}
 _ID_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,62}$")
 #: a load_policy service of any run (or of nodes started by hand: no run id)
 LOAD_POLICY_SERVICE_RE = re.compile(r"^/mhems/(?:(?P<run_id>[A-Za-z][A-Za-z0-9_]*)/)?ems/load_policy$")
-
-
-class RunIdError(MhemsError, ValueError):
-    """A run id that is not a valid ROS name token, or one already live in the domain."""
 
 
 def new_run_id() -> str:

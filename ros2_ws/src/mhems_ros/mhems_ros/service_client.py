@@ -7,11 +7,7 @@ import os
 import time
 from typing import Any, Callable
 
-from mhems.errors import MhemsError
-
-
-class ServiceClientError(MhemsError):
-    """No server answered (service not found, timeout)."""
+from mhems_ros.errors import ServiceClientError
 
 
 def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: Any, *, node_name: str,

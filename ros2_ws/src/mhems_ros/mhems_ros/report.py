@@ -1,0 +1,166 @@
+"""The summary of an emulation (``mhems emulate``'s JSON and table): the plant's statistics
+beside the offline forward simulation of the same strategy, the recording's account, the
+nodes' exit status, and the problems that fail a finished run (exit 1): an infeasible
+step, more deadline misses than ``--max-misses``, an incomplete recording."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from mhems_ros.run_config import RunConfig
+from mhems_ros.supervisor import RunResult, describe_exit
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def summarize(config: RunConfig, result: RunResult, offline: float | None,
+              offline_infeasible_steps: int | None) -> dict[str, Any]:
+    """The summary dict (``exit_code`` inside)."""
+    s = result.stats
+    dt = config.series.dt_s
+    finished = bool(s is not None and s.finished)
+    fuel = float(s.fuel_g) if s is not None else None
+    status = {}
+    failed = []
+    for c in result.children.values():
+        status[c.node_name] = c.code
+        # crashed, refused to start, exited before the end, or had to be killed
+        if c.code != 0 or c.exited_early or c.forced:
+            failed.append(c.node_name)
+    swaps_ok = [e for e in result.events if e.accepted]
+    out: dict[str, Any] = {
+        "outcome": result.outcome,
+        "finished": finished,
+        "run_id": config.run_id,
+        "clock": config.req.clock,
+        "rtf_requested": config.req.rtf if config.req.clock == "realtime" else None,
+        "setting": config.setting.name,
+        "cycle": config.series.cycle_name,
+        "cycle_sha256": config.series.cycle_sha256,
+        "speed_noise_m_s": config.req.speed_noise_m_s,
+        "replay": config.req.replay,
+        "strategy": config.strategy_name,
+        "policy": config.policy_path or None,
+        "policy_sha256": config.strategy_sha256,
+        "params_sha256": config.params.sha256,
+        "fuel_g": fuel,
+        "offline_fuel_g": offline,
+        "fuel_rel_diff": (abs(fuel - offline) / abs(offline)) if fuel is not None and offline else None,
+        "steps": int(s.steps) if s is not None else 0,
+        "n_steps": config.series.n_steps,
+        "rtf": float(s.rtf) if s is not None else None,
+        "loop_time_s": (s.steps * dt / s.rtf) if s is not None and s.rtf > 0 else None,
+        "latency_ms_p50": float(s.latency_ms_p50) if s is not None else None,
+        "latency_ms_p99": float(s.latency_ms_p99) if s is not None else None,
+        "latency_ms_max": float(s.latency_ms_max) if s is not None else None,
+        "deadline_misses": int(s.deadline_misses) if s is not None else None,
+        "fallback_steps": int(s.fallback_steps) if s is not None else None,
+        "infeasible_steps": int(s.infeasible_steps) if s is not None else None,
+        "feasible": (s is not None and int(s.infeasible_steps) == 0),
+        **_drivability(s),
+        "offline_infeasible_steps": offline_infeasible_steps,
+        "lookup": config.req.lookup,
+        "policy_swaps": int(s.policy_swaps) if s is not None else len(swaps_ok),
+        "policy_events": [{"step": int(e.step), "strategy": e.strategy, "path": e.path,
+                           "policy_sha256": e.policy_sha256, "accepted": bool(e.accepted), "reason": e.reason}
+                          for e in result.events],
+        "record": str(config.record_path) if config.record_path else None,
+        "record_complete": None if result.recording is None else result.recording["complete"],
+        "record_received": None if result.recording is None else result.recording["received"],
+        "record_lost": None if result.recording is None else result.recording["lost"],
+        "record_problem": None if result.recording is None else result.recording["problem"],
+        "max_misses": config.max_misses,
+        "exit_status": status,
+        "cpu_s": result.cpu_s,
+        "failed_nodes": failed,
+        "forced_stop": {c.node_name: c.forced for c in result.children.values() if c.forced},
+        "shm_segments_removed": len(result.shm_removed),
+        "shm_segments_removed_at_start": len(result.shm_removed_at_start),
+        "domain_id": config.req.domain_id,
+        "log_dir": str(result.run_dir),
+    }
+    problems = []
+    if s is not None and int(s.infeasible_steps) > 0:
+        problems.append(f"{int(s.infeasible_steps)} infeasible steps")  # the demand was not met
+    if s is not None and int(s.deadline_misses) > config.max_misses:
+        problems.append(f"{int(s.deadline_misses)} deadline misses (more than --max-misses {config.max_misses}; "
+                        f"achieved rtf {float(s.rtf):.1f})")
+    if result.recording is not None and not result.recording["complete"]:
+        problems.append(f"incomplete recording: {result.recording['problem']}")
+    out["problems"] = problems
+    if result.outcome.startswith("interrupted"):
+        code = EXIT_INTERRUPTED
+    elif not finished or failed or problems:
+        code = EXIT_FAILED
+    else:
+        code = EXIT_OK
+    out["exit_code"] = code
+    out["log_tail"] = {c.node_name: _tail(c.log_path) for c in result.children.values()
+                       if c.node_name in failed} if failed else {}
+    return out
+
+
+def _tail(path: Path, n: int = 15) -> list[str]:
+    try:
+        return path.read_text(errors="replace").splitlines()[-n:]
+    except OSError:
+        return []
+
+
+def _drivability(s: Any) -> dict[str, Any]:
+    """The drivability figures of the plant's ``EmulationStats`` (mhems.drivability; None: unknown)."""
+    if s is None:
+        return dict.fromkeys(("engine_starts", "engine_starts_per_km", "mode_switches", "min_engine_on_s",
+                              "min_engine_off_s"))
+    nan_none = lambda x: None if x != x else float(x)  # noqa: E731  (NaN: no complete interval)
+    return {"engine_starts": int(s.engine_starts), "engine_starts_per_km": float(s.engine_starts_per_km),
+            "mode_switches": int(s.mode_switches), "min_engine_on_s": nan_none(s.min_engine_on_s),
+            "min_engine_off_s": nan_none(s.min_engine_off_s)}
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """The human-readable table of ``mhems emulate``."""
+    def f(x: Any, fmt: str) -> str:
+        return "-" if x is None else format(x, fmt)
+
+    lines = [f"mhems emulate: {s['cycle']} | {s['setting']} | {s['strategy']} | {s['clock']}"
+             + (f" at rtf {s['rtf_requested']:g}" if s.get("rtf_requested") else "")
+             + (f" | replay of {s['replay']}" if s.get("replay") else "") + f" | {s['outcome']}"]
+    rows = [
+        ("fuel", f"{f(s['fuel_g'], '.4f')} g   (offline forward simulation {f(s['offline_fuel_g'], '.4f')} g, "
+                 f"rel. diff {f(s['fuel_rel_diff'], '.1e')})"),
+        ("steps", f"{s['steps']} / {s['n_steps']}"),
+        ("real-time factor", f"{f(s['rtf'], '.1f')}  (loop {f(s['loop_time_s'], '.3f')} s)"),
+        ("latency p50/p99/max", f"{f(s['latency_ms_p50'], '.3f')} / {f(s['latency_ms_p99'], '.3f')} / "
+                                f"{f(s['latency_ms_max'], '.3f')} ms"),
+        ("deadline misses", f(s["deadline_misses"], "d")),
+        ("fallback steps", f(s["fallback_steps"], "d")),
+        ("infeasible steps", f(s["infeasible_steps"], "d") + ("" if not s["infeasible_steps"] else
+                                                              "  INFEASIBLE: the demand was not met")),
+        ("engine starts", f"{f(s['engine_starts'], 'd')}  ({f(s['engine_starts_per_km'], '.2f')} per km; mode "
+                          f"switches {f(s['mode_switches'], 'd')}; shortest engine on / off "
+                          f"{f(s['min_engine_on_s'], 'g')} / {f(s['min_engine_off_s'], 'g')} s)"),
+        ("policy swaps", f(s["policy_swaps"], "d")),
+        ("strategy", f"{s['strategy']} {s['policy'] or '(defaults)'} (sha256 {s['policy_sha256'][:12]})"),
+        ("record", (s["record"] or "off") + ("" if s.get("record_complete") in (None, True) else
+                                             f"  INCOMPLETE: {s['record_problem']}")),
+        ("nodes", ", ".join(f"{k} {describe_exit(v)}" for k, v in s["exit_status"].items())),
+    ]
+    for e in s["policy_events"]:
+        rows.append(("policy event", f"step {e['step']}: {'accepted' if e['accepted'] else 'refused'} "
+                                     f"{e['strategy']} {e['path'] or '(defaults)'}"
+                                     + ("" if e["accepted"] else f" ({e['reason']})")))
+    for p in s.get("problems", []):
+        rows.append(("FAILED", p))
+    if s["failed_nodes"]:
+        rows.append(("FAILED", ", ".join(s["failed_nodes"]) + (f"; logs in {s['log_dir']}" if s["log_dir"] else "")))
+    w = max(len(r[0]) for r in rows)
+    lines += [f"  {k:<{w}}  {v}" for k, v in rows]
+    for name, tail in s.get("log_tail", {}).items():
+        lines.append(f"  --- last lines of {name}:")
+        lines += [f"    {t}" for t in tail]
+    return "\n".join(lines)
+
+
+__all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE", "format_summary", "summarize"]

@@ -1,0 +1,303 @@
+"""The run configuration of ``mhems emulate``: what was asked (``EmulationRequest``), checked
+and turned into every node's ROS parameters and the recording's metadata (``RunConfig``).
+
+Pure: no process is started and rclpy is not imported, so a bad option, a policy or strategy
+that does not fit the run, or an unwritable recording path is an error (``LaunchError``,
+``PolicyError``, ... all ``MhemsError``: exit 2) before anything runs. The supervisor
+(``mhems_ros.supervisor``) runs what this describes; ``mhems_ros.report`` summarises it.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import re
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mhems.errors import MhemsError
+from mhems.params import REPO_ROOT
+from mhems_ros.errors import LaunchError
+from mhems.names import CLOCK_MODES, NODE_RECORDER, NODES, RUN_TOPICS
+
+#: start order of the nodes (the plant last: it waits for the others)
+ROLES = ("recorder", "ems", "player", "plant")
+MODULES = {
+    "recorder": "mhems_ros.recorder_node",
+    "ems": "mhems_ros.ems_node",
+    "player": "mhems_ros.cycle_player_node",
+    "plant": "mhems_ros.plant_node",
+}
+
+#: double-typed ROS parameters of the nodes: ``--set plant.rtf=50`` passes 50.0, not the
+#: integer ROS would refuse for a double parameter
+DOUBLE_PARAMS = {
+    "plant": {"rtf", "deadline_fraction", "command_timeout_s", "stats_period_s", "start_timeout_s"},
+    "ems": {"delay_ms", "start_timeout_s"},
+    "player": {"start_timeout_s", "speed_noise_m_s"},
+    "recorder": {"flush_period_s", "discovery_period_s"},
+}
+
+
+@dataclass
+class EmulationRequest:
+    """What ``mhems emulate`` was asked to run."""
+
+    setting: str
+    #: the strategy's file: a policy (dp-policy), a strategy file, a thresholds YAML (rule-based)
+    policy: str | None = None
+    clock: str = "lockstep"
+    cycle: str | None = None
+    replay: str | None = None
+    rtf: float | None = None
+    params: str | None = None
+    nodes_file: str | None = None
+    domain_id: int | None = None
+    record: str | None = None
+    no_record: bool = False
+    timeout_s: float | None = None
+    log_dir: str | None = None
+    #: ROS log level of the nodes (``--ros-args --log-level``), e.g. "debug"
+    log_level: str | None = None
+    #: how the EMS picks its command: "lookahead" (cost-to-go at the actual state) or "nearest"
+    lookup: str = "lookahead"
+    #: extra ROS parameters per role, e.g. {"ems": {"delay_ms": 50.0}}
+    node_params: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: the run's id (its ROS namespace /mhems/<run_id>); None: a fresh random one
+    run_id: str | None = None
+    #: the run fails (exit 1) above this many deadline misses; None: realtime.max_deadline_misses
+    max_misses: int | None = None
+    #: the EMS strategy (``mhems.strategies`` registry name)
+    strategy: str = "dp-policy"
+    #: the driver's speed error (standard deviation [m/s], seeded): the player's reference
+    #: deviates from the cycle (``mhems.cycles.perturb_speed``); 0: the cycle as it is
+    speed_noise_m_s: float = 0.0
+    speed_noise_seed: int = 0
+
+
+def git_revision() -> str | None:
+    """``git rev-parse HEAD`` of the checkout (``-dirty`` with local changes), or None."""
+    try:
+        out = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    rev = out.stdout.strip()
+    try:
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        dirty = ""
+    return rev + ("-dirty" if dirty else "")
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "run"
+
+
+def default_record_path(cycle_name: str, setting: str) -> Path:
+    """``bags/<timestamp>_<cycle>_<setting>.mcap`` (``MHEMS_BAGS_DIR`` overrides ``bags/``)."""
+    base = Path(os.environ.get("MHEMS_BAGS_DIR", REPO_ROOT / "bags"))
+    stamp = _dt.datetime.now().strftime("%Y%m%dT%H%M%S")
+    return base / f"{stamp}_{_slug(cycle_name)}_{_slug(setting)}.mcap"
+
+
+class _SeriesCycle:
+    """The per-step reference as the cycle ``mhems.simulate.simulate`` reads (replay runs)."""
+
+    def __init__(self, series: Any) -> None:
+        import numpy as np
+
+        self.name = series.cycle_name
+        self.path = series.source
+        self.n_steps = series.n_steps
+        self.step_speed_m_s = np.array(series.speed_m_s)
+        self.step_accel_m_s2 = np.array(series.accel_m_s2)
+        self.time_s = np.array(series.time_s + (series.end_time_s,))
+        self.distance_km = float(np.sum(self.step_speed_m_s) * series.dt_s / 1000.0)
+
+
+class RunConfig:
+    """A checked ``EmulationRequest``: the setting, plant, reference, strategy, node config
+    and recording path of one run."""
+
+    def __init__(self, req: EmulationRequest) -> None:
+        from mhems.cycles import load_cycle
+        from mhems.params import load_plant_params
+        from mhems.settings import get_setting
+        from mhems.strategies import check_name, make_strategy
+        from mhems_ros.node_config import load_node_config
+        from mhems_ros.references import series_from_bag, series_from_cycle
+        from mhems_ros.run_id import check_run_id, new_run_id
+
+        self.req = req
+        if req.clock not in CLOCK_MODES:
+            raise LaunchError(f"--clock: unknown mode {req.clock!r}; expected one of {', '.join(CLOCK_MODES)}")
+        if (req.cycle is None) == (req.replay is None):
+            raise LaunchError("give exactly one of --cycle NAME and --replay BAG")
+        if req.rtf is not None and not (req.rtf > 0 and math.isfinite(req.rtf)):
+            raise LaunchError(f"--rtf: must be a positive number, got {req.rtf}")
+        if req.rtf is not None and req.clock != "realtime":
+            raise LaunchError("--rtf applies to --clock realtime only")
+        if req.domain_id is not None and not 0 <= req.domain_id <= 232:
+            raise LaunchError(f"--domain-id: must be in 0..232, got {req.domain_id}")
+        if req.lookup not in ("lookahead", "nearest"):
+            raise LaunchError(f"--lookup: unknown rule {req.lookup!r}; expected lookahead or nearest")
+        if req.record and req.no_record:
+            raise LaunchError("--record and --no-record exclude each other")
+        if not (req.speed_noise_m_s >= 0.0 and math.isfinite(req.speed_noise_m_s)):
+            raise LaunchError(f"--speed-noise: must be >= 0 m/s, got {req.speed_noise_m_s}")
+        if req.speed_noise_m_s and req.replay:
+            raise LaunchError("--speed-noise applies to --cycle, not to a replayed reference")
+        unknown = sorted(set(req.node_params) - set(ROLES))
+        if unknown:
+            raise LaunchError(f"--set: unknown node {unknown[0]!r}; expected one of {', '.join(ROLES)}")
+        self.strategy_name = check_name(req.strategy)
+        self.cfg = load_node_config(req.nodes_file)
+        self.run_id = check_run_id(req.run_id) if req.run_id else new_run_id()
+        if req.max_misses is not None and req.max_misses < 0:
+            raise LaunchError(f"--max-misses: must be >= 0, got {req.max_misses}")
+        self.max_misses = req.max_misses if req.max_misses is not None else self.cfg.realtime.max_deadline_misses
+        self.setting = get_setting(req.setting)
+        self.params = self.setting.plant(load_plant_params(req.params))
+        if req.replay:
+            self.series = series_from_bag(req.replay)
+            self.cycle_arg = None
+            sim_cycle: Any = None
+            try:
+                c = load_cycle(self.series.cycle_name)
+                if c.sha256 == self.series.cycle_sha256:
+                    sim_cycle = c
+            except MhemsError:
+                pass
+            self.sim_cycle = sim_cycle or _SeriesCycle(self.series)
+        else:
+            cycle = load_cycle(req.cycle)
+            if req.speed_noise_m_s:
+                from mhems.cycles import perturb_speed
+
+                cycle = perturb_speed(cycle, req.speed_noise_m_s, req.speed_noise_seed)
+            self.series = series_from_cycle(cycle)
+            self.cycle_arg = str(Path(cycle.path)) if Path(req.cycle).suffix or os.sep in req.cycle else req.cycle
+            self.sim_cycle = cycle
+        self.policy_path = str(Path(req.policy).expanduser().resolve()) if req.policy else ""
+        if self.strategy_name == "dp-policy" and not self.policy_path:
+            raise LaunchError("--policy: the dp-policy strategy needs a policy file (mhems solve --out FILE)")
+        if self.strategy_name != "dp-policy" and req.lookup != "lookahead":
+            raise LaunchError(f"--lookup applies to --strategy dp-policy, not {self.strategy_name}")
+        options = {"lookup": req.lookup, "cycle_sha256": self.series.cycle_sha256,
+                   "cycle_name": self.series.cycle_name} if self.strategy_name == "dp-policy" else {}
+        self.strategy = make_strategy(self.strategy_name, self.params, policy=self.policy_path or None, **options)
+        if self.strategy.cycle_sha256 is not None and self.strategy.cycle_sha256 != self.series.cycle_sha256:
+            from mhems.errors import PolicyError
+
+            raise PolicyError(f"{self.policy_path}: solved for cycle sha256 {self.strategy.cycle_sha256[:12]}, "
+                              f"the run plays {self.series.cycle_name} ({self.series.cycle_sha256[:12]})")
+        self.policy = getattr(self.strategy, "policy", None)  # dp-policy's Policy
+        self.strategy_sha256 = self.strategy.sha256
+        if self.params.simulation.time_step_s != self.series.dt_s:
+            raise LaunchError(f"the reference steps by {self.series.dt_s} s but the plant's "
+                              f"simulation.time_step_s is {self.params.simulation.time_step_s} s")
+        self.record_path: Path | None = None
+        if not req.no_record:
+            import importlib.util
+
+            if importlib.util.find_spec(MODULES["recorder"]) is None:
+                raise LaunchError("the MCAP recorder (mhems_ros.recorder_node) is not installed; "
+                                  "use --no-record")
+            self.record_path = Path(req.record).expanduser().resolve() if req.record else \
+                default_record_path(self.series.cycle_name, self.setting.name)
+            self.record_path.parent.mkdir(parents=True, exist_ok=True)
+
+    # --- offline reference ----------------------------------------------------------------
+    def offline_run(self) -> tuple[float, int]:
+        """(fuel [g], infeasible steps) of the offline forward simulation of the same
+        strategy on the same reference (``mhems.simulate.simulate``)."""
+        from mhems.simulate import simulate
+
+        tr = simulate(self.sim_cycle, self.params, self.setting.initial_state(self.params),
+                      self.strategy.controller())
+        return tr.fuel_g, len(tr.infeasible_steps)
+
+    # --- node configuration ---------------------------------------------------------------
+    def run_metadata(self) -> dict[str, Any]:
+        """The recording's metadata (``mhems bag info``)."""
+        return {
+            "tool": "mhems emulate",
+            "run_id": self.run_id,
+            "setting": self.setting.name,
+            "powertrain": self.setting.powertrain,
+            "clock": self.req.clock,
+            "rtf": self.req.rtf if self.req.clock == "realtime" else None,
+            "cycle": self.series.cycle_name,
+            "cycle_sha256": self.series.cycle_sha256,
+            "cycle_source": self.series.source,
+            "speed_noise_m_s": self.req.speed_noise_m_s or None,
+            "speed_noise_seed": self.req.speed_noise_seed if self.req.speed_noise_m_s else None,
+            "n_steps": self.series.n_steps,
+            "replay": self.req.replay,
+            "strategy": self.strategy_name,
+            "policy_path": self.policy_path or None,
+            "policy_sha256": self.strategy_sha256,
+            "policy_metadata": {k: v for k, v in self.policy.metadata.items() if k != "summary"}
+            if self.policy is not None else None,
+            "params_sha256": self.params.sha256,
+            "params_source": self.params.source,
+            "nodes_file": self.cfg.source,
+            "git_revision": git_revision(),
+            "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        }
+
+    def node_parameters(self) -> dict[str, dict[str, Any]]:
+        """role -> ROS parameters of its node."""
+        r = self.req
+        params_file = str(Path(self.params.source).resolve())  # the nodes may run elsewhere
+        common = {"nodes_file": str(Path(self.cfg.source).resolve())}
+        wait = NODE_RECORDER if self.record_path else ""
+        noise = {"speed_noise_m_s": float(r.speed_noise_m_s), "speed_noise_seed": int(r.speed_noise_seed)} \
+            if r.speed_noise_m_s else {}
+        out = {
+            "ems": {**common, "strategy": self.strategy_name, "policy_path": self.policy_path,
+                    "setting": self.setting.name, "lookup": r.lookup,
+                    "params_file": params_file, "cycle_sha256": self.series.cycle_sha256,
+                    # no ROS clock in the EMS and the player: rclpy's TimeSource would wake their
+                    # executor thread on every /clock (~0.4 ms of Python holding the GIL the EMS
+                    # loop needs); neither uses the node clock (stamps come from the data)
+                    "use_sim_time": False},
+            "player": {**common, "use_sim_time": False, **noise,
+                       **({"replay_bag": str(Path(r.replay).resolve())} if r.replay else {"cycle": self.cycle_arg})},
+            "plant": {**common, "setting": self.setting.name, "params_file": params_file,
+                      "clock_mode": r.clock, "wait_for_nodes": wait,
+                      **({"rtf": float(r.rtf)} if r.rtf is not None else {})},
+        }
+        if self.record_path:
+            out["recorder"] = {"output": str(self.record_path), "topics": list(RUN_TOPICS),
+                               "metadata_json": json.dumps(self.run_metadata(), sort_keys=True),
+                               "use_sim_time": True}
+        for role, extra in r.node_params.items():
+            if role in out:
+                out[role].update({k: float(v) if k in DOUBLE_PARAMS.get(role, ()) and isinstance(v, int)
+                                  and not isinstance(v, bool) else v for k, v in extra.items()})
+        return out
+
+    def node_name(self, role: str) -> str:
+        return NODES[role]
+
+    def timeout_s(self) -> float:
+        """How long the run may take before the supervisor gives up."""
+        if self.req.timeout_s:
+            return self.req.timeout_s
+        n = self.series.n_steps
+        run = n * self.series.dt_s / (self.req.rtf or self.cfg.realtime.rtf) if self.req.clock == "realtime" \
+            else n * 0.05
+        return 2 * self.cfg.start.timeout_s + 1.5 * run + 30.0
+
+
+__all__ = ["DOUBLE_PARAMS", "EmulationRequest", "MODULES", "ROLES", "RunConfig", "default_record_path",
+           "git_revision"]

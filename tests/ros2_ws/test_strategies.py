@@ -1,0 +1,157 @@
+"""EMS strategies in the loop (``mhems emulate --strategy``): a causal strategy fed with the
+player's demand equals its offline simulation in lockstep, on a cycle perturbed by a driver
+as well, and strategies swap with each other while the loop runs."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from emulation_helpers import (
+    REPO, StatsWatcher, child_env, finish, read_topic, run_emulate, solve_policy, start_emulate,
+    write_cycle_window,
+)
+
+pytestmark = pytest.mark.ros
+
+REL_TOL = 1e-9
+RULES = REPO / "params" / "strategies.yaml"
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> dict:
+    d = tmp_path_factory.mktemp("strategies")
+    cyc = write_cycle_window(d, "nedc", 200)
+    return {"cycle": cyc, "hc_theta": solve_policy(cyc, "hybrid-cold", True, d / "hc_theta.npz"),
+            "hc_notheta": solve_policy(cyc, "hybrid-cold", False, d / "hc_notheta.npz")}
+
+
+def _plant():
+    from mhems.params import load_plant_params
+    from mhems.settings import get_setting
+
+    return get_setting("hybrid-cold").plant(load_plant_params())
+
+
+def _offline(cycle, controller) -> float:
+    from mhems.settings import get_setting
+    from mhems.simulate import simulate
+
+    p = _plant()
+    return simulate(cycle, p, get_setting("hybrid-cold").initial_state(p), controller).fuel_g
+
+
+def test_rule_based_in_the_loop_equals_its_offline_simulation(work, ros_domain_id):
+    from mhems.cycles import load_cycle
+    from mhems.strategies import make_strategy
+
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "rule-based",
+                                "--clock", "lockstep", "--no-record"], ros_domain_id)
+    assert code == 0, log
+    assert s["strategy"] == "rule-based" and s["policy"] is None and s["infeasible_steps"] == 0
+    offline = _offline(load_cycle(work["cycle"]), make_strategy("rule-based", _plant()).controller())
+    assert abs(s["fuel_g"] - offline) / offline < REL_TOL
+    assert s["offline_fuel_g"] == pytest.approx(offline, rel=1e-12)
+
+
+def test_a_driver_off_the_trace_is_seeded_and_simulated_alike(work, ros_domain_id, tmp_path):
+    from mhems.cycles import load_cycle, perturb_speed
+    from mhems.strategies import make_strategy
+
+    bag = tmp_path / "noisy.mcap"
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "rule-based",
+                                "--speed-noise", "0.5", "--seed", "7", "--clock", "lockstep", "--record", str(bag)],
+                               ros_domain_id)
+    assert code == 0, log
+    noisy = perturb_speed(load_cycle(work["cycle"]), 0.5, 7)
+    refs = read_topic(bag, "/mhems/reference")
+    assert [r.speed_m_s for r in refs] == noisy.step_speed_m_s.tolist()  # the player plays the perturbed trace
+    assert refs[0].cycle_sha256 == noisy.sha256 != load_cycle(work["cycle"]).sha256
+    offline = _offline(noisy, make_strategy("rule-based", _plant()).controller())
+    assert abs(s["fuel_g"] - offline) / offline < REL_TOL
+    clean = _offline(load_cycle(work["cycle"]), make_strategy("rule-based", _plant()).controller())
+    assert s["fuel_g"] != pytest.approx(clean, rel=1e-6)
+
+
+def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, tmp_path):
+    """dp-policy -> rule-based (the command line, no file) -> dp-policy with another policy
+    (the service); each takes effect at the step its reply named, the bag shows every command
+    of each, and the run equals the offline simulation of the switched controller."""
+    from mhems.policy import load_policy
+    from mhems.strategies import file_sha256, make_strategy
+    from mhems_ros.policy_client import request_policy_load
+
+    first, last = load_policy(work["hc_theta"]), load_policy(work["hc_notheta"])
+    rule = make_strategy("rule-based", _plant())
+    bag = tmp_path / "swap.mcap"
+    rid = "strategyswap"
+    proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy", str(work["hc_theta"]),
+                          "--clock", "lockstep", "--record", str(bag), "--set", "ems.delay_ms=40"],
+                         ros_domain_id, run_id=rid)
+    try:
+        watch = StatsWatcher(ros_node("strategy_swap_test"), rid)
+        watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
+        p = subprocess.run([sys.executable, "-m", "mhems_app.cli", "policy", "load", "--strategy", "rule-based",
+                            "--run-id", rid, "--domain-id", str(ros_domain_id), "--timeout", "30"],
+                           capture_output=True, text=True, timeout=60, env=child_env(ros_domain_id))
+        assert p.returncode == 0, p.stderr
+        assert p.stdout.startswith("rule-based (defaults)") and "takes effect at step" in p.stdout
+        eff1 = int(p.stdout.rsplit("step", 1)[1].strip())
+        bad = request_policy_load("", strategy="psychic", domain_id=ros_domain_id, run_id=rid, timeout_s=30.0)
+        assert not bad.success and "unknown strategy 'psychic'; known: dp-policy, rule-based" in bad.message
+        watch.wait_for(lambda m: m.steps >= eff1 + 3, 90.0, proc)
+        r = request_policy_load(work["hc_notheta"], strategy="dp-policy", domain_id=ros_domain_id, run_id=rid,
+                                timeout_s=30.0)
+        assert r.success, r.message
+        eff2 = r.effective_step
+        watch.executor.spin_once(timeout_sec=0.1)
+    finally:
+        code, s, log = finish(proc)
+    assert code == 0, log
+    assert s["policy_swaps"] == 2 and 5 <= eff1 < eff2 < 200
+    plant = _plant()
+    dec = {first.sha256: first.decider(plant), last.sha256: last.decider(plant)}
+    rules_sha = file_sha256(RULES)
+    states = {m.step: m for m in read_topic(bag, "/mhems/state")}
+    refs = {m.step: m for m in read_topic(bag, "/mhems/reference")}
+    for c in read_topic(bag, "/mhems/command"):
+        x = states[c.step]
+        if c.step < eff1 or c.step >= eff2:
+            pol = first if c.step < eff1 else last
+            assert c.policy_sha256 == pol.sha256, c.step
+            assert (c.mode, c.sigma, True) == dec[pol.sha256](c.step, x.rotor_energy_j, x.mode_prev,
+                                                                x.temp_powertrain_c)
+        else:
+            assert c.policy_sha256 == rules_sha, c.step
+            ref = refs[c.step]
+            want = rule.command(c.step, (x.rotor_energy_j, x.mode_prev, x.temp_powertrain_c), ref.speed_m_s,
+                                ref.accel_m_s2)
+            assert (c.mode, c.sigma) == want[:2], c.step
+    events = [e for e in read_topic(bag, "/mhems/policy_events") if e.accepted]
+    assert [(e.step, e.strategy) for e in events] == [(eff1, "rule-based"), (eff2, "dp-policy")]
+    assert [(e["step"], e["strategy"], e["accepted"]) for e in s["policy_events"]].count(
+        (eff1, "rule-based", True)) == 1
+
+    def switched(k, x, v, a):
+        if eff1 <= k < eff2:
+            return rule.command(k, x, v, a)[:2]
+        return dec[(first if k < eff1 else last).sha256](k, x[0], x[1], x[2])[:2]
+
+    from mhems.cycles import load_cycle
+
+    offline = _offline(load_cycle(work["cycle"]), switched)
+    assert abs(s["fuel_g"] - offline) / offline < REL_TOL
+
+
+def test_an_unknown_strategy_or_a_missing_policy_is_refused_before_any_node_starts(work, ros_domain_id):
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "psychic",
+                                "--clock", "lockstep", "--no-record"], ros_domain_id, timeout_s=60)
+    assert code == 2 and s is None and "unknown strategy 'psychic'; known: dp-policy, rule-based" in log
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold",
+                                "--clock", "lockstep", "--no-record"], ros_domain_id, timeout_s=60)
+    assert code == 2 and "the dp-policy strategy needs a policy file" in log
+    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "rule-based",
+                                "--policy", str(work["hc_theta"]), "--clock", "lockstep", "--no-record"],
+                               ros_domain_id, timeout_s=60)
+    assert code == 2 and "rule-based takes no policy file" in log
