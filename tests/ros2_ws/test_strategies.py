@@ -3,6 +3,7 @@ player's demand equals its offline simulation in lockstep, on a cycle perturbed 
 as well, and strategies swap with each other while the loop runs."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -99,7 +100,7 @@ def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, 
         assert p.stdout.startswith("rule-based (defaults)") and "takes effect at step" in p.stdout
         eff1 = int(p.stdout.rsplit("step", 1)[1].strip())
         bad = request_policy_load("", strategy="psychic", domain_id=ros_domain_id, run_id=rid, timeout_s=30.0)
-        assert not bad.success and "unknown strategy 'psychic'; known: dp-policy, rule-based" in bad.message
+        assert not bad.success and re.search(r"unknown strategy 'psychic'; known: dp-policy, .*rule-based", bad.message)
         watch.wait_for(lambda m: m.steps >= eff1 + 3, 90.0, proc)
         r = request_policy_load(work["hc_notheta"], strategy="dp-policy", domain_id=ros_domain_id, run_id=rid,
                                 timeout_s=30.0)
@@ -147,7 +148,7 @@ def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, 
 def test_an_unknown_strategy_or_a_missing_policy_is_refused_before_any_node_starts(work, ros_domain_id):
     code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "psychic",
                                 "--clock", "lockstep", "--no-record"], ros_domain_id, timeout_s=60)
-    assert code == 2 and s is None and "unknown strategy 'psychic'; known: dp-policy, rule-based" in log
+    assert code == 2 and s is None and re.search(r"unknown strategy 'psychic'; known: dp-policy, .*rule-based", log)
     code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold",
                                 "--clock", "lockstep", "--no-record"], ros_domain_id, timeout_s=60)
     assert code == 2 and "the dp-policy strategy needs a policy file" in log

@@ -9,9 +9,29 @@ from pathlib import Path
 from typing import Any
 
 from mhems_ros.run_config import RunConfig
+from mhems_ros.timing import percentile
 from mhems_ros.supervisor import RunResult, describe_exit
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def decision_times(bag: Path | None) -> dict[str, float | None]:
+    """p50 / p99 / max of the EMS's per-step decision time [ms] (``EmsCommand.compute_time_ms``
+    of the recording; None without one)."""
+    keys = ("ems_decision_ms_p50", "ems_decision_ms_p99", "ems_decision_ms_max")
+    if bag is None or not Path(bag).is_file():
+        return dict.fromkeys(keys)
+    from mhems.bag.errors import BagError
+    from mhems.bag.reader import read_messages
+    from mhems.names import TOPIC_COMMAND
+
+    try:
+        t = sorted(float(m.compute_time_ms) for _l, _p, m in read_messages(bag, TOPIC_COMMAND))
+    except BagError:
+        return dict.fromkeys(keys)
+    if not t:
+        return dict.fromkeys(keys)
+    return dict(zip(keys, (percentile(t, 50.0), percentile(t, 99.0), t[-1])))
 
 
 def summarize(config: RunConfig, result: RunResult, offline: float | None,
@@ -70,6 +90,7 @@ def summarize(config: RunConfig, result: RunResult, offline: float | None,
         "record_received": None if result.recording is None else result.recording["received"],
         "record_lost": None if result.recording is None else result.recording["lost"],
         "record_problem": None if result.recording is None else result.recording["problem"],
+        **decision_times(config.record_path if result.recording is not None else None),
         "max_misses": config.max_misses,
         "exit_status": status,
         "cpu_s": result.cpu_s,
@@ -134,6 +155,9 @@ def format_summary(s: dict[str, Any]) -> str:
         ("real-time factor", f"{f(s['rtf'], '.1f')}  (loop {f(s['loop_time_s'], '.3f')} s)"),
         ("latency p50/p99/max", f"{f(s['latency_ms_p50'], '.3f')} / {f(s['latency_ms_p99'], '.3f')} / "
                                 f"{f(s['latency_ms_max'], '.3f')} ms"),
+        ("EMS decision p50/p99/max", f"{f(s.get('ems_decision_ms_p50'), '.3f')} / "
+                                     f"{f(s.get('ems_decision_ms_p99'), '.3f')} / "
+                                     f"{f(s.get('ems_decision_ms_max'), '.3f')} ms"),
         ("deadline misses", f(s["deadline_misses"], "d")),
         ("fallback steps", f(s["fallback_steps"], "d")),
         ("infeasible steps", f(s["infeasible_steps"], "d") + ("" if not s["infeasible_steps"] else
