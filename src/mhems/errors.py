@@ -35,6 +35,11 @@ class StrategyError(MhemsError, ValueError):
     """An unknown EMS strategy name, or a strategy without what it needs (e.g. a policy file)."""
 
 
+class StrategyFileError(StrategyError):
+    """A strategy file (``mhems.strategy_file``) is unreadable, of another format version or
+    kind, or trained for another powertrain or parameter set. The message names the file."""
+
+
 class FileFormatError(MhemsError, ValueError):
     """A data file (e.g. an ``.npz`` archive) is corrupt, truncated, of the wrong layout or
     larger than allowed. The message names the file and, where it applies, the member.
