@@ -105,6 +105,41 @@ class Cycle:
         return Cycle(f"{self.name}[{start}:{stop}]", self.path, t, self.speed_kmh[sl].copy())
 
 
+def perturb_speed(cycle: Cycle, sigma_m_s: float, seed: int, *, corr_time_s: float = 10.0) -> Cycle:
+    """The cycle as a driver drives it who does not follow the trace exactly (seeded).
+
+    The speed gets a coloured noise: an AR(1) process of standard deviation ``sigma_m_s``
+    and correlation time ``corr_time_s`` (a driver drifts above and below the trace for
+    seconds, not from sample to sample, which would put a random acceleration of
+    ~sigma/dt on every step). Where the cycle stands still the car stands still (stops
+    stay stops, of the same length), and the speed stays >= 0. The same (cycle, sigma,
+    seed) always gives the same samples; ``sigma_m_s == 0`` returns the samples unchanged.
+
+    Raises
+    ------
+    CycleError
+        For a negative or non-finite ``sigma_m_s`` or correlation time.
+    """
+    if not (math.isfinite(sigma_m_s) and sigma_m_s >= 0.0):
+        raise CycleError(f"speed noise must be a finite number >= 0 m/s, got {short_repr(sigma_m_s)}")
+    if not (math.isfinite(corr_time_s) and corr_time_s > 0.0):
+        raise CycleError(f"noise correlation time must be > 0 s, got {short_repr(corr_time_s)}")
+    v = np.array(cycle.speed_kmh, dtype=np.float64)
+    if sigma_m_s > 0.0:
+        rng = np.random.default_rng(int(seed))
+        dt = float(np.median(np.diff(cycle.time_s))) if cycle.time_s.size > 1 else 1.0
+        rho = math.exp(-dt / corr_time_s)
+        eps = rng.standard_normal(v.size)
+        n = np.empty(v.size)
+        n[0] = sigma_m_s * eps[0]
+        w = sigma_m_s * math.sqrt(1.0 - rho * rho)
+        for k in range(1, v.size):
+            n[k] = rho * n[k - 1] + w * eps[k]
+        moving = v > 0.0
+        v = np.where(moving, np.maximum(v + n / KMH, 0.0), 0.0)
+    return Cycle(f"{cycle.name}~noise{sigma_m_s:g}s{int(seed)}", cycle.path, cycle.time_s.copy(), v)
+
+
 def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
     """Read and validate a cycle CSV.
 
