@@ -17,7 +17,14 @@ Registered (``STRATEGIES``; an unknown name is an error listing these):
 
 * ``dp-policy``: the DP policy of a cycle (``mhems.strategies.dp_policy``), with the
   one-step lookahead on its stored cost-to-go (or the nearest-grid map);
-* ``rule-based``: thresholds of ``params/strategies.yaml`` (``mhems.strategies.rule_based``).
+* ``ecms``: adaptive ECMS with the DP's cost-to-go slope as equivalence factor, causal, any
+  cycle (``mhems.strategies.ecms``; strategy file of ``mhems train --strategy ecms``);
+* ``rule-based``: thresholds of ``params/strategies.yaml`` (``mhems.strategies.rule_based``);
+* ``sdp``: stationary stochastic-DP policy over a Markov chain of the driving, causal, any
+  cycle (``mhems.strategies.sdp``; strategy file of ``mhems train --strategy sdp``).
+
+The causal strategies (``ecms``, ``sdp``) use only the state and the step's own (v, a),
+never ``k``: they run on cycles they were not trained on (docs/CAUSAL.md).
 
 Adding a strategy: one new module here with ``make(params, *, policy=None, **options) ->
 Strategy``, and one line in ``STRATEGIES``.
@@ -33,7 +40,9 @@ from mhems.errors import StrategyError
 #: name -> "module:factory"; the factory is ``make(params, *, policy=None, **options)``.
 STRATEGIES: dict[str, str] = {
     "dp-policy": "mhems.strategies.dp_policy:make",
+    "ecms": "mhems.strategies.ecms:make",
     "rule-based": "mhems.strategies.rule_based:make",
+    "sdp": "mhems.strategies.sdp:make",
 }
 
 

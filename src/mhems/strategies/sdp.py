@@ -1,0 +1,129 @@
+"""The stochastic-DP policy as a causal strategy (registry name ``sdp``).
+
+Runs a strategy file of ``mhems train --strategy sdp`` (``mhems_offline.sdp``) on any cycle.
+Per step, from the state x = (E_r, phi_pre, theta_p) and the CURRENT step's demand (v, a)
+only (the step index is not used, nothing of the cycle ahead is read):
+
+1. the bin of (v, a) in the file's Markov chain (a cell the training never saw borrows the
+   nearest occupied bin, precomputed in ``cell_bin``);
+2. the one-step lookahead of the deterministic DP (``mhems.model.lookahead.best_control``,
+   with the plant's own ``step_one`` at the actual (v, a)) on that bin's stored gamma * Jexp_i,
+   the discounted expected cost-to-go of the next step. ``best_control`` is handed a cycle
+   of one step (this one), so its look along the cycle's engine-off lock sees nothing ahead:
+   the lock is handled causally instead (``mhems.strategies.causal.StopReserve``, and the
+   +inf of Jexp where the chain can reach a dead end);
+3. without theta (the warm model's policy) the stage cost is the warm model's and
+   feasibility the real plant's, as for the DP's no-theta policy.
+"""
+
+from __future__ import annotations
+
+import bisect
+import os
+from typing import Any
+
+import numpy as np
+
+from mhems.errors import StrategyError
+from mhems.model.comfort import mode_of
+from mhems.model.layout import NSIG
+from mhems.model.lookahead import best_control
+from mhems.model.plant import kernel_args
+from mhems.strategies import Command, ControllerAdapter
+from mhems.strategies.causal import StopReserve, fallback
+from mhems.strategy_file import StrategyFile, load_strategy_file
+
+
+def _uniform(axis: np.ndarray) -> tuple[bool, float]:
+    if axis.size < 2:
+        return True, 1.0
+    d = np.diff(axis)
+    return bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0)), float(d[0])
+
+
+class SdpStrategy:
+    """A loaded SDP strategy file bound to the plant it runs on."""
+
+    name = "sdp"
+
+    def __init__(self, sf: StrategyFile, params: Any, *, reserve_power_w: float | None = None,
+                 drive_efficiency: float | None = None):
+        sf.check(kind="sdp", powertrain=params.powertrain, params_sha256=params.sha256)
+        self.file = sf
+        self.source = sf.where
+        self.params = params
+        a = sf.arrays
+        opts = sf.metadata.get("options", {})
+        self._ve = [float(x) for x in a["speed_edges_m_s"]]
+        self._ae = [float(x) for x in a["accel_edges_m_s2"]]
+        self._cell = a["cell_bin"].astype(np.int64)
+        self._q = np.ascontiguousarray(a["cost_q"])
+        self._off = a["cost_offset_g"].astype(np.float64)
+        self._scale = a["cost_scale_g"].astype(np.float64)
+        self._E = np.ascontiguousarray(a["energy_axis_j"], dtype=np.float64)
+        self._T = np.ascontiguousarray(a["temp_axis_c"], dtype=np.float64)
+        self._e_uni, self._de = _uniform(self._E)
+        self._t_uni, self._dtk = _uniform(self._T)
+        cls = np.full(256, -1, dtype=np.int64)
+        for p, c in zip(a["mode_prev_axis"], a["mode_prev_class"]):
+            cls[int(p)] = int(c)
+        self._cls = cls
+        cm = a["control_mode"].astype(np.int64)
+        cs = a["control_sigma"].astype(np.float64)
+        self._table = [(int(m), float(s)) for m, s in zip(cm, cs)]
+        self._full = (cm, cs, np.arange(cm.size))
+        keep = np.flatnonzero(cm != 1)
+        self._no_stop = (np.ascontiguousarray(cm[keep]), np.ascontiguousarray(cs[keep]), keep)
+        self._theta_fixed = None if sf.with_theta else float(self._T[0])
+        self._kargs = kernel_args(params)
+        self._s = np.empty(NSIG)
+        self._v1 = np.zeros(1)
+        self._a1 = np.zeros(1)
+        rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
+        eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
+        self.reserve = StopReserve(params, float(rp), float(eta))
+        self.hybrid = params.powertrain == "hybrid"
+
+    def bin_of(self, speed_m_s: float, accel_m_s2: float) -> int:
+        """The Markov-chain bin of the demand (v, a)."""
+        iv = bisect.bisect_right(self._ve, speed_m_s)
+        ia = bisect.bisect_right(self._ae, accel_m_s2)
+        return int(self._cell[iv, ia])
+
+    def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
+        # k is deliberately unused: the decision depends on the state and this step's demand only
+        if not self.hybrid:
+            return Command(3, 0.0, True)
+        e, pre, th = float(state[0]), int(state[1]), float(state[2])
+        v, a = float(speed_m_s), float(accel_m_s2)
+        b = self.bin_of(v, a)
+        cm, cs, idx = self._full
+        if mode_of(pre) != 1 and not self.reserve.allows_stop(e, v, a):
+            cm, cs, idx = self._no_stop
+        self._v1[0] = v
+        self._a1[0] = a
+        j, _cost = best_control(e, float(pre), th, th if self._theta_fixed is None else self._theta_fixed, 0,
+                                self._v1, self._a1, cm, cs, self._q[b], self._off[b], self._scale[b], self._cls,
+                                self._E, self._e_uni, self._de, self._T, self._t_uni, self._dtk, *self._kargs,
+                                self._s)
+        if j < 0:
+            return Command(*fallback((e, pre, th), v, a, self.params, self._kargs, self._s))
+        m, sg = self._table[int(idx[j])]
+        return Command(m, sg, True)
+
+    def controller(self) -> ControllerAdapter:
+        return ControllerAdapter(self.command)
+
+
+def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> SdpStrategy:
+    """``policy``: a ``StrategyFile`` or the path of an sdp strategy file (required).
+    Options: ``reserve_power_w``, ``drive_efficiency`` (default: the file's)."""
+    known = {"reserve_power_w", "drive_efficiency"}
+    bad = sorted(set(options) - known)
+    if bad:
+        raise StrategyError(f"sdp: unknown option {bad[0]!r} (known: policy, {', '.join(sorted(known))})")
+    if policy is None:
+        raise StrategyError("sdp needs a strategy file (mhems train --strategy sdp --out FILE)")
+    sf = policy if isinstance(policy, StrategyFile) else load_strategy_file(
+        policy, kind="sdp", powertrain=params.powertrain, params_sha256=params.sha256)
+    return SdpStrategy(sf, params, **options)
