@@ -19,9 +19,9 @@ def plant():
 
 
 def test_unknown_name_lists_the_known_ones(plant):
-    assert strategy_names() == tuple(STRATEGIES) and {"dp-policy", "rule-based"} <= set(STRATEGIES)
-    with pytest.raises(StrategyError, match="unknown strategy 'ecms'; known: dp-policy, rule-based"):
-        make_strategy("ecms", plant)
+    assert strategy_names() == tuple(STRATEGIES) and {"dp-policy", "rule-based", "sdp", "ecms"} <= set(STRATEGIES)
+    with pytest.raises(StrategyError, match="unknown strategy 'mpc'; known: dp-policy, ecms, rule-based, sdp"):
+        make_strategy("mpc", plant)
 
 
 def test_rule_based_reads_its_thresholds_from_params(plant, tmp_path):
