@@ -1,7 +1,8 @@
 """The ``mhems`` command line (the application layer: it may import every package below it).
 
 Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper``, ``converge``,
-``identify``, ``sweep``, ``tradeoff`` (offline, ``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
+``identify``, ``sweep``, ``tradeoff``, ``train``, ``evaluate``, ``causal`` (offline,
+``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
 ``policy`` (ROS 2 loop, ``mhems_ros.cli``, imported only when one of them runs: the other
 commands start without rclpy).
 
@@ -27,6 +28,9 @@ OFFLINE_COMMANDS = {
     "tradeoff": "mhems_offline.cli:tradeoff_main",
     "identify": "mhems_offline.identify_cli:main",
     "sweep": "mhems_offline.sweep_cli:sweep_main",
+    "train": "mhems_offline.causal_cli:train_main",
+    "evaluate": "mhems_offline.causal_cli:evaluate_main",
+    "causal": "mhems_offline.causal_cli:causal_main",
 }
 
 
@@ -101,6 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
                       ("tradeoff", "fuel against engine starts over a range of comfort constraints"),
                       ("identify", "fit the thermal coefficients to rig data (paper Sec. II.D)"),
                       ("sweep", "design-space sweep of DP solves on Dask (resumable)"),
+                      ("train", "train a causal EMS (stochastic DP or adaptive ECMS) on a set of cycles"),
+                      ("evaluate", "run a causal EMS on any cycle beside the DP optimum"),
+                      ("causal", "leave-one-cycle-out table of the causal EMS"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),
                       ("policy", "swap the policy of a running emulation")):

@@ -1,0 +1,201 @@
+"""``mhems train``, ``mhems evaluate`` and ``mhems causal`` (dispatched by the ``mhems`` command).
+
+Bad input (unknown cycle, setting or strategy, a strategy file that does not fit) ends with
+exit code 2 and one line ``mhems: error: ...`` on stderr; an evaluation with infeasible
+steps ends with exit code 1 and says so on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any, Sequence
+
+from mhems_offline.cli import Progress, _guard, _parse
+
+
+def _options(items: Sequence[str] | None) -> dict[str, Any]:
+    """``--set KEY=VALUE`` pairs; VALUE is read as JSON when it parses, else as a string."""
+    from mhems.errors import ParameterError
+
+    out: dict[str, Any] = {}
+    for it in items or ():
+        key, sep, val = it.partition("=")
+        if not sep or not key.strip():
+            raise ParameterError(f"--set: expected KEY=VALUE, got {it!r}")
+        try:
+            out[key.strip()] = json.loads(val)
+        except ValueError:
+            out[key.strip()] = val
+    return out
+
+
+def _names(text: str) -> list[str]:
+    return [c.strip() for c in text.split(",") if c.strip()]
+
+
+def train_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mhems train",
+                                 description="Train a causal EMS (stochastic DP or adaptive ECMS) on a set of cycles.")
+    ap.add_argument("--strategy", required=True, choices=("sdp", "ecms"))
+    ap.add_argument("--cycles", required=True, metavar="A,B,...", help="training cycles (names or CSV paths)")
+    ap.add_argument("--setting", required=True, help="a hybrid Table II setting (hybrid-cold, hybrid-warm)")
+    ap.add_argument("--no-theta", action="store_true",
+                    help="the warm model without the temperature state (its strategy runs on the real plant)")
+    ap.add_argument("--params", metavar="FILE", action="append", help="plant parameter YAML (overlays: repeat)")
+    ap.add_argument("--set", metavar="KEY=VALUE", action="append",
+                    help="a training option (docs/CAUSAL.md; e.g. energy_step_j=5000, max_iter=50, tune=false)")
+    ap.add_argument("--out", required=True, metavar="FILE", help="strategy file to write (.npz)")
+    ap.add_argument("--json", action="store_true", help="print the training summary as JSON")
+    return ap
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    """``mhems train ...``; returns the exit code."""
+    args = _parse(train_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
+
+    def run() -> int:
+        from mhems.errors import ParameterError
+        from mhems.settings import get_setting
+        from mhems_offline.causal import train_ecms, train_sdp
+
+        if get_setting(args.setting).powertrain != "hybrid":
+            raise ParameterError(f"--setting: {args.setting} is conventional: it has no energy management")
+        cycles = _names(args.cycles)
+        opts = _options(args.set)
+        if args.strategy == "sdp":
+            sf, out = train_sdp(cycles, args.setting, args.params, with_theta=not args.no_theta, options=opts)
+        else:
+            sf, out = train_ecms(cycles, args.setting, args.params, with_theta=not args.no_theta, options=opts)
+        path = sf.save(args.out)
+        out = dict(out, strategy_file=str(path), strategy_sha256=sf.sha256)
+        if args.json:
+            print(json.dumps(out, indent=2))
+        elif args.strategy == "sdp":
+            print(f"sdp{'' if not args.no_theta else ' (no theta)'} on {','.join(out['training_cycles'])}: "
+                  f"{out['bins']} bins x {out['states_per_bin']} states = {out['states']} states, "
+                  f"{out['iterations']} iterations ({'converged' if out['converged'] else 'NOT converged'}, "
+                  f"span {out['span_g']:.4f} g), {out['solve_s']:.1f} s; wrote {path}")
+        else:
+            lam = ", ".join(f"{x * 1e6:.1f}" for x in out["band_lambda_g_per_j"])
+            print(f"ecms{'' if not args.no_theta else ' (no theta)'} on {','.join(out['training_cycles'])}: "
+                  f"s = [{lam}] mg/kJ per band, kp {out['kp']:g}, E_target {out['e_target_j'] / 1000:.1f} kJ, "
+                  f"{out['train_s']:.1f} s; wrote {path}")
+        return 0
+
+    return _guard(run)
+
+
+def evaluate_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mhems evaluate",
+                                 description="Run a causal EMS on any cycle (forward simulation) beside the cycle's "
+                                             "DP optimum.")
+    ap.add_argument("--strategy-file", metavar="FILE", help="strategy file of mhems train")
+    ap.add_argument("--strategy", choices=("sdp", "ecms", "rule-based"),
+                    help="rule-based (no file), or the kind the file must be (default: the file's)")
+    ap.add_argument("--cycle", required=True, help="cycle name (cycles/) or CSV path")
+    ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
+    ap.add_argument("--params", metavar="FILE", action="append", help="plant parameter YAML (overlays: repeat)")
+    ap.add_argument("--speed-noise", type=float, default=0.0, metavar="SIGMA_M_S",
+                    help="perturb the speed trace (coloured noise of this standard deviation [m/s]); the gap is "
+                         "reported with and without it")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the speed perturbation (default 0)")
+    ap.add_argument("--no-dp", action="store_true", help="do not solve the DP optimum (no dp_fuel_g, gap_pct)")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    return ap
+
+
+def evaluate_main(argv: Sequence[str] | None = None) -> int:
+    """``mhems evaluate ...``; exit 1 on infeasible steps."""
+    args = _parse(evaluate_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
+
+    def run() -> int:
+        from mhems.errors import ParameterError
+        from mhems.strategy_file import load_strategy_file
+        from mhems_offline.causal import evaluate
+
+        kind = args.strategy
+        if args.strategy_file is not None:
+            if kind == "rule-based":
+                raise ParameterError("--strategy rule-based takes no --strategy-file")
+            kind = load_strategy_file(args.strategy_file, kind=kind).kind
+        elif kind != "rule-based":
+            raise ParameterError("--strategy-file FILE is required (or --strategy rule-based)")
+        kw = dict(strategy_file=args.strategy_file, with_dp=not args.no_dp)
+        out = evaluate(kind, args.cycle, args.setting, args.params, speed_noise_m_s=args.speed_noise,
+                       seed=args.seed, **kw)
+        if args.speed_noise > 0:
+            clean = evaluate(kind, args.cycle, args.setting, args.params, **kw)
+            out["without_noise"] = {k: clean.get(k) for k in ("fuel_g", "dp_fuel_g", "gap_pct", "infeasible_steps",
+                                                              "warmup_s", "engine_starts")}
+        if args.json:
+            print(json.dumps(out, indent=2))
+        else:
+            f = lambda x, n: "-" if x is None else f"{x:.{n}f}"  # noqa: E731
+            w = out["warmup_s"]
+            print(f"{out['cycle']} {out['setting']} {kind}{'' if out.get('with_theta', True) else ' (no theta)'}: "
+                  f"{out['fuel_g']:.2f} g, DP {f(out.get('dp_fuel_g'), 2)} g, gap {f(out.get('gap_pct'), 2)} %, "
+                  f"infeasible steps {out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}, "
+                  f"engine starts {out['engine_starts']}, decision {out['decision_us_median']:.1f} us median / "
+                  f"{out['decision_us_p99']:.1f} us p99")
+            if "without_noise" in out:
+                c = out["without_noise"]
+                print(f"  without noise: {c['fuel_g']:.2f} g, DP {f(c['dp_fuel_g'], 2)} g, gap "
+                      f"{f(c['gap_pct'], 2)} %")
+        bad = out["infeasible_steps"] + (out.get("without_noise") or {}).get("infeasible_steps", 0)
+        if bad:
+            print(f"mhems evaluate: INFEASIBLE: {bad} step(s) had no feasible control (first at step "
+                  f"{out['infeasible_at'][:1] or '-'}); the fuel is not a valid figure", file=sys.stderr)
+            return 1
+        return 0
+
+    return _guard(run)
+
+
+def causal_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mhems causal",
+                                 description="Leave-one-cycle-out table of the causal EMS (SDP, ECMS, with and "
+                                             "without theta) against the DP optimum and the rule-based baseline.")
+    ap.add_argument("--out", required=True, metavar="DIR", help="output directory (causal.md, .csv, .json, PNGs)")
+    ap.add_argument("--cycles", metavar="A,B,...", help="the cycles (default: the paper's five)")
+    ap.add_argument("--settings", default="hybrid-cold,hybrid-warm", metavar="S,...",
+                    help="settings to evaluate (default hybrid-cold,hybrid-warm)")
+    ap.add_argument("--params", metavar="FILE", action="append", help="plant parameter YAML (overlays: repeat)")
+    ap.add_argument("--set-sdp", metavar="KEY=VALUE", action="append", help="an SDP training option")
+    ap.add_argument("--set-ecms", metavar="KEY=VALUE", action="append", help="an ECMS training option")
+    ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    ap.add_argument("--json", action="store_true", help="print the table as JSON")
+    return ap
+
+
+def causal_main(argv: Sequence[str] | None = None) -> int:
+    """``mhems causal ...``; exit 1 if a run has infeasible steps."""
+    args = _parse(causal_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
+
+    def run() -> int:
+        from mhems.cycles import PAPER_CYCLES
+        from mhems_offline.causal_report import run_causal
+
+        cycles = _names(args.cycles) if args.cycles else list(PAPER_CYCLES)
+        res = run_causal(args.out, cycles, _names(args.settings), args.params, sdp_options=_options(args.set_sdp),
+                         ecms_options=_options(args.set_ecms), plots=not args.no_plots,
+                         progress=Progress("causal runs"))
+        if args.json:
+            print(json.dumps(res, indent=2))
+        else:
+            print(res["markdown"])
+            print(f"wrote {', '.join(res['files'])} ({res['wall_s']:.0f} s)")
+        if res["infeasible_runs"]:
+            print(f"mhems causal: {res['infeasible_runs']} run(s) with infeasible steps (marked in the table)",
+                  file=sys.stderr)
+            return 1
+        return 0
+
+    return _guard(run)

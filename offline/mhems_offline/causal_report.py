@@ -1,0 +1,243 @@
+"""``mhems causal``: the leave-one-cycle-out table of the causal EMS.
+
+For each cycle of the list: train on the others, evaluate on it, per setting, for SDP and
+ECMS, with and without theta, beside the DP optimum of that cycle (deterministic, with
+theta, the policy cache) and the rule-based baseline. Trainings are cached by content
+(``causal.get_or_train``), the DP optima by the policy cache, so a rerun only simulates.
+
+The SDP policy is stationary and does not depend on the setting (the initial state enters
+only at run time): one SDP training per fold serves both settings (trained with the
+setting ``hybrid-cold``, whose initial state is on its grid). The ECMS factor is read from
+the DP of the setting it is evaluated in (the slopes of a cold and of a warm start differ).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from mhems_offline.causal import evaluate, get_or_train
+
+#: (label, kind, with_theta) of the strategies in the table's column order.
+VARIANTS = (("sdp", "sdp", True), ("sdp-notheta", "sdp", False), ("ecms", "ecms", True),
+            ("ecms-notheta", "ecms", False))
+TRACE_CYCLE = "nedc"
+
+
+def _f(x, n=2):
+    return "-" if x is None else f"{x:.{n}f}"
+
+
+def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], params_path=None, *,
+               sdp_options: dict[str, Any] | None = None, ecms_options: dict[str, Any] | None = None,
+               plots: bool = True, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run the table; write ``causal.md``, ``causal.csv``, ``causal.json`` and the PNGs in ``out_dir``."""
+    from mhems.cycles import load_cycle
+    from mhems.errors import ParameterError
+
+    t_wall = time.perf_counter()
+    if len(cycles) < 2:
+        raise ParameterError("--cycles: leave-one-out needs at least two cycles")
+    for c in cycles:
+        load_cycle(c)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    trainings: list[dict[str, Any]] = []
+    traces: dict[str, Any] = {}
+    total = len(cycles) * len(settings) * (len(VARIANTS) + 1)
+    done = 0
+    for test in cycles:
+        train = [c for c in cycles if c != test]
+        files: dict[tuple[str, str], str] = {}
+        for label, kind, theta in VARIANTS:
+            for st in settings:
+                tr_setting = "hybrid-cold" if kind == "sdp" else st
+                key = (label, tr_setting)
+                if key in files:
+                    continue
+                path, summ = get_or_train(kind, train, tr_setting, params_path, with_theta=theta,
+                                          options=sdp_options if kind == "sdp" else ecms_options)
+                files[key] = str(path)
+                trainings.append({"held_out": test, "strategy": label, "setting": tr_setting,
+                                  **{k: summ.get(k) for k in ("bins", "states", "iterations", "converged", "solve_s",
+                                                              "train_s", "kp", "band_lambda_g_per_j", "cached")}})
+        for st in settings:
+            keep = test == TRACE_CYCLE and st == "hybrid-cold"
+            base = evaluate("rule-based", test, st, params_path, keep_trajectory=keep)
+            dp = {"fuel_g": base["dp_fuel_g"], "warmup_s": base["dp_warmup_s"], "engine_starts": base["dp_engine_starts"]}
+            rows.append({"cycle": test, "setting": st, "strategy": "dp", "fuel_g": dp["fuel_g"], "gap_pct": 0.0,
+                         "warmup_s": dp["warmup_s"], "engine_starts": dp["engine_starts"], "infeasible_steps": 0,
+                         "decision_us_median": None, "decision_us_p99": None, "final_rotor_energy_j": None,
+                         "training_cycles": None})
+            if keep:
+                traces["dp"] = _dp_trajectory(base["dp_policy_file"], test, st, params_path)
+                traces["rule-based"] = base["trajectory"]
+            rows.append(_row(base, "rule-based"))
+            done += 1
+            if progress:
+                progress(done, total)
+            for label, kind, theta in VARIANTS:
+                tr_setting = "hybrid-cold" if kind == "sdp" else st
+                r = evaluate(kind, test, st, params_path, strategy_file=files[(label, tr_setting)], keep_trajectory=keep)
+                if keep:
+                    traces[label] = r["trajectory"]
+                rows.append(_row(r, label))
+                done += 1
+                if progress:
+                    progress(done, total)
+    md = markdown(rows, cycles, settings, trainings)
+    files_out = [str(out / "causal.md"), str(out / "causal.csv"), str(out / "causal.json")]
+    (out / "causal.md").write_text(md)
+    cols = ["cycle", "setting", "strategy", "fuel_g", "gap_pct", "warmup_s", "engine_starts", "infeasible_steps",
+            "decision_us_median", "decision_us_p99", "final_rotor_energy_j", "training_cycles"]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (";".join(r[k]) if isinstance(r.get(k), list) else r.get(k)) for k in cols})
+    (out / "causal.csv").write_text(buf.getvalue())
+    result = {"cycles": list(cycles), "settings": list(settings), "rows": rows, "trainings": trainings,
+              "infeasible_runs": sum(1 for r in rows if r["infeasible_steps"]),
+              "wall_s": round(time.perf_counter() - t_wall, 1)}
+    if plots:
+        files_out.append(str(plot_gaps(out / "causal_gaps.png", rows, cycles, settings)))
+        if traces:
+            files_out.append(str(plot_traces(out / "causal_nedc_traces.png", traces)))
+    result["files"] = files_out
+    (out / "causal.json").write_text(json.dumps(result, indent=2))
+    result["markdown"] = md
+    return result
+
+
+def _row(r: dict[str, Any], label: str) -> dict[str, Any]:
+    return {"cycle": r["cycle"], "setting": r["setting"], "strategy": label, "fuel_g": r["fuel_g"],
+            "gap_pct": r.get("gap_pct"), "warmup_s": r["warmup_s"], "engine_starts": r["engine_starts"],
+            "infeasible_steps": r["infeasible_steps"], "decision_us_median": r["decision_us_median"],
+            "decision_us_p99": r["decision_us_p99"], "final_rotor_energy_j": r["final_rotor_energy_j"],
+            "training_cycles": r.get("training_cycles")}
+
+
+def _dp_trajectory(policy_file: str, cycle: str, setting_name: str, params_path):
+    from mhems.cycles import load_cycle
+    from mhems.params import load_plant_params
+    from mhems.policy import load_policy
+    from mhems.settings import get_setting
+    from mhems.simulate import simulate
+
+    st = get_setting(setting_name)
+    plant = st.plant(load_plant_params(params_path))
+    pol = load_policy(policy_file)
+    return simulate(load_cycle(cycle), plant, st.initial_state(plant), pol.controller(plant))
+
+
+def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequence[str],
+             trainings: list[dict[str, Any]]) -> str:
+    """The tables of ``causal.md``."""
+    by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows}
+    labels = ["dp", "rule-based"] + [v[0] for v in VARIANTS]
+    lines = ["# Causal EMS: leave-one-cycle-out", "",
+             "Each cycle is evaluated with strategies trained on the OTHER cycles of the list. Fuel [g], in "
+             "brackets % above the DP optimum of that cycle (deterministic DP with theta, forward-simulated); "
+             "`!N`: N infeasible steps. Warm-up [s] of the powertrain (never: -).", ""]
+    for st in settings:
+        lines += [f"## {st}", "", "| cycle | " + " | ".join(labels) + " | warm-up DP / sdp / ecms [s] |",
+                  "|---" * (len(labels) + 2) + "|"]
+        for c in cycles:
+            cells = []
+            for lb in labels:
+                r = by.get((c, st, lb))
+                if r is None:
+                    cells.append("-")
+                    continue
+                bad = f" !{r['infeasible_steps']}" if r["infeasible_steps"] else ""
+                cells.append(f"{_f(r['fuel_g'], 1)}" + ("" if lb == "dp" else f" ({_f(r['gap_pct'], 1)} %)") + bad)
+            wu = " / ".join(_f((by.get((c, st, lb)) or {}).get("warmup_s"), 0) for lb in ("dp", "sdp", "ecms"))
+            lines.append(f"| {c} | " + " | ".join(cells) + f" | {wu} |")
+        lines.append("")
+        lines += ["Without theta, extra fuel on this plant [% of the with-theta strategy's fuel]:", "",
+                  "| cycle | sdp | ecms |", "|---|---|---|"]
+        for c in cycles:
+            ex = []
+            for kind in ("sdp", "ecms"):
+                a, b = by.get((c, st, kind)), by.get((c, st, f"{kind}-notheta"))
+                ex.append(_f(100.0 * (b["fuel_g"] / a["fuel_g"] - 1.0), 2) if a and b else "-")
+            lines.append(f"| {c} | {ex[0]} | {ex[1]} |")
+        lines.append("")
+    dec = {}
+    for r in rows:
+        if r["decision_us_p99"] is not None:
+            dec.setdefault(r["strategy"], []).append((r["decision_us_median"], r["decision_us_p99"]))
+    lines += ["## Decision time per step of `command` [us] (median of the runs' medians / largest p99)", "",
+              "| strategy | median | p99 |", "|---|---|---|"]
+    for lb, v in dec.items():
+        lines.append(f"| {lb} | {np.median([m for m, _ in v]):.1f} | {max(p for _, p in v):.1f} |")
+    lines += ["", "## Trainings", "", "| held out | strategy | setting | bins | states | iterations | seconds | cached |",
+              "|---|---|---|---|---|---|---|---|"]
+    for t in trainings:
+        secs = t.get("solve_s") if t.get("solve_s") is not None else t.get("train_s")
+        lines.append(f"| {t['held_out']} | {t['strategy']} | {t['setting']} | {t.get('bins') or '-'} | "
+                     f"{t.get('states') or '-'} | {t.get('iterations') or '-'} | {_f(secs, 1)} | {t.get('cached')} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_gaps(path: Path, rows, cycles, settings) -> Path:
+    """Bars of the % above DP per cycle and strategy, one panel per setting."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = ["rule-based"] + [v[0] for v in VARIANTS]
+    by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows}
+    fig, axes = plt.subplots(len(settings), 1, figsize=(9, 3.6 * len(settings)), squeeze=False)
+    w = 0.8 / len(labels)
+    for ax, st in zip(axes[:, 0], settings):
+        for j, lb in enumerate(labels):
+            ys = [(by.get((c, st, lb)) or {}).get("gap_pct") for c in cycles]
+            ax.bar(np.arange(len(cycles)) + (j - (len(labels) - 1) / 2) * w,
+                   [np.nan if y is None else y for y in ys], w, label=lb)
+        ax.axhline(3.0, color="k", lw=0.8, ls="--")
+        ax.set_xticks(np.arange(len(cycles)), cycles)
+        ax.set_ylabel("fuel above DP [%]")
+        ax.set_title(f"{st}: leave-one-cycle-out (trained on the other cycles)")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].legend(ncol=3, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_traces(path: Path, traces: dict[str, Any]) -> Path:
+    """E_r, theta_p and the mode over NEDC (hybrid-cold) for the DP and the causal strategies."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for i, (lb, tr) in enumerate(traces.items()):
+        t = tr.cycle.time_s
+        lw = 1.6 if lb == "dp" else 0.9
+        axes[0].plot(t, tr.rotor_energy_j / 1000.0, lw=lw, label=lb)
+        axes[1].plot(t, tr.temp_powertrain_c, lw=lw, label=lb)
+        axes[2].step(t[:-1], tr.mode + 0.08 * i, where="post", lw=0.8, label=lb)
+    axes[0].set_ylabel("E_r [kJ]")
+    axes[1].set_ylabel("theta_p [C]")
+    axes[2].set_ylabel("mode (offset per strategy)")
+    axes[2].set_xlabel("t [s]")
+    axes[0].legend(ncol=3, fontsize=8)
+    axes[0].set_title("NEDC hybrid-cold: DP optimum vs causal strategies trained without NEDC")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
