@@ -41,7 +41,8 @@ SDP_DEFAULTS: dict[str, Any] = {
 }
 ECMS_DEFAULTS: dict[str, Any] = {
     "band_edges_c": [35.0, 50.0, 65.0, 79.5], "sigma_step": 0.05, "tune": True,
-    "kp_grid": [0.0, 0.5, 1.0, 2.0], "scale_grid": [0.8, 1.0, 1.25], "reserve_power_w": 10_000.0,
+    "kp_grid": [0.0, 0.5, 1.0, 2.0], "scale_grid": [0.9, 1.0, 1.1], "reserve_power_w": 0.0,
+    "reserve_quantile": 1.0, "reserve_quantile_grid": [1.0, 0.995, 0.98, 0.95, 0.9],
     "drive_efficiency": 0.8,
 }
 
@@ -137,15 +138,18 @@ def train_ecms(cycles: Sequence[str | Cycle], setting_name: str, params_path=Non
     plant = setting.plant(params)
     t0 = time.perf_counter()
     fit = fit_ecms(cyc, setting, params_path, with_theta=with_theta, options=opt, grids=grids, progress=progress)
+    opt = dict(opt, reserve_power_w=fit["reserve_power_w"])  # the runtime reads the tuned reserve from here
     sig = np.round(np.arange(0.0, 1.0 + 1e-9, float(opt["sigma_step"])), 12)
     controls = [(1, 0.0), *((2, float(s)) for s in sig), (3, 0.0)]
     edges = np.asarray(opt["band_edges_c"] if with_theta else [], dtype=np.float64)
     arrays = {"band_edges_c": edges, "band_lambda_g_per_j": np.asarray(fit["band_lambda_g_per_j"], dtype=np.float64),
+              "reserve_speed_edges_m_s": fit["reserve_speed_edges_m_s"], "reserve_table_j": fit["reserve_table_j"],
               "control_mode": np.array([m for m, _ in controls], dtype=np.uint8),
               "control_sigma": np.array([s for _, s in controls], dtype=np.float64)}
     summary = {"strategy": "ecms", "with_theta": with_theta, "setting": setting.name,
                "training_cycles": [c.name for c in cyc], "controls": len(controls),
-               "train_s": round(time.perf_counter() - t0, 3), **{k: v for k, v in fit.items() if k != "trace"}}
+               "train_s": round(time.perf_counter() - t0, 3),
+               **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in fit.items()}}
     md = make_metadata("ecms", powertrain=setting.powertrain, params_sha256=plant.sha256, params_source=plant.source,
                        with_theta=with_theta, training_cycles=_cycle_meta(cyc), setting=setting.name, options=opt,
                        **{"lambda": {"kp": fit["kp"], "e_target_j": fit["e_target_j"],

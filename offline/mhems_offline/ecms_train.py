@@ -108,34 +108,50 @@ def fit_ecms(cycles: Sequence[Cycle], setting: Setting, params_path=None, *, wit
         lam.append(float(np.median(sel)) if sel.size >= 20 else med_all)
     lam = [max(x, 0.0) for x in lam]
     e_target = float(np.mean(np.concatenate(energies)))
-    kp, scale, tuning = 0.0, 1.0, []
+    from mhems.strategies.causal import reserve_table
+    from mhems_offline.sdp import SPEED_EDGES_M_S
+
+    def table(q: float):
+        return reserve_table(cycles, plant, SPEED_EDGES_M_S, float(options["drive_efficiency"]), q)
+
+    quantile = float(options["reserve_quantile"])
+    r_edges, r_table = table(quantile)
+    kp, scale, reserve, tuning = 1.0, 1.0, float(options.get("reserve_power_w", 0.0)), []
     if options.get("tune", True):
-        best = None
         sig = np.round(np.arange(0.0, 1.0 + 1e-9, float(options["sigma_step"])), 12)
         controls = [(1, 0.0), *((2, float(x)) for x in sig), (3, 0.0)]
-        arrays = {"band_edges_c": edges, "band_lambda_g_per_j": np.array(lam),
+        arrays = {"band_edges_c": edges, "band_lambda_g_per_j": np.array(lam), "reserve_speed_edges_m_s": r_edges,
+                  "reserve_table_j": r_table,
                   "control_mode": np.array([m for m, _ in controls], dtype=np.uint8),
                   "control_sigma": np.array([x for _, x in controls], dtype=np.float64)}
         md = make_metadata("ecms", powertrain=plant.powertrain, params_sha256=plant.sha256, with_theta=with_theta,
                            training_cycles=[], setting=setting.name, options=options,
                            **{"lambda": {"kp": 0.0, "e_target_j": e_target}})
         sf = StrategyFile(md, arrays, where="ecms tuning")
-        for kp_ in options["kp_grid"]:
-            for sc in options["scale_grid"]:
-                strat = EcmsStrategy(sf, plant, kp=float(kp_), lambda_scale=float(sc))
-                gaps, infeas = [], 0
-                for c in cycles:
-                    tr = simulate(c, plant, x0, strat.controller())
-                    infeas += int(tr.infeasible.sum())
-                    gaps.append(100.0 * (tr.fuel_g / dp_fuel[c.name] - 1.0))
-                row = {"kp": float(kp_), "lambda_scale": float(sc), "mean_gap_pct": round(float(np.mean(gaps)), 3),
-                       "infeasible_steps": infeas}
-                tuning.append(row)
-                key = (infeas > 0, row["mean_gap_pct"])
-                if best is None or key < best[0]:
-                    best = (key, float(kp_), float(sc))
+
+        def trial(kp_: float, sc: float, q: float) -> tuple[bool, float]:
+            sf.arrays["reserve_table_j"] = table(q)[1]
+            strat = EcmsStrategy(sf, plant, kp=kp_, lambda_scale=sc)
+            gaps, infeas = [], 0
+            for c in cycles:
+                tr = simulate(c, plant, x0, strat.controller())
+                infeas += int(tr.infeasible.sum())
+                gaps.append(100.0 * (tr.fuel_g / dp_fuel[c.name] - 1.0))
+            row = {"kp": kp_, "lambda_scale": sc, "reserve_quantile": q, "mean_gap_pct": round(float(np.mean(gaps)), 3),
+                   "infeasible_steps": infeas}
+            tuning.append(row)
+            return infeas > 0, row["mean_gap_pct"]
+
+        # coordinate search: the quantile of the engine-stop reserve at the untuned factor (an
+        # infeasible step on a training cycle disqualifies), then kp x scale at that reserve
+        best = min((trial(1.0, 1.0, float(q)), float(q)) for q in options["reserve_quantile_grid"])
+        quantile = best[1]
+        best = min((trial(float(k), float(sc), quantile), float(k), float(sc))
+                   for k in options["kp_grid"] for sc in options["scale_grid"])
         kp, scale = best[1], best[2]
+        r_edges, r_table = table(quantile)
     return {"band_lambda_g_per_j": [x * scale for x in lam], "band_lambda_untuned_g_per_j": lam,
-            "band_samples": n_per, "kp": kp, "lambda_scale": scale, "e_target_j": round(e_target, 1),
+            "band_samples": n_per, "kp": kp, "lambda_scale": scale, "reserve_power_w": reserve, "reserve_quantile": quantile, "reserve_speed_edges_m_s": r_edges,
+            "reserve_table_j": r_table, "e_target_j": round(e_target, 1),
             "slope_samples": int(s_all.size), "slope_median_g_per_j": med_all,
             "dp_fuel_g": {k: round(v, 4) for k, v in dp_fuel.items()}, "tuning": tuning}

@@ -4,11 +4,22 @@
 or 3), the dwell lock (``mhems.model.comfort``) keeps it off for ``engine_off_min_s``: the
 rotor alone must carry the car meanwhile. The DP's lookahead follows the known cycle to
 check that (``lookahead.off_lock_holds``); a causal strategy cannot. It stops the engine only
-when the rotor holds a reserve for the rest of the lock at the larger of the present wheel
-power and ``reserve_power_w`` (the car may accelerate meanwhile), at ``drive_efficiency``
-from rotor to wheel, on top of the restart energy the model requires anyway. This is
-the rule of ``rule_based.py``; the SDP adds its own, statistical guard (its expected
-cost-to-go is +inf where a demand the chain can reach makes the stop a dead end).
+when
+
+1. the lock holds on a *predicted* demand: the present (v, a) extrapolated at constant
+   acceleration (v_j = max(v + a j dt, 0)) for the steps of the lock, followed with the
+   plant's own ``step_one`` in mode 1 (``stop_holds``: energy, CVT ratio and restart
+   limits exactly as the plant will check them, if the driver keeps accelerating as now); and
+2. the rotor holds a reserve for the rest of the lock, on top of the restart energy: the
+   larger of (a) the present wheel power or ``reserve_power_w`` held for the rest of the lock
+   at ``drive_efficiency`` from rotor to wheel (the rule of ``rule_based.py``) and (b) a table
+   over the present speed of the largest such energy the training cycles asked for in the
+   steps after a step at that speed (``reserve_table``; the ECMS file carries it): a stop at
+   constant speed is followed by an acceleration often enough that (1) alone, which sees
+   a = 0, lets the rotor run dry (measured on NEDC: 45 infeasible steps without (b)).
+
+The SDP adds its own, statistical guard (its expected cost-to-go is +inf where a demand
+the chain can reach from this bin makes the stop a dead end).
 
 **Fallback.** When no control passes, the first feasible of: the previous mode (staying is
 never a switch), engine driving, hybrid driving with sigma 0, flywheel driving; (3, 0.0)
@@ -17,18 +28,51 @@ flagged infeasible when none is.
 
 from __future__ import annotations
 
-from mhems.model.comfort import dwell_steps, mode_of
+from mhems.model.comfort import decode, dwell_steps, mode_of, next_code
+from mhems.model.jit import model_kernel, register_dependent
 from mhems.model.layout import DT, RESTART_MIN, packed
 from mhems.model.plant import kernel_args, step_one
 from mhems.model.vehicle import wheel_power_w
 
+register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
+
+
+@model_kernel
+def stop_holds(e0, pre, theta0, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen, s):
+    """True when mode 1 from the state is feasible now and through its engine-off lock on
+    the constant-acceleration extrapolation of the present demand (v, a)."""
+    e, t, _g, bad = step_one(e0, pre, theta0, 1.0, 0.0, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen, s)
+    if bad:
+        return False
+    c = next_code(pre, 1.0, P)
+    j = 1
+    while decode(int(c + 0.5))[1] > 0:
+        vj = v + a * j * P[DT]
+        aj = a
+        if vj <= 0.0:
+            vj = 0.0
+            aj = 0.0
+        e, t, _g, bad = step_one(e, c, t, 1.0, 0.0, vj, aj, P, tq_w, tq_t, map_w, map_t, map_f, pen, s)
+        if bad:
+            return False
+        c = next_code(c, 1.0, P)
+        j += 1
+    return True
+
 
 class StopReserve:
-    """``allows_stop(e_r, v, a)``: whether the rotor may carry an engine stop (see module)."""
+    """``allows_stop(e_r, v, a)``: whether the rotor may carry an engine stop (the reserve,
+    rule 2 of the module); ``holds(state, v, a)``: both rules."""
 
-    __slots__ = ("n_rest", "p_floor", "eta", "e_min", "dt", "P")
+    __slots__ = ("n_rest", "p_floor", "eta", "e_min", "dt", "P", "kargs", "s", "t_edges", "t_j")
 
-    def __init__(self, params, reserve_power_w: float, drive_efficiency: float):
+    def __init__(self, params, reserve_power_w: float, drive_efficiency: float, reserve_table=None):
+        import numpy as np
+
+        from mhems.model.layout import NSIG
+
+        self.kargs = kernel_args(params)
+        self.s = np.empty(NSIG)
         md, dt = params.modes, params.simulation.time_step_s
         self.n_rest = dwell_steps(md.engine_off_min_s, dt) - 1
         self.p_floor = float(reserve_power_w)
@@ -36,15 +80,51 @@ class StopReserve:
         self.P = packed(params).scalars
         self.e_min = float(self.P[RESTART_MIN])
         self.dt = float(self.P[DT])
+        edges, vals = reserve_table if reserve_table is not None else ((), (0.0,))
+        self.t_edges = [float(x) for x in edges]
+        self.t_j = [float(x) for x in vals]
 
     def reserve_j(self, v: float, a: float) -> float:
         if self.n_rest <= 0:
             return self.e_min
+        import bisect
+
         p_w = max(float(wheel_power_w(v, a, self.P)), self.p_floor, 0.0)
-        return self.e_min + self.n_rest * p_w * self.dt / self.eta
+        table = self.t_j[bisect.bisect_right(self.t_edges, v)]
+        return self.e_min + max(self.n_rest * p_w * self.dt / self.eta, table)
 
     def allows_stop(self, e_r: float, v: float, a: float) -> bool:
         return e_r >= self.reserve_j(v, a)
+
+    def holds(self, state, v: float, a: float) -> bool:
+        """Both rules of the module for an engine stop at ``state`` with the demand (v, a)."""
+        e = float(state[0])
+        return self.allows_stop(e, v, a) and bool(stop_holds(e, float(state[1]), float(state[2]), v, a, *self.kargs,
+                                                            self.s))
+
+
+def reserve_table(cycles, params, speed_edges_m_s, drive_efficiency: float, quantile: float = 1.0):
+    """(edges, reserve [J] per speed cell): per cell of the step's speed, the ``quantile`` over
+    the training steps of the rotor energy the next steps of an engine-off lock would need
+    (positive wheel power over the rest of the lock at ``drive_efficiency``); an empty cell
+    takes the largest value of the table (a speed the training never reached)."""
+    import numpy as np
+
+    md, dt = params.modes, params.simulation.time_step_s
+    n_rest = dwell_steps(md.engine_off_min_s, dt) - 1
+    P = packed(params).scalars
+    edges = np.asarray(speed_edges_m_s, dtype=np.float64)
+    per = [[] for _ in range(edges.size + 1)]
+    for c in cycles:
+        v, a = c.step_speed_m_s, c.step_accel_m_s2
+        pw = np.array([max(float(wheel_power_w(float(x), float(y), P)), 0.0) for x, y in zip(v, a)])
+        cell = np.searchsorted(edges, v, "right")
+        for k in range(v.size):
+            need = float(pw[k + 1:k + 1 + n_rest].sum()) * dt / drive_efficiency
+            per[cell[k]].append(need)
+    vals = [float(np.quantile(x, quantile)) if x else np.nan for x in per]
+    top = np.nanmax(vals) if np.any(np.isfinite(vals)) else 0.0
+    return edges, np.array([top if not np.isfinite(x) else x for x in vals])
 
 
 def fallback(state, v: float, a: float, params, kargs=None, scratch=None) -> tuple[int, float, bool]:
@@ -64,4 +144,4 @@ def fallback(state, v: float, a: float, params, kargs=None, scratch=None) -> tup
     return 3, 0.0, False
 
 
-__all__ = ["StopReserve", "fallback"]
+__all__ = ["StopReserve", "fallback", "reserve_table", "stop_holds"]

@@ -103,9 +103,10 @@ class EcmsStrategy:
         self._emax = float(packed(params).scalars[EMAX])
         self._s = np.empty(NSIG)
         opts = md.get("options", {})
-        rp = opts.get("reserve_power_w", 10_000.0) if reserve_power_w is None else reserve_power_w
+        rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
         eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
-        self.reserve = StopReserve(params, float(rp), float(eta))
+        self.reserve = StopReserve(params, float(rp), float(eta), (sf.arrays["reserve_speed_edges_m_s"],
+                                                                  sf.arrays["reserve_table_j"]))
         self.hybrid = params.powertrain == "hybrid"
 
     def equivalence(self, e_r: float, theta_c: float) -> float:
@@ -119,7 +120,7 @@ class EcmsStrategy:
             return Command(3, 0.0, True)
         e, pre, th = float(state[0]), int(state[1]), float(state[2])
         v, a = float(speed_m_s), float(accel_m_s2)
-        allow = mode_of(pre) == 1 or self.reserve.allows_stop(e, v, a)
+        allow = mode_of(pre) == 1 or self.reserve.holds((e, pre, th), v, a)
         j, _c = ecms_best(e, float(pre), th, self._theta_op if self._warm else th, v, a, self._cm, self._cs, allow,
                           self.equivalence(e, th), *self._kargs, self._s)
         if j < 0:

@@ -98,7 +98,7 @@ class SdpStrategy:
         v, a = float(speed_m_s), float(accel_m_s2)
         b = self.bin_of(v, a)
         cm, cs, idx = self._full
-        if mode_of(pre) != 1 and not self.reserve.allows_stop(e, v, a):
+        if mode_of(pre) != 1 and not self.reserve.holds((e, pre, th), v, a):
             cm, cs, idx = self._no_stop
         self._v1[0] = v
         self._a1[0] = a

@@ -19,7 +19,7 @@ from causal_cases import CASES, CONTROLS
 def brute_force(plant, reserve, e, pre, th, v, a, s_eq, theta_cost=None):
     best = np.inf
     for m, sg in CONTROLS:
-        if m == 1 and mode_of(pre) != 1 and not reserve.allows_stop(e, v, a):
+        if m == 1 and mode_of(pre) != 1 and not reserve.holds((e, pre, th), v, a):
             continue
         (e1, _p, _t), g, bad, _s = step((e, pre, th), (m, sg), (v, a), plant)
         if bad:

@@ -17,7 +17,7 @@ def brute_force(plant, reserve, e, pre, th, v, a):
     """Least stage cost over the control table with ``step``, stops the reserve refuses excluded."""
     best = np.inf
     for m, s in CONTROLS:
-        if m == 1 and mode_of(pre) != 1 and not reserve.allows_stop(e, v, a):
+        if m == 1 and mode_of(pre) != 1 and not reserve.holds((e, pre, th), v, a):
             continue
         _x, g, bad, _s = step((e, pre, th), (m, s), (v, a), plant)
         if not bad and float(g) < best:
