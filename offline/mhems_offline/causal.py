@@ -37,7 +37,7 @@ KINDS = ("sdp", "ecms")
 #: Default options of each kind (``mhems train`` can override a few; docs/CAUSAL.md says why).
 SDP_DEFAULTS: dict[str, Any] = {
     "energy_step_j": 2500.0, "temp_step_k": 5.0, "sigma_step": 0.1, "gamma": 0.995, "tol_g": 1e-2,
-    "max_iter": 2000, "reserve_power_w": 0.0, "drive_efficiency": 0.8,
+    "max_iter": 600, "stable_iter": 20, "reserve_power_w": 0.0, "drive_efficiency": 0.8,
 }
 ECMS_DEFAULTS: dict[str, Any] = {
     "band_edges_c": [35.0, 50.0, 65.0, 79.5], "sigma_step": 0.05, "tune": True,
@@ -90,7 +90,8 @@ def train_sdp(cycles: Sequence[str | Cycle], setting_name: str, params_path=None
     t0 = time.perf_counter()
     chain = estimate_chain(cyc)
     res = solve_sdp(chain, setting, params, grids, with_theta=with_theta, gamma=float(opt["gamma"]),
-                    tol_g=float(opt["tol_g"]), max_iter=int(opt["max_iter"]), progress=progress)
+                    tol_g=float(opt["tol_g"]), max_iter=int(opt["max_iter"]),
+                    stable_iter=int(opt["stable_iter"]), progress=progress)
     pb = res.problem
     nb = chain.n_bins
     q = np.empty(res.Jnext.shape, dtype=np.uint16)
@@ -113,7 +114,8 @@ def train_sdp(cycles: Sequence[str | Cycle], setting_name: str, params_path=None
     summary = {
         "strategy": "sdp", "with_theta": with_theta, "setting": setting.name, "training_cycles": [c.name for c in cyc],
         "bins": nb, "states_per_bin": pb.states_per_stage, "states": res.states, "controls": pb.n_controls,
-        "iterations": res.iterations, "converged": res.converged, "span_g": res.span_g,
+        "iterations": res.iterations, "converged": res.converged, "converged_by": res.converged_by,
+        "span_g": res.span_g,
         "solve_s": round(res.solve_s, 3), "compile_s": round(res.compile_s, 3),
         "train_s": round(time.perf_counter() - t0, 3), "dead_states": res.dead_states,
         "grids": grids.to_dict(), "gamma": res.gamma,

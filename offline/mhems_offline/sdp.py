@@ -20,7 +20,10 @@ the DP to find. A discount gamma (default 0.995: a horizon of ~200 s, a few stop
 cycle, longer than the time a 150 kJ buffer takes to cycle) makes the Bellman operator a
 contraction, so value iteration converges from J = 0 whatever the chain; we stop when the
 span of the change J_new - J_old is below ``tol_g`` (the policy depends on differences of
-J only, and the span converges at the chain's mixing rate, much faster than gamma^n).
+J only), or when the greedy control map has not changed at any state for
+``stable_iter`` iterations (policy convergence: measured on the paper's cycles the span
+shrinks only at about the rate gamma, 0.5 %/iteration, while the control map settles in
+a few hundred iterations; the result says which criterion stopped it).
 
 **Infeasibility is kept as +inf.** Jexp_i(x') is +inf when any bin j the chain can reach
 from i makes x' a dead end (e.g. an engine stop under the minimum engine-off time with a
@@ -202,6 +205,7 @@ class SDPResult:
     converged: bool
     dead_states: int
     history: list[float] = field(default_factory=list)
+    converged_by: str | None = None
 
     @property
     def states(self) -> int:
@@ -219,7 +223,7 @@ def chain_problem(chain: MarkovChain, setting: Setting, params: PlantParams, gri
 
 def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: DPGrids, *, with_theta: bool = True,
               gamma: float = 0.995, tol_g: float = 1e-3, max_iter: int = 3000, min_iter: int = 1,
-              progress: Callable[[int, float], None] | None = None) -> SDPResult:
+              stable_iter: int = 0, progress: Callable[[int, float], None] | None = None) -> SDPResult:
     """Value iteration of the SDP (module docstring) with the solver's stage kernel.
 
     Parameters
@@ -229,6 +233,8 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
     tol_g
         Stop when the span of J_new - J_old (finite entries) is below this [g] and the set of
         infeasible states no longer changes; ``tol_g=0`` runs ``max_iter`` iterations.
+    stable_iter
+        Also stop when the control map has not changed for this many iterations (0: never).
     progress
         ``progress(iteration, span)`` after each iteration.
 
@@ -277,6 +283,9 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
     it = 0
     converged = False
     history: list[float] = []
+    U_old = np.full_like(U, NO_CONTROL)
+    stable = 0
+    converged_by = None
     while it < max_iter:
         Jx = expectation(P, J)
         for i in range(n):
@@ -293,10 +302,15 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
         J, Jnew = Jnew, J
         if progress is not None:
             progress(it, span)
+        stable = stable + 1 if (same_set and np.array_equal(U, U_old)) else 0
+        U_old[...] = U
         if tol_g > 0 and it >= min_iter and same_set and span < tol_g:
-            converged = True
+            converged, converged_by = True, "span"
+            break
+        if stable_iter > 0 and stable >= stable_iter:
+            converged, converged_by = True, "policy"
             break
     solve_s = time.perf_counter() - t0
     Jnext = gamma * expectation(P, J)
     return SDPResult(problem, chain, gamma, J, Jnext, U.copy(), it, solve_s, compile_s, span, converged,
-                     int(np.count_nonzero(~np.isfinite(J))), history)
+                     int(np.count_nonzero(~np.isfinite(J))), history, converged_by)
