@@ -37,12 +37,12 @@ KINDS = ("sdp", "ecms")
 #: Default options of each kind (``mhems train`` can override a few; docs/CAUSAL.md says why).
 SDP_DEFAULTS: dict[str, Any] = {
     "energy_step_j": 2500.0, "temp_step_k": 5.0, "sigma_step": 0.1, "gamma": 0.995, "tol_g": 1e-2,
-    "max_iter": 600, "stable_iter": 20, "reserve_power_w": 0.0, "drive_efficiency": 0.8,
+    "max_iter": 600, "stable_iter": 20, "risk": 0.0, "reserve_power_w": 0.0, "drive_efficiency": 0.8,
 }
 ECMS_DEFAULTS: dict[str, Any] = {
     "band_edges_c": [35.0, 50.0, 65.0, 79.5], "sigma_step": 0.05, "tune": True,
-    "kp_grid": [0.0, 0.5, 1.0, 2.0], "scale_grid": [0.9, 1.0, 1.1], "reserve_power_w": 0.0,
-    "reserve_quantile": 1.0, "reserve_quantile_grid": [1.0, 0.995, 0.98, 0.95, 0.9],
+    "kp_grid": [0.0, 0.5, 1.0], "scale_grid": [0.9, 1.0, 1.1], "reserve_power_w": 0.0,
+    "reserve_quantile": 1.0, "reserve_quantile_grid": [1.0, 0.99, 0.98, 0.95],
     "drive_efficiency": 0.8,
 }
 
@@ -91,7 +91,7 @@ def train_sdp(cycles: Sequence[str | Cycle], setting_name: str, params_path=None
     chain = estimate_chain(cyc)
     res = solve_sdp(chain, setting, params, grids, with_theta=with_theta, gamma=float(opt["gamma"]),
                     tol_g=float(opt["tol_g"]), max_iter=int(opt["max_iter"]),
-                    stable_iter=int(opt["stable_iter"]), progress=progress)
+                    stable_iter=int(opt["stable_iter"]), risk=float(opt["risk"]), progress=progress)
     pb = res.problem
     nb = chain.n_bins
     q = np.empty(res.Jnext.shape, dtype=np.uint16)

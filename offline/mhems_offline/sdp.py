@@ -158,14 +158,25 @@ def estimate_chain(cycles: Sequence[Cycle], speed_edges_m_s: Sequence[float] = S
     return MarkovChain(ve, ae, cell_bin, rep_v, rep_a, P, n_in)
 
 
-def expectation(P: np.ndarray, J: np.ndarray) -> np.ndarray:
-    """Jexp_i = sum_j P_ij J_j over the bin axis (axis 0), +inf where a reachable J_j is +inf."""
+def expectation(P: np.ndarray, J: np.ndarray, risk: float = 0.0) -> np.ndarray:
+    """Jexp_i = sum_j P_ij J_j over the bin axis (axis 0).
+
+    ``risk`` 0: +inf where any reachable J_j is +inf (almost-sure feasibility under the
+    chain). ``risk`` > 0: +inf only where the probability of an infeasible successor exceeds
+    ``risk``; below it, the expectation over the feasible successors (renormalised): a
+    chance constraint, less conservative than the worst case the training data allows.
+    """
     flat = J.reshape(J.shape[0], -1)
     bad = ~np.isfinite(flat)
     out = P @ np.where(bad, 0.0, flat)
     if bad.any():
-        reach = (P > 0.0).astype(np.float64) @ bad.astype(np.float64)
-        out[reach > 0.0] = np.inf
+        if risk > 0.0:
+            mass = P @ bad.astype(np.float64)
+            keep = mass <= risk
+            out = np.where(keep, out / np.where(keep, 1.0 - mass, 1.0), np.inf)
+        else:
+            reach = (P > 0.0).astype(np.float64) @ bad.astype(np.float64)
+            out[reach > 0.0] = np.inf
     return out.reshape(J.shape)
 
 
@@ -223,7 +234,8 @@ def chain_problem(chain: MarkovChain, setting: Setting, params: PlantParams, gri
 
 def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: DPGrids, *, with_theta: bool = True,
               gamma: float = 0.995, tol_g: float = 1e-3, max_iter: int = 3000, min_iter: int = 1,
-              stable_iter: int = 0, progress: Callable[[int, float], None] | None = None) -> SDPResult:
+              stable_iter: int = 0, risk: float = 0.0,
+              progress: Callable[[int, float], None] | None = None) -> SDPResult:
     """Value iteration of the SDP (module docstring) with the solver's stage kernel.
 
     Parameters
@@ -235,6 +247,8 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
         infeasible states no longer changes; ``tol_g=0`` runs ``max_iter`` iterations.
     stable_iter
         Also stop when the control map has not changed for this many iterations (0: never).
+    risk
+        Chance constraint of ``expectation`` (0: a dead end reachable at all is +inf).
     progress
         ``progress(iteration, span)`` after each iteration.
 
@@ -287,7 +301,7 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
     stable = 0
     converged_by = None
     while it < max_iter:
-        Jx = expectation(P, J)
+        Jx = expectation(P, J, risk)
         for i in range(n):
             ring[(i + 1) & 1] = gamma * Jx[i]
             sv._backward(i, i + 1, *head)
@@ -311,6 +325,6 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
             converged, converged_by = True, "policy"
             break
     solve_s = time.perf_counter() - t0
-    Jnext = gamma * expectation(P, J)
+    Jnext = gamma * expectation(P, J, risk)
     return SDPResult(problem, chain, gamma, J, Jnext, U.copy(), it, solve_s, compile_s, span, converged,
                      int(np.count_nonzero(~np.isfinite(J))), history, converged_by)

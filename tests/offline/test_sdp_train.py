@@ -44,6 +44,10 @@ def test_expectation_keeps_inf_where_reachable():
     out = expectation(P, J)
     np.testing.assert_allclose(out[:, 0], [2.0, 3.0, 5.0])
     assert out[0, 1] == np.inf and out[1, 1] == np.inf and out[2, 1] == 6.0
+    # a chance constraint: a dead end reached with probability <= risk is averaged out
+    soft = expectation(P, J, risk=0.6)
+    assert soft[0, 1] == pytest.approx(2.0) and soft[1, 1] == np.inf and soft[2, 1] == 6.0
+    np.testing.assert_allclose(soft[:, 0], out[:, 0])
 
 
 def test_one_bin_undiscounted_equals_the_stationary_dp(params):
