@@ -31,13 +31,13 @@ from mhems_offline.cache import cache_dir, get_or_solve
 from mhems_offline.problem import DPGrids
 
 #: Bumped whenever a change to the training can change its results (part of the cache keys).
-TRAIN_VERSION = "1"
+TRAIN_VERSION = "2"  # 2: the ECMS stop reserve per (v, a) cell
 KINDS = ("sdp", "ecms")
 
 #: Default options of each kind (``mhems train`` can override a few; docs/CAUSAL.md says why).
 SDP_DEFAULTS: dict[str, Any] = {
     "energy_step_j": 2500.0, "temp_step_k": 5.0, "sigma_step": 0.1, "gamma": 0.995, "tol_g": 1e-2,
-    "max_iter": 600, "stable_iter": 20, "risk": 0.0, "reserve_power_w": 0.0, "drive_efficiency": 0.8,
+    "max_iter": 600, "stable_iter": 20, "risk": 0.05, "reserve_power_w": 0.0, "drive_efficiency": 0.8,
 }
 ECMS_DEFAULTS: dict[str, Any] = {
     "band_edges_c": [35.0, 50.0, 65.0, 79.5], "sigma_step": 0.05, "tune": True,
@@ -145,7 +145,8 @@ def train_ecms(cycles: Sequence[str | Cycle], setting_name: str, params_path=Non
     controls = [(1, 0.0), *((2, float(s)) for s in sig), (3, 0.0)]
     edges = np.asarray(opt["band_edges_c"] if with_theta else [], dtype=np.float64)
     arrays = {"band_edges_c": edges, "band_lambda_g_per_j": np.asarray(fit["band_lambda_g_per_j"], dtype=np.float64),
-              "reserve_speed_edges_m_s": fit["reserve_speed_edges_m_s"], "reserve_table_j": fit["reserve_table_j"],
+              "reserve_speed_edges_m_s": fit["reserve_speed_edges_m_s"],
+              "reserve_accel_edges_m_s2": fit["reserve_accel_edges_m_s2"], "reserve_table_j": fit["reserve_table_j"],
               "control_mode": np.array([m for m, _ in controls], dtype=np.uint8),
               "control_sigma": np.array([s for _, s in controls], dtype=np.float64)}
     summary = {"strategy": "ecms", "with_theta": with_theta, "setting": setting.name,

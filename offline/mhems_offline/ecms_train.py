@@ -109,19 +109,19 @@ def fit_ecms(cycles: Sequence[Cycle], setting: Setting, params_path=None, *, wit
     lam = [max(x, 0.0) for x in lam]
     e_target = float(np.mean(np.concatenate(energies)))
     from mhems.strategies.causal import reserve_table
-    from mhems_offline.sdp import SPEED_EDGES_M_S
+    from mhems_offline.sdp import ACCEL_EDGES_M_S2, SPEED_EDGES_M_S
 
     def table(q: float):
-        return reserve_table(cycles, plant, SPEED_EDGES_M_S, float(options["drive_efficiency"]), q)
+        return reserve_table(cycles, plant, SPEED_EDGES_M_S, ACCEL_EDGES_M_S2, float(options["drive_efficiency"]), q)
 
     quantile = float(options["reserve_quantile"])
-    r_edges, r_table = table(quantile)
+    r_edges, r_aedges, r_table = table(quantile)
     kp, scale, reserve, tuning = 1.0, 1.0, float(options.get("reserve_power_w", 0.0)), []
     if options.get("tune", True):
         sig = np.round(np.arange(0.0, 1.0 + 1e-9, float(options["sigma_step"])), 12)
         controls = [(1, 0.0), *((2, float(x)) for x in sig), (3, 0.0)]
         arrays = {"band_edges_c": edges, "band_lambda_g_per_j": np.array(lam), "reserve_speed_edges_m_s": r_edges,
-                  "reserve_table_j": r_table,
+                  "reserve_accel_edges_m_s2": r_aedges, "reserve_table_j": r_table,
                   "control_mode": np.array([m for m, _ in controls], dtype=np.uint8),
                   "control_sigma": np.array([x for _, x in controls], dtype=np.float64)}
         md = make_metadata("ecms", powertrain=plant.powertrain, params_sha256=plant.sha256, with_theta=with_theta,
@@ -130,7 +130,7 @@ def fit_ecms(cycles: Sequence[Cycle], setting: Setting, params_path=None, *, wit
         sf = StrategyFile(md, arrays, where="ecms tuning")
 
         def trial(kp_: float, sc: float, q: float) -> tuple[bool, float]:
-            sf.arrays["reserve_table_j"] = table(q)[1]
+            sf.arrays["reserve_table_j"] = table(q)[2]
             strat = EcmsStrategy(sf, plant, kp=kp_, lambda_scale=sc)
             gaps, infeas = [], 0
             for c in cycles:
@@ -149,9 +149,9 @@ def fit_ecms(cycles: Sequence[Cycle], setting: Setting, params_path=None, *, wit
         best = min((trial(float(k), float(sc), quantile), float(k), float(sc))
                    for k in options["kp_grid"] for sc in options["scale_grid"])
         kp, scale = best[1], best[2]
-        r_edges, r_table = table(quantile)
+        r_edges, r_aedges, r_table = table(quantile)
     return {"band_lambda_g_per_j": [x * scale for x in lam], "band_lambda_untuned_g_per_j": lam,
             "band_samples": n_per, "kp": kp, "lambda_scale": scale, "reserve_power_w": reserve, "reserve_quantile": quantile, "reserve_speed_edges_m_s": r_edges,
-            "reserve_table_j": r_table, "e_target_j": round(e_target, 1),
+            "reserve_accel_edges_m_s2": r_aedges, "reserve_table_j": r_table, "e_target_j": round(e_target, 1),
             "slope_samples": int(s_all.size), "slope_median_g_per_j": med_all,
             "dp_fuel_g": {k: round(v, 4) for k, v in dp_fuel.items()}, "tuning": tuning}

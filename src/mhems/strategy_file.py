@@ -70,8 +70,9 @@ ARRAYS: dict[str, dict[str, MemberSpec]] = {
     "ecms": {
         "band_edges_c": MemberSpec("f", (8,), (1,)),         # (n_band - 1,) temperature band edges
         "band_lambda_g_per_j": MemberSpec("f", (8,), (1,)),  # (n_band,) equivalence factor s0 per band
-        "reserve_speed_edges_m_s": MemberSpec("f", (8,), (1,)),  # (n_r - 1,) speed cells of the stop reserve
-        "reserve_table_j": MemberSpec("f", (8,), (1,)),      # (n_r,) rotor energy an engine stop needs
+        "reserve_speed_edges_m_s": MemberSpec("f", (8,), (1,)),   # (n_rv - 1,) speed cells of the stop reserve
+        "reserve_accel_edges_m_s2": MemberSpec("f", (8,), (1,)),  # (n_ra - 1,) acceleration cells
+        "reserve_table_j": MemberSpec("f", (8,), (2,)),      # (n_rv, n_ra) rotor energy an engine stop needs
         "control_mode": MemberSpec("iu", (1, 2, 4, 8), (1,)),
         "control_sigma": MemberSpec("f", (8,), (1,)),
     },
@@ -226,10 +227,11 @@ def _validate(sf: StrategyFile, where: str) -> None:
         nb = a["band_lambda_g_per_j"].size
         if nb < 1 or a["band_edges_c"].shape != (nb - 1,) or np.any(np.diff(a["band_edges_c"]) <= 0):
             raise StrategyFileError(f"{where}: band_edges_c must be {nb - 1} increasing edges of the {nb} bands")
-        re_, rt = a["reserve_speed_edges_m_s"], a["reserve_table_j"]
-        if rt.shape != (re_.size + 1,) or np.any(np.diff(re_) <= 0) or np.any(rt < 0):
-            raise StrategyFileError(f"{where}: reserve_table_j must hold {re_.size + 1} values >= 0 for the speed "
-                                    f"cells of reserve_speed_edges_m_s")
+        rv, ra, rt = a["reserve_speed_edges_m_s"], a["reserve_accel_edges_m_s2"], a["reserve_table_j"]
+        if (rt.shape != (rv.size + 1, ra.size + 1) or np.any(np.diff(rv) <= 0) or np.any(np.diff(ra) <= 0)
+                or np.any(rt < 0)):
+            raise StrategyFileError(f"{where}: reserve_table_j must hold ({rv.size + 1}, {ra.size + 1}) values >= 0 "
+                                    f"for the (v, a) cells of reserve_speed_edges_m_s, reserve_accel_edges_m_s2")
 
 
 def strategy_from_bytes(data: bytes, *, where: str = "strategy file") -> StrategyFile:

@@ -26,7 +26,8 @@ def ecms_file(plant, **md) -> StrategyFile:
                          options={}, **{"lambda": {"kp": 0.5, "e_target_j": 50_000.0}})
     meta.update(md)
     arrays = {"band_edges_c": np.array([50.0]), "band_lambda_g_per_j": np.array([8e-5, 7e-5]),
-              "reserve_speed_edges_m_s": np.array([5.0]), "reserve_table_j": np.array([0.0, 1000.0]),
+              "reserve_speed_edges_m_s": np.array([5.0]), "reserve_accel_edges_m_s2": np.array([0.0]),
+              "reserve_table_j": np.array([[0.0, 500.0], [1000.0, 2000.0]]),
               "control_mode": np.array([1, 2, 2, 3], dtype=np.uint8),
               "control_sigma": np.array([0.0, 0.0, 1.0, 0.0])}
     return StrategyFile(meta, arrays)

@@ -13,10 +13,10 @@ when
 2. the rotor holds a reserve for the rest of the lock, on top of the restart energy: the
    larger of (a) the present wheel power or ``reserve_power_w`` held for the rest of the lock
    at ``drive_efficiency`` from rotor to wheel (the rule of ``rule_based.py``) and (b) a table
-   over the present speed of the largest such energy the training cycles asked for in the
-   steps after a step at that speed (``reserve_table``; the ECMS file carries it): a stop at
-   constant speed is followed by an acceleration often enough that (1) alone, which sees
-   a = 0, lets the rotor run dry (measured on NEDC: 45 infeasible steps without (b)).
+   over the present (v, a) cell of a quantile of such energy the training cycles asked for
+   in the steps after a step in that cell (``reserve_table``; the ECMS file carries it): a
+   stop at constant speed is followed by an acceleration often enough that (1) alone, which
+   sees a = 0, lets the rotor run dry (measured on NEDC: 45 infeasible steps without (b)).
 
 The SDP adds its own, statistical guard (its expected cost-to-go is +inf where a demand
 the chain can reach from this bin makes the stop a dead end).
@@ -64,7 +64,7 @@ class StopReserve:
     """``allows_stop(e_r, v, a)``: whether the rotor may carry an engine stop (the reserve,
     rule 2 of the module); ``holds(state, v, a)``: both rules."""
 
-    __slots__ = ("n_rest", "p_floor", "eta", "e_min", "dt", "P", "kargs", "s", "t_edges", "t_j")
+    __slots__ = ("n_rest", "p_floor", "eta", "e_min", "dt", "P", "kargs", "s", "t_v", "t_a", "t_j")
 
     def __init__(self, params, reserve_power_w: float, drive_efficiency: float, reserve_table=None):
         import numpy as np
@@ -80,9 +80,10 @@ class StopReserve:
         self.P = packed(params).scalars
         self.e_min = float(self.P[RESTART_MIN])
         self.dt = float(self.P[DT])
-        edges, vals = reserve_table if reserve_table is not None else ((), (0.0,))
-        self.t_edges = [float(x) for x in edges]
-        self.t_j = [float(x) for x in vals]
+        ve, ae, vals = reserve_table if reserve_table is not None else ((), (), ((0.0,),))
+        self.t_v = [float(x) for x in ve]
+        self.t_a = [float(x) for x in ae]
+        self.t_j = [[float(x) for x in row] for row in vals]
 
     def reserve_j(self, v: float, a: float) -> float:
         if self.n_rest <= 0:
@@ -90,7 +91,7 @@ class StopReserve:
         import bisect
 
         p_w = max(float(wheel_power_w(v, a, self.P)), self.p_floor, 0.0)
-        table = self.t_j[bisect.bisect_right(self.t_edges, v)]
+        table = self.t_j[bisect.bisect_right(self.t_v, v)][bisect.bisect_right(self.t_a, a)]
         return self.e_min + max(self.n_rest * p_w * self.dt / self.eta, table)
 
     def allows_stop(self, e_r: float, v: float, a: float) -> bool:
@@ -103,28 +104,33 @@ class StopReserve:
                                                             self.s))
 
 
-def reserve_table(cycles, params, speed_edges_m_s, drive_efficiency: float, quantile: float = 1.0):
-    """(edges, reserve [J] per speed cell): per cell of the step's speed, the ``quantile`` over
-    the training steps of the rotor energy the next steps of an engine-off lock would need
-    (positive wheel power over the rest of the lock at ``drive_efficiency``); an empty cell
-    takes the largest value of the table (a speed the training never reached)."""
+def reserve_table(cycles, params, speed_edges_m_s, accel_edges_m_s2, drive_efficiency: float,
+                  quantile: float = 1.0):
+    """(speed edges, acceleration edges, reserve [J] per (v, a) cell): per cell of the step's
+    demand, the ``quantile`` over the training steps of the rotor energy the next steps of
+    an engine-off lock would need (positive wheel power over the rest of the lock at
+    ``drive_efficiency``); an empty cell takes the largest value of its speed row, an empty
+    row the largest of the table (a demand the training never met)."""
     import numpy as np
 
     md, dt = params.modes, params.simulation.time_step_s
     n_rest = dwell_steps(md.engine_off_min_s, dt) - 1
     P = packed(params).scalars
-    edges = np.asarray(speed_edges_m_s, dtype=np.float64)
-    per = [[] for _ in range(edges.size + 1)]
+    ve = np.asarray(speed_edges_m_s, dtype=np.float64)
+    ae = np.asarray(accel_edges_m_s2, dtype=np.float64)
+    per = [[[] for _ in range(ae.size + 1)] for _ in range(ve.size + 1)]
     for c in cycles:
         v, a = c.step_speed_m_s, c.step_accel_m_s2
         pw = np.array([max(float(wheel_power_w(float(x), float(y), P)), 0.0) for x, y in zip(v, a)])
-        cell = np.searchsorted(edges, v, "right")
+        iv = np.searchsorted(ve, v, "right")
+        ia = np.searchsorted(ae, a, "right")
         for k in range(v.size):
-            need = float(pw[k + 1:k + 1 + n_rest].sum()) * dt / drive_efficiency
-            per[cell[k]].append(need)
-    vals = [float(np.quantile(x, quantile)) if x else np.nan for x in per]
-    top = np.nanmax(vals) if np.any(np.isfinite(vals)) else 0.0
-    return edges, np.array([top if not np.isfinite(x) else x for x in vals])
+            per[iv[k]][ia[k]].append(float(pw[k + 1:k + 1 + n_rest].sum()) * dt / drive_efficiency)
+    vals = np.array([[float(np.quantile(x, quantile)) if x else np.nan for x in row] for row in per])
+    top = float(np.nanmax(vals)) if np.any(np.isfinite(vals)) else 0.0
+    for row in vals:
+        row[~np.isfinite(row)] = np.nanmax(row) if np.any(np.isfinite(row)) else top
+    return ve, ae, vals
 
 
 def fallback(state, v: float, a: float, params, kargs=None, scratch=None) -> tuple[int, float, bool]:

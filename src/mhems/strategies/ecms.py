@@ -106,6 +106,7 @@ class EcmsStrategy:
         rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
         eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
         self.reserve = StopReserve(params, float(rp), float(eta), (sf.arrays["reserve_speed_edges_m_s"],
+                                                                  sf.arrays["reserve_accel_edges_m_s2"],
                                                                   sf.arrays["reserve_table_j"]))
         self.hybrid = params.powertrain == "hybrid"
 

@@ -51,6 +51,7 @@ def flat_sdp(plant):
 def ecms_file(plant):
     cm, cs = _table()
     arrays = {"band_edges_c": np.array([50.0]), "band_lambda_g_per_j": np.array([9e-5, 7e-5]),
-              "reserve_speed_edges_m_s": np.array([5.0]), "reserve_table_j": np.array([0.0, 0.0]),
+              "reserve_speed_edges_m_s": np.array([5.0]), "reserve_accel_edges_m_s2": np.array([0.0]),
+              "reserve_table_j": np.zeros((2, 2)),
               "control_mode": cm, "control_sigma": cs}
     return StrategyFile(_meta("ecms", plant, True, **{"lambda": {"kp": 1.0, "e_target_j": 60_000.0}}), arrays)
