@@ -31,7 +31,8 @@ from mhems_offline.cache import cache_dir, get_or_solve
 from mhems_offline.problem import DPGrids
 
 #: Bumped whenever a change to the training can change its results (part of the cache keys).
-TRAIN_VERSION = "2"  # 2: the ECMS stop reserve per (v, a) cell
+#: Per kind: "ecms" 3: its tuning runs the runtime's stop guard, which now also holds the present speed.
+TRAIN_VERSION = {"sdp": "2", "ecms": "3"}
 KINDS = ("sdp", "ecms")
 
 #: Default options of each kind (``mhems train`` can override a few; docs/CAUSAL.md says why).
@@ -169,7 +170,7 @@ def train_key(kind: str, cycles: Sequence[Cycle], setting_name: str, params_sha2
 
     ident = {"kind": kind, "cycles": [c.sha256 for c in cycles], "setting": dataclasses.asdict(get_setting(setting_name)),
              "params_sha256": params_sha256, "with_theta": with_theta, "options": options,
-             "train_version": TRAIN_VERSION, "solver_version": SOLVER_VERSION, "format_version": FORMAT_VERSION,
+             "train_version": TRAIN_VERSION[kind], "solver_version": SOLVER_VERSION, "format_version": FORMAT_VERSION,
              "model_sha256": model_source_sha256()}
     return hashlib.sha256(json.dumps(ident, sort_keys=True, default=str).encode()).hexdigest()
 

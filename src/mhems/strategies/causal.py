@@ -11,7 +11,9 @@ when
    plant's own ``step_one`` in mode 1 (``stop_holds``: energy, CVT ratio and restart
    limits exactly as the plant will check them, if the driver keeps accelerating as now); and
 2. the rotor holds a reserve for the rest of the lock, on top of the restart energy: the
-   larger of (a) the present wheel power or ``reserve_power_w`` held for the rest of the lock
+   larger of (a) the present wheel power, the power that holds the present speed (a
+   deceleration that ends: a stop while braking at 80 km/h, followed by cruising, ran the
+   rotor dry on FTP-75) or ``reserve_power_w``, held for the rest of the lock
    at ``drive_efficiency`` from rotor to wheel (the rule of ``rule_based.py``) and (b) a table
    over the present (v, a) cell of a quantile of such energy the training cycles asked for
    in the steps after a step in that cell (``reserve_table``; the ECMS file carries it): a
@@ -90,7 +92,8 @@ class StopReserve:
             return self.e_min
         import bisect
 
-        p_w = max(float(wheel_power_w(v, a, self.P)), self.p_floor, 0.0)
+        # the present demand, or holding the present speed (a deceleration that ends)
+        p_w = max(float(wheel_power_w(v, a, self.P)), float(wheel_power_w(v, 0.0, self.P)), self.p_floor, 0.0)
         table = self.t_j[bisect.bisect_right(self.t_v, v)][bisect.bisect_right(self.t_a, a)]
         return self.e_min + max(self.n_rest * p_w * self.dt / self.eta, table)
 
