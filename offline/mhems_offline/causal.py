@@ -150,9 +150,10 @@ def train_ecms(cycles: Sequence[str | Cycle], setting_name: str, params_path=Non
               "reserve_accel_edges_m_s2": fit["reserve_accel_edges_m_s2"], "reserve_table_j": fit["reserve_table_j"],
               "control_mode": np.array([m for m, _ in controls], dtype=np.uint8),
               "control_sigma": np.array([s for _, s in controls], dtype=np.float64)}
+    train_s = round(time.perf_counter() - t0, 3)
     summary = {"strategy": "ecms", "with_theta": with_theta, "setting": setting.name,
                "training_cycles": [c.name for c in cyc], "controls": len(controls),
-               "train_s": round(time.perf_counter() - t0, 3),
+               "train_s": train_s, "solve_s": train_s,
                **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in fit.items()}}
     md = make_metadata("ecms", powertrain=setting.powertrain, params_sha256=plant.sha256, params_source=plant.source,
                        with_theta=with_theta, training_cycles=_cycle_meta(cyc), setting=setting.name, options=opt,

@@ -67,7 +67,10 @@ def train_main(argv: Sequence[str] | None = None) -> int:
         cycles = _names(args.cycles)
         opts = _options(args.set)
         if args.strategy == "sdp":
-            sf, out = train_sdp(cycles, args.setting, args.params, with_theta=not args.no_theta, options=opts)
+            bar = Progress("sdp value iteration (of at most max_iter)")
+            cap = int(opts.get("max_iter", 600))
+            sf, out = train_sdp(cycles, args.setting, args.params, with_theta=not args.no_theta, options=opts,
+                                progress=lambda i, _span: bar(min(i, cap), cap))
         else:
             sf, out = train_ecms(cycles, args.setting, args.params, with_theta=not args.no_theta, options=opts)
         path = sf.save(args.out)
