@@ -156,3 +156,66 @@ def test_an_unknown_strategy_or_a_missing_policy_is_refused_before_any_node_star
                                 "--policy", str(work["hc_theta"]), "--clock", "lockstep", "--no-record"],
                                ros_domain_id, timeout_s=60)
     assert code == 2 and "rule-based takes no policy file" in log
+
+
+# --- the causal EMS of mhems train in the loop ---------------------------------------------
+@pytest.fixture(scope="module")
+def causal_files(work, tmp_path_factory) -> dict:
+    """An sdp and an ecms file trained (coarse) on the 200 s window of NEDC and the first
+    200 s of JC08, to be run on the NEDC window: a cycle of the training set is enough to
+    check the loop; docs/CAUSAL.md has the figures on unseen cycles."""
+    from mhems_offline.causal import train_ecms, train_sdp
+
+    d = tmp_path_factory.mktemp("causal")
+    jc = write_cycle_window(d, "jc08", 200)
+    cycles = [str(work["cycle"]), str(jc)]
+    sdp, _ = train_sdp(cycles, "hybrid-cold", options={"energy_step_j": 10_000.0, "temp_step_k": 10.0,
+                                                       "sigma_step": 0.25})
+    ecms, _ = train_ecms(cycles, "hybrid-cold")
+    return {"sdp": sdp.save(d / "sdp.npz"), "ecms": ecms.save(d / "ecms.npz")}
+
+
+def test_causal_strategies_in_the_loop_equal_evaluate_and_swap_with_each_other(work, causal_files, ros_domain_id,
+                                                                                ros_node, tmp_path):
+    """sdp runs as evaluate does; a file of the wrong kind is refused with the reason, and the
+    ecms file swaps in at the step the reply named."""
+    from mhems.cycles import load_cycle
+    from mhems.strategies import make_strategy
+    from mhems_ros.policy_client import request_policy_load
+
+    sdp, ecms = (make_strategy(k, _plant(), policy=causal_files[k]) for k in ("sdp", "ecms"))
+    bag = tmp_path / "causal.mcap"
+    rid = "causalswap"
+    proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "sdp",
+                          "--policy", str(causal_files["sdp"]), "--clock", "lockstep", "--record", str(bag),
+                          "--set", "ems.delay_ms=40"], ros_domain_id, run_id=rid)
+    try:
+        watch = StatsWatcher(ros_node("causal_swap_test"), rid)
+        watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
+        wrong = request_policy_load(causal_files["ecms"], strategy="sdp", domain_id=ros_domain_id, run_id=rid,
+                                    timeout_s=30.0)
+        assert not wrong.success and "ecms" in wrong.message and "sdp" in wrong.message, wrong.message
+        r = request_policy_load(causal_files["ecms"], strategy="ecms", domain_id=ros_domain_id, run_id=rid,
+                                timeout_s=30.0)
+        assert r.success, r.message
+        eff = r.effective_step
+    finally:
+        code, s, log = finish(proc)
+    assert code == 0, log
+    assert s["strategy"] == "sdp" and s["policy_swaps"] == 1 and 5 <= eff < 200
+    assert s["ems_decision_ms_p99"] is not None and s["ems_decision_ms_p99"] < 50.0
+    cmds = {c.step: c for c in read_topic(bag, "/mhems/command")}
+    assert {c.policy_sha256 for k, c in cmds.items() if k < eff} == {sdp.sha256}
+    assert {c.policy_sha256 for k, c in cmds.items() if k >= eff} == {ecms.sha256}
+
+    def switched(k, x, v, a):
+        return (ecms if k >= eff else sdp).command(k, x, v, a)[:2]
+
+    offline = _offline(load_cycle(work["cycle"]), switched)
+    assert abs(s["fuel_g"] - offline) / offline < REL_TOL
+    # and without a swap, the loop equals `mhems evaluate`'s forward simulation
+    code, s2, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "sdp",
+                                 "--policy", str(causal_files["sdp"]), "--clock", "lockstep", "--no-record"],
+                                ros_domain_id)
+    assert code == 0, log
+    assert abs(s2["fuel_g"] - _offline(load_cycle(work["cycle"]), sdp.controller())) / s2["fuel_g"] < REL_TOL

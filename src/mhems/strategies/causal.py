@@ -153,4 +153,22 @@ def fallback(state, v: float, a: float, params, kargs=None, scratch=None) -> tup
     return 3, 0.0, False
 
 
-__all__ = ["StopReserve", "fallback", "reserve_table", "stop_holds"]
+def warm_up(command, params) -> None:
+    """Call ``command`` over every previous-mode code and a few demands (standstill, braking,
+    cruise, acceleration) so that each compiled function it may reach is loaded before a
+    real-time loop needs it (the first engine stop of a run cost 9-10 ms, one deadline miss
+    at rtf 100)."""
+    from mhems.model.comfort import state_codes
+    from mhems.model.layout import dwell_steps
+
+    md, dt = params.modes, params.simulation.time_step_s
+    codes = state_codes(dwell_steps(md.engine_on_min_s, dt), dwell_steps(md.engine_off_min_s, dt)) \
+        if params.powertrain == "hybrid" else (3,)
+    e_max = params.flywheel.energy_max_j if params.powertrain == "hybrid" else 0.0
+    for code in codes:
+        for e in (0.0, 0.5 * e_max, e_max):
+            for v, a in ((0.0, 0.0), (10.0, -1.0), (10.0, 0.0), (20.0, 1.5)):
+                command(0, (e, code, params.thermal.temp_ambient_c), v, a)
+
+
+__all__ = ["StopReserve", "fallback", "reserve_table", "stop_holds", "warm_up"]

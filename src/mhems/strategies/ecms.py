@@ -34,7 +34,7 @@ from mhems.model.jit import model_kernel, register_dependent
 from mhems.model.layout import EMAX, NSIG, packed
 from mhems.model.plant import kernel_args, step_one
 from mhems.strategies import Command, ControllerAdapter
-from mhems.strategies.causal import StopReserve, fallback
+from mhems.strategies.causal import StopReserve, fallback, warm_up
 from mhems.strategy_file import StrategyFile, load_strategy_file
 
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
@@ -151,6 +151,5 @@ def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None,
     sf = policy if isinstance(policy, StrategyFile) else load_strategy_file(
         policy, kind="ecms", powertrain=params.powertrain, params_sha256=params.sha256)
     strategy = EcmsStrategy(sf, params, **options)
-    # load the compiled model now, not in the first step of a real-time loop
-    strategy.command(0, (0.0, 3, params.thermal.temp_ambient_c), 1.0, 0.5)
+    warm_up(strategy.command, params)  # the compiled model loaded now, not in a real-time loop
     return strategy

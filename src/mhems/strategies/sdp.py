@@ -30,7 +30,7 @@ from mhems.model.layout import NSIG
 from mhems.model.lookahead import best_control
 from mhems.model.plant import kernel_args
 from mhems.strategies import Command, ControllerAdapter
-from mhems.strategies.causal import StopReserve, fallback
+from mhems.strategies.causal import StopReserve, fallback, warm_up
 from mhems.strategy_file import StrategyFile, load_strategy_file
 
 
@@ -130,6 +130,5 @@ def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None,
     sf = policy if isinstance(policy, StrategyFile) else load_strategy_file(
         policy, kind="sdp", powertrain=params.powertrain, params_sha256=params.sha256)
     strategy = SdpStrategy(sf, params, **options)
-    # load the compiled model now, not in the first step of a real-time loop
-    strategy.command(0, (0.0, 3, params.thermal.temp_ambient_c), 1.0, 0.5)
+    warm_up(strategy.command, params)  # the compiled model loaded now, not in a real-time loop
     return strategy
