@@ -7,7 +7,6 @@ import contextlib
 import ctypes
 import os
 import signal
-import sys
 from typing import Any, Callable
 
 import rclpy
@@ -116,5 +115,4 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
     return code
 
 
-def exit_with(code: int) -> None:
-    sys.exit(code)
+__all__ = ["EXIT_CONFIG", "EXIT_PEERS", "die_with_parent", "freeze_gc", "ros_init", "run_node"]
