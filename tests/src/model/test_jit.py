@@ -35,9 +35,9 @@ def test_editing_a_model_file_recompiles_its_callers(tmp_path):
     before = _fuel(tmp_path)
     engine = dst / "model" / "engine.py"
     text = engine.read_text()
-    assert "return (p_e_w + P[TFRIC] * w_rad_s) / P[WE]" in text
-    engine.write_text(text.replace("return (p_e_w + P[TFRIC] * w_rad_s) / P[WE]",
-                                   "return 2.0 * (p_e_w + P[TFRIC] * w_rad_s) / P[WE]"))
+    assert "return (p_e_w + P[TFRIC] * w_rad_s) / P[WILLANS_EFF]" in text
+    engine.write_text(text.replace("return (p_e_w + P[TFRIC] * w_rad_s) / P[WILLANS_EFF]",
+                                   "return 2.0 * (p_e_w + P[TFRIC] * w_rad_s) / P[WILLANS_EFF]"))
     after = _fuel(tmp_path)  # plant.py is unchanged; step_one must not come from the cache
     assert after == 2.0 * before, (before, after)
 
