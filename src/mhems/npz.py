@@ -49,7 +49,8 @@ from numpy.lib import format as npy_format
 
 from mhems.errors import FileFormatError, MhemsError, short_repr
 
-__all__ = ["MAX_HEADER_BYTES", "MemberHeader", "MemberSpec", "read_npz", "read_npz_arrays", "read_npz_headers"]
+__all__ = ["MAX_HEADER_BYTES", "MemberHeader", "MemberSpec", "read_file_bounded", "read_npz", "read_npz_arrays",
+           "read_npz_headers"]
 
 #: Largest ``.npy`` header accepted (numpy's own limit for untrusted files).
 MAX_HEADER_BYTES = 10_000
@@ -191,6 +192,26 @@ def _parse_header(f: IO[bytes], info: zipfile.ZipInfo, name: str, spec: MemberSp
                     f"but the member holds {info.file_size - header_bytes}")
     return MemberHeader(name, dtype, tuple(shape), bool(fortran_order), nbytes, header_bytes,
                         info.file_size, info.compress_size)
+
+
+def read_file_bounded(path: str | os.PathLike, *, max_bytes: int, what: str, error: type[MhemsError],
+                      limit_hint: str = "") -> bytes:
+    """The bytes of the ``what`` file ``path`` (e.g. "policy file"), refused before reading
+    when larger than ``max_bytes``; ``error`` names the file for a missing, oversized,
+    directory or unreadable one (``limit_hint`` follows the limit, e.g. its variable)."""
+    where = str(path)
+    try:
+        size = os.stat(path).st_size
+        if size > max_bytes:
+            raise error(f"{where}: {size} bytes is more than a {what} may hold ({max_bytes}{limit_hint})")
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise error(f"{where}: no such {what}") from None
+    except IsADirectoryError:
+        raise error(f"{where}: is a directory, not a {what}") from None
+    except OSError as exc:
+        raise error(f"{where}: cannot read {what}: {exc}") from None
 
 
 def read_npz_headers(source: Source, members: Mapping[str, MemberSpec], *, max_bytes: int, where: str,

@@ -97,7 +97,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mhems.errors import PolicyError
-from mhems.npz import MemberSpec, read_npz_arrays, read_npz_headers
+from mhems.npz import MemberSpec, read_file_bounded, read_npz_arrays, read_npz_headers
 
 FORMAT = "mhems-policy"
 FORMAT_VERSION = 3
@@ -622,20 +622,9 @@ def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
         Naming the file and the problem: missing, unreadable, truncated or corrupt, another
         format version, inconsistent array shapes, another cycle, other parameters.
     """
-    path = Path(path)
     where = str(path)
-    try:
-        size = path.stat().st_size
-        if size > max_policy_bytes():
-            raise PolicyError(f"{where}: {size} bytes is more than a policy file may hold ({max_policy_bytes()}; "
-                              f"MHEMS_POLICY_MAX_BYTES)")
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise PolicyError(f"{where}: no such policy file") from None
-    except IsADirectoryError:
-        raise PolicyError(f"{where}: is a directory, not a policy file") from None
-    except OSError as exc:
-        raise PolicyError(f"{where}: cannot read policy file: {exc}") from exc
+    data = read_file_bounded(path, max_bytes=max_policy_bytes(), what="policy file", error=PolicyError,
+                             limit_hint="; MHEMS_POLICY_MAX_BYTES")
     pol = policy_from_bytes(data, where=where)
     pol.check(expect_cycle_sha256, expect_params_sha256, cycle_name=cycle_name,
               expect_powertrain=expect_powertrain, where=where)

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from mhems.errors import StrategyFileError
-from mhems.npz import MemberSpec, read_npz_arrays, read_npz_headers
+from mhems.npz import MemberSpec, read_file_bounded, read_npz_arrays, read_npz_headers
 
 FORMAT = "mhems-strategy"
 FORMAT_VERSION = 1
@@ -286,19 +286,8 @@ def load_strategy_file(path: str | os.PathLike, *, kind: str | None = None, powe
         Naming the file and the problem (missing, truncated or corrupt, another version, kind,
         powertrain or parameter hash).
     """
-    path = Path(path)
     where = str(path)
-    try:
-        size = path.stat().st_size
-        if size > MAX_BYTES:
-            raise StrategyFileError(f"{where}: {size} bytes is more than a strategy file may hold ({MAX_BYTES})")
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise StrategyFileError(f"{where}: no such strategy file") from None
-    except IsADirectoryError:
-        raise StrategyFileError(f"{where}: is a directory, not a strategy file") from None
-    except OSError as exc:
-        raise StrategyFileError(f"{where}: cannot read strategy file: {exc}") from None
+    data = read_file_bounded(path, max_bytes=MAX_BYTES, what="strategy file", error=StrategyFileError)
     sf = strategy_from_bytes(data, where=where)
     sf.check(kind=kind, powertrain=powertrain, params_sha256=params_sha256, where=where)
     return sf
