@@ -153,6 +153,33 @@ def fallback(state, v: float, a: float, params, kargs=None, scratch=None) -> tup
     return 3, 0.0, False
 
 
+def make_causal(cls, kind: str, params, policy, options: dict, known: tuple[str, ...]):
+    """The factory of a causal strategy: ``cls(file, params, **options)`` for the strategy
+    file ``policy`` (a ``StrategyFile`` or a path, checked for ``kind``, the powertrain and
+    the parameter hash), its compiled model loaded (``warm_up``).
+
+    Raises
+    ------
+    StrategyError
+        For an option not in ``known`` or no file.
+    StrategyFileError
+        For a file that does not fit.
+    """
+    from mhems.errors import StrategyError
+    from mhems.strategy_file import StrategyFile, load_strategy_file
+
+    bad = sorted(set(options) - set(known))
+    if bad:
+        raise StrategyError(f"{kind}: unknown option {bad[0]!r} (known: policy, {', '.join(known)})")
+    if policy is None:
+        raise StrategyError(f"{kind} needs a strategy file (mhems train --strategy {kind} --out FILE)")
+    sf = policy if isinstance(policy, StrategyFile) else load_strategy_file(
+        policy, kind=kind, powertrain=params.powertrain, params_sha256=params.sha256)
+    strategy = cls(sf, params, **options)
+    warm_up(strategy.command, params)  # the compiled model loaded now, not in a real-time loop
+    return strategy
+
+
 def warm_up(command, params) -> None:
     """Call ``command`` over every previous-mode code and a few demands (standstill, braking,
     cruise, acceleration) so that each compiled function it may reach is loaded before a
@@ -171,4 +198,4 @@ def warm_up(command, params) -> None:
                 command(0, (e, code, params.thermal.temp_ambient_c), v, a)
 
 
-__all__ = ["StopReserve", "fallback", "reserve_table", "stop_holds", "warm_up"]
+__all__ = ["StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds", "warm_up"]

@@ -28,14 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from mhems.errors import StrategyError
 from mhems.model.comfort import decode, mode_of
 from mhems.model.jit import model_kernel, register_dependent
 from mhems.model.layout import EMAX, NSIG, packed
 from mhems.model.plant import kernel_args, step_one
 from mhems.strategies import Command, ControllerAdapter
-from mhems.strategies.causal import StopReserve, fallback, warm_up
-from mhems.strategy_file import StrategyFile, load_strategy_file
+from mhems.strategies.causal import StopReserve, fallback, make_causal
+from mhems.strategy_file import StrategyFile
 
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
 
@@ -143,13 +142,4 @@ def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None,
     """``policy``: a ``StrategyFile`` or the path of an ecms strategy file (required).
     Options (override the file's): ``kp``, ``e_target_j``, ``lambda_g_per_j``, ``lambda_scale``,
     ``reserve_power_w``, ``drive_efficiency``."""
-    bad = sorted(set(options) - set(_OPTIONS))
-    if bad:
-        raise StrategyError(f"ecms: unknown option {bad[0]!r} (known: policy, {', '.join(_OPTIONS)})")
-    if policy is None:
-        raise StrategyError("ecms needs a strategy file (mhems train --strategy ecms --out FILE)")
-    sf = policy if isinstance(policy, StrategyFile) else load_strategy_file(
-        policy, kind="ecms", powertrain=params.powertrain, params_sha256=params.sha256)
-    strategy = EcmsStrategy(sf, params, **options)
-    warm_up(strategy.command, params)  # the compiled model loaded now, not in a real-time loop
-    return strategy
+    return make_causal(EcmsStrategy, "ecms", params, policy, options, _OPTIONS)

@@ -115,13 +115,13 @@ class RuleBasedStrategy:
     def __init__(self, params: PlantParams, rules: RuleBasedParams | None = None,
                  source: str | os.PathLike | None = None):
         from mhems.strategies import file_sha256
+        from mhems.strategies.causal import warm_up
 
         self._rule = RuleBased(params, rules)
         self.rules = self._rule.rules
         self.source = str(source or DEFAULT_STRATEGIES_FILE)
         self.sha256 = file_sha256(self.source)
-        # load the compiled model now, not in the first step of a real-time loop (0.4 s)
-        self._rule(0, State(0.0, 3, params.thermal.temp_ambient_c), 1.0, 0.5)
+        warm_up(self.command, params)  # the compiled model loaded now, not in a real-time loop (0.4 s)
 
     def command(self, k: int, state: State, speed_m_s: float, accel_m_s2: float):
         from mhems.strategies import Command

@@ -24,14 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from mhems.errors import StrategyError
 from mhems.model.comfort import mode_of
 from mhems.model.layout import NSIG
 from mhems.model.lookahead import best_control
 from mhems.model.plant import kernel_args
 from mhems.strategies import Command, ControllerAdapter
-from mhems.strategies.causal import StopReserve, fallback, warm_up
-from mhems.strategy_file import StrategyFile, load_strategy_file
+from mhems.strategies.causal import StopReserve, fallback, make_causal
+from mhems.strategy_file import StrategyFile
 
 
 def _uniform(axis: np.ndarray) -> tuple[bool, float]:
@@ -121,14 +120,4 @@ class SdpStrategy:
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> SdpStrategy:
     """``policy``: a ``StrategyFile`` or the path of an sdp strategy file (required).
     Options: ``reserve_power_w``, ``drive_efficiency`` (default: the file's)."""
-    known = {"reserve_power_w", "drive_efficiency"}
-    bad = sorted(set(options) - known)
-    if bad:
-        raise StrategyError(f"sdp: unknown option {bad[0]!r} (known: policy, {', '.join(sorted(known))})")
-    if policy is None:
-        raise StrategyError("sdp needs a strategy file (mhems train --strategy sdp --out FILE)")
-    sf = policy if isinstance(policy, StrategyFile) else load_strategy_file(
-        policy, kind="sdp", powertrain=params.powertrain, params_sha256=params.sha256)
-    strategy = SdpStrategy(sf, params, **options)
-    warm_up(strategy.command, params)  # the compiled model loaded now, not in a real-time loop
-    return strategy
+    return make_causal(SdpStrategy, "sdp", params, policy, options, ("drive_efficiency", "reserve_power_w"))
