@@ -81,8 +81,7 @@ def freeze_gc() -> None:
     gc.freeze()
 
 
-def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = None, *,
-             flush_writers: bool = True) -> int:
+def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = None) -> int:
     """The ``main()`` of a node: dies with the launcher, applies the real-time scheduling of
     the environment (before ``rclpy.init``: the DDS threads inherit it), constructs the node
     (a configuration it refuses -- any ``MhemsError`` or ``ParameterException`` -- is logged
@@ -107,8 +106,7 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
             try:
                 code = node.run()
             finally:
-                if flush_writers:
-                    flush(node, FLUSH_TIMEOUT_S)
+                flush(node, FLUSH_TIMEOUT_S)
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -22,7 +22,7 @@ from typing import Any
 from mhems.errors import MhemsError
 from mhems.params import REPO_ROOT
 from mhems_ros.errors import LaunchError
-from mhems.names import CLOCK_MODES, NODE_RECORDER, NODES, RUN_TOPICS
+from mhems.names import CLOCK_MODES, NODE_RECORDER, RUN_TOPICS
 
 #: start order of the nodes (the plant last: it waits for the others)
 ROLES = ("recorder", "ems", "player", "plant")
@@ -285,9 +285,6 @@ class RunConfig:
                 out[role].update({k: float(v) if k in DOUBLE_PARAMS.get(role, ()) and isinstance(v, int)
                                   and not isinstance(v, bool) else v for k, v in extra.items()})
         return out
-
-    def node_name(self, role: str) -> str:
-        return NODES[role]
 
     def timeout_s(self) -> float:
         """How long the run may take before the supervisor gives up."""
