@@ -737,19 +737,9 @@ def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """Only the metadata of a policy file (no map validation); raises ``PolicyError``."""
-    path = Path(path)
     where = str(path)
-    try:
-        if path.stat().st_size > max_policy_bytes():
-            raise PolicyError(f"{where}: {path.stat().st_size} bytes is more than a policy file may hold "
-                              f"({max_policy_bytes()}; MHEMS_POLICY_MAX_BYTES)")
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise PolicyError(f"{where}: no such policy file") from None
-    except IsADirectoryError:
-        raise PolicyError(f"{where}: is a directory, not a policy file") from None
-    except OSError as exc:
-        raise PolicyError(f"{where}: cannot read policy file: {exc}") from exc
+    data = read_file_bounded(path, max_bytes=max_policy_bytes(), what="policy file", error=PolicyError,
+                             limit_hint="; MHEMS_POLICY_MAX_BYTES")
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
             names = {n[:-4] for n in zf.namelist() if n.endswith(".npy")}

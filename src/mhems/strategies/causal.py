@@ -153,6 +153,27 @@ def fallback(state, v: float, a: float, params, kargs=None, scratch=None) -> tup
     return 3, 0.0, False
 
 
+class FileStrategy:
+    """What the causal strategies of a strategy file share: causal (the state and this step's
+    demand), any cycle, bound to the file (``name`` is its kind) and to the plant."""
+
+    name = ""
+    needs_demand = True
+    cycle_sha256 = None
+
+    def _bind(self, sf, params) -> None:
+        sf.check(kind=self.name, powertrain=params.powertrain, params_sha256=params.sha256)
+        self.file = sf
+        self.source = sf.where
+        self.sha256 = sf.sha256 or ""
+        self.params = params
+
+    def controller(self):
+        from mhems.strategies import ControllerAdapter
+
+        return ControllerAdapter(self.command)
+
+
 def make_causal(cls, kind: str, params, policy, options: dict, known: tuple[str, ...]):
     """The factory of a causal strategy: ``cls(file, params, **options)`` for the strategy
     file ``policy`` (a ``StrategyFile`` or a path, checked for ``kind``, the powertrain and
@@ -198,4 +219,4 @@ def warm_up(command, params) -> None:
                 command(0, (e, code, params.thermal.temp_ambient_c), v, a)
 
 
-__all__ = ["StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds", "warm_up"]
+__all__ = ["FileStrategy", "StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds", "warm_up"]

@@ -32,8 +32,8 @@ from mhems.model.comfort import decode, mode_of
 from mhems.model.jit import model_kernel, register_dependent
 from mhems.model.layout import EMAX, NSIG, packed
 from mhems.model.plant import kernel_args, step_one
-from mhems.strategies import Command, ControllerAdapter
-from mhems.strategies.causal import StopReserve, fallback, make_causal
+from mhems.strategies import Command
+from mhems.strategies.causal import FileStrategy, StopReserve, fallback, make_causal
 from mhems.strategy_file import StrategyFile
 
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
@@ -68,7 +68,7 @@ def ecms_best(e0, pre, theta0, theta_cost, v, a, c_mode, c_sig, allow_stop, s_eq
     return bj, best
 
 
-class EcmsStrategy:
+class EcmsStrategy(FileStrategy):
     """A loaded ECMS strategy file bound to the plant it runs on.
 
     ``lambda_scale`` multiplies every s (and ``lambda_g_per_j`` replaces the bands: 0 gives
@@ -76,17 +76,11 @@ class EcmsStrategy:
     """
 
     name = "ecms"
-    needs_demand = True  # causal: the state and this step's demand (v, a)
-    cycle_sha256 = None  # any cycle
 
     def __init__(self, sf: StrategyFile, params: Any, *, kp: float | None = None, e_target_j: float | None = None,
                  lambda_g_per_j: float | None = None, lambda_scale: float = 1.0,
                  reserve_power_w: float | None = None, drive_efficiency: float | None = None):
-        sf.check(kind="ecms", powertrain=params.powertrain, params_sha256=params.sha256)
-        self.file = sf
-        self.source = sf.where
-        self.sha256 = sf.sha256 or ""
-        self.params = params
+        self._bind(sf, params)
         md = sf.metadata
         lam = md.get("lambda", {})
         self.kp = float(lam.get("kp", 0.0) if kp is None else kp)
@@ -130,9 +124,6 @@ class EcmsStrategy:
             return Command(*fallback((e, pre, th), v, a, self.params, self._kargs, self._s))
         m, sg = self._table[j]
         return Command(m, sg, True)
-
-    def controller(self) -> ControllerAdapter:
-        return ControllerAdapter(self.command)
 
 
 _OPTIONS = ("kp", "e_target_j", "lambda_g_per_j", "lambda_scale", "reserve_power_w", "drive_efficiency")

@@ -28,8 +28,8 @@ from mhems.model.comfort import mode_of
 from mhems.model.layout import NSIG
 from mhems.model.lookahead import best_control
 from mhems.model.plant import kernel_args
-from mhems.strategies import Command, ControllerAdapter
-from mhems.strategies.causal import StopReserve, fallback, make_causal
+from mhems.strategies import Command
+from mhems.strategies.causal import FileStrategy, StopReserve, fallback, make_causal
 from mhems.strategy_file import StrategyFile
 
 
@@ -40,20 +40,14 @@ def _uniform(axis: np.ndarray) -> tuple[bool, float]:
     return bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0)), float(d[0])
 
 
-class SdpStrategy:
+class SdpStrategy(FileStrategy):
     """A loaded SDP strategy file bound to the plant it runs on."""
 
     name = "sdp"
-    needs_demand = True  # causal: the state and this step's demand (v, a)
-    cycle_sha256 = None  # any cycle
 
     def __init__(self, sf: StrategyFile, params: Any, *, reserve_power_w: float | None = None,
                  drive_efficiency: float | None = None):
-        sf.check(kind="sdp", powertrain=params.powertrain, params_sha256=params.sha256)
-        self.file = sf
-        self.source = sf.where
-        self.sha256 = sf.sha256 or ""
-        self.params = params
+        self._bind(sf, params)
         a = sf.arrays
         opts = sf.metadata.get("options", {})
         self._ve = [float(x) for x in a["speed_edges_m_s"]]
@@ -112,9 +106,6 @@ class SdpStrategy:
             return Command(*fallback((e, pre, th), v, a, self.params, self._kargs, self._s))
         m, sg = self._table[int(idx[j])]
         return Command(m, sg, True)
-
-    def controller(self) -> ControllerAdapter:
-        return ControllerAdapter(self.command)
 
 
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> SdpStrategy:
