@@ -232,6 +232,49 @@ def chain_problem(chain: MarkovChain, setting: Setting, params: PlantParams, gri
     return DPProblem(cyc, setting, params, grids, with_theta)
 
 
+class StageKernel:
+    """The deterministic DP's compiled stage backup (``solver._backward``) over the grids of
+    ``problem``, for ``n`` stage inputs set in place (``v``, ``a`` [m/s, m/s2]).
+
+    ``backup(i, J_next)`` is one stage: J_i(x) = min_u g(x, u, v_i, a_i) + J_next(f(x, u));
+    the control map of stage i lands in ``U[i]``. ``shape`` is (n_E, n_class, n_theta).
+    """
+
+    def __init__(self, problem: DPProblem, n: int):
+        import numba
+
+        from mhems_offline import solver as sv
+
+        self._sv = sv
+        ki = sv.kernel_inputs(problem)
+        nE, nT = ki["E"].size, ki["T"].size
+        ncls = ki["succ"].shape[0]
+        self.shape = (nE, ncls, nT)
+        self.v = np.zeros(n)
+        self.a = np.zeros(n)
+        self.ring = np.zeros((2, nE, ncls, nT))
+        self.U = np.full((n, nE, ncls, nT), NO_CONTROL, dtype=np.uint8)
+        n_buf = numba.config.NUMBA_NUM_THREADS
+        rows = ki["ev_rep"].size * ki["c_mode"].size + 16
+        work = (np.zeros((nT, 5)), np.empty((n_buf, rows, 3)), np.zeros((n_buf, rows, 4), dtype=np.int64),
+                np.zeros((n_buf, rows, 2)), np.zeros(nE * nT, dtype=np.int64))
+        self._head = (self.v, self.a, ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
+                      *ki["temp"], ki["ev_rep"], ki["ev_lo"], ki["ev_hi"], ki["succ"], ki["ctl_ptr"], ki["ctl_j"],
+                      ki["counts"], ki["c_mode"], ki["c_sig"], ki["has_mode"], *ki["kargs"], self.ring, False, self.U,
+                      np.empty((n, nE, ncls, nT), dtype=np.uint16), np.zeros(n), np.ones(n),
+                      np.zeros(n, dtype=np.int64), *work, sv.FULL)
+
+    def load(self) -> None:
+        """Compile the kernel, or load it from numba's cache (a backup of no stage)."""
+        self._sv._backward(0, 0, *self._head)
+
+    def backup(self, i: int, J_next: np.ndarray) -> np.ndarray:
+        """J_i from J_{i+1} = ``J_next`` (a view of the kernel's ring: copy to keep it)."""
+        self.ring[(i + 1) & 1] = J_next
+        self._sv._backward(i, i + 1, *self._head)
+        return self.ring[i & 1]
+
+
 def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: DPGrids, *, with_theta: bool = True,
               gamma: float = 0.995, tol_g: float = 1e-3, max_iter: int = 3000, min_iter: int = 1,
               stable_iter: int = 0, risk: float = 0.0,
@@ -257,37 +300,19 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
     ProblemError
         A bad gamma or iteration count.
     """
-    from mhems_offline import solver as sv
-
     if not (0.0 < gamma <= 1.0):
         raise ProblemError(f"solve_sdp: gamma must be in (0, 1], got {gamma!r}")
     if max_iter < 1:
         raise ProblemError(f"solve_sdp: max_iter must be >= 1, got {max_iter!r}")
     problem = chain_problem(chain, setting, params, grids, with_theta)
-    ki = sv.kernel_inputs(problem)
     n = chain.n_bins
-    v_arr = np.ascontiguousarray(chain.bin_speed_m_s, dtype=np.float64)
-    a_arr = np.ascontiguousarray(chain.bin_accel_m_s2, dtype=np.float64)
-    nE, nT = ki["E"].size, ki["T"].size
-    ncls = ki["succ"].shape[0]
-    ring = np.zeros((2, nE, ncls, nT))
-    U = np.full((n, nE, ncls, nT), NO_CONTROL, dtype=np.uint8)
-    Q = np.empty((n, nE, ncls, nT), dtype=np.uint16)
-    q_off = np.zeros(n)
-    q_scale = np.ones(n)
-    dead = np.zeros(n, dtype=np.int64)
-    import numba
-
-    n_buf = numba.config.NUMBA_NUM_THREADS
-    rows = ki["ev_rep"].size * ki["c_mode"].size + 16
-    work = (np.zeros((nT, 5)), np.empty((n_buf, rows, 3)), np.zeros((n_buf, rows, 4), dtype=np.int64),
-            np.zeros((n_buf, rows, 2)), np.zeros(nE * nT, dtype=np.int64))
-    head = (v_arr, a_arr, ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
-            *ki["temp"], ki["ev_rep"], ki["ev_lo"], ki["ev_hi"], ki["succ"], ki["ctl_ptr"], ki["ctl_j"],
-            ki["counts"], ki["c_mode"], ki["c_sig"], ki["has_mode"], *ki["kargs"], ring, False, U, Q, q_off,
-            q_scale, dead, *work, sv.FULL)
+    kern = StageKernel(problem, n)
+    kern.v[:] = chain.bin_speed_m_s
+    kern.a[:] = chain.bin_accel_m_s2
+    nE, ncls, nT = kern.shape
+    U = kern.U
     tc = time.perf_counter()
-    sv._backward(0, 0, *head)  # compile or load from numba's cache, outside the timing
+    kern.load()  # compile or load from numba's cache, outside the timing
     compile_s = time.perf_counter() - tc
     P = np.ascontiguousarray(chain.transition)
     J = np.zeros((n, nE, ncls, nT))
@@ -303,9 +328,7 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
     while it < max_iter:
         Jx = expectation(P, J, risk)
         for i in range(n):
-            ring[(i + 1) & 1] = gamma * Jx[i]
-            sv._backward(i, i + 1, *head)
-            Jnew[i] = ring[i & 1]
+            Jnew[i] = kern.backup(i, gamma * Jx[i])
         it += 1
         fin_new, fin_old = np.isfinite(Jnew), np.isfinite(J)
         same_set = bool(np.array_equal(fin_new, fin_old))

@@ -88,24 +88,40 @@ class SdpStrategy(FileStrategy):
 
     def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
         # k is deliberately unused: the decision depends on the state and this step's demand only
+        v, a = float(speed_m_s), float(accel_m_s2)
+        b = self.bin_of(v, a)
+        self._v1[0] = v
+        self._a1[0] = a
+        return self.choose(state, self._v1, self._a1, self._q[b], self._off[b], self._scale[b], True)
+
+    def choose(self, state: Any, speed_m_s: np.ndarray, accel_m_s2: np.ndarray, cost_q: np.ndarray, offset_g: float,
+               scale_g: float, guard: bool) -> Command:
+        """The one-step lookahead from ``state`` at the demand ``speed_m_s[0]``, ``accel_m_s2[0]`` on
+        the quantised cost-to-go of the next step (``cost_q``, ``offset_g``, ``scale_g``; the file's
+        layout). The lookahead's check of the engine-off lock follows the demand arrays (the
+        runtime hands it this step only); ``guard`` adds the causal stop reserve."""
         if not self.hybrid:
             return Command(3, 0.0, True)
         e, pre, th = float(state[0]), int(state[1]), float(state[2])
-        v, a = float(speed_m_s), float(accel_m_s2)
-        b = self.bin_of(v, a)
+        v, a = float(speed_m_s[0]), float(accel_m_s2[0])
         cm, cs, idx = self._full
-        if mode_of(pre) != 1 and not self.reserve.holds((e, pre, th), v, a):
+        if guard and mode_of(pre) != 1 and not self.reserve.holds((e, pre, th), v, a):
             cm, cs, idx = self._no_stop
-        self._v1[0] = v
-        self._a1[0] = a
         j, _cost = best_control(e, float(pre), th, th if self._theta_fixed is None else self._theta_fixed, 0,
-                                self._v1, self._a1, cm, cs, self._q[b], self._off[b], self._scale[b], self._cls,
+                                speed_m_s, accel_m_s2, cm, cs, cost_q, offset_g, scale_g, self._cls,
                                 self._E, self._e_uni, self._de, self._T, self._t_uni, self._dtk, *self._kargs,
                                 self._s)
         if j < 0:
             return Command(*fallback((e, pre, th), v, a, self.params, self._kargs, self._s))
         m, sg = self._table[int(idx[j])]
         return Command(m, sg, True)
+
+    def cost_to_go(self, b: int) -> np.ndarray:
+        """gamma * Jexp of bin ``b`` [g] over (E_r, phi_pre class, theta_p), +inf where infeasible."""
+        from mhems.model.interp import Q_INF
+
+        q = self._q[b]
+        return np.where(q == Q_INF, np.inf, self._off[b] + self._scale[b] * q.astype(np.float64))
 
 
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> SdpStrategy:
