@@ -1,7 +1,7 @@
 """The ``mhems`` command line (the application layer: it may import every package below it).
 
 Subcommands: ``cycles``, ``simulate``, ``demo`` (here); ``solve``, ``paper``, ``converge``,
-``identify``, ``sweep``, ``tradeoff``, ``train``, ``evaluate``, ``causal`` (offline,
+``identify``, ``sweep``, ``tradeoff``, ``train``, ``evaluate``, ``preview``, ``causal`` (offline,
 ``OFFLINE_COMMANDS``); ``bag`` (``mhems_app.bag_cli``); ``emulate``,
 ``policy`` (ROS 2 loop, ``mhems_ros.cli``, imported only when one of them runs: the other
 commands start without rclpy).
@@ -30,6 +30,7 @@ OFFLINE_COMMANDS = {
     "sweep": "mhems_offline.sweep_cli:sweep_main",
     "train": "mhems_offline.causal_cli:train_main",
     "evaluate": "mhems_offline.causal_cli:evaluate_main",
+    "preview": "mhems_offline.causal_cli:preview_main",
     "causal": "mhems_offline.causal_cli:causal_main",
 }
 
@@ -107,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
                       ("sweep", "design-space sweep of DP solves on Dask (resumable)"),
                       ("train", "train a causal EMS (stochastic DP or adaptive ECMS) on a set of cycles"),
                       ("evaluate", "run a causal EMS on any cycle beside the DP optimum"),
+                      ("preview", "the SDP with a perfect preview of H seconds: what foresight is worth"),
                       ("causal", "leave-one-cycle-out table of the causal EMS"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),

@@ -1,4 +1,4 @@
-"""``mhems train``, ``mhems evaluate`` and ``mhems causal`` (dispatched by the ``mhems`` command).
+"""``mhems train``, ``evaluate``, ``preview`` and ``causal`` (dispatched by the ``mhems`` command).
 
 Bad input (unknown cycle, setting or strategy, a strategy file that does not fit) ends with
 exit code 2 and one line ``mhems: error: ...`` on stderr; an evaluation with infeasible
@@ -154,6 +154,57 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         if bad:
             print(f"mhems evaluate: INFEASIBLE: {bad} step(s) had no feasible control (first at step "
                   f"{out['infeasible_at'][:1] or '-'}); the fuel is not a valid figure", file=sys.stderr)
+            return 1
+        return 0
+
+    return _guard(run)
+
+
+def preview_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mhems preview",
+                                 description="The SDP with a perfect preview of the next H seconds (receding-horizon "
+                                             "DP closed by the SDP's cost-to-go) beside the DP optimum: what the "
+                                             "information a causal EMS lacks is worth. A study: not causal.")
+    ap.add_argument("--strategy-file", required=True, metavar="FILE", help="sdp strategy file of mhems train")
+    ap.add_argument("--cycle", required=True, help="cycle name (cycles/) or CSV path")
+    ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
+    ap.add_argument("--horizons", default="0,1,3,5,10,20", metavar="S,...",
+                    help="preview horizons [s], whole steps (default 0,1,3,5,10,20; 0 is the SDP itself)")
+    ap.add_argument("--params", metavar="FILE", action="append", help="plant parameter YAML (overlays: repeat)")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    return ap
+
+
+def preview_main(argv: Sequence[str] | None = None) -> int:
+    """``mhems preview ...``; exit 1 if a horizon's run has infeasible steps."""
+    args = _parse(preview_parser(), sys.argv[1:] if argv is None else argv)
+    if isinstance(args, int):
+        return args
+
+    def run() -> int:
+        from mhems.errors import ParameterError
+        from mhems_offline.preview import evaluate_preview
+
+        try:
+            horizons = [float(x) for x in _names(args.horizons)]
+        except ValueError:
+            raise ParameterError(f"--horizons: expected seconds separated by commas, got {args.horizons!r}") from None
+        if not horizons:
+            raise ParameterError("--horizons: at least one horizon")
+        out = evaluate_preview(args.strategy_file, args.cycle, args.setting, args.params, horizons_s=horizons)
+        if args.json:
+            print(json.dumps(out, indent=2))
+        else:
+            print(f"{out['cycle']} {out['setting']} sdp with preview (trained on {','.join(out['training_cycles'])}), "
+                  f"DP {out['dp_fuel_g']:.2f} g")
+            print("| preview [s] | fuel [g] | gap to DP | infeasible steps | engine starts | seconds |")
+            print("|---|---|---|---|---|---|")
+            for r in out["rows"]:
+                print(f"| {r['horizon_s']:g} | {r['fuel_g']:.2f} | {r['gap_pct']:.2f} % | {r['infeasible_steps']} | "
+                      f"{r['engine_starts']} | {r['seconds']:.1f} |")
+        if out["infeasible_runs"]:
+            print(f"mhems preview: INFEASIBLE: {out['infeasible_runs']} horizon(s) had steps with no feasible control",
+                  file=sys.stderr)
             return 1
         return 0
 

@@ -128,3 +128,18 @@ def test_causal_table(short, tmp_path, capsys):
           "--set-sdp", "max_iter=20", "--set-ecms", "kp_grid=[1.0]", "--set-ecms", "scale_grid=[1.0]",
           "--set-ecms", "reserve_quantile_grid=[1.0]", "--json", "--no-plots"])
     assert all(t["cached"] for t in json.loads(capsys.readouterr().out)["trainings"])
+
+
+def test_preview(sdp_file, short, capsys):
+    rc = main(["preview", "--strategy-file", str(sdp_file), "--cycle", short[2], "--setting", "hybrid-cold",
+               "--horizons", "0,4", "--json"])
+    cap = capsys.readouterr()
+    d = json.loads(cap.out)
+    assert [r["horizon_s"] for r in d["rows"]] == [0.0, 4.0] and d["dp_fuel_g"] > 0
+    for r in d["rows"]:
+        assert r["gap_pct"] == pytest.approx(100 * (r["fuel_g"] / d["dp_fuel_g"] - 1), abs=1e-2)
+    assert rc == (1 if d["infeasible_runs"] else 0)
+    assert main(["preview", "--strategy-file", str(sdp_file), "--cycle", short[2], "--setting", "hybrid-cold",
+                 "--horizons", "3,x"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mhems: error: --horizons") and err.count("\n") == 1
