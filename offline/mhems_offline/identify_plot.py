@@ -28,7 +28,7 @@ def _label(fit: FitResult) -> str:
     rows = []
     for k, v in fit.coefficients.items():
         lo, hi = fit.ci95[k]
-        unit = "" if UNITS[k] == "-" else f" /kK"
+        unit = "" if UNITS[k] == "-" else " /kK"
         rows.append(f"{SYMBOLS[k]} = {v:.4g}{unit}  (95 % CI {lo:.4g} .. {hi:.4g})")
     unit = "K" if fit.residual_unit == "K" else "relative"
     rows.append(f"rms residual {fit.rms_residual:.3g} ({unit}), {fit.points_used} points used, "

@@ -94,7 +94,6 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
     nT = T.shape[0]
     nC = c_mode.shape[0]
     nV = ev_rep.shape[0]
-    nK = succ.shape[0]
     nS = nE * nT
     for k in range(k_hi - 1, k_lo - 1, -1):
         v = v_arr[k]

@@ -87,10 +87,8 @@ import datetime as _dt
 import hashlib
 import io
 import json
-import lzma
 import os
 import zipfile
-import zlib
 from pathlib import Path
 from typing import Any, Callable
 

@@ -144,7 +144,7 @@ def test_bench_dwell_state():
     """The DP with the dwell state against the same grid without it (goal: at most 2x)."""
     d = _run("dwell")["dwell"]
     t0 = min(d["no dwell"]["solve_s"])
-    print(f"\nhybrid-cold NEDC, default grids, per-start penalty as in params/plant.yaml, best of 2 (interleaved):")
+    print("\nhybrid-cold NEDC, default grids, per-start penalty as in params/plant.yaml, best of 2 (interleaved):")
     print(f"  {'dwell times':<26} {'codes':>5} {'classes':>7} {'pairs/stage':>11} {'model/stage':>11} {'solve s':>8} "
           f"{'ratio':>6}")
     for name, r in d.items():

@@ -10,7 +10,6 @@ import pytest
 from mhems.errors import ParameterError
 from mhems.model import step
 from mhems.model.layout import packed
-from mhems.params import ModeParams
 from mhems.settings import get_setting
 from mhems_offline.errors import ProblemError
 from mhems_offline.problem import DPGrids, DPProblem, load_dp_grids

@@ -20,7 +20,7 @@ import yaml
 
 from mhems.params import load_plant_params
 from mhems.settings import get_setting
-from mhems_offline import DPProblem, load_dp_grids, solve
+from mhems_offline import DPProblem, solve
 from mhems_offline.cache import cache_key
 from mhems_offline.errors import ExecutorError, SweepError
 from mhems_offline.executor import dask_client, dashboard_link, describe, task_threads

@@ -3,7 +3,6 @@ the file back with two independent readers (mcap + mcap_ros2, and rosbags), surv
 SIGKILL with at most one chunk lost, refuse an unwritable output; the bag player."""
 from __future__ import annotations
 
-import math
 import os
 import signal
 import subprocess

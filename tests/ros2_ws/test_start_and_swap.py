@@ -7,7 +7,7 @@ import time
 import pytest
 
 from emulation_helpers import (
-    StatsWatcher, finish, run_emulate, solve_policy, start_emulate, write_cycle_window,
+    StatsWatcher, finish, solve_policy, start_emulate, write_cycle_window,
 )
 
 pytestmark = pytest.mark.ros

@@ -219,7 +219,6 @@ def test_a_policy_declaring_a_huge_map_is_refused_before_decompressing(tmp_path)
     """A member that declares 1e14 elements, and a map that inflates to 2 GB: refused from
     the headers in well under a second, without allocating the data."""
     import resource
-    import zlib
 
     pol = _policy(True)
     data = pol.to_bytes()

@@ -27,7 +27,7 @@ from typing import IO, Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Chunk, DataEnd, Footer, Message
+from mcap.records import Chunk, DataEnd, Footer
 from mcap.stream_reader import breakup_chunk
 
 from mhems.bag.errors import BagError
@@ -36,13 +36,11 @@ __all__ = [
     "MAX_CHUNK_BYTES",
     "BadRecord",
     "CorruptChunkError",
-    "VerifyReport",
     "decompress_chunk",
     "parse_chunk",
     "ScanState",
     "read_chunk",
     "scan",
-    "verify_bag",
 ]
 
 #: Largest uncompressed chunk accepted [bytes]. The recorder writes 64 KiB chunks; a size
