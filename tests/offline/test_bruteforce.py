@@ -227,11 +227,9 @@ REFERENCE_MODES = {
 }
 
 
-@pytest.mark.parametrize("modes", list(REFERENCE_MODES))
-@pytest.mark.parametrize("setting", ["hybrid-cold", "conventional-cold"])
+# the conventional car has no mode switch: only its case without comfort constraints
+@pytest.mark.parametrize("setting,modes", [("hybrid-cold", m) for m in REFERENCE_MODES] + [("conventional-cold", "none")])
 def test_solver_matches_python_reference(free, nedc, setting, modes):
-    if setting.startswith("conventional") and modes != "none":
-        pytest.skip("the conventional car has no mode switch")
     grids = DPGrids.from_steps(50_000.0, 30.0, 0.5, energy_max_j=150_000.0, temp_min_c=20.0, temp_max_c=80.0)  # 4 x 3 states, 5 controls
     prob = DPProblem(nedc.window(20, 24) if modes != "speed and acceleration rules" else nedc.window(54, 58),
                      get_setting(setting), with_modes(free, **REFERENCE_MODES[modes]), grids, True)
