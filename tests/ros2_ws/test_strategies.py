@@ -18,6 +18,9 @@ pytestmark = pytest.mark.ros
 
 REL_TOL = 1e-9
 RULES = REPO / "params" / "strategies.yaml"
+#: EMS delay per step in the swap tests [ms]: 200 steps last 20 s, longer than the service calls
+#: take on a loaded machine (at 40 ms, 8 s, a CI run ended before its third call got through).
+SWAP_DELAY_MS = 100
 
 
 @pytest.fixture(scope="module")
@@ -87,8 +90,9 @@ def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, 
     rule = make_strategy("rule-based", _plant())
     bag = tmp_path / "swap.mcap"
     rid = "strategyswap"
+    # SWAP_DELAY_MS per step keeps the 200-step run going while three service calls are made
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy", str(work["hc_theta"]),
-                          "--clock", "lockstep", "--record", str(bag), "--set", "ems.delay_ms=40"],
+                          "--clock", "lockstep", "--record", str(bag), "--set", f"ems.delay_ms={SWAP_DELAY_MS}"],
                          ros_domain_id, run_id=rid)
     try:
         watch = StatsWatcher(ros_node("strategy_swap_test"), rid)
@@ -188,7 +192,7 @@ def test_causal_strategies_in_the_loop_equal_evaluate_and_swap_with_each_other(w
     rid = "causalswap"
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "sdp",
                           "--policy", str(causal_files["sdp"]), "--clock", "lockstep", "--record", str(bag),
-                          "--set", "ems.delay_ms=40"], ros_domain_id, run_id=rid)
+                          "--set", f"ems.delay_ms={SWAP_DELAY_MS}"], ros_domain_id, run_id=rid)
     try:
         watch = StatsWatcher(ros_node("causal_swap_test"), rid)
         watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
