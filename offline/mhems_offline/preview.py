@@ -49,8 +49,8 @@ class PreviewController:
         a = sf.arrays
         sig = [float(s) for m, s in zip(a["control_mode"], a["control_sigma"]) if int(m) == 2]
         grids = DPGrids(a["energy_axis_j"], a["temp_axis_c"], np.array(sig or [0.0]), f"strategy file {sf.where}")
-        problem = DPProblem(cycle.window(0, min(self.h + 1, cycle.n_steps)) if self.h else cycle.window(0, 1),
-                            setting, plant, grids, bool(sf.with_theta))
+        # the problem gives the kernel its grids, classes and controls; the stage inputs are set per step
+        problem = DPProblem(cycle.window(0, 1), setting, plant, grids, bool(sf.with_theta))
         want = [(int(m), float(s)) for m, s in zip(a["control_mode"], a["control_sigma"])]
         if [(int(m), float(s)) for m, s in problem.controls] != want:
             raise ParameterError(f"{sf.where}: its controls {want} are not those of its grids {problem.controls}")
