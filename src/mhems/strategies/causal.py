@@ -68,13 +68,15 @@ class StopReserve:
 
     __slots__ = ("n_rest", "p_floor", "eta", "e_min", "dt", "P", "kargs", "s", "t_v", "t_a", "t_j")
 
-    def __init__(self, params, reserve_power_w: float, drive_efficiency: float, reserve_table=None):
+    def __init__(self, params, reserve_power_w: float, drive_efficiency: float, reserve_table=None, *,
+                 kargs=None, scratch=None):
         import numpy as np
 
         from mhems.model.layout import NSIG
 
-        self.kargs = kernel_args(params)
-        self.s = np.empty(NSIG)
+        # the model's arguments and a scratch signal vector: the strategy's own, when it hands them
+        self.kargs = kargs if kargs is not None else kernel_args(params)
+        self.s = scratch if scratch is not None else np.empty(NSIG)
         md, dt = params.modes, params.simulation.time_step_s
         self.n_rest = dwell_steps(md.engine_off_min_s, dt) - 1
         self.p_floor = float(reserve_power_w)
@@ -161,12 +163,25 @@ class FileStrategy:
     needs_demand = True
     cycle_sha256 = None
 
-    def _bind(self, sf, params) -> None:
+    def _bind(self, sf, params, reserve_power_w=None, drive_efficiency=None, reserve_table=None) -> None:
+        """Check the file against the plant; the model's arguments (``_kargs``, scratch ``_s``)
+        and the stop guard (``reserve``: its options from the file unless given), once."""
+        import numpy as np
+
+        from mhems.model.layout import NSIG
+
         sf.check(kind=self.name, powertrain=params.powertrain, params_sha256=params.sha256)
         self.file = sf
         self.source = sf.where
         self.sha256 = sf.sha256 or ""
         self.params = params
+        self.hybrid = params.powertrain == "hybrid"
+        self._kargs = kernel_args(params)
+        self._s = np.empty(NSIG)
+        opts = sf.metadata.get("options", {})
+        rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
+        eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
+        self.reserve = StopReserve(params, float(rp), float(eta), reserve_table, kargs=self._kargs, scratch=self._s)
 
     def controller(self):
         from mhems.strategies import ControllerAdapter

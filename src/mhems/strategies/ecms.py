@@ -30,10 +30,10 @@ import numpy as np
 
 from mhems.model.comfort import decode, mode_of
 from mhems.model.jit import model_kernel, register_dependent
-from mhems.model.layout import EMAX, NSIG, packed
-from mhems.model.plant import kernel_args, step_one
+from mhems.model.layout import EMAX, packed
+from mhems.model.plant import step_one
 from mhems.strategies import Command
-from mhems.strategies.causal import FileStrategy, StopReserve, fallback, make_causal
+from mhems.strategies.causal import FileStrategy, fallback, make_causal
 from mhems.strategy_file import StrategyFile
 
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
@@ -80,7 +80,9 @@ class EcmsStrategy(FileStrategy):
     def __init__(self, sf: StrategyFile, params: Any, *, kp: float | None = None, e_target_j: float | None = None,
                  lambda_g_per_j: float | None = None, lambda_scale: float = 1.0,
                  reserve_power_w: float | None = None, drive_efficiency: float | None = None):
-        self._bind(sf, params)
+        self._bind(sf, params, reserve_power_w, drive_efficiency,
+                   (sf.arrays["reserve_speed_edges_m_s"], sf.arrays["reserve_accel_edges_m_s2"],
+                    sf.arrays["reserve_table_j"]))
         md = sf.metadata
         lam = md.get("lambda", {})
         self.kp = float(lam.get("kp", 0.0) if kp is None else kp)
@@ -95,16 +97,7 @@ class EcmsStrategy(FileStrategy):
         self._table = [(int(m), float(s)) for m, s in zip(self._cm, self._cs)]
         self._theta_op = float(params.thermal.temp_operating_c)
         self._warm = not sf.with_theta
-        self._kargs = kernel_args(params)
         self._emax = float(packed(params).scalars[EMAX])
-        self._s = np.empty(NSIG)
-        opts = md.get("options", {})
-        rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
-        eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
-        self.reserve = StopReserve(params, float(rp), float(eta), (sf.arrays["reserve_speed_edges_m_s"],
-                                                                  sf.arrays["reserve_accel_edges_m_s2"],
-                                                                  sf.arrays["reserve_table_j"]))
-        self.hybrid = params.powertrain == "hybrid"
 
     def equivalence(self, e_r: float, theta_c: float) -> float:
         """s(E_r, theta) [g/J]."""

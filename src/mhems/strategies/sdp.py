@@ -25,11 +25,9 @@ from typing import Any
 import numpy as np
 
 from mhems.model.comfort import mode_of
-from mhems.model.layout import NSIG
 from mhems.model.lookahead import best_control
-from mhems.model.plant import kernel_args
 from mhems.strategies import Command
-from mhems.strategies.causal import FileStrategy, StopReserve, fallback, make_causal
+from mhems.strategies.causal import FileStrategy, fallback, make_causal
 from mhems.strategy_file import StrategyFile
 
 
@@ -47,9 +45,8 @@ class SdpStrategy(FileStrategy):
 
     def __init__(self, sf: StrategyFile, params: Any, *, reserve_power_w: float | None = None,
                  drive_efficiency: float | None = None):
-        self._bind(sf, params)
+        self._bind(sf, params, reserve_power_w, drive_efficiency)
         a = sf.arrays
-        opts = sf.metadata.get("options", {})
         self._ve = [float(x) for x in a["speed_edges_m_s"]]
         self._ae = [float(x) for x in a["accel_edges_m_s2"]]
         self._cell = a["cell_bin"].astype(np.int64)
@@ -71,14 +68,8 @@ class SdpStrategy(FileStrategy):
         keep = np.flatnonzero(cm != 1)
         self._no_stop = (np.ascontiguousarray(cm[keep]), np.ascontiguousarray(cs[keep]), keep)
         self._theta_fixed = None if sf.with_theta else float(self._T[0])
-        self._kargs = kernel_args(params)
-        self._s = np.empty(NSIG)
         self._v1 = np.zeros(1)
         self._a1 = np.zeros(1)
-        rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
-        eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
-        self.reserve = StopReserve(params, float(rp), float(eta))
-        self.hybrid = params.powertrain == "hybrid"
 
     def bin_of(self, speed_m_s: float, accel_m_s2: float) -> int:
         """The Markov-chain bin of the demand (v, a)."""
