@@ -61,6 +61,7 @@ class PreviewController:
         self.kernel.load()
         self._v = cycle.step_speed_m_s
         self._a = cycle.step_accel_m_s2
+        self._terminal: dict[int, np.ndarray] = {}  # gamma Jexp per bin, dequantised once
 
     def __call__(self, k: int, state, v: float, a: float):
         h = min(self.h, self.cycle.n_steps - 1 - k)
@@ -70,7 +71,10 @@ class PreviewController:
         kern = self.kernel
         kern.v[:h + 1] = self._v[k:k + h + 1]
         kern.a[:h + 1] = self._a[k:k + h + 1]
-        J = self.sdp.cost_to_go(self.sdp.bin_of(float(kern.v[h]), float(kern.a[h])))
+        b = self.sdp.bin_of(float(kern.v[h]), float(kern.a[h]))
+        J = self._terminal.get(b)
+        if J is None:
+            J = self._terminal[b] = self.sdp.cost_to_go(b)  # backup() copies it: never modified
         for i in range(h, 0, -1):
             J = self.gamma * kern.backup(i, J)
         q, off, scale = quantise(J)
