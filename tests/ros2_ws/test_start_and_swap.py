@@ -75,8 +75,8 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
 
 # One rerun: a clean-clone CI run (2026-12-18) had 5 misses in a row while the preparing child
 # process started (a ~250 ms stall of the EMS, before the file was validated); 7 local runs,
-# with cold and warm numba caches, had none; it came back in 3 of 5 clean-clone runs since. A spawn under
-# load measured 1-5 ms of GIL gap, so os.posix_spawn is not the cause. Open: docs/EMULATION.md,
+# with cold and warm numba caches, had none; it came back in 3 of 5 clean-clone runs since.
+# A spawn under load measured 1-5 ms of GIL gap, so os.posix_spawn is not the cause. Open: docs/EMULATION.md,
 # "Runtime policy and strategy swap".
 @pytest.mark.flaky(reruns=1)
 def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path):
