@@ -39,12 +39,13 @@ KINDS = ("sdp", "ecms")
 SDP_DEFAULTS: dict[str, Any] = {
     "energy_step_j": 2500.0, "temp_step_k": 5.0, "sigma_step": 0.1, "gamma": 0.995, "tol_g": 1e-2,
     "max_iter": 600, "stable_iter": 20, "risk": 0.05, "reserve_power_w": 0.0, "drive_efficiency": 0.8,
+    "accel_margin_m_s2": 0.1,
 }
 ECMS_DEFAULTS: dict[str, Any] = {
     "band_edges_c": [35.0, 50.0, 65.0, 79.5], "sigma_step": 0.05, "tune": True,
     "kp_grid": [0.0, 0.5, 1.0], "scale_grid": [0.9, 1.0, 1.1], "reserve_power_w": 0.0,
     "reserve_quantile": 1.0, "reserve_quantile_grid": [1.0, 0.99, 0.98, 0.95],
-    "drive_efficiency": 0.8,
+    "drive_efficiency": 0.8, "accel_margin_m_s2": 0.1,
 }
 
 
@@ -54,6 +55,9 @@ def _options(kind: str, options: dict[str, Any] | None) -> dict[str, Any]:
         if k not in base:
             raise ParameterError(f"{kind} training: unknown option {k!r} (known: {', '.join(sorted(base))})")
         base[k] = v
+    m = base.get("accel_margin_m_s2")
+    if m is not None and not (isinstance(m, (int, float)) and not isinstance(m, bool) and 0.0 <= m < 10.0):
+        raise ParameterError(f"{kind} training: accel_margin_m_s2 must be a number in [0, 10) m/s2, got {m!r}")
     return base
 
 

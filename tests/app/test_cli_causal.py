@@ -81,6 +81,8 @@ def test_train_ecms_text(short, tmp_path, capsys):
      "is conventional"),
     (["train", "--strategy", "sdp", "--cycles", "nedc", "--setting", "hybrid-cold", "--set", "gama=1",
       "--out", "x.npz"], "unknown option 'gama'"),
+    (["train", "--strategy", "ecms", "--cycles", "nedc", "--setting", "hybrid-cold", "--set", "accel_margin_m_s2=-0.1",
+      "--out", "x.npz"], "accel_margin_m_s2 must be a number in [0, 10)"),
     (["evaluate", "--cycle", "nedc", "--setting", "hybrid-cold"], "--strategy-file FILE is required"),
     (["evaluate", "--strategy-file", "missing.npz", "--cycle", "nedc", "--setting", "hybrid-cold"],
      "missing.npz: no such strategy file"),

@@ -6,19 +6,26 @@ rotor alone must carry the car meanwhile. The DP's lookahead follows the known c
 check that (``lookahead.off_lock_holds``); a causal strategy cannot. It stops the engine only
 when
 
-1. the lock holds on a *predicted* demand: the present (v, a) extrapolated at constant
-   acceleration (v_j = max(v + a j dt, 0)) for the steps of the lock, followed with the
-   plant's own ``step_one`` in mode 1 (``stop_holds``: energy, CVT ratio and restart
-   limits exactly as the plant will check them, if the driver keeps accelerating as now); and
+1. the lock holds on a *predicted* demand: the present step at its (v, a), then the steps
+   of the lock at a constant acceleration a_x (v_j = max(v + a_x j dt, 0)), followed with the
+   plant's own ``step_one`` in mode 1 (``stop_holds``: energy, CVT ratio and restart limits
+   exactly as the plant will check them). a_x is the present acceleration, raised by the
+   margin ``accel_margin_m_s2`` unless the car is braking (a below the cruise band,
+   ``CRUISE_ACCEL_M_S2``): a driver on the accelerator may press harder within the lock; and
 2. the rotor holds a reserve for the rest of the lock, on top of the restart energy: the
-   larger of (a) the present wheel power, the power that holds the present speed (a
-   deceleration that ends: a stop while braking at 80 km/h, followed by cruising, ran the
-   rotor dry on FTP-75) or ``reserve_power_w``, held for the rest of the lock
-   at ``drive_efficiency`` from rotor to wheel (the rule of ``rule_based.py``) and (b) a table
-   over the present (v, a) cell of a quantile of such energy the training cycles asked for
-   in the steps after a step in that cell (``reserve_table``; the ECMS file carries it): a
-   stop at constant speed is followed by an acceleration often enough that (1) alone, which
-   sees a = 0, lets the rotor run dry (measured on NEDC: 45 infeasible steps without (b)).
+   larger of (a) the wheel power at the present speed with the present acceleration plus
+   the margin, the power that holds the present speed plus the margin (a deceleration that
+   ends: a stop while braking at 80 km/h, followed by cruising, ran the rotor dry on FTP-75)
+   or ``reserve_power_w``, held for the rest of the lock at ``drive_efficiency`` from rotor
+   to wheel (the rule of ``rule_based.py``) and (b) a table over the present (v, a) cell of
+   a quantile of such energy the training cycles asked for in the steps after a step in that
+   cell (``reserve_table``; the ECMS file carries it): a stop at constant speed is followed
+   by an acceleration often enough that (1) alone, which sees a = 0, lets the rotor run dry
+   (measured on NEDC: 45 infeasible steps without (b)).
+
+The margin (default 0.1 m/s2, ``mhems_offline.causal``) is the smallest of 0.05, 0.1, 0.15,
+0.2, 0.3 with which no fold's SDP has an infeasible step on its own training cycles
+(docs/CAUSAL.md sec. 3); 0 is the guard of strategy files trained before it.
 
 The SDP adds its own, statistical guard (its expected cost-to-go is +inf where a demand
 the chain can reach from this bin makes the stop a dead end).
@@ -38,19 +45,24 @@ from mhems.model.vehicle import wheel_power_w
 
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
 
+#: Half-width of the cruise band of the step acceleration [m/s2] (the cruise cell of the SDP's
+#: chain, ``mhems_offline.sdp.ACCEL_EDGES_M_S2``): below -CRUISE_ACCEL_M_S2 the car is braking.
+CRUISE_ACCEL_M_S2 = 0.08
+
 
 @model_kernel
-def stop_holds(e0, pre, theta0, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen, s):
-    """True when mode 1 from the state is feasible now and through its engine-off lock on
-    the constant-acceleration extrapolation of the present demand (v, a)."""
+def stop_holds(e0, pre, theta0, v, a, a_x, P, tq_w, tq_t, map_w, map_t, map_f, pen, s):
+    """True when mode 1 from the state is feasible now, at the present demand (v, a), and
+    through its engine-off lock on the extrapolation of the present speed at the constant
+    acceleration ``a_x``."""
     e, t, _g, bad = step_one(e0, pre, theta0, 1.0, 0.0, v, a, P, tq_w, tq_t, map_w, map_t, map_f, pen, s)
     if bad:
         return False
     c = next_code(pre, 1.0, P)
     j = 1
     while decode(int(c + 0.5))[1] > 0:
-        vj = v + a * j * P[DT]
-        aj = a
+        vj = v + a_x * j * P[DT]
+        aj = a_x
         if vj <= 0.0:
             vj = 0.0
             aj = 0.0
@@ -66,10 +78,10 @@ class StopReserve:
     """``allows_stop(e_r, v, a)``: whether the rotor may carry an engine stop (the reserve,
     rule 2 of the module); ``holds(state, v, a)``: both rules."""
 
-    __slots__ = ("n_rest", "p_floor", "eta", "e_min", "dt", "P", "kargs", "s", "t_v", "t_a", "t_j")
+    __slots__ = ("n_rest", "p_floor", "eta", "margin", "e_min", "dt", "P", "kargs", "s", "t_v", "t_a", "t_j")
 
     def __init__(self, params, reserve_power_w: float, drive_efficiency: float, reserve_table=None, *,
-                 kargs=None, scratch=None):
+                 accel_margin_m_s2: float = 0.0, kargs=None, scratch=None):
         import numpy as np
 
         from mhems.model.layout import NSIG
@@ -81,6 +93,11 @@ class StopReserve:
         self.n_rest = dwell_steps(md.engine_off_min_s, dt) - 1
         self.p_floor = float(reserve_power_w)
         self.eta = float(drive_efficiency)
+        self.margin = float(accel_margin_m_s2)
+        if not (self.margin >= 0.0 and self.margin < 10.0):
+            from mhems.errors import StrategyError
+
+            raise StrategyError(f"accel_margin_m_s2 must be in [0, 10) m/s2, got {accel_margin_m_s2!r}")
         self.P = packed(params).scalars
         self.e_min = float(self.P[RESTART_MIN])
         self.dt = float(self.P[DT])
@@ -94,8 +111,10 @@ class StopReserve:
             return self.e_min
         import bisect
 
-        # the present demand, or holding the present speed (a deceleration that ends)
-        p_w = max(float(wheel_power_w(v, a, self.P)), float(wheel_power_w(v, 0.0, self.P)), self.p_floor, 0.0)
+        # the present demand, or holding the present speed (a deceleration that ends), each
+        # with the acceleration raised by the margin
+        m = self.margin
+        p_w = max(float(wheel_power_w(v, a + m, self.P)), float(wheel_power_w(v, m, self.P)), self.p_floor, 0.0)
         table = self.t_j[bisect.bisect_right(self.t_v, v)][bisect.bisect_right(self.t_a, a)]
         return self.e_min + max(self.n_rest * p_w * self.dt / self.eta, table)
 
@@ -105,8 +124,13 @@ class StopReserve:
     def holds(self, state, v: float, a: float) -> bool:
         """Both rules of the module for an engine stop at ``state`` with the demand (v, a)."""
         e = float(state[0])
-        return self.allows_stop(e, v, a) and bool(stop_holds(e, float(state[1]), float(state[2]), v, a, *self.kargs,
-                                                            self.s))
+        return self.allows_stop(e, v, a) and bool(stop_holds(e, float(state[1]), float(state[2]), v, a,
+                                                            self.lock_accel(a), *self.kargs, self.s))
+
+    def lock_accel(self, a: float) -> float:
+        """The acceleration the lock's later steps are followed at (rule 1): the present one,
+        plus the margin unless the car is braking."""
+        return a if a < -CRUISE_ACCEL_M_S2 else a + self.margin
 
 
 def reserve_table(cycles, params, speed_edges_m_s, accel_edges_m_s2, drive_efficiency: float,
@@ -163,7 +187,8 @@ class FileStrategy:
     needs_demand = True
     cycle_sha256 = None
 
-    def _bind(self, sf, params, reserve_power_w=None, drive_efficiency=None, reserve_table=None) -> None:
+    def _bind(self, sf, params, reserve_power_w=None, drive_efficiency=None, reserve_table=None,
+              accel_margin_m_s2=None) -> None:
         """Check the file against the plant; the model's arguments (``_kargs``, scratch ``_s``)
         and the stop guard (``reserve``: its options from the file unless given), once."""
         import numpy as np
@@ -181,7 +206,10 @@ class FileStrategy:
         opts = sf.metadata.get("options", {})
         rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
         eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
-        self.reserve = StopReserve(params, float(rp), float(eta), reserve_table, kargs=self._kargs, scratch=self._s)
+        # a file trained before the margin existed keeps the guard it was trained and measured with
+        margin = opts.get("accel_margin_m_s2", 0.0) if accel_margin_m_s2 is None else accel_margin_m_s2
+        self.reserve = StopReserve(params, float(rp), float(eta), reserve_table, accel_margin_m_s2=float(margin),
+                                   kargs=self._kargs, scratch=self._s)
 
     def controller(self):
         from mhems.strategies import ControllerAdapter
@@ -234,4 +262,4 @@ def warm_up(command, params) -> None:
                 command(0, (e, code, params.thermal.temp_ambient_c), v, a)
 
 
-__all__ = ["FileStrategy", "StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds", "warm_up"]
+__all__ = ["CRUISE_ACCEL_M_S2", "FileStrategy", "StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds", "warm_up"]

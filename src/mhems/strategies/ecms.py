@@ -79,10 +79,11 @@ class EcmsStrategy(FileStrategy):
 
     def __init__(self, sf: StrategyFile, params: Any, *, kp: float | None = None, e_target_j: float | None = None,
                  lambda_g_per_j: float | None = None, lambda_scale: float = 1.0,
-                 reserve_power_w: float | None = None, drive_efficiency: float | None = None):
+                 reserve_power_w: float | None = None, drive_efficiency: float | None = None,
+                 accel_margin_m_s2: float | None = None):
         self._bind(sf, params, reserve_power_w, drive_efficiency,
                    (sf.arrays["reserve_speed_edges_m_s"], sf.arrays["reserve_accel_edges_m_s2"],
-                    sf.arrays["reserve_table_j"]))
+                    sf.arrays["reserve_table_j"]), accel_margin_m_s2)
         md = sf.metadata
         lam = md.get("lambda", {})
         self.kp = float(lam.get("kp", 0.0) if kp is None else kp)
@@ -119,11 +120,12 @@ class EcmsStrategy(FileStrategy):
         return Command(m, sg, True)
 
 
-_OPTIONS = ("kp", "e_target_j", "lambda_g_per_j", "lambda_scale", "reserve_power_w", "drive_efficiency")
+_OPTIONS = ("kp", "e_target_j", "lambda_g_per_j", "lambda_scale", "reserve_power_w", "drive_efficiency",
+            "accel_margin_m_s2")
 
 
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> EcmsStrategy:
     """``policy``: a ``StrategyFile`` or the path of an ecms strategy file (required).
     Options (override the file's): ``kp``, ``e_target_j``, ``lambda_g_per_j``, ``lambda_scale``,
-    ``reserve_power_w``, ``drive_efficiency``."""
+    ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2``."""
     return make_causal(EcmsStrategy, "ecms", params, policy, options, _OPTIONS)

@@ -44,8 +44,8 @@ class SdpStrategy(FileStrategy):
     name = "sdp"
 
     def __init__(self, sf: StrategyFile, params: Any, *, reserve_power_w: float | None = None,
-                 drive_efficiency: float | None = None):
-        self._bind(sf, params, reserve_power_w, drive_efficiency)
+                 drive_efficiency: float | None = None, accel_margin_m_s2: float | None = None):
+        self._bind(sf, params, reserve_power_w, drive_efficiency, None, accel_margin_m_s2)
         a = sf.arrays
         self._ve = [float(x) for x in a["speed_edges_m_s"]]
         self._ae = [float(x) for x in a["accel_edges_m_s2"]]
@@ -117,5 +117,6 @@ class SdpStrategy(FileStrategy):
 
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> SdpStrategy:
     """``policy``: a ``StrategyFile`` or the path of an sdp strategy file (required).
-    Options: ``reserve_power_w``, ``drive_efficiency`` (default: the file's)."""
-    return make_causal(SdpStrategy, "sdp", params, policy, options, ("drive_efficiency", "reserve_power_w"))
+    Options: ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2`` (default: the file's)."""
+    return make_causal(SdpStrategy, "sdp", params, policy, options,
+                       ("drive_efficiency", "reserve_power_w", "accel_margin_m_s2"))

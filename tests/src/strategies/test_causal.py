@@ -35,3 +35,76 @@ def test_both_rules(plant, reserve):
     # the reserve of a lock is counted on the energy before the step, even when braking
     e = reserve.reserve_j(10.0, -1.0) - 1.0
     assert not reserve.holds((e, 3, 60.0), 10.0, -1.0)
+
+
+def test_the_margin_raises_the_acceleration_of_the_reserve(plant):
+    """With a margin m the reserve is the power of the present acceleration plus m, or of
+    holding the speed plus m, over the 2 steps left of the lock at 80 %."""
+    P = packed(plant).scalars
+    r = StopReserve(plant, 0.0, 0.8, accel_margin_m_s2=0.1)
+    hold = r.e_min + 2 * float(wheel_power_w(10.0, 0.1, P)) / 0.8
+    assert r.reserve_j(10.0, -1.0) == pytest.approx(hold, rel=1e-12)
+    assert r.reserve_j(10.0, 0.0) == pytest.approx(hold, rel=1e-12)
+    assert r.reserve_j(10.0, 0.5) == pytest.approx(r.e_min + 2 * float(wheel_power_w(10.0, 0.6, P)) / 0.8, rel=1e-12)
+    assert r.reserve_j(10.0, 0.0) > StopReserve(plant, 0.0, 0.8).reserve_j(10.0, 0.0)
+
+
+def _least_energy(plant, v, a, a_x):
+    """The least rotor energy [J] (to 1 J) with which ``stop_holds`` passes from engine driving."""
+    from mhems.model.plant import kernel_args
+    from mhems.model.layout import NSIG
+    import numpy as np
+
+    from mhems.strategies.causal import stop_holds
+
+    args, s = kernel_args(plant), np.empty(NSIG)
+    lo, hi = 0.0, plant.flywheel.energy_max_j
+    assert stop_holds(hi, 3.0, 80.0, v, a, a_x, *args, s)
+    while hi - lo > 1.0:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if stop_holds(mid, 3.0, 80.0, v, a, a_x, *args, s) else (mid, hi)
+    return hi
+
+
+def test_the_lock_is_followed_at_the_extrapolated_acceleration(plant):
+    """The present step runs at its own demand; the steps of the lock at a_x: a harder
+    acceleration over the lock needs more energy, and a_x = a is the constant-acceleration rule."""
+    base = _least_energy(plant, 10.0, 0.5, 0.5)
+    harder = _least_energy(plant, 10.0, 0.5, 0.8)
+    assert harder > base + 1000.0
+    # the present step is not extrapolated: only a_x changes what the lock's later steps ask for
+    assert _least_energy(plant, 10.0, 0.8, 0.5) > base
+
+
+def test_the_margin_is_not_added_while_braking(plant):
+    """Braking (a below the cruise band): the lock is followed at the present deceleration; a
+    cruise or an acceleration at the present acceleration plus the margin."""
+    from mhems.strategies.causal import CRUISE_ACCEL_M_S2
+
+    r = StopReserve(plant, 0.0, 0.8, accel_margin_m_s2=0.3)
+    assert r.lock_accel(-0.5) == -0.5
+    assert r.lock_accel(-CRUISE_ACCEL_M_S2) == pytest.approx(0.3 - CRUISE_ACCEL_M_S2)
+    assert r.lock_accel(0.0) == 0.3 and r.lock_accel(1.0) == 1.3
+    assert StopReserve(plant, 0.0, 0.8).lock_accel(1.0) == 1.0
+
+
+@pytest.mark.parametrize("bad", [-0.1, 10.0, float("nan")])
+def test_a_bad_margin_is_refused(plant, bad):
+    from mhems.errors import StrategyError
+
+    with pytest.raises(StrategyError, match="accel_margin_m_s2"):
+        StopReserve(plant, 0.0, 0.8, accel_margin_m_s2=bad)
+
+
+def test_the_file_carries_the_margin_and_an_older_file_has_none(plant, flat_sdp):
+    """The margin is a training option stored in the file; a file without it (trained before the
+    margin existed) runs with the guard it was measured with (0); an option overrides both."""
+    from mhems.strategy_file import StrategyFile
+    from mhems.strategies import make_strategy
+
+    assert "accel_margin_m_s2" not in flat_sdp.metadata["options"]
+    assert make_strategy("sdp", plant, policy=flat_sdp).reserve.margin == 0.0
+    md = dict(flat_sdp.metadata, options=dict(flat_sdp.metadata["options"], accel_margin_m_s2=0.1))
+    sf = StrategyFile(md, flat_sdp.arrays, where="test file")
+    assert make_strategy("sdp", plant, policy=sf).reserve.margin == 0.1
+    assert make_strategy("sdp", plant, policy=sf, accel_margin_m_s2=0.2).reserve.margin == 0.2
