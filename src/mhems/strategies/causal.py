@@ -204,11 +204,21 @@ class FileStrategy:
         self._kargs = kernel_args(params)
         self._s = np.empty(NSIG)
         opts = sf.metadata.get("options", {})
-        rp = opts.get("reserve_power_w", 0.0) if reserve_power_w is None else reserve_power_w
-        eta = opts.get("drive_efficiency", 0.8) if drive_efficiency is None else drive_efficiency
-        # a file trained before the margin existed keeps the guard it was trained and measured with
-        margin = opts.get("accel_margin_m_s2", 0.0) if accel_margin_m_s2 is None else accel_margin_m_s2
-        self.reserve = StopReserve(params, float(rp), float(eta), reserve_table, accel_margin_m_s2=float(margin),
+
+        def option(key: str, default: float, given) -> float:
+            if given is not None:
+                return float(given)
+            value = opts.get(key, default) if isinstance(opts, dict) else default
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                from mhems.errors import StrategyFileError
+
+                raise StrategyFileError(f"{sf.where}: option {key!r} is {value!r}, not a number")
+            return float(value)
+
+        # a file trained before the margin existed keeps the guard it was trained and measured with (0)
+        self.reserve = StopReserve(params, option("reserve_power_w", 0.0, reserve_power_w),
+                                   option("drive_efficiency", 0.8, drive_efficiency), reserve_table,
+                                   accel_margin_m_s2=option("accel_margin_m_s2", 0.0, accel_margin_m_s2),
                                    kargs=self._kargs, scratch=self._s)
 
     def controller(self):
@@ -262,4 +272,5 @@ def warm_up(command, params) -> None:
                 command(0, (e, code, params.thermal.temp_ambient_c), v, a)
 
 
-__all__ = ["CRUISE_ACCEL_M_S2", "FileStrategy", "StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds", "warm_up"]
+__all__ = ["CRUISE_ACCEL_M_S2", "FileStrategy", "StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds",
+           "warm_up"]

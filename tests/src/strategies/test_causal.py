@@ -108,3 +108,13 @@ def test_the_file_carries_the_margin_and_an_older_file_has_none(plant, flat_sdp)
     sf = StrategyFile(md, flat_sdp.arrays, where="test file")
     assert make_strategy("sdp", plant, policy=sf).reserve.margin == 0.1
     assert make_strategy("sdp", plant, policy=sf, accel_margin_m_s2=0.2).reserve.margin == 0.2
+
+
+def test_a_file_whose_margin_is_not_a_number_is_refused_naming_it(plant, flat_sdp):
+    from mhems.errors import StrategyFileError
+    from mhems.strategy_file import StrategyFile
+    from mhems.strategies import make_strategy
+
+    md = dict(flat_sdp.metadata, options=dict(flat_sdp.metadata["options"], accel_margin_m_s2="0.1"))
+    with pytest.raises(StrategyFileError, match="bad.npz: option 'accel_margin_m_s2' is '0.1', not a number"):
+        make_strategy("sdp", plant, policy=StrategyFile(md, flat_sdp.arrays, where="bad.npz"))
