@@ -119,3 +119,73 @@ def read_topic(bag: Path, topic: str) -> list[Any]:
     from mhems.bag.reader import read_messages
 
     return [m for _log, _pub, m in read_messages(bag, topic)]
+
+
+_PROBE = r"""
+import json, os, signal, sys, time
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[2])))
+    policy = "SCHED_FIFO %s" % sys.argv[2]
+except OSError as exc:
+    policy = "normal scheduling (%s)" % exc
+gaps, stop = [], []
+signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+print("ready", flush=True)
+last = time.monotonic()
+while not stop:
+    time.sleep(0.001)
+    now = time.monotonic()
+    if now - last > float(sys.argv[3]):
+        gaps.append([round(time.time() - (now - last), 3), round(1e3 * (now - last), 1)])
+    last = now
+json.dump({"policy": policy, "gaps": gaps}, open(sys.argv[1], "w"))
+"""
+
+
+def _steal_ticks() -> int:
+    with open("/proc/stat") as f:
+        fields = f.readline().split()
+    return int(fields[8]) if len(fields) > 8 else 0
+
+
+class StallProbe:
+    """A real-time witness for a test that asserts a real-time figure (a deadline miss).
+
+    A child process at SCHED_FIFO ``priority`` (below the loop processes' 10 of
+    params/nodes.yaml, so it never delays them; above every normal process) sleeps 1 ms at
+    a time and records each wake-up later than ``gap_s`` (wall time of its start, length in
+    ms), and the machine's steal time (/proc/stat) is read around it. If the loop missed a
+    deadline while the witness saw a gap at the same time, no process could run: the machine
+    (here a VM) stalled, not the loop's code. ``report()`` says so for an assertion message.
+    """
+
+    def __init__(self, directory: Path, priority: int = 5, gap_s: float = 0.02):
+        self.out = Path(directory) / "stall_probe.json"
+        self.priority, self.gap_s = priority, gap_s
+
+    def __enter__(self) -> "StallProbe":
+        self.steal0 = _steal_ticks()
+        self.proc = subprocess.Popen([sys.executable, "-c", _PROBE, str(self.out), str(self.priority),
+                                      str(self.gap_s)], stdout=subprocess.PIPE, text=True)
+        self.proc.stdout.readline()  # "ready": it watches from now on
+        self.t0 = time.time()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.steal = _steal_ticks() - self.steal0
+        try:
+            self.result = json.loads(self.out.read_text())
+        except (OSError, ValueError):
+            self.result = {"policy": "?", "gaps": []}
+
+    def report(self) -> str:
+        r = self.result
+        gaps = ", ".join(f"{ms:.0f} ms at t0+{t - self.t0:.2f} s" for t, ms in r["gaps"][:20]) or "none"
+        return (f"stall probe ({r['policy']}): wake-ups later than {1e3 * self.gap_s:.0f} ms: {gaps}; "
+                f"steal time over the run {self.steal} ticks (wall t0 {self.t0:.3f})")

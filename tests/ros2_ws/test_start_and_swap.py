@@ -7,7 +7,7 @@ import time
 import pytest
 
 from emulation_helpers import (
-    StatsWatcher, finish, solve_policy, start_emulate, write_cycle_window,
+    StallProbe, StatsWatcher, finish, solve_policy, start_emulate, write_cycle_window,
 )
 
 pytestmark = pytest.mark.ros
@@ -81,7 +81,9 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
 @pytest.mark.flaky(reruns=1)
 def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path):
     """A swap of a full-grid policy (the map is 5.6 MB: loading it in the EMS's process held the
-    GIL for 50-130 ms, more than the 50 ms period) during a real-time run at rtf 20."""
+    GIL for 50-130 ms, more than the 50 ms period) during a real-time run at rtf 20. A
+    real-time witness (``StallProbe``) runs beside it, so that a failure says whether the
+    machine itself stalled."""
     from mhems_offline import DPProblem, load_dp_grids, solve
     from mhems.cycles import load_cycle
     from mhems.params import load_plant_params
@@ -95,16 +97,24 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
                               with_theta=theta), simulate_forward=False)
         assert res.success, res.message
         paths[key] = res.policy.save(tmp_path / f"{key}.npz")
-    proc = start_emulate(["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(paths["a"]),
-                          "--clock", "realtime", "--rtf", "20", "--no-record"], ros_domain_id, run_id="rtswap")
-    try:
-        StatsWatcher(ros_node("rtswap_watch"), "rtswap").wait_for(lambda m: m.steps >= 30, 90.0, proc)
-        r = request_policy_load(paths["b"], domain_id=ros_domain_id, run_id="rtswap", timeout_s=30.0)
-        assert r.success, r.message
-    finally:
-        code, s, log = finish(proc)
+    with StallProbe(tmp_path) as probe:
+        proc = start_emulate(["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(paths["a"]),
+                              "--clock", "realtime", "--rtf", "20", "--no-record"], ros_domain_id, run_id="rtswap")
+        try:
+            StatsWatcher(ros_node("rtswap_watch"), "rtswap").wait_for(lambda m: m.steps >= 30, 90.0, proc)
+            t_swap = time.time()
+            r = request_policy_load(paths["b"], domain_id=ros_domain_id, run_id="rtswap", timeout_s=30.0)
+            t_done = time.time()
+            assert r.success, r.message
+        finally:
+            code, s, log = finish(proc)
     assert code == 0, log
     assert s["policy_swaps"] == 1 and 30 <= s["policy_events"][0]["step"] < 200
-    assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, s
+    # on a miss, the message carries what tells the loop's fault from the machine's: the
+    # witness's gaps, the swap's wall times and the nodes' lines about it
+    lines = [x for x in log.splitlines() if any(w in x.lower() for w in ("deadline", "policy", "swap", "miss"))]
+    assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, (
+        f"{s}\n{probe.report()}\nswap requested at wall {t_swap:.3f}, answered at {t_done:.3f}\n"
+        + "\n".join(lines[-40:]))
     print(f"\nswap at rtf 20: misses {s['deadline_misses']}, latency p50/p99/max {s['latency_ms_p50']:.2f}/"
           f"{s['latency_ms_p99']:.2f}/{s['latency_ms_max']:.2f} ms")

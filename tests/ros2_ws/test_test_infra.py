@@ -59,3 +59,25 @@ def test_shm_cleaner_removes_only_unlocked_old_segments(tmp_path, fastdds_shm_cl
     assert not any(p.exists() for p in stale + stale_port)
     assert all(p.exists() for p in busy + young)
     assert other.exists()
+
+
+def test_the_stall_probe_sees_a_stall_and_only_one(tmp_path):
+    """The witness of the real-time tests: a 150 ms stop of its process (SIGSTOP, as a machine
+    stall would stop it) is one gap of about 150 ms; the rest of a quiet second, none."""
+    import signal
+
+    import pytest
+
+    from emulation_helpers import StallProbe
+
+    with StallProbe(tmp_path, gap_s=0.05) as probe:
+        time.sleep(0.3)
+        probe.proc.send_signal(signal.SIGSTOP)
+        time.sleep(0.15)
+        probe.proc.send_signal(signal.SIGCONT)
+        time.sleep(0.5)
+    gaps = probe.result["gaps"]
+    assert probe.result["policy"] == "SCHED_FIFO 5", probe.result
+    assert len(gaps) == 1 and 140.0 <= gaps[0][1] < 400.0, gaps
+    assert gaps[0][0] == pytest.approx(probe.t0 + 0.3, abs=0.5)
+    assert f"{gaps[0][1]:.0f} ms at t0+" in probe.report() and probe.steal >= 0
