@@ -14,6 +14,10 @@ from typing import Any, Sequence
 
 from mhems_offline.cli import Progress, _guard, _parse
 
+#: Default cycles of ``mhems causal --unseen``: two EPA cycles that share nothing with the
+#: paper's five (cycles/SOURCES.md): aggressive (US06) and highway (HWFET) driving.
+UNSEEN_CYCLES = ("us06", "hwfet")
+
 
 def _options(items: Sequence[str] | None) -> dict[str, Any]:
     """``--set KEY=VALUE`` pairs; VALUE is read as JSON when it parses, else as a string."""
@@ -222,6 +226,9 @@ def causal_parser() -> argparse.ArgumentParser:
     ap.add_argument("--params", metavar="FILE", action="append", help="plant parameter YAML (overlays: repeat)")
     ap.add_argument("--set-sdp", metavar="KEY=VALUE", action="append", help="an SDP training option")
     ap.add_argument("--set-ecms", metavar="KEY=VALUE", action="append", help="an ECMS training option")
+    ap.add_argument("--unseen", default=",".join(UNSEEN_CYCLES), metavar="A,B,...|none",
+                    help="cycles outside every training set, evaluated with the strategies trained on all of "
+                         f"--cycles (default {','.join(UNSEEN_CYCLES)}; none: skip)")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     return ap
@@ -238,8 +245,9 @@ def causal_main(argv: Sequence[str] | None = None) -> int:
         from mhems_offline.causal_report import run_causal
 
         cycles = _names(args.cycles) if args.cycles else list(PAPER_CYCLES)
+        unseen = [] if args.unseen.strip().lower() == "none" else _names(args.unseen)
         res = run_causal(args.out, cycles, _names(args.settings), args.params, sdp_options=_options(args.set_sdp),
-                         ecms_options=_options(args.set_ecms), plots=not args.no_plots,
+                         ecms_options=_options(args.set_ecms), unseen=unseen, plots=not args.no_plots,
                          progress=Progress("causal runs"))
         if args.json:
             print(json.dumps(res, indent=2))

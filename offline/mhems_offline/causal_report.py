@@ -5,6 +5,10 @@ ECMS, with and without theta, beside the DP optimum of that cycle (deterministic
 theta, the policy cache) and the rule-based baseline. Trainings are cached by content
 (``causal.get_or_train``), the DP optima by the policy cache, so a rerun only simulates.
 
+With ``unseen`` cycles, the strategies trained on ALL the cycles of the list are also
+evaluated on each of them (cycles outside every training set: the test of a causal EMS on
+a drive it has never seen), in a table of their own.
+
 The SDP policy is stationary and does not depend on the setting (the initial state enters
 only at run time): one SDP training per fold serves both settings (trained with the
 setting ``hybrid-cold``, whose initial state is on its grid). The ECMS factor is read from
@@ -36,25 +40,32 @@ def _f(x, n=2):
 
 def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], params_path=None, *,
                sdp_options: dict[str, Any] | None = None, ecms_options: dict[str, Any] | None = None,
-               plots: bool = True, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Run the table; write ``causal.md``, ``causal.csv``, ``causal.json`` and the PNGs in ``out_dir``."""
+               unseen: Sequence[str] = (), plots: bool = True,
+               progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run the table; write ``causal.md``, ``causal.csv``, ``causal.json`` and the PNGs in ``out_dir``.
+
+    Rows of the leave-one-out folds have ``group`` "loo", those of the ``unseen`` cycles
+    (strategies trained on all of ``cycles``) "unseen".
+    """
     from mhems.cycles import load_cycle
     from mhems.errors import ParameterError
 
     t_wall = time.perf_counter()
     if len(cycles) < 2:
         raise ParameterError("--cycles: leave-one-out needs at least two cycles")
-    for c in cycles:
-        load_cycle(c)
+    names = {c: load_cycle(c).name for c in (*cycles, *unseen)}
+    both = sorted({names[u] for u in unseen} & {names[c] for c in cycles})
+    if both:
+        raise ParameterError(f"--unseen: {', '.join(both)} is also a training cycle (--cycles)")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     trainings: list[dict[str, Any]] = []
     traces: dict[str, Any] = {}
-    total = len(cycles) * len(settings) * (len(VARIANTS) + 1)
+    total = (len(cycles) + len(unseen)) * len(settings) * (len(VARIANTS) + 1)
     done = 0
-    for test in cycles:
-        train = [c for c in cycles if c != test]
+
+    def trained(train: Sequence[str], held: str) -> dict[tuple[str, str], str]:
         files: dict[tuple[str, str], str] = {}
         for label, kind, theta in VARIANTS:
             for st in settings:
@@ -65,21 +76,25 @@ def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], par
                 path, summ = get_or_train(kind, train, tr_setting, params_path, with_theta=theta,
                                           options=sdp_options if kind == "sdp" else ecms_options)
                 files[key] = str(path)
-                trainings.append({"held_out": test, "strategy": label, "setting": tr_setting,
+                trainings.append({"held_out": held, "strategy": label, "setting": tr_setting,
                                   **{k: summ.get(k) for k in ("bins", "states", "iterations", "converged", "solve_s",
                                                               "train_s", "kp", "band_lambda_g_per_j", "cached")}})
+        return files
+
+    def evaluated(test: str, files: dict[tuple[str, str], str], group: str) -> None:
+        nonlocal done
         for st in settings:
-            keep = test == TRACE_CYCLE and st == "hybrid-cold"
+            keep = group == "loo" and names[test] == TRACE_CYCLE and st == "hybrid-cold"
             base = evaluate("rule-based", test, st, params_path, keep_trajectory=keep)
             dp = {"fuel_g": base["dp_fuel_g"], "warmup_s": base["dp_warmup_s"], "engine_starts": base["dp_engine_starts"]}
-            rows.append({"cycle": test, "setting": st, "strategy": "dp", "fuel_g": dp["fuel_g"], "gap_pct": 0.0,
+            rows.append({"cycle": names[test], "setting": st, "strategy": "dp", "fuel_g": dp["fuel_g"], "gap_pct": 0.0,
                          "warmup_s": dp["warmup_s"], "engine_starts": dp["engine_starts"], "infeasible_steps": 0,
                          "decision_us_median": None, "decision_us_p99": None, "final_rotor_energy_j": None,
-                         "training_cycles": None})
+                         "training_cycles": None, "group": group})
             if keep:
                 traces["dp"] = _dp_trajectory(base["dp_policy_file"], test, st, params_path)
                 traces["rule-based"] = base["trajectory"]
-            rows.append(_row(base, "rule-based"))
+            rows.append(_row(base, "rule-based", group))
             done += 1
             if progress:
                 progress(done, total)
@@ -88,26 +103,35 @@ def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], par
                 r = evaluate(kind, test, st, params_path, strategy_file=files[(label, tr_setting)], keep_trajectory=keep)
                 if keep:
                     traces[label] = r["trajectory"]
-                rows.append(_row(r, label))
+                rows.append(_row(r, label, group))
                 done += 1
                 if progress:
                     progress(done, total)
-    md = markdown(rows, cycles, settings, trainings)
+
+    for test in cycles:
+        evaluated(test, trained([c for c in cycles if c != test], test), "loo")
+    if unseen:
+        files = trained(list(cycles), "none (all)")
+        for test in unseen:
+            evaluated(test, files, "unseen")
+    # the table's keys are the cycles' names, as evaluate() reports them (a CSV path's is its stem)
+    cycles, unseen = [names[c] for c in cycles], [names[u] for u in unseen]
+    md = markdown(rows, cycles, settings, trainings, unseen)
     files_out = [str(out / "causal.md"), str(out / "causal.csv"), str(out / "causal.json")]
     (out / "causal.md").write_text(md)
-    cols = ["cycle", "setting", "strategy", "fuel_g", "gap_pct", "warmup_s", "engine_starts", "infeasible_steps",
-            "decision_us_median", "decision_us_p99", "final_rotor_energy_j", "training_cycles"]
+    cols = ["group", "cycle", "setting", "strategy", "fuel_g", "gap_pct", "warmup_s", "engine_starts",
+            "infeasible_steps", "decision_us_median", "decision_us_p99", "final_rotor_energy_j", "training_cycles"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
     w.writeheader()
     for r in rows:
         w.writerow({k: (";".join(r[k]) if isinstance(r.get(k), list) else r.get(k)) for k in cols})
     (out / "causal.csv").write_text(buf.getvalue())
-    result = {"cycles": list(cycles), "settings": list(settings), "rows": rows, "trainings": trainings,
-              "infeasible_runs": sum(1 for r in rows if r["infeasible_steps"]),
+    result = {"cycles": list(cycles), "unseen": list(unseen), "settings": list(settings), "rows": rows,
+              "trainings": trainings, "infeasible_runs": sum(1 for r in rows if r["infeasible_steps"]),
               "wall_s": round(time.perf_counter() - t_wall, 1)}
     if plots:
-        files_out.append(str(plot_gaps(out / "causal_gaps.png", rows, cycles, settings)))
+        files_out.append(str(plot_gaps(out / "causal_gaps.png", rows, cycles, settings, unseen)))
         if traces:
             files_out.append(str(plot_traces(out / "causal_nedc_traces.png", traces)))
     result["files"] = files_out
@@ -116,8 +140,8 @@ def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], par
     return result
 
 
-def _row(r: dict[str, Any], label: str) -> dict[str, Any]:
-    return {"cycle": r["cycle"], "setting": r["setting"], "strategy": label, "fuel_g": r["fuel_g"],
+def _row(r: dict[str, Any], label: str, group: str) -> dict[str, Any]:
+    return {"group": group, "cycle": r["cycle"], "setting": r["setting"], "strategy": label, "fuel_g": r["fuel_g"],
             "gap_pct": r.get("gap_pct"), "warmup_s": r["warmup_s"], "engine_starts": r["engine_starts"],
             "infeasible_steps": r["infeasible_steps"], "decision_us_median": r["decision_us_median"],
             "decision_us_p99": r["decision_us_p99"], "final_rotor_energy_j": r["final_rotor_energy_j"],
@@ -138,9 +162,10 @@ def _dp_trajectory(policy_file: str, cycle: str, setting_name: str, params_path)
 
 
 def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequence[str],
-             trainings: list[dict[str, Any]]) -> str:
+             trainings: list[dict[str, Any]], unseen: Sequence[str] = ()) -> str:
     """The tables of ``causal.md``."""
-    by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows}
+    by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r.get("group", "loo") == "loo"}
+    by_unseen = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r.get("group") == "unseen"}
     labels = ["dp", "rule-based"] + [v[0] for v in VARIANTS]
     lines = ["# Causal EMS: leave-one-cycle-out", "",
              "Each cycle is evaluated with strategies trained on the OTHER cycles of the list. Fuel [g], in "
@@ -149,18 +174,7 @@ def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequen
     for st in settings:
         lines += [f"## {st}", "", "| cycle | " + " | ".join(labels) + " | warm-up DP / sdp / ecms [s] |",
                   "|---" * (len(labels) + 2) + "|"]
-        for c in cycles:
-            cells = []
-            for lb in labels:
-                r = by.get((c, st, lb))
-                if r is None:
-                    cells.append("-")
-                    continue
-                bad = f" !{r['infeasible_steps']}" if r["infeasible_steps"] else ""
-                cells.append(f"{_f(r['fuel_g'], 1)}" + ("" if lb == "dp" else f" ({_f(r['gap_pct'], 1)} %)") + bad)
-            wu = " / ".join(_f((by.get((c, st, lb)) or {}).get("warmup_s"), 0) for lb in ("dp", "sdp", "ecms"))
-            lines.append(f"| {c} | " + " | ".join(cells) + f" | {wu} |")
-        lines.append("")
+        lines += _fuel_rows(by, cycles, st, labels) + [""]
         lines += ["Without theta, extra fuel on this plant [% of the with-theta strategy's fuel]:", "",
                   "| cycle | sdp | ecms |", "|---|---|---|"]
         for c in cycles:
@@ -170,6 +184,13 @@ def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequen
                 ex.append(_f(100.0 * (b["fuel_g"] / a["fuel_g"] - 1.0), 2) if a and b else "-")
             lines.append(f"| {c} | {ex[0]} | {ex[1]} |")
         lines.append("")
+    if unseen:
+        lines += ["# Cycles outside every training set", "",
+                  f"Strategies trained on all of: {', '.join(cycles)}; each cycle below is in none of their training "
+                  "sets.", ""]
+        for st in settings:
+            lines += [f"## {st} (unseen cycles)", "", "| cycle | " + " | ".join(labels) + " | warm-up DP / sdp / ecms [s] |",
+                      "|---" * (len(labels) + 2) + "|"] + _fuel_rows(by_unseen, unseen, st, labels) + [""]
     dec = {}
     for r in rows:
         if r["decision_us_p99"] is not None:
@@ -187,8 +208,26 @@ def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequen
     return "\n".join(lines) + "\n"
 
 
-def plot_gaps(path: Path, rows, cycles, settings) -> Path:
-    """Bars of the % above DP per cycle and strategy, one panel per setting."""
+def _fuel_rows(by: dict, cycles: Sequence[str], st: str, labels: Sequence[str]) -> list[str]:
+    """One table row per cycle: fuel (% above the DP) !infeasible steps per strategy, warm-ups."""
+    lines = []
+    for c in cycles:
+        cells = []
+        for lb in labels:
+            r = by.get((c, st, lb))
+            if r is None:
+                cells.append("-")
+                continue
+            bad = f" !{r['infeasible_steps']}" if r["infeasible_steps"] else ""
+            cells.append(f"{_f(r['fuel_g'], 1)}" + ("" if lb == "dp" else f" ({_f(r['gap_pct'], 1)} %)") + bad)
+        wu = " / ".join(_f((by.get((c, st, lb)) or {}).get("warmup_s"), 0) for lb in ("dp", "sdp", "ecms"))
+        lines.append(f"| {c} | " + " | ".join(cells) + f" | {wu} |")
+    return lines
+
+
+def plot_gaps(path: Path, rows, cycles, settings, unseen=()) -> Path:
+    """Bars of the % above DP per cycle and strategy, one panel per setting; the unseen cycles
+    (trained on all the others) right of a dashed line."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -196,17 +235,21 @@ def plot_gaps(path: Path, rows, cycles, settings) -> Path:
 
     labels = ["rule-based"] + [v[0] for v in VARIANTS]
     by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows}
-    fig, axes = plt.subplots(len(settings), 1, figsize=(9, 3.6 * len(settings)), squeeze=False)
+    xs = [*cycles, *unseen]
+    fig, axes = plt.subplots(len(settings), 1, figsize=(9 + 1.2 * len(unseen), 3.6 * len(settings)), squeeze=False)
     w = 0.8 / len(labels)
     for ax, st in zip(axes[:, 0], settings):
         for j, lb in enumerate(labels):
-            ys = [(by.get((c, st, lb)) or {}).get("gap_pct") for c in cycles]
-            ax.bar(np.arange(len(cycles)) + (j - (len(labels) - 1) / 2) * w,
+            ys = [(by.get((c, st, lb)) or {}).get("gap_pct") for c in xs]
+            ax.bar(np.arange(len(xs)) + (j - (len(labels) - 1) / 2) * w,
                    [np.nan if y is None else y for y in ys], w, label=lb)
         ax.axhline(3.0, color="k", lw=0.8, ls="--")
-        ax.set_xticks(np.arange(len(cycles)), cycles)
+        if unseen:
+            ax.axvline(len(cycles) - 0.5, color="k", lw=0.8, ls=":")
+        ax.set_xticks(np.arange(len(xs)), xs)
         ax.set_ylabel("fuel above DP [%]")
-        ax.set_title(f"{st}: leave-one-cycle-out (trained on the other cycles)")
+        ax.set_title(f"{st}: leave-one-cycle-out (trained on the other cycles)"
+                     + ("; right of the dotted line: unseen cycles, trained on all" if unseen else ""))
         ax.grid(axis="y", alpha=0.3)
     axes[0, 0].legend(ncol=3, fontsize=8)
     fig.tight_layout()

@@ -107,29 +107,43 @@ def test_evaluate_refuses_a_damaged_or_other_file(sdp_file, tmp_path, capsys):
     assert "of kind 'sdp', expected 'ecms'" in capsys.readouterr().err
 
 
+_SMALL = ["--settings", "hybrid-cold", "--set-sdp", "energy_step_j=10000", "--set-sdp", "temp_step_k=20",
+          "--set-sdp", "sigma_step=0.5", "--set-sdp", "max_iter=20", "--set-ecms", "kp_grid=[1.0]",
+          "--set-ecms", "scale_grid=[1.0]", "--set-ecms", "reserve_quantile_grid=[1.0]", "--json"]
+
+
 def test_causal_table(short, tmp_path, capsys):
+    """The leave-one-out folds of two cycles, then the third cycle unseen (trained on both)."""
     out = tmp_path / "causal"
-    rc = main(["causal", "--out", str(out), "--cycles", f"{short[0]},{short[1]}", "--settings", "hybrid-cold",
-               "--set-sdp", "energy_step_j=10000", "--set-sdp", "temp_step_k=20", "--set-sdp", "sigma_step=0.5",
-               "--set-sdp", "max_iter=20", "--set-ecms", "kp_grid=[1.0]", "--set-ecms", "scale_grid=[1.0]",
-               "--set-ecms", "reserve_quantile_grid=[1.0]", "--json"])
+    rc = main(["causal", "--out", str(out), "--cycles", f"{short[0]},{short[1]}", "--unseen", short[2], *_SMALL])
     d = json.loads(capsys.readouterr().out)
     assert rc == (1 if d["infeasible_runs"] else 0)
     for f in ("causal.md", "causal.csv", "causal.json", "causal_gaps.png"):
         assert (out / f).stat().st_size > 0, f
     strategies = {r["strategy"] for r in d["rows"]}
     assert strategies == {"dp", "rule-based", "sdp", "sdp-notheta", "ecms", "ecms-notheta"}
-    assert len(d["rows"]) == 2 * 6
+    assert len(d["rows"]) == 3 * 6 and d["cycles"] == ["c0", "c1"] and d["unseen"] == ["c2"]
     for r in d["rows"]:
         if r["strategy"] not in ("dp", "rule-based"):
-            assert r["training_cycles"] == [c for c in ("c0", "c1") if c != r["cycle"]]
-    assert "## hybrid-cold" in (out / "causal.md").read_text()
+            want = ["c0", "c1"] if r["group"] == "unseen" else [c for c in ("c0", "c1") if c != r["cycle"]]
+            assert r["training_cycles"] == want, r
+    assert {r["cycle"] for r in d["rows"] if r["group"] == "unseen"} == {"c2"}
+    md = (out / "causal.md").read_text()
+    assert "## hybrid-cold\n" in md and "# Cycles outside every training set" in md
+    loo, unseen = md.split("# Cycles outside every training set")
+    assert "| c0 | " in loo and "| c2 | " in unseen and "| - |" not in md.split("## Decision time")[0]
+    assert "group,cycle,setting" in (out / "causal.csv").read_text()
     # a rerun takes every training from the cache
-    main(["causal", "--out", str(out), "--cycles", f"{short[0]},{short[1]}", "--settings", "hybrid-cold",
-          "--set-sdp", "energy_step_j=10000", "--set-sdp", "temp_step_k=20", "--set-sdp", "sigma_step=0.5",
-          "--set-sdp", "max_iter=20", "--set-ecms", "kp_grid=[1.0]", "--set-ecms", "scale_grid=[1.0]",
-          "--set-ecms", "reserve_quantile_grid=[1.0]", "--json", "--no-plots"])
-    assert all(t["cached"] for t in json.loads(capsys.readouterr().out)["trainings"])
+    main(["causal", "--out", str(out), "--cycles", f"{short[0]},{short[1]}", "--unseen", "none", *_SMALL, "--no-plots"])
+    d = json.loads(capsys.readouterr().out)
+    assert all(t["cached"] for t in d["trainings"]) and d["unseen"] == [] and len(d["rows"]) == 2 * 6
+    assert "# Cycles outside every training set" not in (out / "causal.md").read_text()
+
+
+def test_causal_refuses_an_unseen_cycle_that_is_trained_on(short, tmp_path, capsys):
+    assert main(["causal", "--out", str(tmp_path / "c"), "--cycles", f"{short[0]},{short[1]}",
+                 "--unseen", short[1], *_SMALL]) == 2
+    assert "--unseen: c1 is also a training cycle" in capsys.readouterr().err
 
 
 def test_preview(sdp_file, short, capsys):
