@@ -2,6 +2,7 @@
 loop nothing (mhems_ros.policy_prep)."""
 from __future__ import annotations
 
+import sys
 import time
 
 import pytest
@@ -113,8 +114,11 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
     # on a miss, the message carries what tells the loop's fault from the machine's: the
     # witness's gaps, the swap's wall times and the nodes' lines about it
     lines = [x for x in log.splitlines() if any(w in x.lower() for w in ("deadline", "policy", "swap", "miss"))]
-    assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, (
-        f"{s}\n{probe.report()}\nswap requested at wall {t_swap:.3f}, answered at {t_done:.3f}\n"
-        + "\n".join(lines[-40:]))
+    diagnosis = (f"{probe.report()}\nswap requested at wall {t_swap:.3f}, answered at {t_done:.3f}\n"
+                 + "\n".join(lines[-40:]))
+    if s["deadline_misses"] or s["fallback_steps"]:
+        # past pytest's capture: a failure that passes on its rerun shows no message otherwise
+        print(f"\n--- rtf-20 swap: {s['deadline_misses']} deadline misses ---\n{diagnosis}", file=sys.__stderr__)
+    assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, f"{s}\n{diagnosis}"
     print(f"\nswap at rtf 20: misses {s['deadline_misses']}, latency p50/p99/max {s['latency_ms_p50']:.2f}/"
           f"{s['latency_ms_p99']:.2f}/{s['latency_ms_max']:.2f} ms")
