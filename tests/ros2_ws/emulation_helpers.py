@@ -2,6 +2,7 @@
 running ``mhems emulate`` as a subprocess, watching a run from the test's own node."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -74,8 +75,56 @@ def start_emulate(args: list[str], domain_id: int, run_id: str | None = None) ->
                             start_new_session=True)
 
 
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(x) for x in f.read().split()]
+    except OSError:
+        return []
+
+
+def hung_diagnosis(proc: subprocess.Popen, timeout_s: float) -> str:
+    """For a run that did not end: every Python stack of the launcher and of its node
+    processes (``kill -USR1``, ``mhems_ros.process.dump_stacks_on_sigusr1``), the tails of the
+    nodes' logs, then everything killed, so that a hang neither leaks processes into the
+    next test nor fails without saying where it hung."""
+    import signal
+
+    kids = _children(proc.pid)
+    logs = {}
+    for c in kids:
+        with contextlib.suppress(OSError):
+            logs[c] = os.readlink(f"/proc/{c}/fd/1")
+    for pid in (proc.pid, *kids):
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGUSR1)
+    time.sleep(2.0)
+    for pid in (proc.pid, *kids):
+        with contextlib.suppress(OSError):
+            os.killpg(pid, signal.SIGKILL)
+    try:
+        out, err = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        out, err = "", "(no output)"
+    parts = [f"mhems emulate did not end within {timeout_s:.0f} s; its stderr (stacks on SIGUSR1):", err[-20000:],
+             out[-2000:]]
+    for c, path in logs.items():
+        try:
+            text = Path(path).read_text(errors="replace")
+        except OSError as exc:
+            text = f"({exc})"
+        parts += [f"--- node process {c}, {path} (tail):", text[-8000:]]
+    return "\n".join(parts)
+
+
 def finish(proc: subprocess.Popen, timeout_s: float = 120.0) -> tuple[int, dict | None, str]:
-    out, err = proc.communicate(timeout=timeout_s)
+    """Wait for a run of :func:`start_emulate`; (exit code, summary or None, stderr + stdout).
+    A run that does not end within ``timeout_s`` fails the test with its stacks
+    (:func:`hung_diagnosis`)."""
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise AssertionError(hung_diagnosis(proc, timeout_s)) from None
     try:
         summary = json.loads(out) if out.strip() else None
     except json.JSONDecodeError:

@@ -2,7 +2,6 @@
 loop nothing (mhems_ros.policy_prep)."""
 from __future__ import annotations
 
-import sys
 import time
 
 import pytest
@@ -80,7 +79,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
 # A spawn under load measured 1-5 ms of GIL gap, so os.posix_spawn is not the cause. Open: docs/EMULATION.md,
 # "Runtime policy and strategy swap".
 @pytest.mark.flaky(reruns=1)
-def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path):
+def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path, capsys):
     """A swap of a full-grid policy (the map is 5.6 MB: loading it in the EMS's process held the
     GIL for 50-130 ms, more than the 50 ms period) during a real-time run at rtf 20. A
     real-time witness (``StallProbe``) runs beside it, so that a failure says whether the
@@ -118,7 +117,8 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
                  + "\n".join(lines[-40:]))
     if s["deadline_misses"] or s["fallback_steps"]:
         # past pytest's capture: a failure that passes on its rerun shows no message otherwise
-        print(f"\n--- rtf-20 swap: {s['deadline_misses']} deadline misses ---\n{diagnosis}", file=sys.__stderr__)
+        with capsys.disabled():
+            print(f"\n--- rtf-20 swap: {s['deadline_misses']} deadline misses ---\n{diagnosis}")
     assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, f"{s}\n{diagnosis}"
     print(f"\nswap at rtf 20: misses {s['deadline_misses']}, latency p50/p99/max {s['latency_ms_p50']:.2f}/"
           f"{s['latency_ms_p99']:.2f}/{s['latency_ms_max']:.2f} ms")

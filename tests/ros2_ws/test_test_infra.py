@@ -81,3 +81,45 @@ def test_the_stall_probe_sees_a_stall_and_only_one(tmp_path):
     assert len(gaps) == 1 and 140.0 <= gaps[0][1] < 400.0, gaps
     assert gaps[0][0] == pytest.approx(probe.t0 + 0.3, abs=0.5)
     assert f"{gaps[0][1]:.0f} ms at t0+" in probe.report() and probe.steal >= 0
+
+
+_HANGS = r"""
+import subprocess, sys, time
+from mhems_ros.process import dump_stacks_on_sigusr1
+dump_stacks_on_sigusr1()
+log = open(sys.argv[1], "wb")
+child = "from mhems_ros.process import dump_stacks_on_sigusr1 as d; d(); print('node up', flush=True)\n" \
+        "import time\ndef stuck_in_the_node():\n    time.sleep(600)\nstuck_in_the_node()"
+subprocess.Popen([sys.executable, "-c", child], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+def stuck_in_the_launcher():
+    time.sleep(600)
+print("launcher up", file=sys.stderr, flush=True)
+stuck_in_the_launcher()
+"""
+
+
+def test_a_hung_run_fails_with_the_stacks_of_the_launcher_and_its_nodes(tmp_path):
+    """``finish`` on a run that does not end: the test fails (it used to raise TimeoutExpired with no
+    output and leave the processes running) with where each process was stuck, and nothing is left."""
+    import subprocess
+    import sys
+
+    import pytest
+
+    from emulation_helpers import _children, finish
+
+    proc = subprocess.Popen([sys.executable, "-c", _HANGS, str(tmp_path / "node.log")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not (tmp_path / "node.log").exists():
+        time.sleep(0.1)
+    time.sleep(1.5)  # both have armed the handler
+    kids = _children(proc.pid)
+    with pytest.raises(AssertionError) as exc:
+        finish(proc, timeout_s=1.0)
+    text = str(exc.value)
+    assert "did not end within 1 s" in text and "stuck_in_the_launcher" in text, text
+    assert "node up" in text and "stuck_in_the_node" in text, text
+    assert proc.poll() is not None
+    for k in kids:
+        assert not Path(f"/proc/{k}").exists() or "Z" in Path(f"/proc/{k}/stat").read_text().split()[2]

@@ -167,6 +167,9 @@ def _cmd_bag_set_paused(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from mhems_ros.process import dump_stacks_on_sigusr1
+
+    dump_stacks_on_sigusr1()  # a hung run: ``kill -USR1`` it for its stacks
     argv = list(sys.argv[1:] if argv is None else argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     parser = build_parser()

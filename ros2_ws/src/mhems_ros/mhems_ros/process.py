@@ -50,12 +50,26 @@ def ros_init(args: list[str] | None = None):
 PR_SET_PDEATHSIG = 1
 
 
+def dump_stacks_on_sigusr1() -> None:
+    """``kill -USR1 PID`` prints every thread's Python stack on this process's stderr (for a
+    node, its log file): what a hung run was doing, without stopping it (``faulthandler``).
+    A no-op where stderr has no file descriptor."""
+    import faulthandler
+    import sys
+
+    try:
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+    except (AttributeError, ValueError, OSError, RuntimeError):
+        pass
+
+
 def die_with_parent() -> None:
     """If started by the launcher (``MHEMS_PARENT_PID`` set), get SIGINT when it dies.
 
     The launcher stops its children itself; this covers a launcher killed with SIGKILL.
-    Linux only; a no-op elsewhere.
+    Linux only; a no-op elsewhere. Also arms :func:`dump_stacks_on_sigusr1`.
     """
+    dump_stacks_on_sigusr1()
     parent = os.environ.get("MHEMS_PARENT_PID")
     if not parent:
         return
@@ -113,4 +127,4 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
     return code
 
 
-__all__ = ["EXIT_CONFIG", "EXIT_PEERS", "die_with_parent", "freeze_gc", "ros_init", "run_node"]
+__all__ = ["EXIT_CONFIG", "EXIT_PEERS", "die_with_parent", "dump_stacks_on_sigusr1", "freeze_gc", "ros_init", "run_node"]
