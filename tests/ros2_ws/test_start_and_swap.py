@@ -15,8 +15,8 @@ pytestmark = pytest.mark.ros
 QUICK_RUNS = 16
 
 
-# One rerun: about one clean-clone CI run in six (the last on 2026-12-18) has one of these 16
-# runs hang (no output in 120 s; unexplained). A hang now fails with the stacks of the
+# One rerun: in one of the three clean-clone CI runs of 2026-12-18 one of these 16 runs hung
+# (no output in 120 s; seen before, rarely; unexplained). A hang now fails with the stacks of the
 # launcher and its nodes (emulation_helpers.hung_diagnosis), which -rR prints even when the
 # rerun passes: the next one says where it hung.
 @pytest.mark.flaky(reruns=1)
