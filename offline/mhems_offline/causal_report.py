@@ -164,8 +164,8 @@ def _dp_trajectory(policy_file: str, cycle: str, setting_name: str, params_path)
 def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequence[str],
              trainings: list[dict[str, Any]], unseen: Sequence[str] = ()) -> str:
     """The tables of ``causal.md``."""
-    by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r.get("group", "loo") == "loo"}
-    by_unseen = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r.get("group") == "unseen"}
+    by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r["group"] == "loo"}
+    by_unseen = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r["group"] == "unseen"}
     labels = ["dp", "rule-based"] + [v[0] for v in VARIANTS]
     lines = ["# Causal EMS: leave-one-cycle-out", "",
              "Each cycle is evaluated with strategies trained on the OTHER cycles of the list. Fuel [g], in "

@@ -84,7 +84,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
 # A spawn under load measured 1-5 ms of GIL gap, so os.posix_spawn is not the cause. Open: docs/EMULATION.md,
 # "Runtime policy and strategy swap".
 @pytest.mark.flaky(reruns=1)
-def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path, capsys):
+def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path):
     """A swap of a full-grid policy (the map is 5.6 MB: loading it in the EMS's process held the
     GIL for 50-130 ms, more than the 50 ms period) during a real-time run at rtf 20. A
     real-time witness (``StallProbe``) runs beside it, so that a failure says whether the
@@ -116,14 +116,11 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
     assert code == 0, log
     assert s["policy_swaps"] == 1 and 30 <= s["policy_events"][0]["step"] < 200
     # on a miss, the message carries what tells the loop's fault from the machine's: the
-    # witness's gaps, the swap's wall times and the nodes' lines about it
+    # witness's gaps, the swap's wall times and the nodes' lines about it (-rR, pyproject,
+    # prints it even when the rerun passes)
     lines = [x for x in log.splitlines() if any(w in x.lower() for w in ("deadline", "policy", "swap", "miss"))]
     diagnosis = (f"{probe.report()}\nswap requested at wall {t_swap:.3f}, answered at {t_done:.3f}\n"
                  + "\n".join(lines[-40:]))
-    if s["deadline_misses"] or s["fallback_steps"]:
-        # past pytest's capture: a failure that passes on its rerun shows no message otherwise
-        with capsys.disabled():
-            print(f"\n--- rtf-20 swap: {s['deadline_misses']} deadline misses ---\n{diagnosis}")
     assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, f"{s}\n{diagnosis}"
     print(f"\nswap at rtf 20: misses {s['deadline_misses']}, latency p50/p99/max {s['latency_ms_p50']:.2f}/"
           f"{s['latency_ms_p99']:.2f}/{s['latency_ms_max']:.2f} ms")
