@@ -55,9 +55,13 @@ def _options(kind: str, options: dict[str, Any] | None) -> dict[str, Any]:
         if k not in base:
             raise ParameterError(f"{kind} training: unknown option {k!r} (known: {', '.join(sorted(base))})")
         base[k] = v
-    m = base.get("accel_margin_m_s2")
-    if m is not None and not (isinstance(m, (int, float)) and not isinstance(m, bool) and 0.0 <= m < 10.0):
-        raise ParameterError(f"{kind} training: accel_margin_m_s2 must be a number in [0, 10) m/s2, got {m!r}")
+    from mhems.errors import StrategyError
+    from mhems.strategies.causal import check_accel_margin
+
+    try:  # checked now: a file with a margin the runtime refuses must not be trained
+        check_accel_margin(base["accel_margin_m_s2"])
+    except StrategyError as exc:
+        raise ParameterError(f"{kind} training: {exc}") from None
     return base
 
 

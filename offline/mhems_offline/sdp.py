@@ -48,13 +48,15 @@ from mhems.cycles import Cycle
 from mhems.params import PlantParams
 from mhems.settings import Setting
 from mhems.model.interp import Q_INF
+from mhems.strategies.causal import CRUISE_ACCEL_M_S2
 from mhems_offline.errors import ProblemError
 from mhems_offline.problem import NO_CONTROL, DPGrids, DPProblem
 
 #: Default cell edges of the step-mean speed [m/s] (the first cell is standstill).
 SPEED_EDGES_M_S = (0.05, 1.5, 3.5, 6.0, 8.5, 11.0, 13.5, 16.0, 19.0, 22.0, 25.0, 28.0, 32.0)
-#: Default cell edges of the step acceleration [m/s2].
-ACCEL_EDGES_M_S2 = (-1.2, -0.8, -0.5, -0.25, -0.08, 0.08, 0.25, 0.5, 0.8, 1.2)
+#: Default cell edges of the step acceleration [m/s2]; the cruise cell is the stop guard's
+#: cruise band (``mhems.strategies.causal.CRUISE_ACCEL_M_S2``).
+ACCEL_EDGES_M_S2 = (-1.2, -0.8, -0.5, -0.25, -CRUISE_ACCEL_M_S2, CRUISE_ACCEL_M_S2, 0.25, 0.5, 0.8, 1.2)
 #: Scales that make speed and acceleration comparable when an unseen cell borrows the nearest
 #: occupied bin [m/s, m/s2].
 _NEAR_SCALE = (5.0, 0.5)

@@ -48,6 +48,25 @@ register_dependent(__file__)  # the kernel inlines the model: recompile it when 
 #: Half-width of the cruise band of the step acceleration [m/s2] (the cruise cell of the SDP's
 #: chain, ``mhems_offline.sdp.ACCEL_EDGES_M_S2``): below -CRUISE_ACCEL_M_S2 the car is braking.
 CRUISE_ACCEL_M_S2 = 0.08
+#: Largest acceleration margin of the stop guard [m/s2] (exclusive): far above any driver's.
+ACCEL_MARGIN_MAX_M_S2 = 10.0
+
+
+def check_accel_margin(value) -> float:
+    """The stop guard's acceleration margin as a float in [0, ACCEL_MARGIN_MAX_M_S2).
+
+    Raises
+    ------
+    StrategyError
+        For anything else (a bool, a string, NaN, a negative or too large value).
+    """
+    from mhems.errors import StrategyError
+
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value < ACCEL_MARGIN_MAX_M_S2
+    if not ok:
+        raise StrategyError(f"accel_margin_m_s2 must be a number in [0, {ACCEL_MARGIN_MAX_M_S2:g}) m/s2, "
+                            f"got {value!r}")
+    return float(value)
 
 
 @model_kernel
@@ -93,11 +112,7 @@ class StopReserve:
         self.n_rest = dwell_steps(md.engine_off_min_s, dt) - 1
         self.p_floor = float(reserve_power_w)
         self.eta = float(drive_efficiency)
-        self.margin = float(accel_margin_m_s2)
-        if not (self.margin >= 0.0 and self.margin < 10.0):
-            from mhems.errors import StrategyError
-
-            raise StrategyError(f"accel_margin_m_s2 must be in [0, 10) m/s2, got {accel_margin_m_s2!r}")
+        self.margin = check_accel_margin(float(accel_margin_m_s2))
         self.P = packed(params).scalars
         self.e_min = float(self.P[RESTART_MIN])
         self.dt = float(self.P[DT])
@@ -272,5 +287,5 @@ def warm_up(command, params) -> None:
                 command(0, (e, code, params.thermal.temp_ambient_c), v, a)
 
 
-__all__ = ["CRUISE_ACCEL_M_S2", "FileStrategy", "StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds",
+__all__ = ["ACCEL_MARGIN_MAX_M_S2", "CRUISE_ACCEL_M_S2", "FileStrategy", "check_accel_margin", "StopReserve", "fallback", "make_causal", "reserve_table", "stop_holds",
            "warm_up"]
