@@ -127,4 +127,5 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
     return code
 
 
-__all__ = ["EXIT_CONFIG", "EXIT_PEERS", "die_with_parent", "dump_stacks_on_sigusr1", "freeze_gc", "ros_init", "run_node"]
+__all__ = ["EXIT_CONFIG", "EXIT_PEERS", "die_with_parent", "dump_stacks_on_sigusr1", "freeze_gc", "ros_init",
+           "run_node"]
