@@ -83,6 +83,14 @@ def _children(pid: int) -> list[int]:
         return []
 
 
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def hung_diagnosis(proc: subprocess.Popen, timeout_s: float) -> str:
     """For a run that did not end: every Python stack of the launcher and of its node
     processes (``kill -USR1``, ``mhems_ros.process.dump_stacks_on_sigusr1``), the tails of the
@@ -102,6 +110,10 @@ def hung_diagnosis(proc: subprocess.Popen, timeout_s: float) -> str:
     for pid in (proc.pid, *kids):
         with contextlib.suppress(OSError):
             os.killpg(pid, signal.SIGKILL)
+    for pid in kids:  # not the test's children: wait until the kernel has them gone (or a zombie)
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end and _alive(pid):
+            time.sleep(0.05)
     try:
         out, err = proc.communicate(timeout=10)
     except subprocess.TimeoutExpired:

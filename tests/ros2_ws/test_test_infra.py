@@ -121,5 +121,6 @@ def test_a_hung_run_fails_with_the_stacks_of_the_launcher_and_its_nodes(tmp_path
     assert "did not end within 1 s" in text and "stuck_in_the_launcher" in text, text
     assert "node up" in text and "stuck_in_the_node" in text, text
     assert proc.poll() is not None
-    for k in kids:
-        assert not Path(f"/proc/{k}").exists() or "Z" in Path(f"/proc/{k}/stat").read_text().split()[2]
+    from emulation_helpers import _alive
+
+    assert kids and not any(_alive(k) for k in kids)
