@@ -84,6 +84,28 @@ def pytest_configure(config: pytest.Config) -> None:
         )
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    """A failure that pytest-rerunfailures retries is reported as "rerun" and its traceback is
+    dropped when the rerun passes (``-rR`` lists only the name): print it, so that a flaky
+    test's reason (the stall witness of the rtf-20 swap, the stacks of a hung run) reaches
+    the log either way."""
+    outcome = yield
+    report = outcome.get_result()
+    reruns = _reruns(item)
+    if reruns and report.when == "call" and report.failed and getattr(item, "execution_count", 1) <= reruns:
+        tr = item.config.pluginmanager.get_plugin("terminalreporter")
+        if tr is not None:
+            tr.write_line("")
+            tr.write_sep("-", f"{item.nodeid}: failed, will be rerun", yellow=True)
+            tr.write_line(report.longreprtext)
+
+
+def _reruns(item: pytest.Item) -> int:
+    mark = item.get_closest_marker("flaky")
+    return int(mark.kwargs.get("reruns", 0)) if mark is not None else 0
+
+
 def pytest_report_header(config: pytest.Config) -> list[str]:
     return [
         f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']} "

@@ -17,8 +17,8 @@ QUICK_RUNS = 16
 
 # One rerun: in one of the three clean-clone CI runs of 2026-12-18 one of these 16 runs hung
 # (no output in 120 s; seen before, rarely; unexplained). A hang now fails with the stacks of the
-# launcher and its nodes (emulation_helpers.hung_diagnosis), which -rR prints even when the
-# rerun passes: the next one says where it hung.
+# launcher and its nodes (emulation_helpers.hung_diagnosis), which tests/conftest.py prints
+# even when the rerun passes: the next one says where it hung.
 @pytest.mark.flaky(reruns=1)
 def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
     """16 short real-time runs, two at a time in one domain (run ids keep them apart): the EMS
@@ -116,7 +116,7 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
     assert code == 0, log
     assert s["policy_swaps"] == 1 and 30 <= s["policy_events"][0]["step"] < 200
     # on a miss, the message carries what tells the loop's fault from the machine's: the
-    # witness's gaps, the swap's wall times and the nodes' lines about it (-rR, pyproject,
+    # witness's gaps, the swap's wall times and the nodes' lines about it (tests/conftest.py
     # prints it even when the rerun passes)
     lines = [x for x in log.splitlines() if any(w in x.lower() for w in ("deadline", "policy", "swap", "miss"))]
     diagnosis = (f"{probe.report()}\nswap requested at wall {t_swap:.3f}, answered at {t_done:.3f}\n"
