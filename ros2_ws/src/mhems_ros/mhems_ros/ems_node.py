@@ -24,7 +24,7 @@ Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPol
 ``path`` and ``strategy``, empty: the running strategy) or a new value of the
 ``policy_path`` parameter (same strategy): the file is validated against the run (same
 cycle and parameter hashes, readable, right format version, same powertrain). A policy file
-is prepared in a child process whose decoded arrays are mapped here
+is prepared by the policy worker (a child process started with the EMS) and mapped here
 (``mhems_ros.policy_prep``: loading in this process held the GIL the loop needs for up to
 0.7 s); another strategy is built in the service thread. The service / parameter thread
 waits for it. Strategies swap with each other as policies do. A good one replaces the running policy at the next step
@@ -205,6 +205,11 @@ class EmsNode(Node):
         self._codec = None if problem else codec
         self._slots = [codec.slot(n) for n in ("step", "rotor_energy_j", "mode_prev", "temp_powertrain_c", "done",
                                                  "header.sec", "header.nanosec")]
+        # the policy worker a swap uses: started now, not by the first swap in real time
+        # (its start held the loop's GIL until the child's exec: mhems_ros.policy_prep)
+        from mhems_ros.policy_prep import WORKER
+
+        WORKER.start()
         self._ready = True
         a = self.active
         if a.policy is not None:
@@ -244,8 +249,9 @@ class EmsNode(Node):
 
     def _prepare_swap(self, name: str, path: str) -> Active:
         """What the start does, for a swap while the loop runs. A policy file is loaded and
-        checked in a child process and mapped here (``mhems_ros.policy_prep``), since loading
-        it in this process held the GIL the loop needs for up to 0.7 s."""
+        checked by the policy worker (a child process) and mapped here
+        (``mhems_ros.policy_prep``), since loading it in this process held the GIL the loop
+        needs for up to 0.7 s."""
         if name != "dp-policy":
             return self._make(name, path)
         from mhems_ros.policy_prep import PrepareRequest, prepare_decider

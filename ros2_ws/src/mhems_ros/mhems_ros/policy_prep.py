@@ -7,8 +7,9 @@ was loaded and checked in the service thread, not in the loop: ``load_policy`` a
 the loop thread of the same process could not run (gaps of 70-155 ms were measured with a
 worker thread and any switch interval). Now:
 
-1. a child process (``python -m mhems_ros.policy_prep``, started with ``posix_spawn`` under
-   normal scheduling: the EMS itself may be SCHED_FIFO) runs the library's whole check --
+1. the EMS's policy worker (``python -m mhems_ros.policy_prep``, a child process started
+   with the EMS, before the loop, under normal scheduling: the EMS itself may be SCHED_FIFO;
+   :class:`PrepWorker`) runs the library's whole check --
    ``load_policy`` with the run's cycle and parameter hashes and powertrain, and
    ``Policy.decider`` for the lookahead -- and writes the decoded arrays, uncompressed, to
    one file in ``/dev/shm``;
@@ -18,8 +19,8 @@ worker thread and any switch interval). Now:
    compiled kernel (same array types, so numba compiles nothing). Nothing of this holds the
    GIL for more than about a millisecond.
 
-The EMS's service / parameter thread waits for the child with the GIL released; a refused
-file comes back with the library's reason.
+The EMS's service / parameter thread waits for the worker's answer with the GIL released; a
+refused file comes back with the library's reason.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ _EXTRA_ARRAYS = ("mode_prev_class",)  # keyword arguments of Policy (format 3)
 _COST_ARRAYS = ("q", "offset_g", "scale_g", "step_speed_m_s", "step_accel_m_s2")
 _BIG = ("control_map", "q")  # mapped read-only; the small ones are copied (writeable, as load_policy's)
 _SHM = Path("/dev/shm")
+_SHM_PREFIX = "mhems-policy-"  # then the worker's pid: what a killed worker left is found
 
 
 @dataclass(frozen=True)
@@ -61,9 +63,9 @@ class PrepareRequest:
     lookup: str
 
 
-# --- the child ---------------------------------------------------------------------------
+# --- the worker -------------------------------------------------------------------------------
 def _write_arrays(arrays: dict[str, np.ndarray], directory: Path) -> tuple[str, dict[str, list]]:
-    fd, name = tempfile.mkstemp(prefix="mhems-policy-", suffix=".bin", dir=directory)
+    fd, name = tempfile.mkstemp(prefix=f"{_SHM_PREFIX}{os.getpid()}-", suffix=".bin", dir=directory)
     layout: dict[str, list] = {}
     offset = 0
     with os.fdopen(fd, "wb") as f:
@@ -108,65 +110,167 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
             "warning": warning}
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m mhems_ros.policy_prep REQUEST_JSON RESULT_PATH``."""
+def serve() -> int:
+    """``python -m mhems_ros.policy_prep``: the EMS's policy worker.
+
+    One :class:`PrepareRequest` (JSON) per line on stdin, one manifest (JSON) per line back,
+    until stdin closes (the EMS has gone). The library is imported once, before the first
+    request, so a swap pays only for its own file.
+    """
     from mhems_ros.sched import normal_scheduling
     from mhems_ros.process import die_with_parent
 
     normal_scheduling()
     die_with_parent()
-    argv = sys.argv[1:] if argv is None else argv
-    req = PrepareRequest(**json.loads(argv[0]))
+    reply = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)  # a stray print of a library must not corrupt the replies
+    import importlib
+
+    for module in ("mhems.params", "mhems.policy"):  # imported now, not during the first swap
+        importlib.import_module(module)
+
     try:
-        out = prepare(req)
-    except Exception as exc:  # noqa: BLE001 - reported to the EMS, which refuses the file
-        out = {"ok": False, "reason": f"cannot prepare {req.path}: {type(exc).__name__}: {exc}"}
-    tmp = argv[1] + ".tmp"
-    Path(tmp).write_text(json.dumps(out))
-    os.replace(tmp, argv[1])
+        for line in sys.stdin:
+            req = PrepareRequest(**json.loads(line))
+            try:
+                out = prepare(req)
+            except Exception as exc:  # noqa: BLE001 - reported to the EMS, which refuses the file
+                out = {"ok": False, "reason": f"cannot prepare {req.path}: {type(exc).__name__}: {exc}"}
+            reply.write(json.dumps(out) + "\n")
+            reply.flush()
+    except KeyboardInterrupt:  # the run's stop (SIGINT to the EMS's process group) or the EMS's death
+        pass
     return 0
 
 
 # --- the EMS ------------------------------------------------------------------------------
-def run_child(req: PrepareRequest, timeout_s: float = 120.0) -> dict[str, Any]:
-    """Run :func:`prepare` in a child process under normal scheduling; its manifest.
+class PrepWorker:
+    """The EMS's end of the policy worker: a child process started once, before the loop.
 
-    Raises PolicyError if the child fails or takes longer than ``timeout_s``.
+    Why a standing worker and not a child per swap: ``os.posix_spawn`` (Python 3.11) holds
+    the GIL until the child has exec'd, and a child that waits for a CPU or a disk before
+    its exec stalls every thread of the EMS, the loop's too: a FIFO that blocked the child's
+    open for 300 ms stopped a 1 ms ticker thread for 304 ms. The worker is started when the
+    EMS starts (``start``, before real time begins) and a swap only writes a line to it and
+    waits for the answer in ``select`` (the GIL released). A worker that failed or timed out
+    is killed, its /dev/shm file removed, and the next swap starts a new one (that swap pays
+    the start).
     """
-    import dataclasses
-    import signal
 
-    with tempfile.TemporaryDirectory(prefix="mhems-prep-") as d:
-        result = os.path.join(d, "result.json")
+    def __init__(self) -> None:
+        self._proc: dict[str, Any] | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc["pid"] if self._proc else None
+
+    def start(self) -> "PrepWorker":
+        """Start the worker (no-op if it runs); under normal scheduling, stdin and stdout piped."""
+        with self._lock:
+            if self._proc is None:
+                self._spawn()
+        return self
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """End the worker: its stdin closes and it exits (killed after ``timeout_s``)."""
+        with self._lock:
+            if self._proc is None:
+                return
+            os.close(self._proc["out"])
+            self._proc["out"] = os.open(os.devnull, os.O_WRONLY)  # _kill closes it
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                status = _reap(self._proc["pid"], os.WNOHANG)
+                if status is not None:
+                    self._kill("", status)
+                    return
+                time.sleep(0.01)
+            self._kill("")
+
+    def _spawn(self) -> None:
         env = dict(os.environ, MHEMS_PARENT_PID=str(os.getpid()))
         env.pop("MHEMS_SCHED_FIFO_PRIORITY", None)
-        devnull = os.open(os.devnull, os.O_RDWR)
+        req_r, req_w = os.pipe()
+        rep_r, rep_w = os.pipe()
         try:
-            pid = os.posix_spawn(sys.executable, [sys.executable, "-m", "mhems_ros.policy_prep",
-                                                  json.dumps(dataclasses.asdict(req)), result], env,
-                                 file_actions=[(os.POSIX_SPAWN_DUP2, devnull, 0)],
+            pid = os.posix_spawn(sys.executable, [sys.executable, "-m", "mhems_ros.policy_prep"], env,
+                                 file_actions=[(os.POSIX_SPAWN_DUP2, req_r, 0), (os.POSIX_SPAWN_DUP2, rep_w, 1)],
                                  scheduler=(os.SCHED_OTHER, os.sched_param(0)))
-        finally:
-            os.close(devnull)
-        deadline = time.monotonic() + timeout_s
-        status = None
-        while status is None:
-            done, st = os.waitpid(pid, os.WNOHANG)
-            if done:
-                status = st
-            elif time.monotonic() > deadline:
-                os.kill(pid, signal.SIGKILL)
-                os.waitpid(pid, 0)
-                raise PolicyError(f"{req.path}: not prepared within {timeout_s:g} s")
-            else:
-                time.sleep(0.02)  # the GIL is free meanwhile
-        try:
-            out = json.loads(Path(result).read_text())
-        except (OSError, ValueError):
-            raise PolicyError(f"{req.path}: the policy worker failed (exit status {status})") from None
-    if not out.get("ok"):
-        raise PolicyError(out.get("reason") or f"{req.path}: refused")
-    return out
+        except BaseException:
+            for fd in (req_r, req_w, rep_r, rep_w):
+                os.close(fd)
+            raise
+        os.close(req_r)
+        os.close(rep_w)
+        self._proc = {"pid": pid, "out": req_w, "in": rep_r, "buf": b""}
+
+    def _kill(self, why: str, status: int | None = None) -> str:
+        """Stop a failed worker (SIGKILL; ``status``: it has exited already), remove what it
+        left in /dev/shm; returns ``why`` with the worker's pid and wait status."""
+        import glob
+        import signal
+
+        proc, self._proc = self._proc, None
+        if status is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc["pid"], signal.SIGKILL)
+            status = _reap(proc["pid"], 0)
+        for fd in (proc["out"], proc["in"]):
+            os.close(fd)
+        for d in (_SHM, tempfile.gettempdir()):
+            for name in glob.glob(os.path.join(d, f"{_SHM_PREFIX}{proc['pid']}-*")):
+                with contextlib.suppress(OSError):
+                    os.unlink(name)
+        return f"{why} (worker pid {proc['pid']}, wait status {status})"
+
+    def request(self, req: PrepareRequest, timeout_s: float = 120.0) -> dict[str, Any]:
+        """The manifest of :func:`prepare` for ``req``, from the worker.
+
+        Raises PolicyError if the worker refuses the file, fails or takes over ``timeout_s``.
+        """
+        import dataclasses
+        import select
+
+        with self._lock:
+            if self._proc is not None:
+                status = _reap(self._proc["pid"], os.WNOHANG)
+                if status is not None:  # it died between swaps: a new one serves this one
+                    self._kill("", status)
+            if self._proc is None:
+                self._spawn()
+            proc = self._proc
+            try:
+                os.write(proc["out"], (json.dumps(dataclasses.asdict(req)) + "\n").encode())
+            except OSError as exc:
+                raise PolicyError(f"{req.path}: " + self._kill(f"the policy worker is gone ({exc})")) from None
+            deadline = time.monotonic() + timeout_s
+            while b"\n" not in proc["buf"]:
+                left = deadline - time.monotonic()
+                if left <= 0 or not select.select([proc["in"]], [], [], left)[0]:
+                    raise PolicyError(f"{req.path}: " + self._kill(f"not prepared within {timeout_s:g} s"))
+                chunk = os.read(proc["in"], 1 << 16)
+                if not chunk:
+                    raise PolicyError(f"{req.path}: " + self._kill("the policy worker failed"))
+                proc["buf"] += chunk
+            line, proc["buf"] = proc["buf"].split(b"\n", 1)
+        out = json.loads(line)
+        if not out.get("ok"):
+            raise PolicyError(out.get("reason") or f"{req.path}: refused")
+        return out
+
+
+def _reap(pid: int, flags: int) -> int | None:
+    """The wait status of an exited child (-1: reaped by someone else); None: still running."""
+    try:
+        done, status = os.waitpid(pid, flags)
+    except ChildProcessError:
+        return -1
+    return status if done else None
+
+
+#: the EMS process's worker (``EmsNode`` starts it; :func:`prepare_decider` uses it)
+WORKER = PrepWorker()
 
 
 _PATCH_LOCK = threading.Lock()
@@ -222,7 +326,7 @@ def prepare_decider(req: PrepareRequest, params: Any, log_warning: Callable[[str
     ``decide(k, E_r, phi_pre, theta_p) -> (mode, sigma, feasible)`` as the EMS uses it.
     Raises PolicyError with the reason of a refused file.
     """
-    manifest = run_child(req)
+    manifest = WORKER.request(req)
     if manifest.get("warning") and log_warning is not None:
         log_warning(manifest["warning"])
     manifest["path"] = req.path
@@ -237,4 +341,4 @@ def prepare_decider(req: PrepareRequest, params: Any, log_warning: Callable[[str
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(serve())
