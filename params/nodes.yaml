@@ -18,6 +18,13 @@ realtime:
   # DDS's included), so that the loop is not queued behind other work on a loaded machine;
   # 0 = normal scheduling. Refused by the OS (no CAP_SYS_NICE): a warning, normal scheduling.
   sched_priority: 10
+  # launcher: the DDS transport of the run's nodes in real time.
+  #   udp-loopback  UDPv4 on 127.0.0.1, no shared memory (params/fastdds_udp_loopback.xml)
+  #                 [default]: with Fast DDS's shared memory, any participant joining the
+  #                 domain mid-run (mhems policy load, ros2 topic echo) blocked a loop
+  #                 node's publish for ~330 ms, deadline misses in about half of the joins
+  #   default       rmw_fastrtps's own (shared memory and UDP; ROS_AUTOMATIC_DISCOVERY_RANGE)
+  dds_transport: udp-loopback
 fallback:
   # command the plant applies when the EMS misses a deadline or times out:
   #   hold-last  the last applied command if `step` finds it feasible for the current

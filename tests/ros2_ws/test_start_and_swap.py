@@ -1,8 +1,9 @@
-"""The EMS's start (no InvalidHandle race) and a runtime policy swap that costs the real-time
-loop nothing (mhems_ros.policy_prep)."""
+"""The EMS's start (no InvalidHandle race), a runtime policy swap that costs the real-time
+loop nothing (mhems_ros.policy_prep), and DDS participants joining a real-time run."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import pytest
 
@@ -78,12 +79,110 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
         prepare_decider(PrepareRequest(str(path), "00" * 32, "other", None, "hybrid", None, "lookahead"), params)
 
 
-# One rerun: a clean-clone CI run (2026-12-18) had 5 misses in a row while the preparing child
-# process started (a ~250 ms stall of the EMS, before the file was validated); 7 local runs,
-# with cold and warm numba caches, had none; it came back in 3 of 5 clean-clone runs since.
-# A spawn under load measured 1-5 ms of GIL gap, so os.posix_spawn is not the cause. Open: docs/EMULATION.md,
-# "Runtime policy and strategy swap".
-@pytest.mark.flaky(reruns=1)
+def test_policy_worker_answers_again_and_survives_its_failures(tmp_path):
+    """The standing policy worker: the same process answers every request; one killed between
+    swaps is replaced by the next request; one that times out is killed, what it left in
+    /dev/shm removed, and the next request gets a new worker."""
+    import glob
+    import os
+    import signal
+
+    from mhems.errors import PolicyError
+    from mhems.policy import load_policy
+    from mhems_ros.policy_prep import PrepareRequest, PrepWorker
+
+    cyc = write_cycle_window(tmp_path, "nedc", 120, stem="nedc120")
+    path = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
+    ref = load_policy(path)
+    req = PrepareRequest(str(path), ref.cycle_sha256, "nedc120", None, "hybrid", "hybrid-cold", "lookahead")
+
+    def answered(w):
+        out = w.request(req)
+        os.unlink(out["file"])
+        return out["ok"] and out["sha256"] == ref.sha256
+
+    worker = PrepWorker().start()
+    try:
+        first = worker.pid
+        assert answered(worker) and answered(worker) and worker.pid == first
+        os.kill(first, signal.SIGKILL)
+        os.waitid(os.P_PID, first, os.WEXITED | os.WNOWAIT)  # dead, not yet reaped
+        assert answered(worker) and worker.pid not in (None, first)
+        with pytest.raises(PolicyError, match=r"not prepared within 0\.001 s \(worker pid \d+"):
+            worker.request(req, timeout_s=0.001)
+        assert worker.pid is None and not glob.glob("/dev/shm/mhems-policy-*")
+        assert answered(worker)
+        last = worker.pid
+    finally:
+        worker.close()
+    assert worker.pid is None
+    with pytest.raises(ChildProcessError):
+        os.waitpid(last, os.WNOHANG)  # exited on the closed stdin and reaped
+
+
+def _cmdline(pid: str) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+def _node_pid(module: str, run_id: str) -> str:
+    """The pid of the node process ``module`` (e.g. mhems_ros.ems_node) of run ``run_id``."""
+    import glob
+
+    pids = [p.split("/")[2] for p in glob.glob("/proc/[0-9]*/cmdline")
+            if module in (c := _cmdline(p.split("/")[2])) and f"/{run_id}" in c]
+    assert len(pids) == 1, (module, pids)
+    return pids[0]
+
+
+def _ems_children(run_id: str) -> set[tuple[int, str]]:
+    """(pid, command line) of each child of the EMS process of run ``run_id`` (from /proc)."""
+    import glob
+
+    ems = _node_pid("mhems_ros.ems_node", run_id)
+    kids = set()
+    for f in glob.glob(f"/proc/{ems}/task/*/children"):
+        kids |= {(int(k), _cmdline(k)) for k in Path(f).read_text().split()}
+    return kids
+
+
+def test_participants_joining_mid_run_cost_no_miss(ros_domain_id, ros_node, tmp_path):
+    """Three DDS participants join and leave the domain during a real-time run at rtf 20 (as a
+    `mhems policy load` or a `ros2 topic echo` does). With Fast DDS's shared memory each join
+    blocked a loop node's publish for ~330 ms in about half of the joins (the newcomer's port
+    opened under the writers' lock); the loop's nodes now talk UDP on the loopback only
+    (params/fastdds_udp_loopback.xml), and none of them maps a shared-memory segment."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    cyc = write_cycle_window(tmp_path, "nedc", 200)
+    policy = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
+    proc = start_emulate(["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(policy),
+                          "--clock", "realtime", "--rtf", "20", "--no-record"], ros_domain_id, run_id="rtjoin")
+    try:
+        StatsWatcher(ros_node("rtjoin_watch"), "rtjoin").wait_for(lambda m: m.steps >= 30, 90.0, proc)
+        for module in ("mhems_ros.plant_node", "mhems_ros.ems_node", "mhems_ros.cycle_player_node"):
+            maps = Path(f"/proc/{_node_pid(module, 'rtjoin')}/maps").read_text()
+            assert "/dev/shm/fastrtps_" not in maps, f"{module} maps a Fast DDS shared-memory segment"
+        for i in range(3):
+            ctx = rclpy.Context()
+            rclpy.init(context=ctx, domain_id=ros_domain_id, signal_handler_options=SignalHandlerOptions.NO)
+            try:
+                node = rclpy.create_node(f"joining_{i}", context=ctx, start_parameter_services=False)
+                time.sleep(1.0)
+                node.destroy_node()
+            finally:
+                ctx.shutdown()
+    finally:
+        code, s, log = finish(proc)
+    assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, s
+    assert code == 0, log
+    print(f"\n3 participants joined at rtf 20: misses 0, latency p99/max {s['latency_ms_p99']:.2f}/"
+          f"{s['latency_ms_max']:.2f} ms")
+
+
 def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path):
     """A swap of a full-grid policy (the map is 5.6 MB: loading it in the EMS's process held the
     GIL for 50-130 ms, more than the 50 ms period) during a real-time run at rtf 20. A
@@ -107,20 +206,23 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
                               "--clock", "realtime", "--rtf", "20", "--no-record"], ros_domain_id, run_id="rtswap")
         try:
             StatsWatcher(ros_node("rtswap_watch"), "rtswap").wait_for(lambda m: m.steps >= 30, 90.0, proc)
+            workers = _ems_children("rtswap")
             t_swap = time.time()
             r = request_policy_load(paths["b"], domain_id=ros_domain_id, run_id="rtswap", timeout_s=30.0)
             t_done = time.time()
             assert r.success, r.message
+            # the swap started no process: its policy worker has been there since the EMS's start
+            assert len(workers) == 1 and _ems_children("rtswap") == workers, workers
         finally:
             code, s, log = finish(proc)
-    assert code == 0, log
-    assert s["policy_swaps"] == 1 and 30 <= s["policy_events"][0]["step"] < 200
+    assert s["policy_swaps"] == 1 and 30 <= s["policy_events"][0]["step"] < 200, log
     # on a miss, the message carries what tells the loop's fault from the machine's: the
     # witness's gaps, the swap's wall times and the nodes' lines about it (tests/conftest.py
-    # prints it even when the rerun passes)
+    # prints it even when the rerun passes). Before the exit code: misses make it 1.
     lines = [x for x in log.splitlines() if any(w in x.lower() for w in ("deadline", "policy", "swap", "miss"))]
     diagnosis = (f"{probe.report()}\nswap requested at wall {t_swap:.3f}, answered at {t_done:.3f}\n"
                  + "\n".join(lines[-40:]))
     assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, f"{s}\n{diagnosis}"
+    assert code == 0, log
     print(f"\nswap at rtf 20: misses {s['deadline_misses']}, latency p50/p99/max {s['latency_ms_p50']:.2f}/"
           f"{s['latency_ms_p99']:.2f}/{s['latency_ms_max']:.2f} ms")

@@ -15,6 +15,9 @@ from mhems.errors import ParameterError
 from mhems.params import PARAMS_DIR, field_spec, load_sections, read_yaml
 
 DEFAULT_NODES_FILE = PARAMS_DIR / "nodes.yaml"
+#: realtime.dds_transport: udp-loopback (the profile below for the run's nodes) or default
+DDS_TRANSPORTS = ("udp-loopback", "default")
+UDP_LOOPBACK_PROFILE = PARAMS_DIR / "fastdds_udp_loopback.xml"
 
 
 class FallbackRule(str, enum.Enum):
@@ -41,6 +44,7 @@ class RealtimeConfig:
     deadline_fraction: float = field_spec("-", gt=0.0, le=1.0)
     max_deadline_misses: int = field_spec("-", ge=0, le=100000000)
     sched_priority: int = field_spec("-", ge=0, le=99)
+    dds_transport: str = field_spec("-", choices=DDS_TRANSPORTS)
 
 
 @dataclass(frozen=True)

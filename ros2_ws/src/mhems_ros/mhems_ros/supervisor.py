@@ -31,6 +31,7 @@ import yaml
 
 from mhems.names import NODES, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE, TOPIC_STATS
 from mhems_ros.errors import LaunchError
+from mhems_ros.node_config import UDP_LOOPBACK_PROFILE
 from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS
 from mhems_ros.qos import latched_qos
 from mhems_ros.run_config import MODULES, ROLES, RunConfig
@@ -83,6 +84,19 @@ def describe_exit(code: int | None) -> str:
     return f"exit code {code}"
 
 
+def udp_loopback_env() -> dict[str, str]:
+    """The environment that gives a node the UDP-loopback profile (``realtime.dds_transport``).
+
+    rmw_fastrtps puts its own transports (shared memory among them) in place of a profile's
+    under ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, so the range is SYSTEM_DEFAULT here:
+    the profile itself keeps every packet on 127.0.0.1. Raises LaunchError if it is missing.
+    """
+    if not UDP_LOOPBACK_PROFILE.is_file():
+        raise LaunchError(f"realtime.dds_transport udp-loopback: no profile {UDP_LOOPBACK_PROFILE}")
+    return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(UDP_LOOPBACK_PROFILE),
+            "ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT", "ROS_LOCALHOST_ONLY": "0"}
+
+
 class Supervisor:
     """Runs one ``RunConfig``: :meth:`run` (blocking) returns its ``RunResult``."""
 
@@ -109,9 +123,12 @@ class Supervisor:
         pfile.write_text(yaml.safe_dump({f"{run_namespace(self.config.run_id)}/{name}": {"ros__parameters": params}},
                                         sort_keys=True))
         log_path = run_dir / f"{role}.log"
-        priority = self.config.cfg.realtime.sched_priority
-        if role in ("plant", "ems") and self.config.req.clock == "realtime" and priority > 0:
-            env = {**env, SCHED_ENV: str(priority)}
+        rt = self.config.cfg.realtime
+        if self.config.req.clock == "realtime":
+            if role in ("plant", "ems") and rt.sched_priority > 0:
+                env = {**env, SCHED_ENV: str(rt.sched_priority)}
+            if rt.dds_transport == "udp-loopback":
+                env = {**env, **udp_loopback_env()}
         cmd = [sys.executable, "-m", MODULES[role], "--ros-args", "-r", f"__node:={name}",
                *remap_args(self.config.run_id), "--params-file", str(pfile)]
         if self.config.req.log_level:
