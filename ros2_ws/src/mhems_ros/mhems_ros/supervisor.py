@@ -94,7 +94,7 @@ def udp_loopback_env() -> dict[str, str]:
     if not UDP_LOOPBACK_PROFILE.is_file():
         raise LaunchError(f"realtime.dds_transport udp-loopback: no profile {UDP_LOOPBACK_PROFILE}")
     return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(UDP_LOOPBACK_PROFILE),
-            "ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT", "ROS_LOCALHOST_ONLY": "0"}
+            "ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"}
 
 
 class Supervisor:
@@ -128,7 +128,8 @@ class Supervisor:
             if role in ("plant", "ems") and rt.sched_priority > 0:
                 env = {**env, SCHED_ENV: str(rt.sched_priority)}
             if rt.dds_transport == "udp-loopback":
-                env = {**env, **udp_loopback_env()}
+                # ROS_LOCALHOST_ONLY=1 (deprecated) would put rmw's transports back in
+                env = {k: v for k, v in {**env, **udp_loopback_env()}.items() if k != "ROS_LOCALHOST_ONLY"}
         cmd = [sys.executable, "-m", MODULES[role], "--ros-args", "-r", f"__node:={name}",
                *remap_args(self.config.run_id), "--params-file", str(pfile)]
         if self.config.req.log_level:
