@@ -63,6 +63,11 @@ class PrepareRequest:
     lookup: str
 
 
+def _out_dir(directory: Path) -> Path:
+    """Where the worker writes a policy's arrays: ``directory``, else the temporary folder."""
+    return directory if directory.is_dir() else Path(tempfile.gettempdir())
+
+
 # --- the worker -------------------------------------------------------------------------------
 def _write_arrays(arrays: dict[str, np.ndarray], directory: Path) -> tuple[str, dict[str, list]]:
     fd, name = tempfile.mkstemp(prefix=f"{_SHM_PREFIX}{os.getpid()}-", suffix=".bin", dir=directory)
@@ -105,7 +110,7 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
     arrays = {k: getattr(pol, k) for k in (*_POLICY_ARRAYS, *_EXTRA_ARRAYS)}
     if pol.cost_to_go is not None:
         arrays.update({f"ctg.{k}": getattr(pol.cost_to_go, k) for k in _COST_ARRAYS})
-    name, layout = _write_arrays(arrays, directory if directory.is_dir() else Path(tempfile.gettempdir()))
+    name, layout = _write_arrays(arrays, _out_dir(directory))
     return {"ok": True, "file": name, "layout": layout, "sha256": pol.sha256, "metadata": pol.metadata,
             "warning": warning}
 
@@ -177,8 +182,7 @@ class PrepWorker:
         with self._lock:
             if self._proc is None:
                 return
-            os.close(self._proc["out"])
-            self._proc["out"] = os.open(os.devnull, os.O_WRONLY)  # _kill closes it
+            os.close(self._proc.pop("out"))  # EOF: the worker exits
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
                 status = _reap(self._proc["pid"], os.WNOHANG)
@@ -216,12 +220,12 @@ class PrepWorker:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(proc["pid"], signal.SIGKILL)
             status = _reap(proc["pid"], 0)
-        for fd in (proc["out"], proc["in"]):
-            os.close(fd)
-        for d in (_SHM, tempfile.gettempdir()):
-            for name in glob.glob(os.path.join(d, f"{_SHM_PREFIX}{proc['pid']}-*")):
-                with contextlib.suppress(OSError):
-                    os.unlink(name)
+        for fd in (proc.get("out"), proc["in"]):
+            if fd is not None:
+                os.close(fd)
+        for name in glob.glob(os.path.join(_out_dir(_SHM), f"{_SHM_PREFIX}{proc['pid']}-*")):
+            with contextlib.suppress(OSError):
+                os.unlink(name)
         return f"{why} (worker pid {proc['pid']}, wait status {status})"
 
     def request(self, req: PrepareRequest, timeout_s: float = 120.0) -> dict[str, Any]:

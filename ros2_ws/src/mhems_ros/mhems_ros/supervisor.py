@@ -84,16 +84,18 @@ def describe_exit(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def udp_loopback_env() -> dict[str, str]:
-    """The environment that gives a node the UDP-loopback profile (``realtime.dds_transport``).
+def udp_loopback_env(env: dict[str, str]) -> dict[str, str]:
+    """``env`` with the UDP-loopback profile for a node (``realtime.dds_transport``).
 
     rmw_fastrtps puts its own transports (shared memory among them) in place of a profile's
     under ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, so the range is SYSTEM_DEFAULT here:
-    the profile itself keeps every packet on 127.0.0.1. Raises LaunchError if it is missing.
+    the profile itself keeps every packet on 127.0.0.1; ROS_LOCALHOST_ONLY=1 (deprecated)
+    would put rmw's transports back in, so it goes. Raises LaunchError if it is missing.
     """
     if not UDP_LOOPBACK_PROFILE.is_file():
         raise LaunchError(f"realtime.dds_transport udp-loopback: no profile {UDP_LOOPBACK_PROFILE}")
-    return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(UDP_LOOPBACK_PROFILE),
+    out = {k: v for k, v in env.items() if k != "ROS_LOCALHOST_ONLY"}
+    return {**out, "FASTRTPS_DEFAULT_PROFILES_FILE": str(UDP_LOOPBACK_PROFILE),
             "ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"}
 
 
@@ -128,8 +130,7 @@ class Supervisor:
             if role in ("plant", "ems") and rt.sched_priority > 0:
                 env = {**env, SCHED_ENV: str(rt.sched_priority)}
             if rt.dds_transport == "udp-loopback":
-                # ROS_LOCALHOST_ONLY=1 (deprecated) would put rmw's transports back in
-                env = {k: v for k, v in {**env, **udp_loopback_env()}.items() if k != "ROS_LOCALHOST_ONLY"}
+                env = udp_loopback_env(env)
         cmd = [sys.executable, "-m", MODULES[role], "--ros-args", "-r", f"__node:={name}",
                *remap_args(self.config.run_id), "--params-file", str(pfile)]
         if self.config.req.log_level:
