@@ -88,8 +88,8 @@ def pytest_configure(config: pytest.Config) -> None:
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
     """A failure that pytest-rerunfailures retries is reported as "rerun" and its traceback is
     dropped when the rerun passes (``-rR`` lists only the name): print it, so that a flaky
-    test's reason (the stall witness of the rtf-20 swap, the stacks of a hung run) reaches
-    the log either way."""
+    test's reason (for the quick starts, the stacks of a hung run) reaches the log either
+    way."""
     outcome = yield
     report = outcome.get_result()
     reruns = _reruns(item)

@@ -1,7 +1,11 @@
 """The EMS's start (no InvalidHandle race), a runtime policy swap that costs the real-time
-loop nothing (mhems_ros.policy_prep), and DDS participants joining a real-time run."""
+loop nothing (mhems_ros.policy_prep), and DDS participants and other runs joining a real-time
+run."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -24,11 +28,13 @@ QUICK_RUNS = 16
 def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
     """16 short real-time runs, two at a time in one domain (run ids keep them apart): the EMS
     starts and stops cleanly every time (it used to die 0.07 s after 'EMS ready' in about one
-    start in 36, destroying a subscription the executor thread was using)."""
+    start in 36, destroying a subscription the executor thread was using), and no run misses
+    a deadline (2 misses in 32 runs while the loop nodes constructed themselves at SCHED_FIFO,
+    0 in 48 since)."""
     cyc = write_cycle_window(tmp_path, "nedc", 20, stem="nedc20")
     policy = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
     args = ["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(policy), "--clock", "realtime",
-            "--rtf", "20", "--no-record", "--max-misses", "20"]
+            "--rtf", "20", "--no-record"]
     t0 = time.monotonic()
     results = []
     for _ in range(QUICK_RUNS // 2):
@@ -37,7 +43,7 @@ def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
     for code, s, log in results:
         assert "InvalidHandle" not in log and "destruction was requested" not in log, log
         assert code == 0, log
-        assert s["exit_status"]["mhems_ems"] == 0 and s["fallback_steps"] < 20, s
+        assert s["exit_status"]["mhems_ems"] == 0 and s["deadline_misses"] == 0 and s["fallback_steps"] == 0, s
     assert time.monotonic() - t0 < 240
 
 
@@ -84,7 +90,6 @@ def test_policy_worker_answers_again_and_survives_its_failures(tmp_path):
     swaps is replaced by the next request; one that times out is killed, what it left in
     /dev/shm removed, and the next request gets a new worker."""
     import glob
-    import os
     import signal
 
     from mhems.errors import PolicyError
@@ -226,3 +231,76 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
     assert code == 0, log
     print(f"\nswap at rtf 20: misses {s['deadline_misses']}, latency p50/p99/max {s['latency_ms_p50']:.2f}/"
           f"{s['latency_ms_p99']:.2f}/{s['latency_ms_max']:.2f} ms")
+
+
+def _policies(pid: str) -> dict[int, int]:
+    """Scheduling policy of each thread of process ``pid``."""
+
+    out = {}
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out[int(t)] = os.sched_getscheduler(int(t))
+        except ProcessLookupError:
+            pass
+    return out
+
+
+def test_runs_starting_beside_a_real_time_run_cost_it_no_miss(ros_domain_id, ros_node, tmp_path):
+    """Two short runs start, one after the other, beside a real-time run at rtf 20. Their
+    plant and EMS construct themselves (0.5-0.7 s of CPU each) under normal scheduling and
+    take SCHED_FIFO only for their loops: started at SCHED_FIFO, they queued the running
+    run's loop threads behind them (1 miss, latency max 54-123 ms, in each of 3 runs). Every
+    thread of the running loop nodes is SCHED_FIFO; the EMS's policy worker is not."""
+
+    cyc = write_cycle_window(tmp_path, "nedc", 200)
+    policy = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
+    short = write_cycle_window(tmp_path, "nedc", 20, stem="nedc20")
+    short_policy = solve_policy(short, "hybrid-cold", True, tmp_path / "short.npz")
+    proc = start_emulate(["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(policy),
+                          "--clock", "realtime", "--rtf", "20", "--no-record"], ros_domain_id, run_id="rtbeside")
+    others = []
+    try:
+        StatsWatcher(ros_node("rtbeside_watch"), "rtbeside").wait_for(lambda m: m.steps >= 30, 90.0, proc)
+        for module in ("mhems_ros.plant_node", "mhems_ros.ems_node"):
+            threads = _policies(_node_pid(module, "rtbeside"))
+            assert len(threads) > 3 and set(threads.values()) == {os.SCHED_FIFO}, (module, threads)
+        ((worker, _),) = _ems_children("rtbeside")
+        assert os.sched_getscheduler(worker) == os.SCHED_OTHER
+        for i in range(2):
+            other = start_emulate(["--cycle", str(short), "--setting", "hybrid-cold", "--policy", str(short_policy),
+                                   "--clock", "realtime", "--rtf", "20", "--no-record", "--max-misses", "20"],
+                                  ros_domain_id, run_id=f"rtbeside{i}")
+            others.append(finish(other))
+    finally:
+        code, s, log = finish(proc)
+    for other_code, _, other_log in others:
+        assert other_code == 0, other_log
+    assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0, s
+    assert code == 0, log
+    print(f"\n2 runs started beside one at rtf 20: misses 0, latency p99/max {s['latency_ms_p99']:.2f}/"
+          f"{s['latency_ms_max']:.2f} ms")
+
+
+def test_a_scheduling_request_applies_to_every_thread_or_is_refused_whole():
+    """``sched.apply`` in a child process: a priority reaches the threads started before it
+    and after it; a malformed one is refused with its value named, leaving normal scheduling."""
+    code = (
+        "import os, threading\n"
+        "from mhems_ros import sched\n"
+        "os.environ[sched.ENV] = __import__('sys').argv[1]\n"
+        "req = sched.take_request()\n"
+        "assert sched.ENV not in os.environ\n"
+        "ev = threading.Event(); before = threading.Thread(target=ev.wait); before.start()\n"
+        "print(sched.apply(req))\n"
+        "after = threading.Thread(target=ev.wait); after.start()\n"
+        "print(sorted({os.sched_getscheduler(int(t)) for t in os.listdir('/proc/self/task')}))\n"
+        "ev.set()\n"
+    )
+    outs = {}
+    for request in ("7", "seven"):
+        r = subprocess.run([sys.executable, "-c", code, request], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        outs[request] = r.stdout.splitlines()
+    assert outs["7"][0].startswith("SCHED_FIFO priority 7 on ") and outs["7"][1] == str([os.SCHED_FIFO]), outs
+    assert "refused" in outs["seven"][0] and "'seven'" in outs["seven"][0], outs
+    assert outs["seven"][1] == str([os.SCHED_OTHER]), outs

@@ -96,27 +96,28 @@ def freeze_gc() -> None:
 
 
 def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = None) -> int:
-    """The ``main()`` of a node: dies with the launcher, applies the real-time scheduling of
-    the environment (before ``rclpy.init``: the DDS threads inherit it), constructs the node
-    (a configuration it refuses -- any ``MhemsError`` or ``ParameterException`` -- is logged
-    and gives ``EXIT_CONFIG``), runs it, and at the end flushes its writers (the recorder
-    must have everything before the node leaves DDS) and destroys it. SIGINT / SIGTERM end
-    it with the code so far (0)."""
+    """The ``main()`` of a node: dies with the launcher, takes the real-time scheduling the
+    environment asks for, constructs the node (a configuration it refuses -- any
+    ``MhemsError`` or ``ParameterException`` -- is logged and gives ``EXIT_CONFIG``), applies
+    the scheduling to all its threads (after the construction, not before: see
+    ``mhems_ros.sched``), runs it, and at the end flushes its writers (the recorder must have
+    everything before the node leaves DDS) and destroys it. SIGINT / SIGTERM end it with the
+    code so far (0)."""
     from mhems_ros.recording import FLUSH_TIMEOUT_S, flush
-    from mhems_ros.sched import apply_from_env
+    from mhems_ros import sched
 
     die_with_parent()
-    sched = apply_from_env()
+    request = sched.take_request()
     code = 0
     try:
         with ros_init(args=args):
-            if sched:
-                rclpy.logging.get_logger(name).info(f"scheduling: {sched}")
             try:
                 node = node_class()
             except (MhemsError, ParameterException) as exc:
                 rclpy.logging.get_logger(name).fatal(f"refusing to start: {exc}")
                 return EXIT_CONFIG
+            if (done := sched.apply(request)):
+                rclpy.logging.get_logger(name).info(f"scheduling: {done}")
             try:
                 code = node.run()
             finally:
