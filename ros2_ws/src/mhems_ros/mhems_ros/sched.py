@@ -24,6 +24,7 @@ A process the node starts (the EMS's policy worker) must not inherit it:
 from __future__ import annotations
 
 import os
+from typing import Iterable
 
 #: SCHED_FIFO priority for this process (1..99), set by the launcher
 ENV = "MHEMS_SCHED_FIFO_PRIORITY"
@@ -56,28 +57,20 @@ def apply(request: str | None) -> str | None:
                     pass
             done |= todo
     except (ValueError, OSError, AttributeError) as exc:
-        normal_scheduling_all()
+        normal_scheduling(_threads())
         return f"real-time scheduling refused ({ENV}={request!r}: {exc}); running with normal scheduling"
     return f"SCHED_FIFO priority {param.sched_priority} on {len(done)} threads"
 
 
-def normal_scheduling_all() -> None:
-    """Every thread of this process back to SCHED_OTHER (after a refusal half-way)."""
-    for tid in _threads():
+def normal_scheduling(tids: Iterable[int] = (0,)) -> None:
+    """Back to SCHED_OTHER: this thread (for a helper process started by a real-time one), or
+    the threads ``tids`` (after a refusal half-way through :func:`apply`)."""
+    for tid in tids:
         try:
             if os.sched_getscheduler(tid) != os.SCHED_OTHER:
                 os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
         except (OSError, AttributeError):
             pass
-
-
-def normal_scheduling() -> None:
-    """Back to SCHED_OTHER (for a helper process started by a real-time one)."""
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
 
 
 __all__ = ["ENV", "apply", "normal_scheduling", "take_request"]
