@@ -304,3 +304,19 @@ def test_a_scheduling_request_applies_to_every_thread_or_is_refused_whole():
     assert outs["7"][0].startswith("SCHED_FIFO priority 7 on ") and outs["7"][1] == str([os.SCHED_FIFO]), outs
     assert "refused" in outs["seven"][0] and "'seven'" in outs["seven"][0], outs
     assert outs["seven"][1] == str([os.SCHED_OTHER]), outs
+
+
+def test_the_policy_worker_of_a_real_time_ems_runs_under_normal_scheduling():
+    """A worker started by a SCHED_FIFO process (a replacement after a failure is started
+    from the running EMS) is spawned with SCHED_OTHER."""
+    code = (
+        "import os\n"
+        "os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n"
+        "from mhems_ros.policy_prep import PrepWorker\n"
+        "w = PrepWorker().start()\n"
+        "print(os.sched_getscheduler(0), os.sched_getscheduler(w.pid))\n"
+        "w.close()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [str(os.SCHED_FIFO), str(os.SCHED_OTHER)], r.stdout

@@ -122,10 +122,8 @@ def serve() -> int:
     until stdin closes (the EMS has gone). The library is imported once, before the first
     request, so a swap pays only for its own file.
     """
-    from mhems_ros.sched import normal_scheduling
     from mhems_ros.process import die_with_parent
 
-    normal_scheduling()
     die_with_parent()
     reply = os.fdopen(os.dup(1), "w")
     os.dup2(2, 1)  # a stray print of a library must not corrupt the replies
@@ -193,8 +191,9 @@ class PrepWorker:
             self._kill("")
 
     def _spawn(self) -> None:
+        # no real-time request to inherit: the EMS took it from its environment at its start
+        # (mhems_ros.sched.take_request); the spawn itself sets SCHED_OTHER
         env = dict(os.environ, MHEMS_PARENT_PID=str(os.getpid()))
-        env.pop("MHEMS_SCHED_FIFO_PRIORITY", None)
         req_r, req_w = os.pipe()
         rep_r, rep_w = os.pipe()
         try:

@@ -17,8 +17,8 @@ starting up took both cores from everything below them and queued the loop threa
 run already going, at the same priority, behind them: a second run starting cost a running
 one a deadline miss at rtf 20 (1 miss, latency max 54-123 ms, in each of 3 runs).
 
-A process the node starts (the EMS's policy worker) must not inherit it:
-:func:`normal_scheduling` is what such a child applies first.
+A process the node starts (the EMS's policy worker) must not inherit it: it is spawned with
+SCHED_OTHER (``mhems_ros.policy_prep.PrepWorker``), and the environment no longer asks.
 """
 
 from __future__ import annotations
@@ -57,14 +57,13 @@ def apply(request: str | None) -> str | None:
                     pass
             done |= todo
     except (ValueError, OSError, AttributeError) as exc:
-        normal_scheduling(_threads())
+        _normal_scheduling(_threads())
         return f"real-time scheduling refused ({ENV}={request!r}: {exc}); running with normal scheduling"
     return f"SCHED_FIFO priority {param.sched_priority} on {len(done)} threads"
 
 
-def normal_scheduling(tids: Iterable[int] = (0,)) -> None:
-    """Back to SCHED_OTHER: this thread (for a helper process started by a real-time one), or
-    the threads ``tids`` (after a refusal half-way through :func:`apply`)."""
+def _normal_scheduling(tids: Iterable[int]) -> None:
+    """The threads ``tids`` back to SCHED_OTHER (after a refusal half-way through :func:`apply`)."""
     for tid in tids:
         try:
             if os.sched_getscheduler(tid) != os.SCHED_OTHER:
@@ -73,4 +72,4 @@ def normal_scheduling(tids: Iterable[int] = (0,)) -> None:
             pass
 
 
-__all__ = ["ENV", "apply", "normal_scheduling", "take_request"]
+__all__ = ["ENV", "apply", "take_request"]
