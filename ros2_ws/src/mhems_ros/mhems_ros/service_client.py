@@ -62,21 +62,34 @@ def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: 
 #: a single match is trusted only after this long: discovery of the other participants of the
 #: domain takes about a second here, and a second server seen late must not be missed
 DISCOVERY_SETTLE_S = 3.0  # a loaded machine discovers a second server later than an idle one (1 s)
+#: ... and only once no node has appeared or gone for this long: a loaded machine announced a
+#: second run's nodes more than 3 s after the client joined (a clean-clone CI run, 2026-12-18),
+#: so a fixed wait alone swapped the policy of the one run seen so far
+DISCOVERY_QUIET_S = 1.0
 
 
 def _find_service(node: Any, candidates: Callable[[Any], set[str]], server: str, domain_id: int,
                   timeout_s: float) -> str:
-    """The one candidate service (waiting up to ``timeout_s`` for one)."""
+    """The one candidate service (waiting up to ``timeout_s`` for one): trusted once
+    ``DISCOVERY_SETTLE_S`` have passed and the graph of nodes has been quiet for
+    ``DISCOVERY_QUIET_S``, or at the deadline."""
     t0 = time.monotonic()
     deadline = t0 + timeout_s
+    graph: frozenset | None = None
+    changed = t0
     while True:
+        now = time.monotonic()
+        g = frozenset(node.get_node_names_and_namespaces())
+        if g != graph:
+            graph, changed = g, now
         found = sorted(candidates(node))
         if len(found) > 1:
             raise ServiceClientError(f"several {server}s on ROS domain {domain_id} ({', '.join(found)}): "
                                      f"name one (--run-id)")
-        if len(found) == 1 and time.monotonic() - t0 >= min(DISCOVERY_SETTLE_S, timeout_s):
+        if len(found) == 1 and (now >= deadline or (now - t0 >= min(DISCOVERY_SETTLE_S, timeout_s)
+                                                    and now - changed >= DISCOVERY_QUIET_S)):
             return found[0]
-        if time.monotonic() >= deadline:
+        if now >= deadline:
             raise ServiceClientError(f"no {server} on ROS domain {domain_id} after {timeout_s:g} s")
         time.sleep(0.05)
 
