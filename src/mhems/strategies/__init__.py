@@ -19,6 +19,9 @@ Registered (``STRATEGIES``; an unknown name is an error listing these):
   one-step lookahead on its stored cost-to-go (or the nearest-grid map);
 * ``ecms``: adaptive ECMS with the DP's cost-to-go slope as equivalence factor, causal, any
   cycle (``mhems.strategies.ecms``; strategy file of ``mhems train --strategy ecms``);
+* ``mpc``: receding-horizon DP over a route preview of H steps, closed by the SDP's
+  stationary cost-to-go (``mhems.strategies.mpc``; an sdp strategy file and a preview
+  provider of ``mhems.preview``); without a valid preview for a step it decides as the SDP;
 * ``rule-based``: thresholds of ``params/strategies.yaml`` (``mhems.strategies.rule_based``);
 * ``sdp``: stationary stochastic-DP policy over a Markov chain of the driving, causal, any
   cycle (``mhems.strategies.sdp``; strategy file of ``mhems train --strategy sdp``).
@@ -43,6 +46,7 @@ from mhems.errors import StrategyError
 STRATEGIES: dict[str, str] = {
     "dp-policy": "mhems.strategies.dp_policy:make",
     "ecms": "mhems.strategies.ecms:make",
+    "mpc": "mhems.strategies.mpc:make",
     "rule-based": "mhems.strategies.rule_based:make",
     "sdp": "mhems.strategies.sdp:make",
 }
@@ -70,6 +74,9 @@ class Strategy(Protocol):
     needs_demand: bool
     #: the cycle (sha256) it may only run on, or None for any cycle
     cycle_sha256: str | None
+    #: True when the strategy reads a route preview (``mpc``): ``set_preview(k, speeds)``
+    #: before ``command(k, ...)`` hands it the preview of step k (``mhems.preview``)
+    needs_preview: bool
 
     def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
         """The command for step ``k`` at ``state`` = (E_r [J], phi_pre, theta_p [degC]) and

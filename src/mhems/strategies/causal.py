@@ -201,6 +201,7 @@ class FileStrategy:
     name = ""
     needs_demand = True
     cycle_sha256 = None
+    needs_preview = False
 
     def _bind(self, sf, params, reserve_power_w=None, drive_efficiency=None, reserve_table=None,
               accel_margin_m_s2=None) -> None:
@@ -210,7 +211,8 @@ class FileStrategy:
 
         from mhems.model.layout import NSIG
 
-        sf.check(kind=self.name, powertrain=params.powertrain, params_sha256=params.sha256)
+        sf.check(kind=getattr(self, "file_kind", self.name), powertrain=params.powertrain,
+                 params_sha256=params.sha256)
         self.file = sf
         self.source = sf.where
         self.sha256 = sf.sha256 or ""

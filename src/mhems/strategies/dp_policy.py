@@ -21,6 +21,7 @@ class DpPolicyStrategy:
 
     name = "dp-policy"
     needs_demand = False
+    needs_preview = False
 
     def __init__(self, policy: Policy, params: Any, lookup: str = "lookahead", source: str | None = None):
         if lookup not in LOOKUPS:

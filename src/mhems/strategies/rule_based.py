@@ -110,6 +110,7 @@ class RuleBasedStrategy:
 
     name = "rule-based"
     needs_demand = True
+    needs_preview = False
     cycle_sha256 = None
 
     def __init__(self, params: PlantParams, rules: RuleBasedParams | None = None,

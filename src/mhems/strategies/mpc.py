@@ -1,0 +1,89 @@
+"""The predictive EMS (registry name ``mpc``): a receding-horizon DP over a route preview,
+closed by the SDP's stationary cost-to-go.
+
+It runs an sdp strategy file (``mhems train --strategy sdp``) and, per step k, a preview of
+H samples (``mhems.preview``: the predicted speed at t_{k+1} .. t_{k+H}), handed to it by
+``set_preview(k, speeds_m_s)`` before ``command(k, ...)``. With the present step's demand
+(v_k, a_k) the preview fixes the demand of the window's steps k .. k+H-1; the strategy
+solves the deterministic DP over that window on the SDP's grids, with the SDP's gamma * Jexp
+of the bin the window ends in as the terminal value, and applies the first decision by the
+SDP's one-step lookahead (``SdpStrategy.choose``) on the window's J_1:
+
+    J_H = gamma Jexp_{b(k+H-1)},   J_i = gamma min_u [g(x, u, v_{k+i}, a_{k+i}) + J_{i+1}]  (i = H-1 .. 1).
+
+The window is solved only over the states the actual state can reach
+(``mhems.strategies.mpc_window``), which is what makes a decision real time.
+
+A preview that is missing for step k, of the wrong length, or not finite, makes the
+strategy decide as the SDP for that step; each such step is counted
+(``preview_fallbacks``). It never waits.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from mhems.preview import MAX_HORIZON_STEPS, check_preview
+from mhems.strategies import Command
+from mhems.strategies.causal import make_causal
+from mhems.strategies.sdp import SdpStrategy
+from mhems.errors import StrategyError
+from mhems.strategy_file import StrategyFile
+
+
+class MpcStrategy(SdpStrategy):
+    """An sdp strategy file run as a receding-horizon controller over a preview."""
+
+    name = "mpc"
+    #: the kind of strategy file it runs
+    file_kind = "sdp"
+    needs_preview = True
+
+    def __init__(self, sf: StrategyFile, params: Any, *, horizon_steps: int = 15, **sdp_options: Any):
+        if isinstance(horizon_steps, bool) or not isinstance(horizon_steps, (int, np.integer)) \
+                or not 1 <= int(horizon_steps) <= MAX_HORIZON_STEPS:
+            raise StrategyError(f"mpc: horizon must be 1 .. {MAX_HORIZON_STEPS} steps, got {horizon_steps!r}")
+        super().__init__(sf, params, **sdp_options)
+        self.horizon_steps = int(horizon_steps)
+        #: steps decided without a valid preview (as the SDP)
+        self.preview_fallbacks = 0
+        #: steps decided with the preview
+        self.preview_steps = 0
+        self._preview_k = -1
+        self._preview: np.ndarray | None = None
+        self._window = None  # mhems.strategies.mpc_window.Window, built on first use
+
+    def set_preview(self, k: int, speeds_m_s: Any) -> bool:
+        """Hand the strategy the preview of step ``k`` (H speeds [m/s] at t_{k+1} .. t_{k+H}).
+        Returns False (and keeps none) for a preview that is not one: the step is then
+        decided as the SDP and counted."""
+        arr = check_preview(speeds_m_s, self.horizon_steps)
+        if arr is None:
+            self._preview_k, self._preview = -1, None
+            return False
+        self._preview_k, self._preview = int(k), arr
+        return True
+
+    def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
+        if self._preview is None or self._preview_k != k or not self.hybrid:
+            self.preview_fallbacks += int(self.hybrid)
+            return super().command(k, state, speed_m_s, accel_m_s2)
+        self.preview_steps += 1
+        return self.decide_window(state, float(speed_m_s), float(accel_m_s2), self._preview)
+
+    def decide_window(self, state: Any, speed_m_s: float, accel_m_s2: float, preview_m_s: np.ndarray) -> Command:
+        """The receding-horizon decision at ``state`` for the present demand and a preview."""
+        # placeholder until mpc_window lands: the SDP's decision
+        return super().command(0, state, speed_m_s, accel_m_s2)
+
+
+def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> MpcStrategy:
+    """``policy``: an sdp strategy file (or its path, required). Options: ``horizon_steps``
+    (default 15) and the SDP's ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2``."""
+    strategy = make_causal(MpcStrategy, "sdp", params, policy, options,
+                           ("horizon_steps", "drive_efficiency", "reserve_power_w", "accel_margin_m_s2"))
+    strategy.preview_fallbacks = strategy.preview_steps = 0  # the warm-up's steps are not the run's
+    return strategy
