@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from mhems.cycles import Cycle, check_time_step
-from mhems.errors import ParameterError
+from mhems.errors import MhemsError, ParameterError
 from mhems.model import comfort
-from mhems.model.layout import packed
+from mhems.model.classes import ClassTables, class_tables
 from mhems.model.plant import State
 from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_sections, read_yaml
 from mhems.policy import NO_CONTROL  # uint8 control index: "no feasible control" in the map
@@ -291,79 +291,40 @@ class DPProblem:
     def states_per_stage(self) -> int:
         return self.energy_axis_j.size * len(self.mode_prev_axis) * self.temp_axis_c.size
 
-    def _eval_key(self, mode: int) -> tuple:
-        """What a previous mode changes in ``step_one`` (lock 0): the engine start (leaving
-        mode 1), its row of the switch-penalty table and, with the acceleration rule, which
-        control is a switch."""
-        if not self.hybrid:
-            return ()
-        md = self.plant.modes
-        accel_rule = md.switch_accel_max_m_s2 is not None and math.isfinite(md.switch_accel_max_m_s2)
-        return (mode == 1, tuple(md.switch_penalty_g[mode - 1]), mode if accel_rule else 0)
-
     @cached_property
+    def _classes(self) -> ClassTables:
+        try:
+            return class_tables(self.plant, self.hybrid, self.mode_prev_axis, self.controls)
+        except MhemsError as exc:
+            raise ProblemError(str(exc)) from None
+
+    @property
     def eval_classes(self) -> tuple[tuple[int, ...], ...]:
-        """Groups of previous modes (lock 0) for which ``step_one`` gives identical results:
-        the model is evaluated once per group, state and control (``solver``).
+        """Groups of previous modes (lock 0) for which ``step_one`` gives identical results
+        (``mhems.model.classes``; tests/offline/test_problem.py checks this against the kernel)."""
+        return self._classes.eval_classes
 
-        phi_pre enters the plant only through the engine start (paid when leaving mode 1),
-        the row phi_pre of the switch-penalty table, the comfort rules and the dwell lock
-        (tests/offline/test_problem.py checks this against the kernel). Without an
-        acceleration rule and with the default table, modes 2 and 3 are one group.
-        """
-        groups: dict[tuple, list[int]] = {}
-        for m in sorted({comfort.mode_of(c) for c in self.mode_prev_axis}):
-            groups.setdefault(self._eval_key(m), []).append(m)
-        return tuple(tuple(g) for g in groups.values())
-
-    @cached_property
+    @property
     def mode_prev_classes(self) -> tuple[tuple[int, ...], ...]:
-        """Groups of phi_pre codes with the same cost-to-go: the same evaluation group
-        (``eval_classes``) and the same dwell lock, hence the same stage costs, the same
-        allowed controls and the same successors. One row of the cost-to-go and of the
-        control map per group; ordered by evaluation group, then lock."""
-        ev_of = {m: i for i, g in enumerate(self.eval_classes) for m in g}
-        groups: dict[tuple, list[int]] = {}
-        for c in sorted(self.mode_prev_axis, key=lambda c: (ev_of[comfort.mode_of(c)], comfort.lock_of(c), c)):
-            groups.setdefault((ev_of[comfort.mode_of(c)], comfort.lock_of(c)), []).append(c)
-        return tuple(tuple(g) for g in groups.values())
+        """Groups of phi_pre codes with the same cost-to-go (``mhems.model.classes``): one row of
+        the cost-to-go and of the control map per group; ordered by evaluation group, then lock."""
+        return self._classes.mode_prev_classes
 
-    @cached_property
+    @property
     def class_of_code(self) -> dict[int, int]:
         """phi_pre code -> its row in ``mode_prev_classes``."""
-        return {c: i for i, g in enumerate(self.mode_prev_classes) for c in g}
+        return self._classes.class_of_code
 
-    @cached_property
+    @property
     def class_eval(self) -> tuple[int, ...]:
         """The evaluation group (``eval_classes``) of each cost-to-go class."""
-        ev_of = {m: i for i, g in enumerate(self.eval_classes) for m in g}
-        return tuple(ev_of[comfort.mode_of(g[0])] for g in self.mode_prev_classes)
+        return self._classes.class_eval
 
-    @cached_property
+    @property
     def successor_class(self) -> np.ndarray:
         """(n_class, n_controls) int64: the class of the next state's phi_pre after control j
-        from class c (``comfort.next_code``), -1 where the dwell lock forbids the control.
-
-        Raises
-        ------
-        ProblemError
-            If two codes of one class had different successors (a bug in the grouping).
-        """
-        P = packed(self.plant).scalars
-        out = np.full((len(self.mode_prev_classes), self.n_controls), -1, dtype=np.int64)
-        for c, group in enumerate(self.mode_prev_classes):
-            for j, (m, _s) in enumerate(self.controls):
-                got = set()
-                for code in group:
-                    if self.hybrid and not comfort.lock_allows(code, m):
-                        got.add(-1)
-                    else:
-                        got.add(self.class_of_code[int(comfort.next_code(float(code), float(m), P))])
-                if len(got) != 1:
-                    raise ProblemError(f"phi_pre class {group}: control {m} leads to classes {sorted(got)}")
-                out[c, j] = got.pop()
-        out.flags.writeable = False
-        return out
+        from class c (``comfort.next_code``), -1 where the dwell lock forbids the control."""
+        return self._classes.successor_class
 
     @property
     def evaluations_per_stage(self) -> int:

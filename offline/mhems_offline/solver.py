@@ -226,28 +226,15 @@ def kernel_inputs(problem: DPProblem) -> dict:
     T = np.ascontiguousarray(problem.temp_axis_c, dtype=np.float64)
     e_uni, de = _uniform_step(E)
     t_uni, dtk = _uniform_step(T)
-    classes = problem.mode_prev_classes
-    ev_of = np.array(problem.class_eval, dtype=np.int64)  # classes are ordered by evaluation group
-    assert np.all(np.diff(ev_of) >= 0)
-    ev_rep = np.array([g[0] for g in problem.eval_classes], dtype=np.int64)  # a plain mode: lock 0
-    ev_lo = np.array([int(np.searchsorted(ev_of, v, "left")) for v in range(ev_rep.size)], dtype=np.int64)
-    ev_hi = np.array([int(np.searchsorted(ev_of, v, "right")) for v in range(ev_rep.size)], dtype=np.int64)
-    counts = np.array([len(c) for c in classes], dtype=np.int64)
-    succ = np.ascontiguousarray(problem.successor_class)
-    # the kernel locates successors in each group's first class: it must allow every control
-    assert all(np.all(succ[lo] >= 0) for lo in ev_lo), "the first class of a group must be its free one"
-    allowed = [np.flatnonzero(row >= 0) for row in succ]
-    ctl_ptr = np.concatenate([[0], np.cumsum([a.size for a in allowed])]).astype(np.int64)
-    ctl_j = np.concatenate(allowed).astype(np.int64)
+    ka = problem._classes.kernel_arrays()
     kargs = kernel_args(problem.plant)  # float64, contiguous, shapes checked (layout.pack)
     rotor, temp = grid_terms(E, T, kargs)
     c_mode, c_sig, has_mode = control_table(problem.controls, problem.hybrid)  # valid by construction (DPProblem)
     return dict(
         v=np.ascontiguousarray(problem.cycle.step_speed_m_s, dtype=np.float64),
         a=np.ascontiguousarray(problem.cycle.step_accel_m_s2, dtype=np.float64),
-        E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, ev_rep=ev_rep, ev_lo=ev_lo, ev_hi=ev_hi,
-        succ=succ, ctl_ptr=ctl_ptr, ctl_j=ctl_j, c_mode=c_mode, c_sig=c_sig, has_mode=has_mode,
-        kargs=kargs, rotor=rotor, temp=temp, counts=counts,
+        E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, **ka, c_mode=c_mode, c_sig=c_sig, has_mode=has_mode,
+        kargs=kargs, rotor=rotor, temp=temp,
     )
 
 

@@ -54,7 +54,35 @@ class MpcStrategy(SdpStrategy):
         self.preview_steps = 0
         self._preview_k = -1
         self._preview: np.ndarray | None = None
-        self._window = None  # mhems.strategies.mpc_window.Window, built on first use
+        self._build_window()
+
+    def _build_window(self) -> None:
+        """The window DP's layout from the file: its grids, controls and phi_pre classes, checked
+        against the classes the plant gives those codes (``mhems.model.classes``)."""
+        from mhems.errors import StrategyFileError
+        from mhems.model.classes import class_tables
+        from mhems.model.comfort import dwell_steps
+        from mhems.model.plant import control_table
+        from mhems.strategies.mpc_window import Window
+
+        sf, p = self.file, self.params
+        a = sf.arrays
+        controls = [(int(m), float(x)) for m, x in zip(a["control_mode"], a["control_sigma"])]
+        axis = [int(c) for c in a["mode_prev_axis"]]
+        tables = class_tables(p, self.hybrid, axis, controls)
+        got = [tables.class_of_code[c] for c in axis]
+        if got != [int(c) for c in a["mode_prev_class"]]:
+            raise StrategyFileError(f"{sf.where}: its phi_pre classes {list(a['mode_prev_class'])} are not those "
+                                    f"the plant gives its codes {axis}: {got}")
+        c_mode, c_sig, has_mode = control_table(controls, self.hybrid)
+        self.gamma = float(sf.metadata["options"]["gamma"])
+        self.dt_s = float(p.simulation.time_step_s)
+        self.lock = dwell_steps(p.modes.engine_off_min_s, self.dt_s)
+        self._window = Window(a["energy_axis_j"], a["temp_axis_c"], int(self._q.shape[2]), tables.kernel_arrays(),
+                              c_mode, c_sig, has_mode, self._kargs, self.horizon_steps - 1)
+        self._wv = np.zeros(self.horizon_steps)
+        self._wa = np.zeros(self.horizon_steps)
+        self._terminal: dict[int, np.ndarray] = {}
 
     def set_preview(self, k: int, speeds_m_s: Any) -> bool:
         """Hand the strategy the preview of step ``k`` (H speeds [m/s] at t_{k+1} .. t_{k+H}).
@@ -74,10 +102,30 @@ class MpcStrategy(SdpStrategy):
         self.preview_steps += 1
         return self.decide_window(state, float(speed_m_s), float(accel_m_s2), self._preview)
 
+    def window_demand(self, speed_m_s: float, accel_m_s2: float, preview_m_s: np.ndarray):
+        """(v, a) of the window's steps 0 .. H-1: the present step's demand, then the steps between
+        the previewed samples (step-mean speed and acceleration, as ``Cycle`` computes them)."""
+        v, a, p = self._wv, self._wa, preview_m_s
+        v[0], a[0] = speed_m_s, accel_m_s2
+        if p.shape[0] > 1:
+            v[1:] = 0.5 * (p[:-1] + p[1:])
+            a[1:] = (p[1:] - p[:-1]) / self.dt_s
+        return v, a
+
+    def terminal(self, b: int) -> np.ndarray:
+        """J_{h+1}: the SDP's gamma * Jexp of bin ``b``, dequantised once per bin."""
+        J = self._terminal.get(b)
+        if J is None:
+            J = self._terminal[b] = np.ascontiguousarray(self.cost_to_go(b))
+        return J
+
     def decide_window(self, state: Any, speed_m_s: float, accel_m_s2: float, preview_m_s: np.ndarray) -> Command:
         """The receding-horizon decision at ``state`` for the present demand and a preview."""
-        # placeholder until mpc_window lands: the SDP's decision
-        return super().command(0, state, speed_m_s, accel_m_s2)
+        h = self.horizon_steps - 1
+        v, a = self.window_demand(speed_m_s, accel_m_s2, preview_m_s)
+        J_term = self.terminal(self.bin_of(float(v[h]), float(a[h])))
+        q, off, scale = self._window.cost_to_go_1(h, v, a, state, self.gamma, J_term)
+        return self.choose(state, v, a, q, off, scale, h + 1 < self.lock)
 
 
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> MpcStrategy:
@@ -85,5 +133,9 @@ def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None,
     (default 15) and the SDP's ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2``."""
     strategy = make_causal(MpcStrategy, "sdp", params, policy, options,
                            ("horizon_steps", "drive_efficiency", "reserve_power_w", "accel_margin_m_s2"))
+    if strategy.hybrid:  # the window kernel loaded now (from numba's cache), not in a real-time loop
+        x = (0.5 * params.flywheel.energy_max_j, 2, params.thermal.temp_ambient_c)
+        for v in (0.0, 10.0):
+            strategy.decide_window(x, v, 0.0, np.full(strategy.horizon_steps, v))
     strategy.preview_fallbacks = strategy.preview_steps = 0  # the warm-up's steps are not the run's
     return strategy

@@ -1,0 +1,233 @@
+"""The predictive EMS's window DP: the deterministic DP over a previewed window, solved only
+over the states the actual state can reach.
+
+At step k the window holds the demand of steps k .. k+h (``v``, ``a``) and the terminal
+value J_{h+1} (the SDP's gamma * Jexp of the bin of step k+h). The DP of the window is
+
+    J_i(x) = gamma * min_u [ g(x, u, v_i, a_i) + J_{i+1}(f(x, u)) ]     i = h .. 1,
+
+the stage backup of the deterministic solver (``mhems_offline.solver._backward``: the same
+``plant.step_controls``, the same classes (``mhems.model.classes``), the same ``locate``
+and ``blend``), and the decision at the actual state is the SDP's one-step lookahead on J_1.
+
+**Only the reachable band.** The lookahead at the actual state x0 reads J_1 at the grid
+points bracketing the successors of x0; J_1 at a grid point reads J_2 at the points
+bracketing its successors; and so on. A forward pass collects, per stage, the index box (E_r
+x theta, every class) that holds all of these (``hull``), evaluating the model once per grid
+point of the box and control; the backward pass then blends over the stored evaluations.
+Every value the decision depends on is computed exactly as on the full grid, so the
+decision equals the full-grid window DP's (tests/src/strategies/test_mpc.py), while the box
+is a narrow band of theta (the powertrain warms by a fraction of a kelvin per second) and of
+E_r near the start of the window.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mhems.model.interp import Q_INF, blend, locate
+from mhems.model.jit import model_kernel, register_dependent
+from mhems.model.plant import stage_terms, step_controls, step_one
+
+register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
+
+
+@model_kernel
+def _box_of(e1, t1, E, e_uni, de, T, t_uni, dtk, box):
+    """Widen ``box`` (ie_lo, ie_hi, it_lo, it_hi) to the grid points that bracket (e1, t1)."""
+    i0, i1, _fe = locate(E, e1, e_uni, de)
+    j0, j1, _ft = locate(T, t1, t_uni, dtk)
+    if i0 < box[0]:
+        box[0] = i0
+    if i1 > box[1]:
+        box[1] = i1
+    if j0 < box[2]:
+        box[2] = j0
+    if j1 > box[3]:
+        box[3] = j1
+
+
+@model_kernel
+def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, E, e_uni, de, T, t_uni, dtk, e0g, w_p0g,
+                 spin_g, mu_e_g, mu_t_g, p_a_g, ev_rep, ev_lo, ev_hi, succ, ctl_ptr, ctl_j, c_mode, c_sig, has_mode,
+                 P, tq_w, tq_t, map_w, map_t, map_f, pen, J, bufs, boxes, op, s):
+    """J_1 of the window (``J[1]``, +inf outside ``boxes[1]``) for the actual state
+    (``e_x0``, ``code_x0``, ``t_x0``) before step 0 of ``v_arr``/``a_arr`` (length >= h + 1).
+
+    ``J_term`` (n_E, n_class, n_theta) is J_{h+1}. Work arrays: ``J`` (h + 2, n_E, n_class,
+    n_theta), ``bufs`` (h + 1, n_E * n_theta, groups * controls, 3), ``boxes`` (h + 2, 4) int64,
+    ``op`` (h + 1, n_theta, 5), ``s`` a signal vector. Returns the number of model evaluations
+    (grid points x groups) of the forward pass. With h = 0, J_1 is ``J_term`` itself.
+    """
+    nE = E.shape[0]
+    nT = T.shape[0]
+    nC = c_mode.shape[0]
+    nV = ev_rep.shape[0]
+    nK = J.shape[2]
+    # stage 1's box: the brackets of the actual state's successors under step 0
+    b = boxes[1]
+    b[0] = nE
+    b[1] = -1
+    b[2] = nT
+    b[3] = -1
+    for j in range(nC):
+        e1, t1, _g, bad = step_one(e_x0, code_x0, t_x0, c_mode[j], c_sig[j], v_arr[0], a_arr[0], P, tq_w, tq_t,
+                                   map_w, map_t, map_f, pen, s)
+        if not bad:
+            _box_of(e1, t1, E, e_uni, de, T, t_uni, dtk, b)
+    if b[1] < 0:  # no feasible control: the lookahead will say so
+        b[0] = 0
+        b[1] = 0
+        b[2] = 0
+        b[3] = 0
+    evals = 0
+    # forward: evaluate stages 1..h over their boxes, and widen the next box
+    for i in range(1, h + 1):
+        b = boxes[i]
+        nb = boxes[i + 1]
+        nb[0] = nE
+        nb[1] = -1
+        nb[2] = nT
+        nb[3] = -1
+        v = v_arr[i]
+        a = a_arr[i]
+        p_w, w_out, p_out = stage_terms(v, a, mu_t_g, P, tq_w, tq_t, map_w, map_t, map_f, op[i])
+        for ie in range(b[0], b[1] + 1):
+            for it in range(b[2], b[3] + 1):
+                buf = bufs[i, ie * nT + it]
+                step_controls(buf, e0g[ie], T[it], mu_e_g[it], mu_t_g[it], p_a_g[it], w_p0g[ie], spin_g[ie], v, a,
+                              p_w, w_out, p_out, op[i, it], ev_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w,
+                              map_t, map_f, pen)
+                evals += nV
+                for r in range(nV * nC):
+                    if buf[r, 2] < math.inf:
+                        _box_of(buf[r, 0], buf[r, 1], E, e_uni, de, T, t_uni, dtk, nb)
+        if nb[1] < 0:
+            nb[0] = 0
+            nb[1] = 0
+            nb[2] = 0
+            nb[3] = 0
+    # backward: J_i over box i from J_{i+1} (J_{h+1} = J_term)
+    for i in range(h, 0, -1):
+        b = boxes[i]
+        Jn = J_term if i == h else J[i + 1]
+        Jk = J[i]
+        for ie in range(nE):
+            for c in range(nK):
+                for it in range(nT):
+                    Jk[ie, c, it] = math.inf
+        for ie in range(b[0], b[1] + 1):
+            for it in range(b[2], b[3] + 1):
+                buf = bufs[i, ie * nT + it]
+                for ev in range(nV):
+                    lo = ev_lo[ev]
+                    hi = ev_hi[ev]
+                    for c in range(lo, hi):
+                        best = math.inf
+                        for q in range(ctl_ptr[c], ctl_ptr[c + 1]):
+                            j = ctl_j[q]
+                            r = ev * nC + j
+                            g = buf[r, 2]
+                            if g == math.inf:
+                                continue
+                            i0, i1, fe = locate(E, buf[r, 0], e_uni, de)
+                            j0, j1, ft = locate(T, buf[r, 1], t_uni, dtk)
+                            cost = g + blend(Jn, succ[c, j], i0, i1, fe, j0, j1, ft)
+                            if cost < best:
+                                best = cost
+                        Jk[ie, c, it] = gamma * best
+    if h == 0:
+        for ie in range(nE):
+            for c in range(nK):
+                for it in range(nT):
+                    J[1, ie, c, it] = J_term[ie, c, it]
+    return evals
+
+
+@model_kernel
+def quantise_into(Jk, Qr):
+    """J (float64) -> ``Qr`` (uint16, the policy files' layout); returns (offset, scale):
+    ``offset + scale * q`` with the offset the least finite cost and 65534 steps up to the
+    largest, +inf -> Q_INF (as ``mhems_offline.solver._quantise``)."""
+    nE, nK, nT = Jk.shape[0], Jk.shape[1], Jk.shape[2]
+    lo = math.inf
+    hi = -math.inf
+    for i in range(nE):
+        for c in range(nK):
+            for t in range(nT):
+                x = Jk[i, c, t]
+                if x < math.inf:
+                    if x < lo:
+                        lo = x
+                    if x > hi:
+                        hi = x
+    if lo == math.inf:
+        lo = 0.0
+        hi = 0.0
+    scale = (hi - lo) / (Q_INF - 1)
+    if scale <= 0.0:
+        scale = 1.0
+    inv = 1.0 / scale
+    for i in range(nE):
+        for c in range(nK):
+            for t in range(nT):
+                x = Jk[i, c, t]
+                if x < math.inf:
+                    q = int((x - lo) * inv + 0.5)
+                    Qr[i, c, t] = min(q, Q_INF - 1)
+                else:
+                    Qr[i, c, t] = Q_INF
+    return lo, scale
+
+
+class Window:
+    """The work arrays and constant inputs of ``solve_window`` for one strategy file and plant,
+    for windows of up to ``h_max`` + 1 steps (allocated once: a decision allocates nothing)."""
+
+    def __init__(self, E: np.ndarray, T: np.ndarray, n_class: int, kernel_arrays: dict, c_mode: np.ndarray,
+                 c_sig: np.ndarray, has_mode: np.ndarray, kargs: tuple, h_max: int):
+        from mhems.model.layout import NSIG
+        from mhems.model.plant import grid_terms
+
+        self.E = np.ascontiguousarray(E, dtype=np.float64)
+        self.T = np.ascontiguousarray(T, dtype=np.float64)
+        self.e_uni, self.de = _uniform(self.E)
+        self.t_uni, self.dtk = _uniform(self.T)
+        nE, nT = self.E.size, self.T.size
+        rotor, temp = grid_terms(self.E, self.T, kargs)
+        ka = kernel_arrays
+        self._grid = (self.E, self.e_uni, self.de, self.T, self.t_uni, self.dtk, *rotor, *temp, ka["ev_rep"],
+                      ka["ev_lo"], ka["ev_hi"], ka["succ"], ka["ctl_ptr"], ka["ctl_j"], c_mode, c_sig, has_mode,
+                      *kargs)
+        rows = ka["ev_rep"].size * c_mode.size
+        self.h_max = int(h_max)
+        self.J = np.full((h_max + 2, nE, n_class, nT), np.inf)
+        self._work = (self.J, np.zeros((h_max + 1, nE * nT, rows, 3)), np.zeros((h_max + 2, 4), dtype=np.int64),
+                      np.zeros((h_max + 1, nT, 5)), np.zeros(NSIG))
+        self.Q = np.empty((nE, n_class, nT), dtype=np.uint16)
+        self.evaluations = 0
+
+    def cost_to_go_1(self, h: int, v: np.ndarray, a: np.ndarray, state, gamma: float, J_term: np.ndarray):
+        """J_1 of the window of steps 0..h at ``state`` = (E_r, code, theta), quantised:
+        (Q, offset, scale), Q a view of this window's array (copy to keep it)."""
+        self.evaluations = solve_window(h, v, a, float(state[0]), float(state[1]), float(state[2]), gamma, J_term,
+                                        *self._grid, *self._work)
+        off, scale = quantise_into(self.J[1], self.Q)
+        return self.Q, off, scale
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """The last window's index boxes (ie_lo, ie_hi, it_lo, it_hi) per stage 1..h."""
+        return self._work[2]
+
+
+def _uniform(axis: np.ndarray) -> tuple[bool, float]:
+    if axis.size < 2:
+        return True, 1.0
+    d = np.diff(axis)
+    return bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0)), float(d[0])
+
+
+__all__ = ["Window", "quantise_into", "solve_window"]

@@ -1,0 +1,115 @@
+"""The predictive EMS (mhems.strategies.mpc): its banded window DP against the solver's
+full-grid stage kernel, and its fallbacks when the preview is missing or malformed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mhems.errors import StrategyError
+from mhems.preview import make_provider
+from mhems.settings import get_setting
+from mhems.simulate import simulate
+from mhems.strategies import make_strategy
+from mhems_offline.causal import train_sdp
+from mhems_offline.preview import PreviewController
+
+COARSE = {"energy_step_j": 10000.0, "temp_step_k": 20.0, "sigma_step": 0.5, "max_iter": 60, "gamma": 0.95}
+
+
+@pytest.fixture(scope="module")
+def sdp(nedc, tmp_path_factory):
+    sf, _ = train_sdp([nedc.window(0, 200), nedc.window(200, 400)], "hybrid-cold", options=COARSE)
+    return sf.save(tmp_path_factory.mktemp("mpc") / "sdp.npz")
+
+
+@pytest.fixture(scope="module")
+def plant(params):
+    return get_setting("hybrid-cold").plant(params)
+
+
+def _with_preview(strat, provider):
+    def ctl(k, state, v, a):
+        strat.set_preview(k, provider.predict(k))
+        c = strat.command(k, state, v, a)
+        return c.mode, c.sigma
+    return ctl
+
+
+def test_the_band_gives_the_full_grid_window_cost_to_go(sdp, plant, nedc):
+    """J_1 of the banded window equals the solver's full-grid stage kernel's J_1 at every grid
+    point of the band, to round-off, at states along a run."""
+    st = get_setting("hybrid-cold")
+    cyc = nedc.window(0, 120)
+    H = 8
+    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H)
+    ref = PreviewController(make_strategy("sdp", plant, policy=sdp), cyc, st, plant, H - 1)
+    tr = simulate(cyc, plant, st.initial_state(plant), _with_preview(mpc, make_provider("perfect", cyc, H)))
+    kern = ref.kernel
+    checked = 0
+    for k in range(10, cyc.n_steps - H, 7):
+        state = (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
+        v, a = mpc.window_demand(cyc.step_speed_m_s[k], cyc.step_accel_m_s2[k],
+                                 make_provider("perfect", cyc, H).predict(k))
+        assert np.array_equal(v, cyc.step_speed_m_s[k:k + H]) and np.allclose(a, cyc.step_accel_m_s2[k:k + H])
+        h = H - 1
+        mpc.decide_window(state, v[0], a[0], make_provider("perfect", cyc, H).predict(k))
+        kern.v[:h + 1] = v
+        kern.a[:h + 1] = a
+        J = mpc.terminal(mpc.bin_of(float(v[h]), float(a[h])))
+        for i in range(h, 0, -1):
+            J = mpc.gamma * kern.backup(i, J)
+        box = mpc._window.boxes[1]
+        band = (slice(box[0], box[1] + 1), slice(None), slice(box[2], box[3] + 1))
+        np.testing.assert_allclose(mpc._window.J[1][band], J[band], rtol=1e-12, atol=0.0)
+        checked += 1
+    assert checked >= 10
+
+
+def test_a_perfect_preview_decides_as_the_offline_preview_study(sdp, plant, nedc):
+    """Command for command equal to ``mhems preview``'s controller of the same look-ahead
+    (H samples = the current step and H - 1 ahead), away from the cycle's end, and never a
+    fallback."""
+    st = get_setting("hybrid-cold")
+    cyc = nedc.window(0, 200)
+    H = 6
+    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H)
+    ctl = _with_preview(mpc, make_provider("perfect", cyc, H))
+    ref = PreviewController(make_strategy("sdp", plant, policy=sdp), cyc, st, plant, H - 1)
+    tr = simulate(cyc, plant, st.initial_state(plant), ref)
+    same = 0
+    n = cyc.n_steps - H
+    for k in range(n):
+        state = (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
+        same += ctl(k, state, cyc.step_speed_m_s[k], cyc.step_accel_m_s2[k]) == (tr.mode[k], tr.sigma[k])
+    assert same >= n - 2  # a tie within the quantisation step may break the other way
+    assert mpc.preview_fallbacks == 0 and mpc.preview_steps == n
+
+
+def test_one_sample_of_preview_is_the_sdp(sdp, plant, nedc):
+    st = get_setting("hybrid-cold")
+    cyc = nedc.window(40, 160)
+    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=1)
+    sdp_s = make_strategy("sdp", plant, policy=sdp)
+    a = simulate(cyc, plant, st.initial_state(plant), _with_preview(mpc, make_provider("perfect", cyc, 1)))
+    b = simulate(cyc, plant, st.initial_state(plant), sdp_s.controller())
+    assert (a.mode == b.mode).all() and (a.sigma == b.sigma).all() and a.fuel_g == b.fuel_g
+
+
+@pytest.mark.parametrize("bad", ["missing", "nan", "short", "negative", "other_step"])
+def test_a_bad_preview_decides_as_the_sdp_and_is_counted(sdp, plant, bad):
+    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=5)
+    sdp_s = make_strategy("sdp", plant, policy=sdp)
+    x = (40000.0, 3, 30.0)
+    good = np.full(5, 10.0)
+    preview = {"missing": None, "nan": np.array([10, 10, np.nan, 10, 10.0]), "short": good[:4],
+               "negative": -good, "other_step": good}[bad]
+    if preview is not None:
+        assert mpc.set_preview(7 if bad == "other_step" else 3, preview) is (bad == "other_step")
+    assert mpc.command(3, x, 10.0, 0.0) == sdp_s.command(3, x, 10.0, 0.0)
+    assert mpc.preview_fallbacks == 1 and mpc.preview_steps == 0
+
+
+def test_bad_horizon(sdp, plant):
+    with pytest.raises(StrategyError, match="horizon"):
+        make_strategy("mpc", plant, policy=sdp, horizon_steps=0)
