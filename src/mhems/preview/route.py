@@ -1,0 +1,256 @@
+"""The ``route`` preview: a speed profile built from a navigation map and the car's state.
+
+The provider knows the route (``mhems.route.Route``: stop distances and dwells, segment
+cruise speeds, typical acceleration a and braking rate b) and, at step k, only the car's
+own past: its speed v0 = v(t_k), the distance travelled s0 up to t_k, and how long it has
+been standing. It does NOT read the trace ahead of k. From that state it drives the map
+by kinematics, piecewise at constant acceleration:
+
+* **standing** (v0 <= ``STOP_SPEED_M_S``) at a mapped stop (within ``STOP_MATCH_M``): it
+  stands out the stop's dwell less the time already stood; standing anywhere else (a
+  queue the map does not know) it stands out the route's median dwell the same way;
+* **moving** towards the next node, D metres ahead (a stop, or the start of the next speed
+  zone: ``Route.speed_zones``; without zones the nodes are the stops and a zone is a
+  segment), with the zone's speed V: accelerate at a (or brake at b when v0 > V) to V,
+  cruise, and brake at b to arrive at the node at its speed ve: 0 at a stop, else the
+  lower of the two zones' speeds, lowered further where braking at b from it could not
+  meet a slower node beyond (a backward pass at construction). A leg too short for V
+  peaks at v_p = sqrt((2abD + b v0^2 + a ve^2) / (a + b)); a car already too fast for b
+  brakes at (v0^2 - ve^2) / (2D); one too slow to reach ve accelerates at a all the way;
+* at a stop it stands for its dwell and goes on; at the last stop (the destination) it
+  stands for good.
+
+The profile is sampled at t_{k+1} .. t_{k+H}; beyond the drive's end it is 0 (the
+interface). On a trace that is itself a sequence of such trapezoids, with its own map,
+the profile is the trace (``tests/src/preview/test_providers.py``).
+
+``make(cycle, H, route=None)``: ``route`` is a ``Route``, the path of a route JSON
+(``mhems route CYCLE --out FILE.json``), or None: the map of the very road, drawn from the
+cycle itself (``mhems.route.extract_route``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import numpy as np
+
+from mhems.errors import StrategyError
+from mhems.route import STOP_SPEED_M_S, Route, distance_travelled_m, extract_route, load_route, standing_time_s
+
+#: A car standing within this distance of a mapped stop stands at that stop [m].
+STOP_MATCH_M = 5.0
+
+
+class RoutePreview:
+    """The kinematic profile of the map ``route`` from the car's state at each step."""
+
+    name = "route"
+
+    def __init__(self, cycle: Any, horizon_steps: int, route: Route):
+        self.cycle = cycle
+        self.horizon_steps = int(horizon_steps)
+        self.route = route
+        dt = np.diff(np.asarray(cycle.time_s, dtype=np.float64))
+        self.time_step_s = float(np.median(dt)) if dt.size else 1.0
+        # the car's odometer and standstill clock: causal functions of the samples <= k
+        self._v = np.asarray(cycle.speed_m_s, dtype=np.float64).tolist()
+        self._s = distance_travelled_m(cycle).tolist()
+        self._stand = standing_time_s(cycle).tolist()
+        self._last = len(self._v) - 1
+        self._stops = route.stop_distance_m.tolist()
+        self._dwell = route.dwell_s.tolist()
+        self._a = float(route.accel_m_s2)
+        self._b = float(route.decel_m_s2)
+        self._build_nodes()
+        inner = route.dwell_s[1:-1]
+        self._median_dwell = float(np.median(inner)) if inner.size else 0.0
+        self._times = [(i + 1) * self.time_step_s for i in range(self.horizon_steps)]
+
+    def _build_nodes(self) -> None:
+        """Nodes along the road: every stop and every zone start; per node its dwell (None:
+        no stop), the speed of the leg that leads to it, and the speed to pass it at."""
+        stops = self.route.stop_distance_m
+        z_start, z_speed = self.route.speed_zones()
+        x = np.union1d(stops, z_start[(z_start > 0.0) & (z_start < stops[-1])])
+        # the zone of each leg (x[j-1], x[j]): the last zone starting at or before x[j-1]
+        zi = np.searchsorted(z_start, x[:-1], "right") - 1
+        leg = np.where(zi >= 0, z_speed[np.maximum(zi, 0)], z_speed[0]) if z_speed.size else np.ones(x.size - 1)
+        is_stop = np.isin(x, stops)
+        dwell_of = dict(zip(stops.tolist(), self.route.dwell_s.tolist()))
+        limit = np.zeros(x.size)
+        for j in range(1, x.size - 1):
+            limit[j] = 0.0 if is_stop[j] else min(leg[j - 1], leg[j])
+        for j in range(x.size - 2, 0, -1):  # braking at b from the node must meet the next one
+            limit[j] = min(limit[j], math.sqrt(limit[j + 1] ** 2 + 2.0 * self._b * (x[j + 1] - x[j])))
+        self._nodes = x.tolist()
+        self._node_dwell = [dwell_of[float(p)] if st else None for p, st in zip(x.tolist(), is_stop)]
+        self._leg_speed = [0.0] + leg.tolist()  # _leg_speed[j]: the leg that ends at node j
+        self._node_speed = limit.tolist()
+
+    def predict(self, k: int) -> np.ndarray:
+        """float64 (H,): the predicted speed [m/s] at t_{k+1} .. t_{k+H} (0 beyond the end)."""
+        if k < 0:
+            raise StrategyError(f"route preview: step {k} < 0")
+        out = np.zeros(self.horizon_steps)
+        if k >= self._last:
+            return out
+        self.profile(self._v[k], self._s[k], self._stand[k], out)
+        n_left = self._last - k  # samples t_{k+1} .. t_{last} exist
+        if n_left < self.horizon_steps:
+            out[n_left:] = 0.0
+        return out
+
+    def profile(self, speed_m_s: float, position_m: float, standing_s: float, out: np.ndarray) -> np.ndarray:
+        """Fill ``out`` (length <= H) with the map's profile from the state (speed [m/s],
+        distance from the start [m], time standing [s]) at the samples dt, 2 dt, ... ahead.
+
+        The state may be any car's (not only the trace's), so a node can feed the plant's
+        actual speed and odometer.
+        """
+        stops, a, b = self._stops, self._a, self._b
+        nodes = self._nodes
+        n_out = out.shape[0]
+        times = self._times
+        t0 = 0.0  # start of the current piece, relative to t_k
+        i = 0     # next sample to fill
+        v0 = float(speed_m_s)
+        s0 = float(position_m)
+        m = len(nodes)
+        if v0 <= STOP_SPEED_M_S:
+            j = _nearest(stops, s0)
+            if abs(stops[j] - s0) <= STOP_MATCH_M:
+                if j == len(stops) - 1:
+                    out[:] = 0.0
+                    return out
+                wait = self._dwell[j] - standing_s
+                s0 = stops[j]
+            else:  # standing where the map has no stop: the typical dwell, then on
+                wait = self._median_dwell - standing_s
+            v0 = 0.0
+            t1 = max(wait, 0.0)
+            while i < n_out and times[i] <= t1:
+                out[i] = 0.0
+                i += 1
+            t0 = t1
+        target = _first_beyond(nodes, s0)
+        while i < n_out:
+            if target >= m:  # past the destination: the car stands
+                out[i:] = 0.0
+                return out
+            pieces, v_end = _leg(v0, nodes[target] - s0, self._leg_speed[target], self._node_speed[target], a, b)
+            for dur, vs, acc in pieces:
+                t1 = t0 + dur
+                while i < n_out and times[i] <= t1:
+                    x = vs + acc * (times[i] - t0)
+                    out[i] = x if x > 0.0 else 0.0
+                    i += 1
+                t0 = t1
+                if i >= n_out:
+                    return out
+            dwell = self._node_dwell[target]
+            if dwell is not None:  # at rest at a stop: its dwell (the destination: for good)
+                if target == m - 1:
+                    out[i:] = 0.0
+                    return out
+                t1 = t0 + dwell
+                while i < n_out and times[i] <= t1:
+                    out[i] = 0.0
+                    i += 1
+                t0 = t1
+                v_end = 0.0
+            s0 = nodes[target]
+            v0 = v_end
+            target += 1
+        return out
+
+
+def _nearest(stops: list[float], s: float) -> int:
+    j = _first_beyond(stops, s)
+    if j >= len(stops):
+        return len(stops) - 1
+    if j > 0 and s - stops[j - 1] <= stops[j] - s:
+        return j - 1
+    return j
+
+
+def _first_beyond(stops: list[float], s: float) -> int:
+    """Index of the first stop strictly beyond ``s`` (len(stops) if none)."""
+    lo, hi = 0, len(stops)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if stops[mid] <= s:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+def _leg(v0: float, dist: float, vc: float, ve: float, a: float,
+         b: float) -> tuple[list[tuple[float, float, float]], float]:
+    """Pieces (duration [s], start speed [m/s], acceleration [m/s^2]) that take a car at
+    ``v0`` over ``dist`` metres in a zone of speed ``vc`` to arrive at ``ve`` <= ``vc``: to
+    ``vc`` at rate ``a`` (or ``-b`` from above), cruise, brake at ``b`` (module docstring);
+    and the speed it arrives at (below ``ve`` when it cannot accelerate to it)."""
+    if dist <= 0.0:
+        return [], v0
+    if v0 * v0 - ve * ve >= 2.0 * b * dist:  # too fast for b: brake at the rate that meets ve there
+        rate = (v0 * v0 - ve * ve) / (2.0 * dist)
+        return [((v0 - ve) / rate, v0, -rate)], ve
+    if v0 > vc:  # slow to the zone's speed at b, cruise, brake
+        d1 = (v0 * v0 - vc * vc) / (2.0 * b)
+        d3 = (vc * vc - ve * ve) / (2.0 * b)
+        return [((v0 - vc) / b, v0, -b), ((dist - d1 - d3) / vc, vc, 0.0), ((vc - ve) / b, vc, -b)], ve
+    if v0 * v0 + 2.0 * a * dist <= ve * ve:  # cannot reach ve: accelerate all the way
+        v1 = math.sqrt(v0 * v0 + 2.0 * a * dist)
+        return [((v1 - v0) / a, v0, a)], v1
+    vp = math.sqrt((2.0 * a * b * dist + b * v0 * v0 + a * ve * ve) / (a + b))
+    if vp <= vc:  # too short to reach the zone's speed
+        return [((vp - v0) / a, v0, a), ((vp - ve) / b, vp, -b)], ve
+    d1 = (vc * vc - v0 * v0) / (2.0 * a)
+    d3 = (vc * vc - ve * ve) / (2.0 * b)
+    return [((vc - v0) / a, v0, a), ((dist - d1 - d3) / vc, vc, 0.0), ((vc - ve) / b, vc, -b)], ve
+
+
+def make(cycle: Any, horizon_steps: int, *, route: Route | str | os.PathLike | None = None,
+         zone_length_m: float | None = None, **options: Any) -> RoutePreview:
+    """The route preview of ``cycle``.
+
+    Parameters
+    ----------
+    cycle : mhems.cycles.Cycle
+        The drive (its past at each step gives the car's speed, position and standstill).
+    horizon_steps : int
+        H.
+    route : Route, path or None
+        The map: a ``Route``, a route JSON file, or None (drawn from ``cycle`` itself).
+    zone_length_m : float or None
+        With ``route`` None: the speed zones of the drawn map (``extract_route``; None:
+        one cruise speed per stop-to-stop segment).
+
+    Raises
+    ------
+    StrategyError
+        An unknown option, a ``route`` of another type, or ``zone_length_m`` with a
+        ``route`` given.
+    CycleError
+        A ``zone_length_m`` out of range.
+    FileFormatError
+        A route file that cannot be read or is not a valid route.
+    """
+    if options:
+        raise StrategyError(f"route preview: unknown option {sorted(options)[0]!r} (it takes: route, "
+                            f"zone_length_m)")
+    if zone_length_m is not None and route is not None:
+        raise StrategyError("route preview: zone_length_m is for a route drawn from the cycle; a given route "
+                            "has its own zones (mhems route CYCLE --zone-length-m M --out FILE.json)")
+    if route is None:
+        route = extract_route(cycle, zone_length_m=zone_length_m)
+    elif isinstance(route, (str, os.PathLike)):
+        route = load_route(route)
+    elif not isinstance(route, Route):
+        raise StrategyError(f"route preview: route must be a Route or the path of a route JSON, got "
+                            f"{type(route).__name__}")
+    return RoutePreview(cycle, horizon_steps, route)
