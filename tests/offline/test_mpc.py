@@ -42,7 +42,7 @@ def test_the_band_gives_the_full_grid_window_cost_to_go(sdp, plant, nedc):
     st = get_setting("hybrid-cold")
     cyc = nedc.window(0, 120)
     H = 8
-    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H)
+    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H, theta_band=0)
     ref = PreviewController(make_strategy("sdp", plant, policy=sdp), cyc, st, plant, H - 1)
     tr = simulate(cyc, plant, st.initial_state(plant), _with_preview(mpc, make_provider("perfect", cyc, H)))
     kern = ref.kernel
@@ -73,7 +73,7 @@ def test_a_perfect_preview_decides_as_the_offline_preview_study(sdp, plant, nedc
     st = get_setting("hybrid-cold")
     cyc = nedc.window(0, 200)
     H = 6
-    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H)
+    mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H, theta_band=0)
     ctl = _with_preview(mpc, make_provider("perfect", cyc, H))
     ref = PreviewController(make_strategy("sdp", plant, policy=sdp), cyc, st, plant, H - 1)
     tr = simulate(cyc, plant, st.initial_state(plant), ref)
@@ -84,6 +84,19 @@ def test_a_perfect_preview_decides_as_the_offline_preview_study(sdp, plant, nedc
         same += ctl(k, state, cyc.step_speed_m_s[k], cyc.step_accel_m_s2[k]) == (tr.mode[k], tr.sigma[k])
     assert same >= n - 2  # a tie within the quantisation step may break the other way
     assert mpc.preview_fallbacks == 0 and mpc.preview_steps == n
+
+
+def test_the_theta_band_costs_next_to_no_fuel(sdp, plant, nedc):
+    """The real-time window (theta kept to three grid temperatures from the one below the actual)
+    against the exact dependency cone: within 0.5 % of fuel, with no fallback."""
+    st = get_setting("hybrid-cold")
+    cyc = nedc.window(0, 300)
+    runs = {}
+    for band in (0, 3):
+        mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=10, theta_band=band)
+        runs[band] = simulate(cyc, plant, st.initial_state(plant), _with_preview(mpc, make_provider("perfect", cyc, 10)))
+        assert mpc.preview_fallbacks == 0
+    assert abs(runs[3].fuel_g / runs[0].fuel_g - 1.0) < 0.005
 
 
 def test_one_sample_of_preview_is_the_sdp(sdp, plant, nedc):

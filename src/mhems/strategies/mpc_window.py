@@ -50,16 +50,20 @@ def _box_of(e1, t1, E, e_uni, de, T, t_uni, dtk, box):
 
 
 @model_kernel
-def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, E, e_uni, de, T, t_uni, dtk, e0g, w_p0g,
-                 spin_g, mu_e_g, mu_t_g, p_a_g, ev_rep, ev_lo, ev_hi, succ, ctl_ptr, ctl_j, c_mode, c_sig, has_mode,
-                 P, tq_w, tq_t, map_w, map_t, map_f, pen, J, bufs, boxes, op, s):
+def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, theta_band, E, e_uni, de, T, t_uni, dtk, e0g,
+                 w_p0g, spin_g, mu_e_g, mu_t_g, p_a_g, ev_rep, ev_lo, ev_hi, succ, ctl_ptr, ctl_j, c_mode, c_sig,
+                 has_mode, P, tq_w, tq_t, map_w, map_t, map_f, pen, J, bufs, locs_i, locs_f, boxes, op, s):
     """J_1 of the window (``J[1]``, +inf outside ``boxes[1]``) for the actual state
     (``e_x0``, ``code_x0``, ``t_x0``) before step 0 of ``v_arr``/``a_arr`` (length >= h + 1).
 
-    ``J_term`` (n_E, n_class, n_theta) is J_{h+1}. Work arrays: ``J`` (h + 2, n_E, n_class,
-    n_theta), ``bufs`` (h + 1, n_E * n_theta, groups * controls, 3), ``boxes`` (h + 2, 4) int64,
-    ``op`` (h + 1, n_theta, 5), ``s`` a signal vector. Returns the number of model evaluations
-    (grid points x groups) of the forward pass. With h = 0, J_1 is ``J_term`` itself.
+    ``J_term`` (n_E, n_class, n_theta) is J_{h+1}. ``theta_band`` > 0: keep every stage's theta
+    range to that many grid temperatures from the one at or below the actual temperature's
+    successors (at least stage 1's), successors' temperatures clamped into it (module
+    docstring: "The theta band"); 0: the exact dependency cone. Work arrays: ``J`` (h + 2, n_E, n_class, n_theta), ``bufs`` (h + 1,
+    n_E * n_theta, groups * controls, 3), ``locs_i``/``locs_f`` (the same, 4 / 2: the
+    successors located on the grid), ``boxes`` (h + 2, 4) int64, ``op`` (h + 1, n_theta, 5),
+    ``s`` a signal vector. Returns the number of model evaluations (grid points x groups) of
+    the forward pass. With h = 0, J_1 is ``J_term`` itself.
     """
     nE = E.shape[0]
     nT = T.shape[0]
@@ -82,8 +86,10 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, E, e_uni, 
         b[1] = 0
         b[2] = 0
         b[3] = 0
+    t_lo = T[b[2]]
+    t_hi = T[min(max(b[3], b[2] + theta_band - 1), nT - 1)]
     evals = 0
-    # forward: evaluate stages 1..h over their boxes, and widen the next box
+    # forward: evaluate stages 1..h over their boxes, locate every successor, widen the next box
     for i in range(1, h + 1):
         b = boxes[i]
         nb = boxes[i + 1]
@@ -91,19 +97,41 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, E, e_uni, 
         nb[1] = -1
         nb[2] = nT
         nb[3] = -1
+        clamp = theta_band > 0 and i < h  # J_{h+1} is the whole terminal array
         v = v_arr[i]
         a = a_arr[i]
         p_w, w_out, p_out = stage_terms(v, a, mu_t_g, P, tq_w, tq_t, map_w, map_t, map_f, op[i])
         for ie in range(b[0], b[1] + 1):
             for it in range(b[2], b[3] + 1):
-                buf = bufs[i, ie * nT + it]
+                pt = ie * nT + it
+                buf = bufs[i, pt]
+                li = locs_i[i, pt]
+                lf = locs_f[i, pt]
                 step_controls(buf, e0g[ie], T[it], mu_e_g[it], mu_t_g[it], p_a_g[it], w_p0g[ie], spin_g[ie], v, a,
                               p_w, w_out, p_out, op[i, it], ev_rep, c_mode, c_sig, has_mode, P, tq_w, tq_t, map_w,
                               map_t, map_f, pen)
                 evals += nV
                 for r in range(nV * nC):
                     if buf[r, 2] < math.inf:
-                        _box_of(buf[r, 0], buf[r, 1], E, e_uni, de, T, t_uni, dtk, nb)
+                        t1 = buf[r, 1]
+                        if clamp:
+                            t1 = min(max(t1, t_lo), t_hi)
+                        i0, i1, fe = locate(E, buf[r, 0], e_uni, de)
+                        j0, j1, ft = locate(T, t1, t_uni, dtk)
+                        li[r, 0] = i0
+                        li[r, 1] = i1
+                        li[r, 2] = j0
+                        li[r, 3] = j1
+                        lf[r, 0] = fe
+                        lf[r, 1] = ft
+                        if i0 < nb[0]:
+                            nb[0] = i0
+                        if i1 > nb[1]:
+                            nb[1] = i1
+                        if j0 < nb[2]:
+                            nb[2] = j0
+                        if j1 > nb[3]:
+                            nb[3] = j1
         if nb[1] < 0:
             nb[0] = 0
             nb[1] = 0
@@ -120,11 +148,12 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, E, e_uni, 
                     Jk[ie, c, it] = math.inf
         for ie in range(b[0], b[1] + 1):
             for it in range(b[2], b[3] + 1):
-                buf = bufs[i, ie * nT + it]
+                pt = ie * nT + it
+                buf = bufs[i, pt]
+                li = locs_i[i, pt]
+                lf = locs_f[i, pt]
                 for ev in range(nV):
-                    lo = ev_lo[ev]
-                    hi = ev_hi[ev]
-                    for c in range(lo, hi):
+                    for c in range(ev_lo[ev], ev_hi[ev]):
                         best = math.inf
                         for q in range(ctl_ptr[c], ctl_ptr[c + 1]):
                             j = ctl_j[q]
@@ -132,9 +161,8 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, E, e_uni, 
                             g = buf[r, 2]
                             if g == math.inf:
                                 continue
-                            i0, i1, fe = locate(E, buf[r, 0], e_uni, de)
-                            j0, j1, ft = locate(T, buf[r, 1], t_uni, dtk)
-                            cost = g + blend(Jn, succ[c, j], i0, i1, fe, j0, j1, ft)
+                            cost = g + blend(Jn, succ[c, j], li[r, 0], li[r, 1], lf[r, 0], li[r, 2], li[r, 3],
+                                             lf[r, 1])
                             if cost < best:
                                 best = cost
                         Jk[ie, c, it] = gamma * best
@@ -204,23 +232,25 @@ class Window:
         rows = ka["ev_rep"].size * c_mode.size
         self.h_max = int(h_max)
         self.J = np.full((h_max + 2, nE, n_class, nT), np.inf)
-        self._work = (self.J, np.zeros((h_max + 1, nE * nT, rows, 3)), np.zeros((h_max + 2, 4), dtype=np.int64),
-                      np.zeros((h_max + 1, nT, 5)), np.zeros(NSIG))
+        self._work = (self.J, np.zeros((h_max + 1, nE * nT, rows, 3)),
+                      np.zeros((h_max + 1, nE * nT, rows, 4), dtype=np.int64), np.zeros((h_max + 1, nE * nT, rows, 2)),
+                      np.zeros((h_max + 2, 4), dtype=np.int64), np.zeros((h_max + 1, nT, 5)), np.zeros(NSIG))
         self.Q = np.empty((nE, n_class, nT), dtype=np.uint16)
         self.evaluations = 0
 
-    def cost_to_go_1(self, h: int, v: np.ndarray, a: np.ndarray, state, gamma: float, J_term: np.ndarray):
+    def cost_to_go_1(self, h: int, v: np.ndarray, a: np.ndarray, state, gamma: float, J_term: np.ndarray,
+                     theta_band: int = 2):
         """J_1 of the window of steps 0..h at ``state`` = (E_r, code, theta), quantised:
         (Q, offset, scale), Q a view of this window's array (copy to keep it)."""
         self.evaluations = solve_window(h, v, a, float(state[0]), float(state[1]), float(state[2]), gamma, J_term,
-                                        *self._grid, *self._work)
+                                        int(theta_band), *self._grid, *self._work)
         off, scale = quantise_into(self.J[1], self.Q)
         return self.Q, off, scale
 
     @property
     def boxes(self) -> np.ndarray:
         """The last window's index boxes (ie_lo, ie_hi, it_lo, it_hi) per stage 1..h."""
-        return self._work[2]
+        return self._work[4]
 
 
 def _uniform(axis: np.ndarray) -> tuple[bool, float]:
