@@ -1,128 +1,127 @@
-"""What a known horizon of the drive is worth: the SDP with a perfect preview of H steps.
+"""What a known horizon of the drive is worth: the predictive EMS (``mpc``) over a preview of
+H seconds, beside the SDP it is closed by and the DP optimum.
 
-A study, not a causal strategy: at step k the controller reads the cycle's demand of steps
-k..k+H (a route preview, as navigation or V2X data would give), solves the deterministic DP
-over that window on the SDP's own grids with the solver's stage kernel
-(``sdp.StageKernel``), closes it with the SDP's stationary cost-to-go of the window's last
-bin as the terminal value, and applies the first decision (receding horizon):
+A study of the predictive strategy of the registry (``mhems.strategies.mpc``: the DP over
+the previewed window on the SDP's grids, closed by the SDP's stationary cost-to-go, applied
+receding-horizon), run through ``causal.evaluate`` like any strategy:
 
-    J_{H+1} = gamma Jexp_{b(k+H)},   J_i = min_u g(x, u, v_{k+i}, a_{k+i}) + gamma J_{i+1}  (i = H..1),
-
-then the SDP's one-step lookahead at the actual state on gamma J_1
-(``SdpStrategy.choose``), whose check of the engine-off lock now follows the previewed
-demand. H = 0 is the SDP itself, command for command; the causal stop reserve applies only
-while the preview is shorter than the lock. As H grows the decision approaches the DP's (on
-the SDP's coarser grids), so the curve of gap against H measures how much of the SDP's
-distance to the DP is the information it lacks (docs/CAUSAL.md sec. 8).
+* **horizons**: a perfect preview (the trace itself) of H = 0, 1, 3, ... s; H = 0 is the
+  SDP itself, H = 1 decides as the SDP (the preview's one sample is the present demand's
+  end), and as H grows the decision approaches the DP's on the SDP's grids: the curve of
+  gap against H measures how much of the SDP's distance to the DP is the information it
+  lacks (docs/CAUSAL.md sec. 8);
+* **noise**: at one horizon, the ``noisy`` preview (the trace plus a seeded error whose
+  standard deviation grows with the square root of the look-ahead, ``sigma`` at 15 s):
+  the gap against the forecast's RMSE at 15 s (docs/PREDICTIVE.md), so the value of a
+  route forecast can be read off its error.
 """
 
 from __future__ import annotations
 
-import time
+from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
-
-from mhems.cycles import load_cycle
 from mhems.errors import ParameterError
-from mhems.model.comfort import dwell_steps
-from mhems.params import load_plant_params
-from mhems.settings import get_setting
-from mhems.simulate import simulate
-from mhems.strategies import make_strategy
-from mhems_offline.cache import get_or_solve
-from mhems_offline.problem import DPGrids, DPProblem
-from mhems_offline.sdp import StageKernel, quantise
+from mhems_offline.causal import evaluate
+from mhems_offline.problem import DPGrids
+
+#: The look-ahead [s] whose forecast error the noise study reports against the gap.
+NOISE_LOOKAHEAD_S = "15"
 
 
-class PreviewController:
-    """``controller(k, state, v, a)`` of the SDP file ``strategy`` with ``horizon_steps`` of
-    preview of ``cycle`` (module docstring)."""
-
-    def __init__(self, strategy, cycle, setting, plant, horizon_steps: int):
-        if horizon_steps < 0:
-            raise ParameterError(f"preview horizon must be >= 0 steps, got {horizon_steps!r}")
-        sf = strategy.file
-        self.sdp, self.cycle, self.h = strategy, cycle, int(horizon_steps)
-        self.gamma = float(sf.metadata["options"]["gamma"])
-        self.lock = dwell_steps(plant.modes.engine_off_min_s, plant.simulation.time_step_s)
-        a = sf.arrays
-        sig = [float(s) for m, s in zip(a["control_mode"], a["control_sigma"]) if int(m) == 2]
-        grids = DPGrids(a["energy_axis_j"], a["temp_axis_c"], np.array(sig or [0.0]), f"strategy file {sf.where}")
-        # the problem gives the kernel its grids, classes and controls; the stage inputs are set per step
-        problem = DPProblem(cycle.window(0, 1), setting, plant, grids, bool(sf.with_theta))
-        want = [(int(m), float(s)) for m, s in zip(a["control_mode"], a["control_sigma"])]
-        if [(int(m), float(s)) for m, s in problem.controls] != want:
-            raise ParameterError(f"{sf.where}: its controls {want} are not those of its grids {problem.controls}")
-        self.kernel = StageKernel(problem, self.h + 1)
-        if self.kernel.shape != a["cost_q"].shape[1:]:
-            raise ParameterError(f"{sf.where}: cost-to-go shape {a['cost_q'].shape[1:]} does not fit the plant's "
-                                 f"states {self.kernel.shape}")
-        self.kernel.load()
-        self._v = cycle.step_speed_m_s
-        self._a = cycle.step_accel_m_s2
-        self._terminal: dict[int, np.ndarray] = {}  # gamma Jexp per bin, dequantised once
-
-    def __call__(self, k: int, state, v: float, a: float):
-        h = min(self.h, self.cycle.n_steps - 1 - k)
-        if h <= 0:
-            c = self.sdp.command(k, state, v, a)
-            return c.mode, c.sigma
-        kern = self.kernel
-        kern.v[:h + 1] = self._v[k:k + h + 1]
-        kern.a[:h + 1] = self._a[k:k + h + 1]
-        b = self.sdp.bin_of(float(kern.v[h]), float(kern.a[h]))
-        J = self._terminal.get(b)
-        if J is None:
-            J = self._terminal[b] = self.sdp.cost_to_go(b)  # backup() copies it: never modified
-        for i in range(h, 0, -1):
-            J = self.gamma * kern.backup(i, J)
-        q, off, scale = quantise(J)
-        c = self.sdp.choose(state, kern.v[:h + 1], kern.a[:h + 1], q, off, scale, h + 1 < self.lock)
-        return c.mode, c.sigma
+def _row(r: dict[str, Any]) -> dict[str, Any]:
+    return {"fuel_g": r["fuel_g"], "gap_pct": r.get("gap_pct"), "infeasible_steps": r["infeasible_steps"],
+            "overrides": r.get("overrides"), "fuel_valid": r.get("fuel_valid", True),
+            "engine_starts": r.get("engine_starts"),
+            "preview_fallbacks": r.get("preview_fallbacks"), "decision_us_median": r["decision_us_median"],
+            "decision_us_p99": r["decision_us_p99"]}
 
 
 def evaluate_preview(strategy_file, cycle_name: str, setting_name: str, params_path=None, *,
-                     horizons_s: Sequence[float] = (0, 3, 5, 10, 20), grids: DPGrids | None = None) -> dict[str, Any]:
-    """The SDP of ``strategy_file`` on a cycle with each preview horizon, beside the DP optimum.
+                     horizons_s: Sequence[float] = (0, 3, 5, 10, 20), noise_kmh: Sequence[float] = (),
+                     noise_horizon_s: float = 15.0, seed: int = 1, grids: DPGrids | None = None) -> dict[str, Any]:
+    """The mpc of ``strategy_file`` on a cycle with each perfect-preview horizon, and with a
+    noisy preview of each ``noise_kmh`` (its error's standard deviation at 15 s ahead [km/h])
+    at ``noise_horizon_s``, beside the DP optimum.
 
     Returns
     -------
     dict
         The run's identity, ``dp_fuel_g`` and ``rows``: per horizon ``horizon_s``, ``fuel_g``,
-        ``gap_pct``, ``infeasible_steps``, ``engine_starts``, ``seconds``; ``infeasible_runs``.
+        ``gap_pct``, ``infeasible_steps`` (commanded controls the plant's guard overrode),
+        ``overrides``, ``fuel_valid``, ``engine_starts``; ``noise_rows``: per noise level
+        ``sigma_kmh_at_15s``, ``rmse_kmh_15s`` and the same figures; ``invalid_runs``.
 
     Raises
     ------
     ParameterError
-        A horizon that is negative or not a whole number of steps; a file that does not fit.
+        A horizon or noise level that is negative, not finite, or not a whole number of steps.
     """
-    setting = get_setting(setting_name)
-    plant = setting.plant(load_plant_params(params_path))
-    cyc = load_cycle(cycle_name)
-    strat = make_strategy("sdp", plant, policy=strategy_file)
-    dt = plant.simulation.time_step_s
-    steps = []
-    for hs in horizons_s:
-        n = float(hs) / dt
-        if not np.isfinite(n) or n < 0 or abs(n - round(n)) > 1e-9:
-            raise ParameterError(f"--horizons: {hs!r} s is not a whole number >= 0 of {dt:g} s steps")
-        steps.append(int(round(n)))
-    _path, dp = get_or_solve(cycle_name, setting.name, params_path, True, grids=grids)
+    from mhems.errors import StrategyError
+
+    kw = dict(strategy_file=strategy_file, grids=grids)
+    base = evaluate("sdp", cycle_name, setting_name, params_path, **kw)
     rows = []
-    for hs, n in zip(horizons_s, steps):
-        ctl = PreviewController(strat, cyc, setting, plant, n)
-        t0 = time.perf_counter()
-        tr = simulate(cyc, plant, setting.initial_state(plant), ctl)
-        summ = tr.summary()
-        rows.append({"horizon_s": float(hs), "fuel_g": round(tr.fuel_g, 4),
-                     "gap_pct": round(100.0 * (tr.fuel_g / dp["fuel_g"] - 1.0), 3),
-                     "infeasible_steps": summ["infeasible_steps"], "engine_starts": summ.get("engine_starts"),
-                     "seconds": round(time.perf_counter() - t0, 2)})
-    return {"strategy_file": str(strategy_file), "cycle": cyc.name, "cycle_sha256": cyc.sha256, "setting": setting.name,
-            "training_cycles": [c["name"] for c in strat.file.metadata["training_cycles"]],
-            "with_theta": bool(strat.file.with_theta), "dp_fuel_g": dp["fuel_g"], "rows": rows,
-            "infeasible_runs": sum(1 for r in rows if r["infeasible_steps"])}
+    for hs in horizons_s:
+        try:
+            h = float(hs)
+        except (TypeError, ValueError):
+            raise ParameterError(f"--horizons: {hs!r} is not a number of seconds") from None
+        if h == 0.0:
+            rows.append({"horizon_s": 0.0, **_row(base)})
+            continue
+        try:
+            r = evaluate("mpc", cycle_name, setting_name, params_path, preview="perfect", horizon_s=h, **kw)
+        except StrategyError as exc:
+            raise ParameterError(f"--horizons: {exc}") from None
+        rows.append({"horizon_s": h, **_row(r)})
+    noise_rows = []
+    for sig in noise_kmh:
+        try:
+            s = float(sig)
+        except (TypeError, ValueError):
+            s = float("nan")
+        if not (s >= 0.0 and s < 100.0):
+            raise ParameterError(f"--noise-kmh: {sig!r} must be a number of km/h in 0 .. 100")
+        r = evaluate("mpc", cycle_name, setting_name, params_path, preview="noisy", horizon_s=noise_horizon_s,
+                     preview_options={"sigma_kmh_at_15s": s, "seed": int(seed)}, **kw)
+        noise_rows.append({"sigma_kmh_at_15s": s, "horizon_s": float(noise_horizon_s),
+                           "rmse_kmh_15s": r["preview_rmse_kmh"][NOISE_LOOKAHEAD_S], **_row(r)})
+    every = rows + noise_rows
+    return {"strategy_file": str(strategy_file), "cycle": base["cycle"], "cycle_sha256": base["cycle_sha256"],
+            "setting": base["setting"], "training_cycles": base.get("training_cycles"),
+            "with_theta": base.get("with_theta"), "dp_fuel_g": base.get("dp_fuel_g"), "rows": rows,
+            "noise_rows": noise_rows, "noise_seed": int(seed) if noise_rows else None,
+            "invalid_runs": sum(1 for r in every if not r["fuel_valid"])}
 
 
-__all__ = ["PreviewController", "evaluate_preview"]
+def plot_noise(path: str | Path, result: dict[str, Any]) -> Path:
+    """The gap to the DP against the noisy preview's RMSE at 15 s (PNG), with the perfect
+    preview of the same horizon and the SDP as reference lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mhems.atomic import atomic_path
+
+    nr = result["noise_rows"]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot([r["rmse_kmh_15s"] for r in nr], [r["gap_pct"] for r in nr], "o-", label="mpc, noisy preview")
+    sdp = next((r for r in result["rows"] if r["horizon_s"] == 0.0), None)
+    if sdp is not None:
+        ax.axhline(sdp["gap_pct"], color="C3", ls="--", label="sdp (no preview)")
+    ax.set_xlabel("forecast RMSE at 15 s ahead [km/h]")
+    ax.set_ylabel("fuel above the DP optimum [%]")
+    h = nr[0]["horizon_s"] if nr else 0
+    ax.set_title(f"{result['cycle']} {result['setting']}: mpc over {h:g} s of preview")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+__all__ = ["evaluate_preview", "plot_noise"]

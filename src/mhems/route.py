@@ -17,7 +17,7 @@ kinematics, from the car's actual speed and position.
 * a segment's **cruise speed** is the ``cruise_quantile`` (default 0.9) quantile of its
   moving samples' speeds: near the top speed the driver holds, not dragged down by the
   launch and the braking at both ends, and not the single highest sample of a spike;
-* optional **speed zones** (``zone_length_m``, default None: off): each segment cut in
+* **speed zones** (``zone_length_m``, default ``ZONE_LENGTH_M`` = 500 m; None: off): each segment cut in
   pieces of about that length, each with the same quantile of its own moving speeds: what a
   map's per-link typical speeds give on a road whose speed changes between two stops (the
   NEDC's extra-urban part: 70, 50, 70, 100, 120 km/h without a stop). Without zones a
@@ -68,6 +68,10 @@ MAX_BYTES = 16 << 20
 #: Largest speed and rate a route may hold (same bound as ``check_preview``) [m/s, m/s^2].
 MAX_SPEED_M_S = 100.0
 MAX_RATE_M_S2 = 20.0
+#: Default length of a speed zone [m]: a map's typical speed per stretch of about this length
+#: (measured: the route preview's error at 15 s on NEDC 13.7 km/h with one speed per
+#: segment, 3.7 km/h with zones of 500 m; on the other paper cycles 0.1-4 km/h less).
+ZONE_LENGTH_M = 500.0
 
 _TOP_KEYS = {"format", "format_version", "name", "accel_m_s2", "decel_m_s2", "stops", "segments"}
 _OPTIONAL_KEYS = {"source"}
@@ -281,7 +285,7 @@ def standing_time_s(cycle: Any, stop_speed_m_s: float = STOP_SPEED_M_S) -> np.nd
 
 def extract_route(cycle: Any, *, cruise_quantile: float = CRUISE_QUANTILE,
                   rate_threshold_m_s2: float = RATE_THRESHOLD_M_S2,
-                  stop_speed_m_s: float = STOP_SPEED_M_S, zone_length_m: float | None = None) -> Route:
+                  stop_speed_m_s: float = STOP_SPEED_M_S, zone_length_m: float | None = ZONE_LENGTH_M) -> Route:
     """The route of a drive: its stops, segment speeds and typical rates (module docstring).
 
     Parameters

@@ -4,8 +4,8 @@ nothing about time).
 One decision of ``mpc`` is a window DP over the reachable band plus the SDP's lookahead.
 Measured on cadc_urban hybrid-cold with a perfect preview and an SDP file trained on the
 other four paper cycles at the training defaults, for H = 5, 15, 20 s: the decision time
-p50 / p99 / max [ms], the model evaluations per decision, and the same window solved on
-the full grid by the solver's stage kernel (``mhems preview``'s controller), as a ratio.
+p50 / p99 / max [ms], the model evaluations per decision, and the same window over the
+exact dependency cone (``theta_band=0``, equal to the full grid's J_1), as a ratio.
 The real-time goal: p99 <= 3 ms at H = 15 (rtf 100 leaves 10 ms per step).
 """
 
@@ -23,7 +23,6 @@ from mhems.settings import get_setting
 from mhems.simulate import simulate
 from mhems.strategies import make_strategy
 from mhems_offline.causal import train_sdp
-from mhems_offline.preview import PreviewController
 
 pytestmark = pytest.mark.bench
 
@@ -58,16 +57,17 @@ def test_bench_mpc_decision(sdp_file, horizon_s):
         return c.mode, c.sigma
 
     tr = simulate(cyc, plant, st.initial_state(plant), ctl)
-    full = PreviewController(make_strategy("sdp", plant, policy=sdp_file), cyc, st, plant, H - 1)
+    exact = make_strategy("mpc", plant, policy=sdp_file, horizon_steps=H, theta_band=0)
     full_ns = []
     for k in range(0, cyc.n_steps - H, 5):
         state = (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
+        p = prov.predict(k)
         t = time.perf_counter_ns()
-        full(k, state, float(cyc.step_speed_m_s[k]), float(cyc.step_accel_m_s2[k]))
+        exact.decide_window(state, float(cyc.step_speed_m_s[k]), float(cyc.step_accel_m_s2[k]), p)
         full_ns.append(time.perf_counter_ns() - t)
     print(f"\nmpc H={H} s on cadc_urban ({cyc.n_steps} decisions): band p50 {_pct(band_ns, 50):.3f} ms, "
           f"p99 {_pct(band_ns, 99):.3f} ms, max {max(band_ns) / 1e6:.3f} ms, "
           f"{np.mean(evals):.0f} model evaluations per decision (grid x groups); "
-          f"full grid p50 {_pct(full_ns, 50):.3f} ms, p99 {_pct(full_ns, 99):.3f} ms; "
-          f"band / full (p50) {_pct(band_ns, 50) / _pct(full_ns, 50):.2f}; fuel {tr.fuel_g:.2f} g, "
+          f"exact cone p50 {_pct(full_ns, 50):.3f} ms, p99 {_pct(full_ns, 99):.3f} ms; "
+          f"band / exact (p50) {_pct(band_ns, 50) / _pct(full_ns, 50):.2f}; fuel {tr.fuel_g:.2f} g, "
           f"fallbacks {mpc.preview_fallbacks}")

@@ -12,7 +12,8 @@ from mhems.settings import get_setting
 from mhems.simulate import simulate
 from mhems.strategies import make_strategy
 from mhems_offline.causal import train_sdp
-from mhems_offline.preview import PreviewController
+from mhems_offline.problem import DPGrids, DPProblem
+from mhems_offline.sdp import StageKernel, quantise
 
 COARSE = {"energy_step_j": 10000.0, "temp_step_k": 20.0, "sigma_step": 0.5, "max_iter": 60, "gamma": 0.95}
 
@@ -26,6 +27,41 @@ def sdp(nedc, tmp_path_factory):
 @pytest.fixture(scope="module")
 def plant(params):
     return get_setting("hybrid-cold").plant(params)
+
+
+class FullGrid:
+    """The reference: the window DP on the whole grid by the solver's own stage kernel (what
+    ``mhems preview`` ran before the band), then the SDP's lookahead on its J_1."""
+
+    def __init__(self, sdp_strategy, setting, plant, h: int):
+        sf = sdp_strategy.file
+        a = sf.arrays
+        sig = [float(x) for m, x in zip(a["control_mode"], a["control_sigma"]) if int(m) == 2]
+        grids = DPGrids(a["energy_axis_j"], a["temp_axis_c"], np.array(sig), "strategy file")
+        problem = DPProblem(load_cycle_window(), setting, plant, grids, bool(sf.with_theta))
+        self.kernel = StageKernel(problem, h + 1)
+        self.kernel.load()
+        self.sdp, self.h = sdp_strategy, h
+        self.gamma = float(sf.metadata["options"]["gamma"])
+
+    def J1(self, v, a):
+        k, h = self.kernel, self.h
+        k.v[:h + 1] = v
+        k.a[:h + 1] = a
+        J = self.sdp.cost_to_go(self.sdp.bin_of(float(v[h]), float(a[h])))
+        for i in range(h, 0, -1):
+            J = self.gamma * k.backup(i, J)
+        return J
+
+    def command(self, state, v, a):
+        q, off, scale = quantise(self.J1(v, a))
+        return self.sdp.choose(state, v, a, q, off, scale, self.h + 1 < 3)
+
+
+def load_cycle_window():
+    from mhems.cycles import load_cycle
+
+    return load_cycle("nedc").window(0, 1)
 
 
 def _with_preview(strat, provider):
@@ -43,9 +79,8 @@ def test_the_band_gives_the_full_grid_window_cost_to_go(sdp, plant, nedc):
     cyc = nedc.window(0, 120)
     H = 8
     mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H, theta_band=0)
-    ref = PreviewController(make_strategy("sdp", plant, policy=sdp), cyc, st, plant, H - 1)
+    ref = FullGrid(make_strategy("sdp", plant, policy=sdp), st, plant, H - 1)
     tr = simulate(cyc, plant, st.initial_state(plant), _with_preview(mpc, make_provider("perfect", cyc, H)))
-    kern = ref.kernel
     checked = 0
     for k in range(10, cyc.n_steps - H, 7):
         state = (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
@@ -54,11 +89,7 @@ def test_the_band_gives_the_full_grid_window_cost_to_go(sdp, plant, nedc):
         assert np.array_equal(v, cyc.step_speed_m_s[k:k + H]) and np.allclose(a, cyc.step_accel_m_s2[k:k + H])
         h = H - 1
         mpc.decide_window(state, v[0], a[0], make_provider("perfect", cyc, H).predict(k))
-        kern.v[:h + 1] = v
-        kern.a[:h + 1] = a
-        J = mpc.terminal(mpc.bin_of(float(v[h]), float(a[h])))
-        for i in range(h, 0, -1):
-            J = mpc.gamma * kern.backup(i, J)
+        J = ref.J1(v, a)
         box = mpc._window.boxes[1]
         band = (slice(box[0], box[1] + 1), slice(None), slice(box[2], box[3] + 1))
         np.testing.assert_allclose(mpc._window.J[1][band], J[band], rtol=1e-12, atol=0.0)
@@ -66,22 +97,26 @@ def test_the_band_gives_the_full_grid_window_cost_to_go(sdp, plant, nedc):
     assert checked >= 10
 
 
-def test_a_perfect_preview_decides_as_the_offline_preview_study(sdp, plant, nedc):
-    """Command for command equal to ``mhems preview``'s controller of the same look-ahead
-    (H samples = the current step and H - 1 ahead), away from the cycle's end, and never a
-    fallback."""
+def test_a_perfect_preview_decides_as_the_full_grid_window(sdp, plant, nedc):
+    """Command for command equal to the full-grid window DP's decision (at the states of a
+    run of it), and never a fallback."""
     st = get_setting("hybrid-cold")
     cyc = nedc.window(0, 200)
     H = 6
     mpc = make_strategy("mpc", plant, policy=sdp, horizon_steps=H, theta_band=0)
     ctl = _with_preview(mpc, make_provider("perfect", cyc, H))
-    ref = PreviewController(make_strategy("sdp", plant, policy=sdp), cyc, st, plant, H - 1)
-    tr = simulate(cyc, plant, st.initial_state(plant), ref)
-    same = 0
+    ref = FullGrid(make_strategy("sdp", plant, policy=sdp), st, plant, H - 1)
+    prov = make_provider("perfect", cyc, H)
+
+    def full(k, state, v, a):
+        vv, aa = mpc.window_demand(v, a, prov.predict(k))
+        c = ref.command(state, vv.copy(), aa.copy())
+        return c.mode, c.sigma
+
     n = cyc.n_steps - H
-    for k in range(n):
-        state = (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
-        same += ctl(k, state, cyc.step_speed_m_s[k], cyc.step_accel_m_s2[k]) == (tr.mode[k], tr.sigma[k])
+    tr = simulate(cyc.window(0, n), plant, st.initial_state(plant), full)
+    same = sum(ctl(k, (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k]), cyc.step_speed_m_s[k],
+                   cyc.step_accel_m_s2[k]) == (tr.mode[k], tr.sigma[k]) for k in range(n))
     assert same >= n - 2  # a tie within the quantisation step may break the other way
     assert mpc.preview_fallbacks == 0 and mpc.preview_steps == n
 

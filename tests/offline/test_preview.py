@@ -1,15 +1,13 @@
-"""The SDP with a perfect preview (mhems_offline.preview): known answers on short problems."""
+"""``mhems preview`` (mhems_offline.preview): the mpc over perfect and noisy previews, on
+short problems with known answers."""
 
 from __future__ import annotations
 
 import pytest
 
 from mhems.errors import ParameterError
-from mhems.settings import get_setting
-from mhems.simulate import simulate
-from mhems.strategies import make_strategy
 from mhems_offline.causal import train_sdp
-from mhems_offline.preview import PreviewController, evaluate_preview
+from mhems_offline.preview import evaluate_preview, plot_noise
 
 COARSE = {"energy_step_j": 10000.0, "temp_step_k": 20.0, "sigma_step": 0.5, "max_iter": 60, "gamma": 0.95}
 
@@ -20,38 +18,33 @@ def sdp(nedc, tmp_path_factory):
     return sf.save(tmp_path_factory.mktemp("preview") / "sdp.npz")
 
 
-def _run(sdp, params, cycle, horizon):
-    st = get_setting("hybrid-cold")
-    plant = st.plant(params)
-    strat = make_strategy("sdp", plant, policy=sdp)
-    ctl = PreviewController(strat, cycle, st, plant, horizon)
-    return simulate(cycle, plant, st.initial_state(plant), ctl), strat
+@pytest.fixture(scope="module")
+def urban(nedc, tmp_path_factory):
+    """NEDC's first two urban phases as a user cycle (its DP solves in seconds)."""
+    c = nedc.window(0, 200)
+    path = tmp_path_factory.mktemp("cyc") / "urban.csv"
+    path.write_text("time_s,speed_kmh\n" + "".join(f"{int(t)},{v!r}\n" for t, v in zip(c.time_s, c.speed_kmh.tolist())))
+    return str(path)
 
 
-def test_no_preview_is_the_sdp_command_for_command(sdp, params, nedc):
-    cyc = nedc.window(40, 200)
-    tr, strat = _run(sdp, params, cyc, 0)
-    st = get_setting("hybrid-cold")
-    plant = st.plant(params)
-    ref = simulate(cyc, plant, st.initial_state(plant), lambda k, s, v, a: tuple(strat.command(k, s, v, a))[:2])
-    assert (tr.mode == ref.mode).all() and (tr.sigma == ref.sigma).all() and tr.fuel_g == ref.fuel_g
-
-
-def test_a_preview_of_the_lock_and_more_saves_fuel_and_stays_feasible(sdp, params, nedc):
-    """On NEDC's first urban phases a preview of 5 s (longer than the 3 s engine-off lock)
-    spends less fuel than the SDP without it, and has no infeasible step."""
-    cyc = nedc.window(0, 200)
-    base, _ = _run(sdp, params, cyc, 0)
-    seen, _ = _run(sdp, params, cyc, 5)
-    assert not seen.infeasible.any()
-    assert seen.fuel_g < base.fuel_g
-
-
-def test_bad_horizons(sdp, params, nedc, tmp_path, monkeypatch):
+def test_horizons_and_noise(sdp, urban, tmp_path, monkeypatch):
+    """H = 0 and H = 1 are the SDP; 5 s of perfect preview saves fuel; the noisy preview's
+    RMSE grows with its sigma, at 0 it is the perfect preview's run; the plot is written."""
     monkeypatch.setenv("MHEMS_CACHE_DIR", str(tmp_path / "cache"))
-    st = get_setting("hybrid-cold")
-    plant = st.plant(params)
-    with pytest.raises(ParameterError, match=">= 0 steps"):
-        PreviewController(make_strategy("sdp", plant, policy=sdp), nedc, st, plant, -1)
-    with pytest.raises(ParameterError, match="not a whole number"):
-        evaluate_preview(sdp, "nedc", "hybrid-cold", horizons_s=[2.5])
+    out = evaluate_preview(sdp, urban, "hybrid-cold", horizons_s=[0, 1, 5], noise_kmh=[0, 4], noise_horizon_s=5)
+    by = {r["horizon_s"]: r for r in out["rows"]}
+    assert by[0.0]["fuel_g"] == by[1.0]["fuel_g"]
+    assert by[5.0]["fuel_g"] < by[0.0]["fuel_g"] and by[5.0]["preview_fallbacks"] == 0
+    n0, n4 = out["noise_rows"]
+    assert n0["rmse_kmh_15s"] == 0.0 and n0["fuel_g"] == by[5.0]["fuel_g"]
+    assert n4["rmse_kmh_15s"] > 1.0 and out["invalid_runs"] == 0
+    png = plot_noise(tmp_path / "noise.png", out)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_horizons_and_noise(sdp, urban, tmp_path, monkeypatch):
+    monkeypatch.setenv("MHEMS_CACHE_DIR", str(tmp_path / "cache"))
+    with pytest.raises(ParameterError, match="whole number"):
+        evaluate_preview(sdp, urban, "hybrid-cold", horizons_s=[2.5])
+    with pytest.raises(ParameterError, match="noise-kmh"):
+        evaluate_preview(sdp, urban, "hybrid-cold", horizons_s=[0], noise_kmh=[-1])

@@ -2,8 +2,10 @@
 
 The provider knows the route (``mhems.route.Route``: stop distances and dwells, segment
 cruise speeds, typical acceleration a and braking rate b) and, at step k, only the car's
-own past: its speed v0 = v(t_k), the distance travelled s0 up to t_k, and how long it has
-been standing. It does NOT read the trace ahead of k. From that state it drives the map
+own past and the present step's demand, which every EMS is given (the step-mean speed and
+acceleration of step k fix v(t_{k+1}) and the distance to it): its speed v0 = v(t_{k+1}),
+the distance travelled s0 up to t_{k+1}, and how long it has been standing. It does NOT
+read the trace beyond t_{k+1}; the profile fills t_{k+2} .. t_{k+H}. From that state it drives the map
 by kinematics, piecewise at constant acceleration:
 
 * **standing** (v0 <= ``STOP_SPEED_M_S``) at a mapped stop (within ``STOP_MATCH_M``): it
@@ -42,6 +44,10 @@ from mhems.route import STOP_SPEED_M_S, Route, distance_travelled_m, extract_rou
 
 #: A car standing within this distance of a mapped stop stands at that stop [m].
 STOP_MATCH_M = 5.0
+#: Time constant [s] of the fade from the present acceleration into the map's profile: a map
+#: alone predicts an acceleration towards the zone's speed where the driver is coasting or
+#: braking (measured on cadc_urban: the mpc's gap 16.3 % at 2 s of preview, worse than the SDP).
+BLEND_S = 3.0
 
 
 class RoutePreview:
@@ -68,6 +74,19 @@ class RoutePreview:
         inner = route.dwell_s[1:-1]
         self._median_dwell = float(np.median(inner)) if inner.size else 0.0
         self._times = [(i + 1) * self.time_step_s for i in range(self.horizon_steps)]
+        self.set_blend(BLEND_S)
+
+    def set_blend(self, blend_s: float) -> None:
+        """The time constant [s] with which the present acceleration fades into the map's
+        profile (0: the map alone). Sample t_{k+1+i} (i >= 1) weighs the extrapolation
+        v(t_{k+1}) + a_k tau (1 - e^(-i dt / tau)) by e^(-i dt / tau)."""
+        if not (isinstance(blend_s, (int, float)) and math.isfinite(blend_s) and 0.0 <= blend_s <= 60.0):
+            raise StrategyError(f"route preview: blend_s must be in 0 .. 60 s, got {blend_s!r}")
+        self.blend_s = float(blend_s)
+        t = np.arange(1, self.horizon_steps) * self.time_step_s
+        tau = self.blend_s if self.blend_s > 0.0 else 1.0
+        self._blend_w = np.exp(-t / tau)
+        self._blend_g = tau * (1.0 - np.exp(-t / tau))
 
     def _build_nodes(self) -> None:
         """Nodes along the road: every stop and every zone start; per node its dwell (None:
@@ -97,7 +116,18 @@ class RoutePreview:
         out = np.zeros(self.horizon_steps)
         if k >= self._last:
             return out
-        self.profile(self._v[k], self._s[k], self._stand[k], out)
+        # anchored on the present step's demand, which every EMS is given: it fixes the speed at
+        # t_{k+1} and the distance to it (measured: the profile from t_k alone was 1-2.4 km/h off
+        # at 1 s and the mpc's fuel gap on cadc_urban 9.6 %)
+        v1 = self._v[k + 1]
+        out[0] = v1
+        if self.horizon_steps > 1:
+            self.profile(v1, self._s[k + 1], self._stand[k + 1], out[1:])
+            if self.blend_s > 0.0:
+                # the next seconds follow the present acceleration, fading into the map's profile
+                a_k = (v1 - self._v[k]) / self.time_step_s
+                w, g = self._blend_w, self._blend_g
+                out[1:] = w * np.maximum(v1 + a_k * g, 0.0) + (1.0 - w) * out[1:]
         n_left = self._last - k  # samples t_{k+1} .. t_{last} exist
         if n_left < self.horizon_steps:
             out[n_left:] = 0.0
@@ -215,7 +245,7 @@ def _leg(v0: float, dist: float, vc: float, ve: float, a: float,
 
 
 def make(cycle: Any, horizon_steps: int, *, route: Route | str | os.PathLike | None = None,
-         zone_length_m: float | None = None, **options: Any) -> RoutePreview:
+         zone_length_m: float | None = None, blend_s: float = BLEND_S, **options: Any) -> RoutePreview:
     """The route preview of ``cycle``.
 
     Parameters
@@ -227,8 +257,11 @@ def make(cycle: Any, horizon_steps: int, *, route: Route | str | os.PathLike | N
     route : Route, path or None
         The map: a ``Route``, a route JSON file, or None (drawn from ``cycle`` itself).
     zone_length_m : float or None
-        With ``route`` None: the speed zones of the drawn map (``extract_route``; None:
-        one cruise speed per stop-to-stop segment).
+        With ``route`` None: the speed zones of the drawn map (``extract_route``; default
+        its ``ZONE_LENGTH_M``; 0: one cruise speed per stop-to-stop segment).
+    blend_s : float
+        Time constant of the fade from the present acceleration into the map's profile
+        (``BLEND_S``; 0: the map's profile alone).
 
     Raises
     ------
@@ -242,15 +275,20 @@ def make(cycle: Any, horizon_steps: int, *, route: Route | str | os.PathLike | N
     """
     if options:
         raise StrategyError(f"route preview: unknown option {sorted(options)[0]!r} (it takes: route, "
-                            f"zone_length_m)")
+                            f"zone_length_m, blend_s)")
     if zone_length_m is not None and route is not None:
         raise StrategyError("route preview: zone_length_m is for a route drawn from the cycle; a given route "
                             "has its own zones (mhems route CYCLE --zone-length-m M --out FILE.json)")
     if route is None:
-        route = extract_route(cycle, zone_length_m=zone_length_m)
+        from mhems.route import ZONE_LENGTH_M
+
+        z = ZONE_LENGTH_M if zone_length_m is None else (zone_length_m or None)
+        route = extract_route(cycle, zone_length_m=z)
     elif isinstance(route, (str, os.PathLike)):
         route = load_route(route)
     elif not isinstance(route, Route):
         raise StrategyError(f"route preview: route must be a Route or the path of a route JSON, got "
                             f"{type(route).__name__}")
-    return RoutePreview(cycle, horizon_steps, route)
+    preview = RoutePreview(cycle, horizon_steps, route)
+    preview.set_blend(blend_s)
+    return preview

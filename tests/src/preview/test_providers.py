@@ -184,7 +184,7 @@ def test_route_bad_json_file_names_file_line_and_column(tmp_path):
 
 # --- route: the provider ----------------------------------------------------------------
 def test_route_preview_reproduces_trapezoid_trips(trapezoids):
-    p = make_provider("route", trapezoids, 20)
+    p = make_provider("route", trapezoids, 20, blend_s=0.0)  # the map's kinematics alone
     for k in range(trapezoids.n_steps + 1):
         assert_allclose(p.predict(k), trace_window(trapezoids, k, 20), atol=1e-9, err_msg=f"step {k}")
     r = preview_rmse_kmh(p, trapezoids)
@@ -195,12 +195,13 @@ def test_route_preview_from_a_file_and_never_reads_ahead(tmp_path):
     c = load_cycle("nedc")
     path = save_route(extract_route(c), tmp_path / "r.json")
     p = make_provider("route", c, 20, route=str(path))
-    k = 300
+    k = 330  # accelerating: the speed at t_{k+1} is not the one at t_k
+    assert c.speed_m_s[k + 1] > c.speed_m_s[k] > 0.0
     v = c.speed_m_s.copy()
-    v[k + 1:] = 0.0  # another future: the preview of step k must not change
+    v[k + 2:] = 0.0  # another future beyond the present demand: the preview of step k must not change
     q = make_provider("route", _cycle(v), 20, route=path)
-    assert_array_equal(p.predict(k), q.predict(k))
-    assert_array_equal(p.predict(k), make_provider("route", c, 20).predict(k))
+    assert_allclose(p.predict(k), q.predict(k), rtol=1e-14)  # km/h -> m/s of the other trace: round-off
+    assert_allclose(p.predict(k), make_provider("route", c, 20).predict(k), rtol=1e-14)  # the JSON's round trip
     assert np.all(p.predict(k) >= 0.0) and p.predict(k).shape == (20,)
     with pytest.raises(StrategyError, match="route must be a Route"):
         make_provider("route", c, 20, route=42)
@@ -211,7 +212,7 @@ def test_route_preview_from_a_file_and_never_reads_ahead(tmp_path):
 def test_route_preview_physics_of_one_segment():
     # a map: stop at 0 (stand 2 s), 100 m to the destination at 10 m/s, a = 2, b = 1 m/s2
     route = Route("m", np.array([0.0, 100.0]), np.array([2.0, 0.0]), np.array([10.0]), 2.0, 1.0)
-    p = make_provider("route", _cycle(np.zeros(40)), 30, route=route)
+    p = make_provider("route", _cycle(np.zeros(40)), 30, route=route, blend_s=0.0)
     out = np.zeros(30)
     p.profile(0.0, 0.0, 0.0, out)
     # stand 2 s, 5 s up to 10 m/s (25 m), brake 10 s (50 m), so cruise 25 m = 2.5 s in between
@@ -239,7 +240,7 @@ def _zoned_trip() -> tuple[Cycle, Route]:
 
 def test_route_preview_follows_speed_zones():
     c, route = _zoned_trip()
-    p = make_provider("route", c, 20, route=route)
+    p = make_provider("route", c, 20, route=route, blend_s=0.0)  # the map's kinematics alone
     for k in range(c.n_steps + 1):
         assert_allclose(p.predict(k), trace_window(c, k, 20), atol=1e-9, err_msg=f"step {k}")
     # without its zones the map is one segment at 15 m/s: the profile misses the trace
@@ -266,8 +267,8 @@ def test_route_zones_json_round_trip_and_checks(tmp_path):
     zs, zv = n.speed_zones()
     eudc = zv[zs >= n.stop_distance_m[-2]] * 3.6
     assert eudc[0] == pytest.approx(70.0) and eudc.max() == pytest.approx(120.0) and eudc.size >= 4
-    assert_array_equal(extract_route(load_cycle("nedc")).speed_zones()[1], extract_route(
-        load_cycle("nedc")).cruise_speed_m_s)
+    assert_array_equal(extract_route(load_cycle("nedc"), zone_length_m=None).speed_zones()[1], extract_route(
+        load_cycle("nedc"), zone_length_m=None).cruise_speed_m_s)
     with pytest.raises(StrategyError, match="zone_length_m is for a route drawn from the cycle"):
         make_provider("route", load_cycle("nedc"), 5, route=n, zone_length_m=500.0)
 
