@@ -11,7 +11,9 @@
   writers need; the port's health check waits a third of its 1000 ms timeout, so the plant's
   or the EMS's next publish blocked for ~330 ms: 1-7 deadline misses at rtf 20 in about half
   of the joins (docs/EMULATION.md, "A participant joining mid-run"). Nothing leaves the host:
-  the only interface is the loopback, the only initial peer 127.0.0.1.
+  the only interface is the loopback, the only initial peer 127.0.0.1, no multicast. The
+  launcher's own participant in real time takes this profile too; every other participant of
+  a run takes fastdds_loopback.xml (shared memory + the same UDP; mhems_ros.network).
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -33,6 +35,15 @@
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
       <builtin>
+        <!-- a unicast metatraffic locator given: Fast DDS then adds no multicast one (a
+             multicast receiver binds 239.255.0.1, not the loopback) -->
+        <metatrafficUnicastLocatorList>
+          <locator>
+            <udpv4>
+              <address>127.0.0.1</address>
+            </udpv4>
+          </locator>
+        </metatrafficUnicastLocatorList>
         <initialPeersList>
           <locator>
             <udpv4>

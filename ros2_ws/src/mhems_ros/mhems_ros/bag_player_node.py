@@ -44,6 +44,7 @@ from mhems.bag.reader import iter_messages, read_summary
 from mhems_interfaces.srv import SetPaused
 from mhems.names import TOPIC_CLOCK
 from mhems_ros.errors import PlayerConfigError
+from mhems_ros.process import use_network
 
 NODE_NAME = "mhems_bag_player"
 CLOCK_TOPIC = TOPIC_CLOCK
@@ -264,6 +265,8 @@ def main(args: list[str] | None = None) -> int:
     (0 done, 2 bad parameter or unreadable bag)."""
     node: BagPlayerNode | None = None
     code = 0
+    if not use_network(NODE_NAME):  # before rclpy.init: the loopback profile (mhems_ros.network)
+        return 2
     try:
         rclpy.init(args=args)  # Jazzy's rclpy.init() is not a context manager
     except _rclpy.RCLError as exc:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import shutil
 from typing import Any
 
+from mhems_ros import network
 from mhems_ros.errors import LaunchError
 from mhems_ros.report import EXIT_OK, format_summary, summarize
 from mhems_ros.run_config import EmulationRequest, RunConfig, default_record_path
@@ -26,6 +27,7 @@ class Launcher:
     """Check (at construction: ``MhemsError`` for a run that cannot start), then :meth:`run`."""
 
     def __init__(self, req: EmulationRequest) -> None:
+        network.network()  # a bad MHEMS_NETWORK is refused before anything runs
         self.config = RunConfig(req)
 
     def run(self) -> dict[str, Any]:

@@ -95,10 +95,28 @@ def freeze_gc() -> None:
     gc.freeze()
 
 
+def use_network(name: str) -> bool:
+    """Take the network of ``mhems_ros.network`` (the loopback only, unless
+    ``MHEMS_NETWORK=any``) for this node process; call it before ``rclpy.init``: Fast DDS
+    reads its profile once, at the process's first participant. Returns False, with the
+    reason on stderr, for a bad ``MHEMS_NETWORK`` (the node then exits ``EXIT_CONFIG``)."""
+    import sys
+
+    from mhems_ros import network
+
+    try:
+        network.use_in_this_process()
+    except MhemsError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return False
+    return True
+
+
 def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = None) -> int:
-    """The ``main()`` of a node: dies with the launcher, takes the real-time scheduling the
-    environment asks for, constructs the node (a configuration it refuses -- any
-    ``MhemsError`` or ``ParameterException`` -- is logged and gives ``EXIT_CONFIG``), applies
+    """The ``main()`` of a node: takes the network (:func:`use_network`), dies with the
+    launcher, takes the real-time scheduling the environment asks for, constructs the node
+    (a configuration it refuses -- any ``MhemsError`` or ``ParameterException`` -- is logged
+    and gives ``EXIT_CONFIG``), applies
     the scheduling to all its threads (after the construction, not before: see
     ``mhems_ros.sched``), runs it, and at the end flushes its writers (the recorder must have
     everything before the node leaves DDS) and destroys it. SIGINT / SIGTERM end it with the
@@ -106,6 +124,8 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
     from mhems_ros.recording import FLUSH_TIMEOUT_S, flush
     from mhems_ros import sched
 
+    if not use_network(name):
+        return EXIT_CONFIG
     die_with_parent()
     request = sched.take_request()
     code = 0
@@ -129,4 +149,4 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
 
 
 __all__ = ["EXIT_CONFIG", "EXIT_PEERS", "die_with_parent", "dump_stacks_on_sigusr1", "freeze_gc", "ros_init",
-           "run_node"]
+           "run_node", "use_network"]

@@ -8,6 +8,7 @@ import time
 from typing import Any, Callable
 
 from mhems_ros.errors import ServiceClientError
+from mhems_ros.network import loopback_environ
 
 
 def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: Any, *, node_name: str,
@@ -34,9 +35,16 @@ def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: 
     if domain_id is None:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    # the client's participant binds to the loopback only (mhems_ros.network): the profile is
+    # read over the init and the first node
+    with loopback_environ():
+        rclpy.init(context=ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            node = rclpy.create_node(node_name, context=ctx, start_parameter_services=False)
+        except BaseException:
+            rclpy.try_shutdown(context=ctx)
+            raise
     try:
-        node = rclpy.create_node(node_name, context=ctx, start_parameter_services=False)
         if callable(name):
             name = _find_service(node, name, server, domain_id, timeout_s)
         client = node.create_client(srv_type, name)
