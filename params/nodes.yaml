@@ -23,7 +23,7 @@ realtime:
   #                 [default]: with Fast DDS's shared memory, any participant joining the
   #                 domain mid-run (mhems policy load, ros2 topic echo) blocked a loop
   #                 node's publish for ~330 ms, deadline misses in about half of the joins
-  #   default       rmw_fastrtps's own (shared memory and UDP; ROS_AUTOMATIC_DISCOVERY_RANGE)
+  #   default       shared memory and UDPv4 on 127.0.0.1, as in lockstep (params/fastdds_loopback.xml)
   dds_transport: udp-loopback
 fallback:
   # command the plant applies when the EMS misses a deadline or times out:

@@ -25,6 +25,7 @@ import numpy as np
 from mhems.cycles import Cycle, load_cycle, perturb_speed
 from mhems.errors import ParameterError
 from mhems.params import load_plant_params
+from mhems.preview import horizon_steps_of
 from mhems.settings import get_setting
 from mhems.strategy_file import FORMAT_VERSION, StrategyFile, load_strategy_file, make_metadata
 from mhems_offline.cache import cache_dir, get_or_solve
@@ -221,16 +222,51 @@ def _noisy_cycle(cycle: Cycle, sigma_m_s: float, seed: int) -> Cycle:
     return Cycle(noisy.name, cycle_source(noisy), noisy.time_s, noisy.speed_kmh)
 
 
+def _provider(name: str, cycle: Cycle, horizon_s, params, strategy_file, preview_options, *,
+              horizon_steps: int | None = None):
+    """The preview provider ``name`` for ``cycle`` (``markov``: the chain of ``strategy_file``
+    unless the options name another file)."""
+    from mhems.preview import make_provider
+
+    opts = dict(preview_options or {})
+    if name == "markov" and "strategy_file" not in opts:
+        if strategy_file is None:
+            raise ParameterError("--preview markov needs an sdp strategy file (its Markov chain)")
+        opts["strategy_file"] = strategy_file
+    n = horizon_steps if horizon_steps is not None else horizon_steps_of(horizon_s, params.simulation.time_step_s)
+    return make_provider(name, cycle, n, **opts)
+
+
+def _rmse(name: str, cycle: Cycle, params, strategy_file, preview_options) -> dict[str, float]:
+    """The provider's forecast error [km/h] at each look-ahead of ``RMSE_LOOKAHEADS_S``."""
+    from mhems.preview import RMSE_LOOKAHEADS_S
+    from mhems.preview.rmse import preview_rmse_kmh
+
+    n = int(round(max(RMSE_LOOKAHEADS_S) / params.simulation.time_step_s))
+    provider = _provider(name, cycle, None, params, strategy_file, preview_options, horizon_steps=n)
+    return preview_rmse_kmh(provider, cycle, RMSE_LOOKAHEADS_S)
+
+
+def _jsonable(options: dict[str, Any] | None) -> dict[str, Any] | None:
+    return None if options is None else {k: (str(v) if isinstance(v, os.PathLike) else v) for k, v in options.items()}
+
+
 def evaluate(strategy: str, cycle_name: str, setting_name: str, params_path=None, *,
              strategy_file: str | os.PathLike | None = None, speed_noise_m_s: float = 0.0, seed: int = 0,
              grids: DPGrids | None = None, with_dp: bool = True, keep_trajectory: bool = False,
-             options: dict[str, Any] | None = None) -> dict[str, Any]:
+             options: dict[str, Any] | None = None, preview: str | None = None, horizon_s: float | None = None,
+             preview_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Forward simulation of a strategy on a cycle beside the cycle's DP optimum.
 
     Parameters
     ----------
     strategy
-        "sdp", "ecms" (with ``strategy_file``) or "rule-based".
+        "sdp", "ecms", "mpc" (with ``strategy_file``: an sdp file for mpc) or "rule-based".
+    preview, horizon_s, preview_options
+        A route preview (``mhems.preview``: perfect, noisy, route, markov) of ``horizon_s``
+        seconds, handed to the strategy every step (required by ``mpc``); its forecast error
+        per look-ahead is reported (``preview_rmse_kmh``). ``markov`` reads its chain from
+        ``strategy_file`` unless ``preview_options`` name another.
     speed_noise_m_s, seed
         A seeded perturbation of the speed trace (``mhems.cycles.perturb_speed``); the DP
         optimum is then the DP of the perturbed trace.
@@ -241,8 +277,11 @@ def evaluate(strategy: str, cycle_name: str, setting_name: str, params_path=None
     -------
     dict
         ``fuel_g``, ``dp_fuel_g`` (the DP's forward-simulated fuel with theta), ``gap_pct``,
-        ``infeasible_steps``, ``warmup_s``, ``engine_starts``, decision time median / p99
-        [us], and the run's identity.
+        ``infeasible_steps`` (steps whose commanded control was infeasible, each overridden
+        by the plant's guard), ``overrides`` by kind, ``trace_miss``, ``fuel_valid`` (False
+        only for a trace miss beyond ``params/overrides.yaml``) and ``fuel_note``,
+        ``warmup_s``, ``engine_starts``, decision time median / p99 [us], and the run's
+        identity.
     """
     from mhems.simulate import simulate
     from mhems.strategies import make_strategy
@@ -261,13 +300,26 @@ def evaluate(strategy: str, cycle_name: str, setting_name: str, params_path=None
     else:
         if strategy_file is None:
             raise ParameterError(f"{strategy}: --strategy-file is required")
-        strat = make_strategy(strategy, params, policy=strategy_file, **(options or {}))
+        opts = dict(options or {})
+        if strategy == "mpc":
+            if preview is None:
+                raise ParameterError("--strategy mpc needs a route preview: --preview NAME --horizon S")
+            opts.setdefault("horizon_steps", horizon_steps_of(horizon_s, params.simulation.time_step_s))
+        strat = make_strategy(strategy, params, policy=strategy_file, **opts)
+    provider = None
+    if preview is not None:
+        provider = _provider(preview, cyc, horizon_s, params, strategy_file, preview_options)
     cmd = strat.command
     times: list[int] = []
     pc = time.perf_counter_ns
+    predict = provider.predict if provider is not None else None
+    set_preview = getattr(strat, "set_preview", None) if strat.needs_preview else None
 
     def controller(k, state, v, a):
+        p = predict(k) if predict is not None else None  # the provider's time is not the EMS's
         t = pc()
+        if set_preview is not None:
+            set_preview(k, p)
         c = cmd(k, state, v, a)
         times.append(pc() - t)
         return c[0], c[1]
@@ -280,12 +332,17 @@ def evaluate(strategy: str, cycle_name: str, setting_name: str, params_path=None
         "cycle": cyc.name, "cycle_sha256": cyc.sha256, "setting": setting.name,
         "speed_noise_m_s": float(speed_noise_m_s), "seed": int(seed) if speed_noise_m_s > 0 else None,
         "fuel_g": round(tr.fuel_g, 4), "infeasible_steps": summ["infeasible_steps"],
-        "infeasible_at": tr.infeasible_steps[:20], "warmup_s": tr.warmup_s,
+        "infeasible_at": tr.infeasible_steps[:20], "overrides": summ["overrides"], "trace_miss": summ["trace_miss"],
+        "fuel_valid": summ["fuel_valid"], "fuel_note": summ["fuel_note"], "warmup_s": tr.warmup_s,
         "engine_starts": summ.get("engine_starts"), "mode_switches": summ.get("mode_switches"),
         "final_rotor_energy_j": round(float(tr.rotor_energy_j[-1]), 1),
         "decision_us_median": round(float(np.median(tus)), 2),
         "decision_us_p99": round(float(np.percentile(tus, 99)), 2),
     }
+    if provider is not None:
+        out.update(preview=preview, horizon_s=float(horizon_s), preview_options=_jsonable(preview_options),
+                   preview_fallbacks=int(getattr(strat, "preview_fallbacks", 0)),
+                   preview_rmse_kmh=_rmse(preview, cyc, params, strategy_file, preview_options))
     if strategy != "rule-based":
         md = strat.file.metadata
         out.update(with_theta=bool(md["with_theta"]), training_cycles=[c["name"] for c in md["training_cycles"]],

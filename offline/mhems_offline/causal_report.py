@@ -19,19 +19,29 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from mhems import strict_json
+from mhems.atomic import atomic_open, atomic_path
 from mhems_offline.causal import evaluate, get_or_train
 
 #: (label, kind, with_theta) of the strategies in the table's column order.
 VARIANTS = (("sdp", "sdp", True), ("sdp-notheta", "sdp", False), ("ecms", "ecms", True),
             ("ecms-notheta", "ecms", False))
 TRACE_CYCLE = "nedc"
+#: (label, preview, horizon [s]) of the predictive EMS (``mpc`` on the fold's sdp file), in
+#: the table's column order. The Markov forecast is worth only a few seconds (its error is
+#: 5-8 km/h at 5 s, docs/PREDICTIVE.md): a longer window trusts it past that and loses.
+MPC_VARIANTS = (("mpc-perfect", "perfect", 15.0), ("mpc-route", "route", 15.0), ("mpc-markov", "markov", 4.0))
+
+
+def _write_text(path: Path, text: str) -> None:
+    with atomic_open(path, "w") as f:  # an old report survives a failed run
+        f.write(text)
 
 
 def _f(x, n=2):
@@ -62,7 +72,7 @@ def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], par
     rows: list[dict[str, Any]] = []
     trainings: list[dict[str, Any]] = []
     traces: dict[str, Any] = {}
-    total = (len(cycles) + len(unseen)) * len(settings) * (len(VARIANTS) + 1)
+    total = (len(cycles) + len(unseen)) * len(settings) * (len(VARIANTS) + len(MPC_VARIANTS) + 1)
     done = 0
 
     def trained(train: Sequence[str], held: str) -> dict[tuple[str, str], str]:
@@ -90,7 +100,7 @@ def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], par
             rows.append({"cycle": names[test], "setting": st, "strategy": "dp", "fuel_g": dp["fuel_g"], "gap_pct": 0.0,
                          "warmup_s": dp["warmup_s"], "engine_starts": dp["engine_starts"], "infeasible_steps": 0,
                          "decision_us_median": None, "decision_us_p99": None, "final_rotor_energy_j": None,
-                         "training_cycles": None, "group": group})
+                         "training_cycles": None, "group": group, **_DP_GUARD})
             if keep:
                 traces["dp"] = _dp_trajectory(base["dp_policy_file"], test, st, params_path)
                 traces["rule-based"] = base["trajectory"]
@@ -107,6 +117,14 @@ def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], par
                 done += 1
                 if progress:
                     progress(done, total)
+            for label, preview, horizon_s in MPC_VARIANTS:
+                r = evaluate("mpc", test, st, params_path, strategy_file=files[("sdp", "hybrid-cold")], preview=preview,
+                             horizon_s=horizon_s)
+                rows.append({**_row(r, label, group), "preview_rmse_kmh": r.get("preview_rmse_kmh"),
+                             "preview_fallbacks": r.get("preview_fallbacks"), "horizon_s": horizon_s})
+                done += 1
+                if progress:
+                    progress(done, total)
 
     for test in cycles:
         evaluated(test, trained([c for c in cycles if c != test], test), "loo")
@@ -118,34 +136,46 @@ def run_causal(out_dir: str, cycles: Sequence[str], settings: Sequence[str], par
     cycles, unseen = [names[c] for c in cycles], [names[u] for u in unseen]
     md = markdown(rows, cycles, settings, trainings, unseen)
     files_out = [str(out / "causal.md"), str(out / "causal.csv"), str(out / "causal.json")]
-    (out / "causal.md").write_text(md)
+    _write_text(out / "causal.md", md)
     cols = ["group", "cycle", "setting", "strategy", "fuel_g", "gap_pct", "warmup_s", "engine_starts",
-            "infeasible_steps", "decision_us_median", "decision_us_p99", "final_rotor_energy_j", "training_cycles"]
+            "infeasible_steps", "decision_us_median", "decision_us_p99", "final_rotor_energy_j", "training_cycles",
+            "overrides", "fuel_valid"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
     w.writeheader()
     for r in rows:
         w.writerow({k: (";".join(r[k]) if isinstance(r.get(k), list) else r.get(k)) for k in cols})
-    (out / "causal.csv").write_text(buf.getvalue())
+    _write_text(out / "causal.csv", buf.getvalue())
     result = {"cycles": list(cycles), "unseen": list(unseen), "settings": list(settings), "rows": rows,
               "trainings": trainings, "infeasible_runs": sum(1 for r in rows if r["infeasible_steps"]),
+              "override_runs": sum(1 for r in rows if r["overrides"]),
+              "invalid_runs": sum(1 for r in rows if not r["fuel_valid"]),
               "wall_s": round(time.perf_counter() - t_wall, 1)}
     if plots:
         files_out.append(str(plot_gaps(out / "causal_gaps.png", rows, cycles, settings, unseen)))
         if traces:
             files_out.append(str(plot_traces(out / "causal_nedc_traces.png", traces)))
     result["files"] = files_out
-    (out / "causal.json").write_text(json.dumps(result, indent=2))
+    _write_text(out / "causal.json", strict_json.dumps(result, indent=2))
     result["markdown"] = md
     return result
 
 
+#: The DP row's guard columns: the DP keeps its hard constraints (its forward simulation is
+#: feasible or ``mhems solve`` fails), so nothing is overridden.
+_DP_GUARD = {"overrides": 0, "overrides_by_kind": None, "trace_miss": None, "fuel_valid": True, "fuel_note": "valid"}
+
+
 def _row(r: dict[str, Any], label: str, group: str) -> dict[str, Any]:
+    """A table row from any strategy's ``evaluate`` result (``label``: its column)."""
     return {"group": group, "cycle": r["cycle"], "setting": r["setting"], "strategy": label, "fuel_g": r["fuel_g"],
             "gap_pct": r.get("gap_pct"), "warmup_s": r["warmup_s"], "engine_starts": r["engine_starts"],
             "infeasible_steps": r["infeasible_steps"], "decision_us_median": r["decision_us_median"],
             "decision_us_p99": r["decision_us_p99"], "final_rotor_energy_j": r["final_rotor_energy_j"],
-            "training_cycles": r.get("training_cycles")}
+            "training_cycles": r.get("training_cycles"),
+            # the plant's guard (mhems.model.override): the total here, the kinds in the JSON
+            "overrides": sum(r["overrides"].values()), "overrides_by_kind": r["overrides"],
+            "trace_miss": r["trace_miss"], "fuel_valid": r["fuel_valid"], "fuel_note": r["fuel_note"]}
 
 
 def _dp_trajectory(policy_file: str, cycle: str, setting_name: str, params_path):
@@ -166,14 +196,16 @@ def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequen
     """The tables of ``causal.md``."""
     by = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r["group"] == "loo"}
     by_unseen = {(r["cycle"], r["setting"], r["strategy"]): r for r in rows if r["group"] == "unseen"}
-    labels = ["dp", "rule-based"] + [v[0] for v in VARIANTS]
+    labels = ["dp", "rule-based"] + [v[0] for v in VARIANTS] + [v[0] for v in MPC_VARIANTS]
     lines = ["# Causal EMS: leave-one-cycle-out", "",
              "Each cycle is evaluated with strategies trained on the OTHER cycles of the list. Fuel [g], in "
              "brackets % above the DP optimum of that cycle (deterministic DP with theta, forward-simulated); "
-             "`!N`: N infeasible steps. Warm-up [s] of the powertrain (never: -).", ""]
+             "`INVALID`: a trace miss beyond the tolerance of params/overrides.yaml (no valid figure). Overrides: "
+             "the steps whose commanded control the plant's guard overrode (mhems.model.override), per strategy; "
+             "their fuel is valid. Warm-up [s] of the powertrain (never: -).", ""]
     for st in settings:
-        lines += [f"## {st}", "", "| cycle | " + " | ".join(labels) + " | warm-up DP / sdp / ecms [s] |",
-                  "|---" * (len(labels) + 2) + "|"]
+        lines += [f"## {st}", "", "| cycle | " + " | ".join(labels) + " | overrides | warm-up DP / sdp / ecms [s] |",
+                  "|---" * (len(labels) + 3) + "|"]
         lines += _fuel_rows(by, cycles, st, labels) + [""]
         lines += ["Without theta, extra fuel on this plant [% of the with-theta strategy's fuel]:", "",
                   "| cycle | sdp | ecms |", "|---|---|---|"]
@@ -189,8 +221,9 @@ def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequen
                   f"Strategies trained on all of: {', '.join(cycles)}; each cycle below is in none of their training "
                   "sets.", ""]
         for st in settings:
-            lines += [f"## {st} (unseen cycles)", "", "| cycle | " + " | ".join(labels) + " | warm-up DP / sdp / ecms [s] |",
-                      "|---" * (len(labels) + 2) + "|"] + _fuel_rows(by_unseen, unseen, st, labels) + [""]
+            lines += [f"## {st} (unseen cycles)", "",
+                      "| cycle | " + " | ".join(labels) + " | overrides | warm-up DP / sdp / ecms [s] |",
+                      "|---" * (len(labels) + 3) + "|"] + _fuel_rows(by_unseen, unseen, st, labels) + [""]
     dec = {}
     for r in rows:
         if r["decision_us_p99"] is not None:
@@ -199,6 +232,17 @@ def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequen
               "| strategy | median | p99 |", "|---|---|---|"]
     for lb, v in dec.items():
         lines.append(f"| {lb} | {np.median([m for m, _ in v]):.1f} | {max(p for _, p in v):.1f} |")
+    prev = [r for r in rows if r.get("preview_rmse_kmh")]
+    if prev:
+        lines += ["", "## The route previews of the mpc columns: forecast error [km/h] at 1 / 5 / 10 / 15 / 20 s "
+                  "ahead (RMS over the cycle's steps), preview fallbacks", "",
+                  "| cycle | setting | mpc | horizon [s] | 1 | 5 | 10 | 15 | 20 | fallbacks |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in prev:
+            e = r["preview_rmse_kmh"]
+            lines.append(f"| {r['cycle']} | {r['setting']} | {r['strategy']} | {r['horizon_s']:g} | "
+                         + " | ".join(_f(e.get(k), 1) for k in ("1", "5", "10", "15", "20"))
+                         + f" | {r.get('preview_fallbacks')} |")
     lines += ["", "## Trainings", "", "| held out | strategy | setting | bins | states | iterations | seconds | cached |",
               "|---|---|---|---|---|---|---|---|"]
     for t in trainings:
@@ -209,19 +253,25 @@ def markdown(rows: list[dict[str, Any]], cycles: Sequence[str], settings: Sequen
 
 
 def _fuel_rows(by: dict, cycles: Sequence[str], st: str, labels: Sequence[str]) -> list[str]:
-    """One table row per cycle: fuel (% above the DP) !infeasible steps per strategy, warm-ups."""
+    """One table row per cycle: fuel (% above the DP, INVALID for a trace miss beyond the
+    tolerance) per strategy, the overrides (total, then per strategy), warm-ups."""
     lines = []
     for c in cycles:
         cells = []
+        over = []
         for lb in labels:
             r = by.get((c, st, lb))
             if r is None:
                 cells.append("-")
                 continue
-            bad = f" !{r['infeasible_steps']}" if r["infeasible_steps"] else ""
+            bad = "" if r.get("fuel_valid", True) else " INVALID"
             cells.append(f"{_f(r['fuel_g'], 1)}" + ("" if lb == "dp" else f" ({_f(r['gap_pct'], 1)} %)") + bad)
+            if r.get("overrides"):
+                over.append(f"{lb} {r['overrides']}")
+        n = sum(int((by.get((c, st, lb)) or {}).get("overrides") or 0) for lb in labels)
+        ov = f"{n} ({', '.join(over)})" if over else "0"
         wu = " / ".join(_f((by.get((c, st, lb)) or {}).get("warmup_s"), 0) for lb in ("dp", "sdp", "ecms"))
-        lines.append(f"| {c} | " + " | ".join(cells) + f" | {wu} |")
+        lines.append(f"| {c} | " + " | ".join(cells) + f" | {ov} | {wu} |")
     return lines
 
 
@@ -253,8 +303,11 @@ def plot_gaps(path: Path, rows, cycles, settings, unseen=()) -> Path:
         ax.grid(axis="y", alpha=0.3)
     axes[0, 0].legend(ncol=3, fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path, fsync=False) as tmp:  # the temporary name does not end in .png
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -281,6 +334,9 @@ def plot_traces(path: Path, traces: dict[str, Any]) -> Path:
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path, fsync=False) as tmp:  # the temporary name does not end in .png
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)
     return path

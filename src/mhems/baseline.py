@@ -17,7 +17,9 @@ def baseline(cycle: str, powertrain: str, start: str, params_file: str | Sequenc
 
     ``params_file`` may be a list (a plant file and overlays, later wins); ``trace_csv``
     receives the per-step trace (``mhems.simulate.write_trace_csv``); ``policy`` is the file
-    of ``dp-policy``.
+    of ``dp-policy``. The summary carries the plant's ``overrides`` by kind, the
+    ``trace_miss`` and ``fuel_valid`` (False only for a trace miss beyond the tolerance of
+    ``params/overrides.yaml``; ``mhems simulate`` then exits 1).
     """
     from mhems.cycles import load_cycle
     from mhems.params import load_plant_params
@@ -38,3 +40,14 @@ def baseline(cycle: str, powertrain: str, start: str, params_file: str | Sequenc
     if trace_csv is not None:
         out["trace_file"] = str(write_trace_csv(trace_csv, tr))
     return out
+
+
+def overrides_text(overrides: dict[str, int], trace_miss: dict[str, float]) -> str:
+    """``overrides 3 (starter 3), trace miss 0 s`` for the one-line reports."""
+    n = sum(overrides.values())
+    kinds = ", ".join(f"{k} {v}" for k, v in overrides.items() if v)
+    text = f"overrides {n}" + (f" ({kinds})" if kinds else "")
+    if trace_miss["seconds"] > 0:
+        return (text + f", trace miss {trace_miss['seconds']:g} s (deficit up to "
+                f"{trace_miss['max_speed_deficit_kmh']:.1f} km/h, {trace_miss['distance_short_m']:.1f} m short)")
+    return text + ", trace miss 0 s"

@@ -2,7 +2,9 @@
 
 A controller is a callable ``controller(k, state, speed_m_s, accel_m_s2) -> (mode, sigma)``.
 The rule-based baseline (``mhems.strategies``), a DP policy lookup (``mhems.policy``) and the
-ROS plant node all drive the same ``mhems.model.step``.
+ROS plant node all drive the same ``mhems.model.step``, through the plant's guard
+(``mhems.model.override.GuardedPlant``: a commanded control that is infeasible at the state
+is overridden, counted by kind, never left unapplied).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import numpy as np
 from mhems.cycles import Cycle, check_time_step
 from mhems.drivability import drivability
 from mhems.errors import MhemsError
-from mhems.model import SIGNALS, State, step
+from mhems.model import SIGNALS, State
 from mhems.params import PlantParams
 
 Controller = Callable[[int, State, float, float], tuple[int, float]]
@@ -41,6 +43,15 @@ class Trajectory:
     temp_operating_c: float
     #: fuel density [kg/l] of the plant (for ``fuel_l_per_100km``)
     fuel_density_kg_l: float
+    #: per step, the override the plant's guard applied (``mhems.model.override.Override``;
+    #: 0 = the commanded control); None: none recorded (all 0). ``mode``/``sigma`` are the
+    #: APPLIED control, ``infeasible`` says the COMMANDED one was infeasible.
+    override: np.ndarray | None = None
+    #: the car's actual speed at each sample [m/s] (the trace's unless it fell behind); None:
+    #: the trace's
+    speed_actual_m_s: np.ndarray | None = None
+    #: the run's trace miss (``mhems.model.override.trace_miss_figures``); None: none
+    trace_miss_stats: dict[str, float] | None = None
 
     @property
     def fuel_g(self) -> float:
@@ -87,7 +98,42 @@ class Trajectory:
         dt = float(t[1] - t[0]) if t.size > 1 else 1.0
         return drivability(self.mode, int(self.mode_prev[0]), self.cycle.distance_km, dt)
 
-    def summary(self) -> dict:
+    @property
+    def overrides(self) -> dict[str, int]:
+        """Steps the plant's guard overrode, by kind (``mhems.model.override.KINDS``)."""
+        from mhems.model.override import KINDS, Override
+
+        if self.override is None:
+            return dict.fromkeys(KINDS, 0)
+        counts = np.bincount(np.asarray(self.override, dtype=np.int64), minlength=len(Override))
+        return {k: int(counts[int(Override[k])]) for k in KINDS}
+
+    @property
+    def trace_miss(self) -> dict[str, float]:
+        """Seconds behind the trace, largest speed deficit [km/h], distance short [m]."""
+        from mhems.model.override import trace_miss_figures
+
+        return dict(self.trace_miss_stats) if self.trace_miss_stats is not None else trace_miss_figures(0, 0, 0)
+
+    def fuel_problem(self, limits=None) -> str | None:
+        """None when the fuel is a valid figure (any overrides, a trace miss within the
+        tolerance ``limits``, default ``params/overrides.yaml``), else why not."""
+        from mhems.model.override import check_trace_miss
+
+        return check_trace_miss(self.trace_miss, limits)
+
+    def summary(self, limits=None) -> dict:
+        """The run's figures (``mhems simulate --json``); ``limits``: the trace-miss tolerance
+        (``mhems.model.override.OverrideLimits``, default ``params/overrides.yaml``).
+
+        ``infeasible_steps`` counts the steps whose COMMANDED control was infeasible (each is
+        overridden: ``overrides``); ``fuel_valid`` is False only for a trace miss beyond the
+        tolerance (``fuel_note`` says why).
+        """
+        from mhems.model.override import fuel_note
+
+        problem = self.fuel_problem(limits)
+        ov = self.overrides
         return {
             "cycle": self.cycle.name,
             "fuel_g": round(self.fuel_g, 4),
@@ -95,6 +141,10 @@ class Trajectory:
             "distance_km": round(self.cycle.distance_km, 4),
             "warmup_s": self.warmup_s,
             "infeasible_steps": len(self.infeasible_steps),
+            "overrides": ov,
+            "trace_miss": self.trace_miss,
+            "fuel_valid": problem is None,
+            "fuel_note": fuel_note(ov, problem),
             **self.drivability(),
         }
 
@@ -107,18 +157,25 @@ def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controlle
     cycle, params, x0
         The cycle, the plant parameters (with the setting's powertrain) and x(0).
     controller
-        Called once per step with the step index, the state and the cycle's (v, a).
+        Called once per step with the step index, the state and the cycle's (v, a): the
+        trace's demand, as the EMS node gets it from the player (so the closed loop equals
+        this), also while the car is behind the trace.
 
     Returns
     -------
     Trajectory
-        Infeasible steps are advanced (clipped) and listed, not hidden.
+        A commanded control that is infeasible at the state is overridden by the plant's
+        guard (``mhems.model.override``: the same ``GuardedPlant`` as the plant node), flagged
+        in ``infeasible`` and counted by kind in ``override``; ``mode``/``sigma`` are what
+        the plant applied. Without overrides every figure is the one of the bare model.
 
     Raises
     ------
     ParameterError
         If ``simulation.time_step_s`` is not the cycle's sample step.
     """
+    from mhems.model.override import GuardedPlant
+
     check_time_step(cycle, params)
     n = cycle.n_steps
     v, a = cycle.step_speed_m_s, cycle.step_accel_m_s2
@@ -128,33 +185,44 @@ def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controlle
     mode = np.empty(n, dtype=np.int64)
     sigma = np.empty(n)
     inf = np.zeros(n, dtype=bool)
-    sig = {name: np.empty(n) for name in SIGNALS}
+    over = np.zeros(n, dtype=np.int8)
+    speed = np.empty(n + 1)
+    sig = np.empty((len(SIGNALS), n))
+    plant = GuardedPlant(params)
     e[0], pre[0], th[0] = x0
+    state = State(float(e[0]), int(pre[0]), float(th[0]))
+    speed[0] = plant.demand(float(v[0]), float(a[0]))[2] if n else 0.0
     for k in range(n):
-        state = State(float(e[k]), int(pre[k]), float(th[k]))
-        phi, sg = controller(k, state, float(v[k]), float(a[k]))
-        (e1, p1, t1), _, bad, s = step(state, (phi, sg), (v[k], a[k]), params)
-        e[k + 1], pre[k + 1], th[k + 1] = float(e1), int(p1), float(t1)
-        mode[k], sigma[k], inf[k] = phi, sg, bool(bad)
-        for name in SIGNALS:
-            sig[name][k] = s[name]
-    return Trajectory(cycle, e, pre, th, mode, sigma, inf, sig,
+        vk, ak = float(v[k]), float(a[k])
+        phi, sg = controller(k, state, vk, ak)
+        r = plant.step(state, (phi, sg), vk, ak)
+        state = r.x_next
+        e[k + 1], pre[k + 1], th[k + 1] = state
+        mode[k], sigma[k], inf[k], over[k] = r.mode, r.sigma, r.infeasible, r.override
+        speed[k + 1] = r.speed_end_m_s
+        sig[:, k] = plant.signals
+    return Trajectory(cycle, e, pre, th, mode, sigma, inf, {name: sig[i] for i, name in enumerate(SIGNALS)},
                       temp_operating_c=params.thermal.temp_operating_c,
-                      fuel_density_kg_l=params.engine.fuel_density_kg_l)
+                      fuel_density_kg_l=params.engine.fuel_density_kg_l,
+                      override=over, speed_actual_m_s=speed, trace_miss_stats=plant.trace_miss())
 
 
 #: Columns of ``write_trace_csv`` before the step signals (``mhems.model.SIGNALS``).
 TRACE_STATE_COLUMNS = ("time_s", "speed_kmh", "mode", "sigma", "infeasible", "rotor_energy_j", "temp_powertrain_c")
+#: Columns of ``write_trace_csv`` after the step signals.
+TRACE_STEP_COLUMNS = ("override",)
 
 
 def write_trace_csv(path: str | os.PathLike, tr: Trajectory) -> Path:
     """Write the per-step trace of ``tr`` as CSV (atomically: temp name, then rename).
 
-    Columns: ``TRACE_STATE_COLUMNS`` then every signal of ``mhems.model.SIGNALS`` (units in
-    the names). Row k is the cycle sample k: its time and speed, the state x(k) (rotor
-    energy, powertrain temperature) and the step k -> k + 1 that starts there (mode, sigma,
-    infeasible flag, every power flow). The last row holds the final state only: its step
-    columns are empty.
+    Columns: ``TRACE_STATE_COLUMNS``, every signal of ``mhems.model.SIGNALS`` (units in the
+    names), then ``TRACE_STEP_COLUMNS``. Row k is the cycle sample k: its time and speed, the
+    state x(k) (rotor energy, powertrain temperature) and the step k -> k + 1 that starts
+    there (the applied mode and sigma, whether the commanded control was infeasible, every
+    power flow, and the override the plant applied, as ``PlantState.override``: 0 none, 1
+    sigma, 2 engine, 3 starter, 4 trace_miss, ``mhems.model.override.Override``). The last
+    row holds the final state only: its step columns are empty.
 
     Raises
     ------
@@ -163,7 +231,8 @@ def write_trace_csv(path: str | os.PathLike, tr: Trajectory) -> Path:
     """
     path = Path(path)
     n = tr.cycle.n_steps
-    names = (*TRACE_STATE_COLUMNS, *SIGNALS)
+    names = (*TRACE_STATE_COLUMNS, *SIGNALS, *TRACE_STEP_COLUMNS)
+    over = tr.override if tr.override is not None else np.zeros(n, dtype=np.int8)
     lines = [",".join(names)]
     for k in range(n + 1):
         head = [f"{tr.cycle.time_s[k]:g}", f"{tr.cycle.speed_kmh[k]:g}"]
@@ -171,9 +240,10 @@ def write_trace_csv(path: str | os.PathLike, tr: Trajectory) -> Path:
         if k < n:
             step_ = [str(int(tr.mode[k])), repr(float(tr.sigma[k])), str(int(tr.infeasible[k]))]
             sig = [repr(float(tr.signals[s][k])) for s in SIGNALS]
+            tail = [str(int(over[k]))]
         else:
-            step_, sig = [""] * 3, [""] * len(SIGNALS)
-        lines.append(",".join(head + step_ + state + sig))
+            step_, sig, tail = [""] * 3, [""] * len(SIGNALS), [""] * len(TRACE_STEP_COLUMNS)
+        lines.append(",".join(head + step_ + state + sig + tail))
     from mhems.atomic import atomic_path
 
     try:

@@ -50,16 +50,18 @@ def test_train_and_evaluate(sdp_file, short, capsys):
         assert key in d, key
     assert d["strategy"] == "sdp" and d["cycle"] == "c2"
     assert d["gap_pct"] == pytest.approx(100 * (d["fuel_g"] / d["dp_fuel_g"] - 1), abs=1e-2)
-    assert rc == (1 if d["infeasible_steps"] else 0)
-    if rc:
-        assert "INFEASIBLE" in cap.err
+    # overridden steps leave the fuel valid (exit 0); only a trace miss beyond the tolerance fails
+    assert d["infeasible_steps"] == sum(d["overrides"].values()) and set(d["overrides"]) == {
+        "sigma", "engine", "starter", "trace_miss"}
+    assert rc == (0 if d["fuel_valid"] else 1) == 0 and d["trace_miss"]["seconds"] == 0.0
 
 
 def test_evaluate_rule_based_and_noise(short, capsys):
     rc = main(["evaluate", "--strategy", "rule-based", "--cycle", short[2], "--setting", "hybrid-cold", "--json",
                "--speed-noise", "0.5", "--seed", "2"])
     d = json.loads(capsys.readouterr().out)
-    assert rc == (1 if d["infeasible_steps"] + d["without_noise"]["infeasible_steps"] else 0)
+    assert rc == (0 if d["fuel_valid"] and d["without_noise"]["fuel_valid"] else 1)
+    assert set(d["without_noise"]) >= {"overrides", "trace_miss", "fuel_valid"}
     assert d["strategy"] == "rule-based" and d["speed_noise_m_s"] == 0.5 and d["seed"] == 2
     assert d["cycle"].endswith("~noise0.5s2") and set(d["without_noise"]) >= {"fuel_g", "dp_fuel_g", "gap_pct"}
     assert d["fuel_g"] != d["without_noise"]["fuel_g"] and d["dp_fuel_g"] != d["without_noise"]["dp_fuel_g"]
@@ -117,7 +119,9 @@ def test_causal_table(short, tmp_path, capsys):
     out = tmp_path / "causal"
     rc = main(["causal", "--out", str(out), "--cycles", f"{short[0]},{short[1]}", "--unseen", short[2], *_SMALL])
     d = json.loads(capsys.readouterr().out)
-    assert rc == (1 if d["infeasible_runs"] else 0)
+    assert rc == (1 if d["invalid_runs"] else 0) == 0  # overrides alone leave every figure valid
+    assert all(r["overrides"] == sum((r["overrides_by_kind"] or {}).values()) for r in d["rows"])
+    assert d["override_runs"] == sum(1 for r in d["rows"] if r["overrides"])
     for f in ("causal.md", "causal.csv", "causal.json", "causal_gaps.png"):
         assert (out / f).stat().st_size > 0, f
     strategies = {r["strategy"] for r in d["rows"]}
@@ -130,6 +134,7 @@ def test_causal_table(short, tmp_path, capsys):
     assert {r["cycle"] for r in d["rows"] if r["group"] == "unseen"} == {"c2"}
     md = (out / "causal.md").read_text()
     assert "## hybrid-cold\n" in md and "# Cycles outside every training set" in md
+    assert "| overrides | warm-up DP / sdp / ecms [s] |" in md
     loo, unseen = md.split("# Cycles outside every training set")
     assert "| c0 | " in loo and "| c2 | " in unseen and "| - |" not in md.split("## Decision time")[0]
     assert "group,cycle,setting" in (out / "causal.csv").read_text()
@@ -159,3 +164,28 @@ def test_preview(sdp_file, short, capsys):
                  "--horizons", "3,x"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("mhems: error: --horizons") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("preview", ["perfect", "route", "markov", "noisy"])
+def test_evaluate_mpc_with_each_preview(sdp_file, short, capsys, preview):
+    """``evaluate --strategy mpc`` runs the sdp file over a preview: the gap, the overrides,
+    the preview's forecast error per look-ahead and no fallback; perfect's error is 0."""
+    rc = main(["evaluate", "--strategy", "mpc", "--strategy-file", str(sdp_file), "--preview", preview,
+               "--horizon", "5", "--cycle", short[2], "--setting", "hybrid-cold", "--json"])
+    d = json.loads(capsys.readouterr().out)
+    assert rc == 0 and d["strategy"] == "mpc" and d["preview"] == preview and d["horizon_s"] == 5.0
+    assert d["preview_fallbacks"] == 0 and "gap_pct" in d and "overrides" in d
+    assert set(d["preview_rmse_kmh"]) == {"1", "5", "10", "15", "20"}
+    if preview == "perfect":
+        assert all(v == 0.0 for v in d["preview_rmse_kmh"].values() if v is not None)
+    else:
+        assert d["preview_rmse_kmh"]["5"] > 0.0
+
+
+def test_evaluate_mpc_needs_a_preview_and_a_whole_horizon(sdp_file, short, capsys):
+    assert main(["evaluate", "--strategy", "mpc", "--strategy-file", str(sdp_file), "--cycle", short[2],
+                 "--setting", "hybrid-cold"]) == 2
+    assert "needs a route preview" in capsys.readouterr().err
+    assert main(["evaluate", "--strategy", "mpc", "--strategy-file", str(sdp_file), "--preview", "perfect",
+                 "--horizon", "2.5", "--cycle", short[2], "--setting", "hybrid-cold"]) == 2
+    assert "whole number" in capsys.readouterr().err

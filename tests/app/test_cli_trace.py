@@ -11,7 +11,7 @@ import pytest
 from mhems_app.cli import main
 from mhems.model import SIGNALS
 from mhems.params import DEFAULT_PLANT_FILE, load_plant_params
-from mhems.simulate import TRACE_STATE_COLUMNS
+from mhems.simulate import TRACE_STATE_COLUMNS, TRACE_STEP_COLUMNS
 
 SIM = ["simulate", "--cycle", "nedc", "--powertrain", "conventional", "--start", "cold"]
 
@@ -30,7 +30,8 @@ def test_trace_has_every_step_and_closes_on_the_summary(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["trace_file"] == str(path)
     head, c = _read(path)
-    assert head == [*TRACE_STATE_COLUMNS, *SIGNALS]
+    assert head == [*TRACE_STATE_COLUMNS, *SIGNALS, *TRACE_STEP_COLUMNS] and TRACE_STEP_COLUMNS == ("override",)
+    assert np.all(c["override"][:-1] == 0) and np.isnan(c["override"][-1])  # no override on this run
     assert c["time_s"].size == 1181  # samples 0..1180: x(0..n); the last row has no step
     assert np.all(np.isnan([c[s][-1] for s in ("mode", "sigma", *SIGNALS)]))
     assert np.nansum(c["fuel_g"]) == pytest.approx(out["fuel_g"], abs=1e-3)

@@ -310,7 +310,8 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
 
 def test_ems_lookahead_is_feasible_where_the_nearest_grid_control_is_not(work, ros_domain_id, tmp_path):
     """On the coarse test policy the nearest-grid rule sends controls that are infeasible at the
-    plant's actual state (off the grid): that run is marked infeasible and exits 1. The EMS's
+    plant's actual state (off the grid): the plant's guard overrides them, counts them, and the
+    loop still equals the offline simulation (exit 0: the fuel is a valid figure). The EMS's
     lookahead (the default) sends a feasible control at every step, as the offline simulation."""
     from mhems.policy import load_policy
 
@@ -321,8 +322,10 @@ def test_ems_lookahead_is_feasible_where_the_nearest_grid_control_is_not(work, r
     common = ["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy", str(path),
               "--clock", "lockstep", "--no-record"]
     code, s, log = run_emulate([*common, "--lookup", "nearest"], ros_domain_id)
-    assert code == 1 and s["finished"], log
+    assert code == 0 and s["finished"], log
     assert s["infeasible_steps"] == len(near.infeasible_steps) and not s["feasible"]
+    assert s["overrides"] == near.overrides and sum(s["overrides"].values()) == len(near.infeasible_steps)
+    assert s["fuel_valid"] and abs(s["fuel_g"] - near.fuel_g) / near.fuel_g < REL_TOL
     code, s, log = run_emulate(common, ros_domain_id)
     assert code == 0, log
     assert s["infeasible_steps"] == 0 and s["feasible"] and s["lookup"] == "lookahead"

@@ -351,3 +351,23 @@ def test_player_replays_a_bag(ros_node, ros_context, spawn_peer, tmp_path: Path)
     # with no player running, pause names what it looked for
     r = _bag_cli("pause", "--timeout", "1")
     assert r.returncode == 2 and "no bag player" in r.stderr and "set_paused" in r.stderr, r.stderr
+
+
+def test_plant_metadata_carries_the_overrides_and_the_trace_miss():
+    """The ``mhems_plant`` record the recorder writes at close, from the plant's last stats."""
+    import json
+
+    from rclpy.serialization import serialize_message
+
+    from mhems_interfaces.msg import EmulationStats
+    from mhems_ros.recorder_node import plant_metadata
+
+    s = EmulationStats()
+    s.steps, s.n_steps, s.finished, s.fuel_g, s.infeasible_steps = 38, 38, True, 65.5, 9
+    s.overrides_sigma, s.overrides_starter, s.overrides_trace_miss = 1, 2, 6
+    s.trace_miss_s, s.trace_miss_max_deficit_kmh, s.trace_miss_distance_short_m = 6.0, 56.5, 65.25
+    md = plant_metadata(serialize_message(s))
+    assert json.loads(md["overrides"]) == {"sigma": 1, "engine": 0, "starter": 2, "trace_miss": 6}
+    assert json.loads(md["trace_miss"]) == {"seconds": 6.0, "max_speed_deficit_kmh": 56.5, "distance_short_m": 65.25}
+    assert (md["steps"], md["finished"], md["infeasible_steps"], float(md["fuel_g"])) == ("38", "true", "9", 65.5)
+    assert plant_metadata(None) is None and plant_metadata(b"\x00\x01\x00\x00junk") is None

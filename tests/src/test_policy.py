@@ -203,7 +203,9 @@ def test_wrong_version_and_inconsistent_shapes(tmp_path):
 
 
 def test_controller_drives_simulate():
-    """A policy's controller runs in ``simulate``; every step gets the looked-up control."""
+    """A policy's controller runs in ``simulate``; every step gets the looked-up control (the
+    plant applies it, or overrides it where it is infeasible at the state: the synthetic map's
+    controls are not the DP's)."""
     # without dwell times the synthetic map's phi_pre axis [1, 2, 3] covers every state
     params = load_plant_params(overrides={"modes.engine_on_min_s": 0.0, "modes.engine_off_min_s": 0.0})
     cycle = load_cycle("nedc").window(0, N_STEPS)
@@ -212,7 +214,8 @@ def test_controller_drives_simulate():
     tr = simulate(cycle, params, x0, pol.controller(lookup="nearest"))
     for k in range(N_STEPS):
         want = pol.lookup(k, tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
-        assert (tr.mode[k], tr.sigma[k]) == want
+        assert (tr.mode[k], tr.sigma[k]) == want if not tr.infeasible[k] else tr.override[k] > 0
+    assert not tr.infeasible.all()
 
 
 def test_a_policy_declaring_a_huge_map_is_refused_before_decompressing(tmp_path):

@@ -84,3 +84,87 @@ def test_cycle_that_does_not_move_is_reported_not_a_traceback(tmp_path, capsys):
     still.write_text("time_s,speed_kmh\n0,0\n1,0\n2,0\n")
     assert main(["simulate", "--cycle", str(still), "--powertrain", "hybrid", "--start", "cold"]) == 0
     assert "- l/100 km over 0.000 km" in capsys.readouterr().out
+
+
+# --- the plant's guard (mhems.model.override) ---------------------------------------------------
+def _bare_loop(cycle, plant, x0, controller):
+    """The forward simulation without a guard (as before it existed): the bare model's step,
+    clipped and flagged when infeasible. Returns (fuel, states, infeasible steps)."""
+    from mhems.model import State, step
+
+    x, fuel, states, bad_at = x0, 0.0, [tuple(x0)], []
+    for k in range(cycle.n_steps):
+        v, a = float(cycle.step_speed_m_s[k]), float(cycle.step_accel_m_s2[k])
+        u = controller(k, x, v, a)
+        (e1, p1, t1), _c, bad, sig = step(x, u, (v, a), plant)
+        fuel += float(sig["fuel_g"])
+        if bad:
+            bad_at.append(k)
+        x = State(float(e1), int(p1), float(t1))
+        states.append(tuple(x))
+    return fuel, states, bad_at
+
+
+def _run(cycle_name, setting, strategy="rule-based"):
+    from mhems.cycles import load_cycle
+    from mhems.params import load_plant_params
+    from mhems.settings import get_setting
+    from mhems.simulate import simulate
+    from mhems.strategies import make_strategy
+
+    st = get_setting(setting)
+    plant = st.plant(load_plant_params())
+    cyc = load_cycle(cycle_name)
+    tr = simulate(cyc, plant, st.initial_state(plant), make_strategy(strategy, plant).controller())
+    return cyc, plant, st, tr
+
+
+def test_no_override_on_a_feasible_run_and_every_figure_as_the_bare_model():
+    import numpy as np
+
+    from mhems.strategies import make_strategy
+
+    cyc, plant, st, tr = _run("nedc", "hybrid-cold")
+    fuel, states, bad_at = _bare_loop(cyc, plant, st.initial_state(plant), make_strategy("rule-based", plant).controller())
+    assert bad_at == [] and not tr.infeasible.any() and not tr.override.any()
+    assert np.sum(tr.signals["fuel_g"]) == pytest.approx(fuel, rel=1e-15)
+    assert [tuple(s) for s in zip(tr.rotor_energy_j, tr.mode_prev, tr.temp_powertrain_c)] == states  # bit for bit
+    assert tr.speed_actual_m_s == pytest.approx(cyc.speed_m_s, abs=1e-12)
+    d = tr.summary()
+    assert d["overrides"] == {"sigma": 0, "engine": 0, "starter": 0, "trace_miss": 0}
+    assert d["trace_miss"] == {"seconds": 0.0, "max_speed_deficit_kmh": 0.0, "distance_short_m": 0.0}
+    assert d["fuel_valid"] and d["fuel_note"] == "valid"
+
+
+def test_overridden_steps_keep_a_valid_fuel_and_close_the_energy_balance():
+    """Rule-based, hybrid-warm US06: the bare model finds commanded controls infeasible (a dead
+    end: it clipped the state); the guard overrides them, and the balance closes."""
+    from mhems.strategies import make_strategy
+
+    cyc, plant, st, tr = _run("us06", "hybrid-warm")
+    _fuel, _states, bad_at = _bare_loop(cyc, plant, st.initial_state(plant),
+                                        make_strategy("rule-based", plant).controller())
+    assert bad_at, "the test needs a run whose commands are infeasible somewhere"
+    d = tr.summary()
+    assert tr.infeasible_steps[0] == bad_at[0] and d["infeasible_steps"] == sum(d["overrides"].values()) > 0
+    assert d["fuel_valid"] and d["fuel_note"].startswith("valid, with")
+    assert abs(tr.energy_balance()["residual_rel"]) < 1e-12
+    assert d["trace_miss"]["seconds"] == 0.0
+
+
+def test_cli_a_trace_miss_beyond_the_tolerance_exits_1_with_the_figures(tmp_path, capsys):
+    # 0 -> 108 km/h in 3 s (10 m/s2 per step, the most a cycle file may ask for), then hold
+    kmh = [0, 36, 72, 108] + [108] * 20 + [108 - 9 * i for i in range(1, 13)] + [0, 0]
+    path = tmp_path / "sprint.csv"
+    path.write_text("time_s,speed_kmh\n" + "".join(f"{i},{v}\n" for i, v in enumerate(kmh)))
+    args = ["simulate", "--cycle", str(path), "--powertrain", "conventional", "--start", "warm"]
+    assert main([*args, "--json", "--trace", str(tmp_path / "t.csv")]) == 1
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["overrides"]["trace_miss"] == out["trace_miss"]["seconds"] > 5
+    assert out["trace_miss"]["max_speed_deficit_kmh"] > 30 and out["trace_miss"]["distance_short_m"] > 5
+    assert not out["fuel_valid"] and cap.err.strip().count("\n") == 0 and "behind the trace" in cap.err
+    rows = (tmp_path / "t.csv").read_text().splitlines()
+    assert rows[0].endswith(",override") and rows[1].endswith(",4") and rows[-1].endswith(",")
+    assert main(args) == 1
+    assert "fuel INVALID" in capsys.readouterr().out

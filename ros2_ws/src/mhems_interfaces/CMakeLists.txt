@@ -17,6 +17,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PlantState.msg"
   "msg/EmulationStats.msg"
   "msg/PolicyEvent.msg"
+  "msg/RoutePreview.msg"
   "srv/LoadPolicy.srv"
   "srv/SetPaused.srv"
   DEPENDENCIES builtin_interfaces std_msgs

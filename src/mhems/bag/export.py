@@ -1,5 +1,9 @@
 """Export one topic of a bag to CSV: one column per scalar field (nested fields as dotted
-names, e.g. ``header.stamp.sec``), plus ``log_time_s`` and ``publish_time_s`` (Unix s)."""
+names, e.g. ``header.stamp.sec``), plus ``log_time_s`` and ``publish_time_s`` (Unix s).
+
+A route preview (``RoutePreview``, ``/mhems/preview``) also gets its predicted speeds, one
+column per look-ahead step: ``speed_m_s_1`` .. ``speed_m_s_H`` (the speed at t_{k+1} ..
+t_{k+H} [m/s]), one row per step."""
 
 from __future__ import annotations
 
@@ -13,9 +17,12 @@ from mhems.atomic import atomic_open
 from mhems.bag.errors import BagError
 from mhems.bag.reader import iter_messages
 
-__all__ = ["export_csv", "flatten"]
+__all__ = ["ARRAY_COLUMNS", "export_csv", "flatten"]
 
 _SCALARS = (bool, int, float, str)
+
+#: type -> the array fields written as one column each (``name_1 .. name_N``)
+ARRAY_COLUMNS: dict[str, tuple[str, ...]] = {"mhems_interfaces/msg/RoutePreview": ("speed_m_s",)}
 
 
 def flatten(msg: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
@@ -55,8 +62,16 @@ def export_csv(path: str | os.PathLike[str], topic: str, out: str | os.PathLike[
         with atomic_open(out, "w", newline="", encoding="utf-8") as f:
             writer = csv.writer(f)
             header: list[str] | None = None
+            widths: dict[str, int] = {}
             for m in messages:
                 fields = list(flatten(m.msg))
+                for name in ARRAY_COLUMNS.get(m.type_name, ()):
+                    values = list(getattr(m.msg, name, ()))
+                    width = widths.setdefault(name, len(values))
+                    if len(values) != width:  # one column per look-ahead: the rows must agree
+                        raise BagError(f"{path}: {topic}: message {rows + 1} has {len(values)} {name} values, "
+                                       f"the first had {width}")
+                    fields += [(f"{name}_{i + 1}", float(v)) for i, v in enumerate(values)]
                 if header is None:
                     header = ["log_time_s", "publish_time_s", *(k for k, _ in fields)]
                     writer.writerow(header)

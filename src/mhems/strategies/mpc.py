@@ -43,7 +43,7 @@ class MpcStrategy(SdpStrategy):
     needs_preview = True
 
     def __init__(self, sf: StrategyFile, params: Any, *, horizon_steps: int = 15, theta_band: int = 3,
-                 **sdp_options: Any):
+                 trust: float = 1.0, **sdp_options: Any):
         if isinstance(horizon_steps, bool) or not isinstance(horizon_steps, (int, np.integer)) \
                 or not 1 <= int(horizon_steps) <= MAX_HORIZON_STEPS:
             raise StrategyError(f"mpc: horizon must be 1 .. {MAX_HORIZON_STEPS} steps, got {horizon_steps!r}")
@@ -54,6 +54,10 @@ class MpcStrategy(SdpStrategy):
         if isinstance(theta_band, bool) or not isinstance(theta_band, (int, np.integer)) or theta_band < 0:
             raise StrategyError(f"mpc: theta_band must be a whole number >= 0, got {theta_band!r}")
         self.theta_band = int(theta_band)
+        #: weight of the window's cost-to-go against the SDP's (1: the preview is trusted whole)
+        if isinstance(trust, bool) or not isinstance(trust, (int, float)) or not 0.0 <= trust <= 1.0:
+            raise StrategyError(f"mpc: trust must be a number in 0 .. 1, got {trust!r}")
+        self.trust = float(trust)
         #: steps decided without a valid preview (as the SDP)
         self.preview_fallbacks = 0
         #: steps decided with the preview
@@ -130,7 +134,9 @@ class MpcStrategy(SdpStrategy):
         h = self.horizon_steps - 1
         v, a = self.window_demand(speed_m_s, accel_m_s2, preview_m_s)
         J_term = self.terminal(self.bin_of(float(v[h]), float(a[h])))
-        q, off, scale = self._window.cost_to_go_1(h, v, a, state, self.gamma, J_term, self.theta_band)
+        sdp = self.terminal(self.bin_of(float(v[0]), float(a[0]))) if self.trust < 1.0 else None
+        q, off, scale = self._window.cost_to_go_1(h, v, a, state, self.gamma, J_term, self.theta_band,
+                                                  self.trust, sdp)
         return self.choose(state, v, a, q, off, scale, h + 1 < self.lock)
 
 
@@ -138,7 +144,7 @@ def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None,
     """``policy``: an sdp strategy file (or its path, required). Options: ``horizon_steps``
     (default 15) and the SDP's ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2``."""
     strategy = make_causal(MpcStrategy, "sdp", params, policy, options,
-                           ("horizon_steps", "theta_band", "drive_efficiency", "reserve_power_w",
+                           ("horizon_steps", "theta_band", "trust", "drive_efficiency", "reserve_power_w",
                             "accel_margin_m_s2"))
     if strategy.hybrid:  # the window kernel loaded now (from numba's cache), not in a real-time loop
         x = (0.5 * params.flywheel.energy_max_j, 2, params.thermal.temp_ambient_c)

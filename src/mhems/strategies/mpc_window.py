@@ -236,15 +236,23 @@ class Window:
                       np.zeros((h_max + 1, nE * nT, rows, 4), dtype=np.int64), np.zeros((h_max + 1, nE * nT, rows, 2)),
                       np.zeros((h_max + 2, 4), dtype=np.int64), np.zeros((h_max + 1, nT, 5)), np.zeros(NSIG))
         self.Q = np.empty((nE, n_class, nT), dtype=np.uint16)
+        self._mix = np.empty((nE, n_class, nT))
         self.evaluations = 0
 
     def cost_to_go_1(self, h: int, v: np.ndarray, a: np.ndarray, state, gamma: float, J_term: np.ndarray,
-                     theta_band: int = 2):
+                     theta_band: int = 2, trust: float = 1.0, J_other: np.ndarray | None = None):
         """J_1 of the window of steps 0..h at ``state`` = (E_r, code, theta), quantised:
-        (Q, offset, scale), Q a view of this window's array (copy to keep it)."""
+        (Q, offset, scale), Q a view of this window's array (copy to keep it). With ``trust``
+        < 1, J_1 is blended with ``J_other`` (the SDP's cost-to-go of the present bin):
+        trust * J_1 + (1 - trust) * J_other."""
         self.evaluations = solve_window(h, v, a, float(state[0]), float(state[1]), float(state[2]), gamma, J_term,
                                         int(theta_band), *self._grid, *self._work)
-        off, scale = quantise_into(self.J[1], self.Q)
+        J1 = self.J[1]
+        if trust < 1.0:
+            J1 = self._mix
+            np.multiply(self.J[1], trust, out=J1)
+            J1 += (1.0 - trust) * J_other
+        off, scale = quantise_into(J1, self.Q)
         return self.Q, off, scale
 
     @property

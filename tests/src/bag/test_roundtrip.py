@@ -50,7 +50,7 @@ def _state(k: int) -> dict:
     floats = [f for f, t in _field_types(STATE).items() if t == "float64"]
     values = {f: k * 1.25 + i * 0.5 - 7.0 for i, f in enumerate(floats)}
     values.update(step=k, n_steps=1180, mode_prev=1 + k % 3, mode_applied=1 + (k + 1) % 3,
-                  done=k == 9, fallback=k % 2 == 0, infeasible=k % 3 == 0)
+                  done=k == 9, fallback=k % 2 == 0, infeasible=k % 3 == 0, override=k % 5)
     return values
 
 

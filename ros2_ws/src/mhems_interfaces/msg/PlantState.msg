@@ -10,14 +10,20 @@ uint8 mode_prev               # phi_pre, the state's previous-mode code: mode of
 float64 temp_powertrain_c     # theta_p, powertrain temperature [degC]
 float64 fuel_total_g          # fuel used since the start [g]
 bool done                     # true when the cycle is finished
+float64 speed_actual_m_s      # the car's actual speed at t_k [m/s]: the trace's, below it while the car is
+                              # behind the trace after a trace miss (mhems.model.override)
 # The step k-1 -> k just taken (all zero in the initial state message)
 uint8 mode_applied            # mode used [1..3]
 float64 sigma_applied         # power split used [-]
 bool fallback                 # true if the fallback command was applied
-bool infeasible               # true if the model flagged the step infeasible
+bool infeasible               # true if the COMMANDED control was infeasible at the state (then overridden)
+uint8 override                # what the plant's guard applied instead: 0 none (the command), 1 sigma (another
+                              # sigma in mode 2), 2 engine (mode 3), 3 starter (mode 3, comfort rules relaxed,
+                              # starter motor), 4 trace_miss (full power, the car falls behind the trace)
 float64 fuel_step_g           # fuel of the step [g]
-float64 speed_m_s             # step-mean vehicle speed [m/s]
-float64 accel_m_s2            # vehicle acceleration [m/s^2]
+float64 speed_m_s             # step-mean vehicle speed applied [m/s] (the reference's unless the car is behind
+                              # the trace or misses it)
+float64 accel_m_s2            # vehicle acceleration applied [m/s^2] (idem)
 float64 p_wheel_w             # power demanded at the wheels [W]
 float64 p_fuel_w              # fuel power P_f incl. mu_e [W]
 float64 p_engine_w            # engine mechanical power P_e [W]

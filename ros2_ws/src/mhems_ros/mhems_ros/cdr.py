@@ -1,4 +1,5 @@
-"""A fast CDR codec for flat messages (``FlatCodec``): the plant's state in 1-3 us."""
+"""Fast CDR codecs: flat messages (``FlatCodec``: the plant's state in 1-3 us) and the route
+preview (``PreviewCodec``)."""
 
 from __future__ import annotations
 
@@ -99,3 +100,76 @@ class FlatCodec:
         return None
 
 
+class PreviewCodec:
+    """CDR encoding of a ``RoutePreview`` (empty ``frame_id``): a few ``struct`` packs and
+    one numpy copy of the speeds, instead of the generated class's Python per element.
+
+    Layout (plain CDR, little endian, offsets after the 4-byte encapsulation header):
+    header.stamp.sec int32 @0, nanosec uint32 @4, frame_id "" (uint32 length 1, NUL) @8,
+    step uint32 @16, step_s float64 @24, speed_m_s length uint32 @32 and float64 values
+    @40, then the provider (uint32 length incl. NUL, bytes, NUL) aligned to 4.
+    :meth:`verify` checks it against rclpy's serializer, so a node uses it only when it
+    reproduces the generated type support exactly.
+    """
+
+    def __init__(self) -> None:
+        import struct
+
+        self._head = struct.Struct("<iII1x3xI4xdI")  # sec, nanosec, frame len, step, step_s, n
+        self._u32 = struct.Struct("<I")
+
+    def encode(self, sec: int, nanosec: int, step: int, step_s: float, speeds_m_s: Any, provider: str) -> bytes:
+        """The CDR bytes of one preview (``speeds_m_s``: float64 array-like)."""
+        import numpy as np
+
+        v = np.ascontiguousarray(speeds_m_s, dtype="<f8")
+        name = provider.encode("utf-8") + b"\x00"
+        body = self._head.pack(sec, nanosec, 1, step, step_s, v.shape[0])
+        if v.shape[0]:
+            body += b"\x00" * 4 + v.tobytes()  # the values are aligned to 8 (rel. offset 40)
+        pad = (-len(body)) % 4
+        return _CDR_HEADER + body + b"\x00" * pad + self._u32.pack(len(name)) + name
+
+    def decode(self, data: bytes) -> tuple | None:
+        """(sec, nanosec, step, step_s, speeds float64 (H,), provider), or None for bytes it
+        does not cover (another encapsulation, a non-empty frame_id, a truncated message)."""
+        import numpy as np
+
+        head = self._head
+        if len(data) < 4 + head.size or data[:2] != _CDR_HEADER[:2]:
+            return None
+        sec, nanosec, frame_len, step, step_s, n = head.unpack_from(data, 4)
+        if frame_len != 1:
+            return None
+        start = 4 + head.size + (4 if n else 0)
+        end = start + 8 * n
+        name_at = end + (-(end - 4)) % 4
+        if n > 1_000_000 or name_at + 4 > len(data):
+            return None
+        (name_len,) = self._u32.unpack_from(data, name_at)
+        if name_len < 1 or name_at + 4 + name_len > len(data):
+            return None
+        speeds = np.frombuffer(data, dtype="<f8", count=n, offset=start).astype(np.float64)
+        provider = bytes(data[name_at + 4:name_at + 3 + name_len]).decode("utf-8", "replace")
+        return sec, nanosec, step, step_s, speeds, provider
+
+    def verify(self) -> str | None:
+        """Compare with rclpy's (de)serialization; None if they agree, else what differs."""
+        from rclpy.serialization import deserialize_message, serialize_message
+
+        from mhems_interfaces.msg import RoutePreview
+
+        for n, name in ((3, "perfect"), (0, "x"), (15, "noisy-ab")):
+            msg = RoutePreview()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = 1234 + n, 567 + n
+            msg.step, msg.step_s = 42 + n, 0.5 + n
+            msg.speed_m_s = [0.25 * i + 1.0 for i in range(n)]
+            msg.provider = name
+            ours = self.decode(serialize_message(msg))
+            want = (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.step, msg.step_s, list(msg.speed_m_s), name)
+            if ours is None or (*ours[:4], list(ours[4]), ours[5]) != want:
+                return f"decode: {ours} != {want}"
+            back = deserialize_message(self.encode(*want), RoutePreview)
+            if back != msg:
+                return f"encode: rclpy decodes other values ({n} speeds, provider {name!r})"
+        return None

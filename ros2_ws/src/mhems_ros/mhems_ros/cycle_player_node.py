@@ -17,6 +17,18 @@ when /clock reaches t_n (logged; ``exit_when_done`` then ends the node).
 ``speed_noise_m_s`` / ``speed_noise_seed``: a driver who does not follow the trace exactly
 (``mhems.cycles.perturb_speed``; the reference carries the perturbed cycle's name and hash).
 
+Route preview. With ``preview`` (a provider of ``mhems.preview``: perfect, noisy, route,
+markov) and ``horizon_s``, the player publishes one ``RoutePreview`` per step on
+``/mhems/preview`` (the predicted speed at t_{k+1} .. t_{k+H}, from the provider made for the
+trace the driver follows, the perturbed one included), the preview of step k just before its
+reference, so it travels ahead of the plant with the references (same QoS: reliable,
+transient local, the whole cycle kept) and is at the EMS before x(k). The provider's options:
+``preview_seed``, ``preview_sigma_kmh`` (noisy; -1: the provider's default), ``route_file``
+(route), ``preview_strategy_file`` (markov). With ``replay_bag`` the previews recorded in the
+bag are played instead (the same bytes' values, so a replay reproduces the decisions); a
+provider is then refused (the bag's are the run's). ``preview_drop_every`` N (test hook)
+leaves out the preview of every N-th step (k = N-1, 2N-1, ...).
+
 Run on its own: ``python -m mhems_ros.cycle_player_node --ros-args -p cycle:=nedc`` (or the
 console script ``mhems_cycle_player``).
 """
@@ -24,6 +36,7 @@ console script ``mhems_cycle_player``).
 from __future__ import annotations
 
 import bisect
+import math
 import sys
 import time
 from typing import Any
@@ -34,9 +47,11 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
 from mhems.cycles import load_cycle, perturb_speed
-from mhems.errors import CycleError
-from mhems.names import NODE_PLAYER, TOPIC_CLOCK, TOPIC_REFERENCE
-from mhems_interfaces.msg import DriveReference
+from mhems.errors import CycleError, StrategyError
+from mhems.names import NODE_PLAYER, TOPIC_CLOCK, TOPIC_PREVIEW, TOPIC_REFERENCE
+from mhems.preview import MAX_HORIZON_STEPS, horizon_steps_of, make_provider
+from mhems_interfaces.msg import DriveReference, RoutePreview
+from mhems_ros.cdr import PreviewCodec
 from mhems_ros.node_config import load_node_config
 from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_INT, P_STR, descriptor
 from mhems_ros.peers import missing_subscribers, node_list, wait_until
@@ -44,6 +59,7 @@ from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_sub
 from mhems_ros.process import EXIT_PEERS, freeze_gc, run_node
 from mhems_ros.qos import reference_qos
 from mhems_ros.timing import stamp
+from mhems_ros.previews import previews_from_bag, provider_options
 from mhems_ros.references import series_from_bag, series_from_cycle
 
 
@@ -76,14 +92,62 @@ class CyclePlayerNode(Node):
             "give up waiting for wait_for_nodes after this [s]", P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
         self.declare_parameter("exit_when_done", False, d(
             "exit when /clock reaches the end of the cycle (else stay until SIGINT)", P_BOOL))
+        self.declare_parameter("preview", "", d(
+            "route preview provider (mhems.preview: perfect, noisy, route, markov); empty: no preview "
+            "(with replay_bag: the bag's recorded previews, if any)", P_STR, read_only=True))
+        self.declare_parameter("horizon_s", 15.0, d(
+            f"preview horizon [s]: a whole number of steps, 1 .. {MAX_HORIZON_STEPS}", P_DOUBLE, lo=1e-3,
+            hi=3600.0, read_only=True))
+        self.declare_parameter("preview_seed", -1, d(
+            "seed of the noisy preview; -1: the provider's default", P_INT, lo=-1, hi=2**31 - 1, read_only=True))
+        self.declare_parameter("preview_sigma_kmh", -1.0, d(
+            "noisy preview: error standard deviation at 15 s of look-ahead [km/h]; -1: the provider's default",
+            P_DOUBLE, lo=-1.0, hi=200.0, read_only=True))
+        self.declare_parameter("route_file", "", d(
+            "route preview: the route JSON (mhems route --out); empty: extracted from the cycle", P_STR,
+            read_only=True))
+        self.declare_parameter("preview_strategy_file", "", d(
+            "markov preview: the sdp strategy file whose Markov chain forecasts", P_STR, read_only=True))
+        self.declare_parameter("preview_drop_every", 0, d(
+            "test: leave out the preview of every N-th step (k = N-1, 2N-1, ...); 0: none", P_INT, lo=0,
+            hi=2**31 - 1, read_only=True))
         self.add_post_set_parameters_callback(self._post_set)
         g = self.get_parameter
         bag = g("replay_bag").value
         noise = float(g("speed_noise_m_s").value)
         if bag and noise:
             raise CycleError("speed_noise_m_s: applies to a cycle, not to a replayed bag")
-        self.series = series_from_bag(bag) if bag else series_from_cycle(
-            perturb_speed(load_cycle(g("cycle").value), noise, int(g("speed_noise_seed").value)))
+        preview = g("preview").value
+        cycle = None if bag else perturb_speed(load_cycle(g("cycle").value), noise, int(g("speed_noise_seed").value))
+        self.series = series_from_bag(bag) if bag else series_from_cycle(cycle)
+        # the preview of each step: a provider on the played trace, or the bag's recorded ones
+        self._provider: Any = None
+        if bag and preview:
+            raise StrategyError(f"preview: {preview!r} with replay_bag: a replay plays the bag's recorded "
+                                f"previews; leave preview empty")
+        if bag:
+            self._provider = previews_from_bag(bag)
+        elif preview:
+            sigma = float(g("preview_sigma_kmh").value)
+            seed = int(g("preview_seed").value)
+            opts = provider_options(seed if seed >= 0 else None, sigma if sigma >= 0 else None,
+                                    g("route_file").value, g("preview_strategy_file").value)
+            h = horizon_steps_of(g("horizon_s").value, self.series.dt_s)
+            self._provider = make_provider(preview, cycle, h, **opts)
+        self.drop_every = int(g("preview_drop_every").value)
+        self._preview_codec: PreviewCodec | None = None
+        self.previews_published = 0
+        # created in every run, silent without a preview: the plant starts only once a
+        # recorder has subscribed to every topic of the run (mhems.names.RUN_TOPICS), and a
+        # recorder subscribes to a topic once it has a publisher
+        self._pub_preview = self.create_publisher(RoutePreview, TOPIC_PREVIEW,
+                                                  reference_qos(cfg, depth=self.series.n_steps))
+        if self._provider is not None:
+            codec = PreviewCodec()
+            problem = codec.verify()
+            if problem:
+                self.get_logger().warning(f"RoutePreview fast CDR disabled ({problem}); using rclpy serialization")
+            self._preview_codec = None if problem else codec
         self.lookahead = int(g("lookahead_steps").value)
         self.wait_for_nodes = node_list(g("wait_for_nodes").value)
         self.exit_when_done = bool(g("exit_when_done").value)
@@ -98,9 +162,11 @@ class CyclePlayerNode(Node):
         self.published = 0  # references 0..published-1 are out
         self._msg = DriveReference()
         s = self.series
+        pv = self._provider
         self.get_logger().info(
             f"player ready: {'replay of ' + bag if bag else 'cycle'} {s.cycle_name} (sha256 "
-            f"{s.cycle_sha256[:12]}), {s.n_steps} steps, lookahead {self.lookahead}")
+            f"{s.cycle_sha256[:12]}), {s.n_steps} steps, lookahead {self.lookahead}, preview "
+            + (f"{pv.name} H={pv.horizon_steps}" + (" (recorded)" if bag else "") if pv is not None else "none"))
 
     def _post_set(self, params: list[Any]) -> None:
         for p in params:
@@ -115,6 +181,8 @@ class CyclePlayerNode(Node):
         m.n_steps = s.n_steps
         n = s.n_steps
         for k in range(self.published, min(stop, n)):
+            if self._provider is not None:
+                self._publish_preview(k)  # before its reference: at the EMS no later than it
             stamp(m.header.stamp, s.time_s[k])
             m.step = k
             m.time_s = s.time_s[k]
@@ -124,16 +192,40 @@ class CyclePlayerNode(Node):
             self._pub.publish(m)
             self.published = k + 1
 
+    def _publish_preview(self, k: int) -> None:
+        """The preview of step k (none for a dropped step or one the bag did not record)."""
+        if self.drop_every and (k + 1) % self.drop_every == 0:
+            return
+        speeds = self._provider.predict(k)
+        if speeds is None:
+            return
+        s = self.series
+        t = s.time_s[k]
+        codec = self._preview_codec
+        if codec is not None:
+            sec = math.floor(t)
+            ns = int(round((t - sec) * 1e9))
+            if ns >= 1_000_000_000:
+                sec, ns = sec + 1, ns - 1_000_000_000
+            self._pub_preview.publish(codec.encode(int(sec), ns, k, s.dt_s, speeds, self._provider.name))
+        else:
+            msg = RoutePreview()
+            stamp(msg.header.stamp, t)
+            msg.step, msg.step_s, msg.provider = k, s.dt_s, self._provider.name
+            msg.speed_m_s = [float(v) for v in speeds]
+            self._pub_preview.publish(msg)
+        self.previews_published += 1
+
     def run(self) -> int:
         spinner = BackgroundSpinner(self).start()
         try:
             if self.wait_for_nodes:
                 timeout = float(self.get_parameter("start_timeout_s").value)
-                if not wait_until(lambda: not missing_subscribers(self, [TOPIC_REFERENCE],
-                                                                     self.wait_for_nodes),
-                                    timeout, context=self.context):
+                topics = [TOPIC_REFERENCE] + ([TOPIC_PREVIEW] if self._provider is not None else [])
+                if not wait_until(lambda: not missing_subscribers(self, topics, self.wait_for_nodes),
+                                  timeout, context=self.context):
                     self.get_logger().fatal("still missing: " + "; ".join(
-                        missing_subscribers(self, [TOPIC_REFERENCE], self.wait_for_nodes)))
+                        missing_subscribers(self, topics, self.wait_for_nodes)))
                     return EXIT_PEERS
             freeze_gc()
             s = self.series
@@ -167,7 +259,8 @@ class CyclePlayerNode(Node):
                     self._publish_upto(k + self.lookahead)
                 if t >= end and not finished:
                     finished = True
-                    self.get_logger().info(f"cycle {s.cycle_name} finished (/clock {t:.3f} s)")
+                    self.get_logger().info(f"cycle {s.cycle_name} finished (/clock {t:.3f} s)"
+                                           + (f", {self.previews_published} previews" if self._provider else ""))
                     if self.exit_when_done:
                         self._pub.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
                         return 0

@@ -34,6 +34,19 @@ reason (reply / ``SetParametersResult`` / a refused ``PolicyEvent``) and the old
 keeps running. If two files arrive before one boundary, the later wins and the earlier is
 reported as superseded.
 
+Route preview. A strategy that reads one (``needs_preview``: ``mpc``, made with
+``horizon_s`` of preview) gets, right before it decides step k, the ``RoutePreview`` of step k
+from ``/mhems/preview`` (polled like the reference, buffered by step, bounded). The EMS never
+waits for it: a preview that is missing (not there when x(k) is), of another step length, or
+malformed is not handed over, and the strategy decides that step as the SDP and counts it
+(``preview_fallbacks``, summed over swaps). Only ``preview_wait_s`` > 0 (the launcher sets it
+in lockstep when the run has a preview; 0 in real time) lets a lockstep EMS wait that long for
+a preview that may still come (none of a later step has arrived), so that lockstep stays
+deterministic even at the start, when the preview's DDS match may still be under way. The
+EMS's own statistics (``EmulationStats`` on ``/mhems/ems_stats``, latched: commands,
+``preview_fallbacks``, decision time p50/p99; the plant's fields 0) go out at the start and
+when the plant reports the cycle done.
+
 ``delay_ms`` (test parameter) sleeps that long before each command is published, to
 provoke deadline misses.
 
@@ -58,15 +71,17 @@ from rclpy.serialization import deserialize_message
 
 from mhems.cycles import load_cycle
 from mhems.errors import MhemsError, PolicyError
-from mhems.names import NODE_EMS, SERVICE_LOAD_POLICY, TOPIC_COMMAND, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE
+from mhems.names import (NODE_EMS, SERVICE_LOAD_POLICY, TOPIC_COMMAND, TOPIC_EMS_STATS, TOPIC_POLICY_EVENTS,
+                         TOPIC_PREVIEW, TOPIC_REFERENCE, TOPIC_STATE)
+from mhems.preview import MAX_HORIZON_STEPS, horizon_steps_of
 from mhems.params import load_plant_params
 from mhems.policy import Policy, load_policy
 from mhems.settings import get_setting
 from mhems.strategies import check_name, make_strategy
 
-from mhems_interfaces.msg import DriveReference, EmsCommand, PlantState, PolicyEvent
+from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent, RoutePreview
 from mhems_interfaces.srv import LoadPolicy
-from mhems_ros.cdr import FlatCodec
+from mhems_ros.cdr import FlatCodec, PreviewCodec
 from mhems_ros.node_config import load_node_config
 from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_STR, accept, descriptor, reject
 from mhems_ros.peers import missing_subscribers, node_list, wait_until
@@ -74,17 +89,30 @@ from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_sub
 from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS, freeze_gc, run_node
 from mhems_ros.qos import command_qos, latched_qos, reference_qos, state_qos
 from mhems_ros.recording import keep_all, publish_or_wait
+from mhems_ros.previews import preview_strategy_options
+from mhems_ros.timing import percentile
+
+#: previews kept at most (the player publishes ~64 steps ahead; older ones are dropped as
+#: the loop passes them)
+PREVIEW_BUFFER_STEPS = 4096
 
 
 class Active:
-    """The strategy in use: ``decide(k, E_r, phi_pre, theta_p, v, a) -> (mode, sigma, feasible)``."""
+    """The strategy in use: ``decide(k, E_r, phi_pre, theta_p, v, a) -> (mode, sigma, feasible)``;
+    ``set_preview(k, speeds)`` for a strategy that reads a preview (else None), and the
+    strategy object (its ``preview_fallbacks`` counter)."""
 
-    __slots__ = ("name", "path", "sha256", "decide", "needs_demand", "policy")
+    __slots__ = ("name", "path", "sha256", "decide", "needs_demand", "policy", "set_preview", "strategy")
 
     def __init__(self, name: str, path: str, sha256: str, decide: Any, needs_demand: bool,
-                 policy: Policy | None = None) -> None:
+                 policy: Policy | None = None, set_preview: Any = None, strategy: Any = None) -> None:
         self.name, self.path, self.sha256, self.decide = name, path, sha256, decide
         self.needs_demand, self.policy = needs_demand, policy
+        self.set_preview, self.strategy = set_preview, strategy
+
+    @property
+    def preview_fallbacks(self) -> int:
+        return int(getattr(self.strategy, "preview_fallbacks", 0))
 
     @classmethod
     def of_policy(cls, policy: Policy, decide: Any, path: str) -> "Active":
@@ -93,8 +121,10 @@ class Active:
     @classmethod
     def of_strategy(cls, strategy: Any, path: str) -> "Active":
         command = strategy.command
+        reads_preview = bool(getattr(strategy, "needs_preview", False))
         return cls(strategy.name, path, strategy.sha256,
-                   lambda k, e, p, t, v, a: command(k, (e, p, t), v, a), bool(strategy.needs_demand))
+                   lambda k, e, p, t, v, a: command(k, (e, p, t), v, a), bool(strategy.needs_demand),
+                   set_preview=strategy.set_preview if reads_preview else None, strategy=strategy)
 
 
 class EmsNode(Node):
@@ -140,6 +170,12 @@ class EmsNode(Node):
             "give up waiting for wait_for_nodes after this [s]", P_DOUBLE, lo=0.1, hi=3600.0, read_only=True))
         self.declare_parameter("exit_when_done", False, d(
             "exit when the plant reports the cycle done (else stay until SIGINT)", P_BOOL))
+        self.declare_parameter("horizon_s", 15.0, d(
+            f"preview horizon of a preview strategy (mpc), at start and for a swap to it [s]: a whole "
+            f"number of steps, 1 .. {MAX_HORIZON_STEPS}", P_DOUBLE, lo=1e-3, hi=3600.0, read_only=True))
+        self.declare_parameter("preview_wait_s", 0.0, d(
+            "lockstep: wait up to this long for a preview of the step that may still come; 0: never wait "
+            "(real time)", P_DOUBLE, lo=0.0, hi=60.0, read_only=True))
 
         g = self.get_parameter
         self.lookup_rule = g("lookup").value
@@ -147,6 +183,9 @@ class EmsNode(Node):
             raise PolicyError(f"lookup: unknown rule {self.lookup_rule!r}; expected lookahead or nearest")
         params = load_plant_params(g("params_file").value or None)
         self._params = params
+        self.dt_s = float(params.simulation.time_step_s)
+        self.horizon_steps = horizon_steps_of(g("horizon_s").value, self.dt_s)
+        self.preview_wait_s = float(g("preview_wait_s").value)
         self.params_sha256 = params.sha256
         setting_name = g("setting").value
         self.powertrain = get_setting(setting_name).powertrain if setting_name else None
@@ -179,6 +218,7 @@ class EmsNode(Node):
         self._pub_cmd = None  # created once the plant's state publisher is matched (see run)
         self._pub_events = self.create_publisher(PolicyEvent, TOPIC_POLICY_EVENTS,
                                                  latched_qos(cfg.qos.event_depth))
+        self._pub_stats = self.create_publisher(EmulationStats, TOPIC_EMS_STATS, latched_qos(cfg.qos.event_depth))
         self._srv = self.create_service(LoadPolicy, SERVICE_LOAD_POLICY, self._on_load_policy)
         self._group = PolledGroup()
         # the demand (v, a) of each step, for causal strategies; polled by the loop (a callback
@@ -186,6 +226,19 @@ class EmsNode(Node):
         self._sub_ref = polled_subscription(self, DriveReference, TOPIC_REFERENCE, reference_qos(cfg),
                                               self._group)
         self._demand: dict[int, tuple[float, float]] = {}
+        # the preview of each step (raw: decoded by PreviewCodec), polled like the reference
+        self._sub_preview = polled_subscription(self, RoutePreview, TOPIC_PREVIEW, reference_qos(cfg),
+                                                self._group, raw=True)
+        self._previews: dict[int, Any] = {}  # step -> speeds float64 (H,), or None (malformed)
+        self._preview_last_step = -1  # the newest step a preview arrived for
+        pcodec = PreviewCodec()
+        problem = pcodec.verify()
+        if problem:
+            self.get_logger().warning(f"RoutePreview fast CDR disabled ({problem}); using rclpy deserialization")
+        self._preview_codec = None if problem else pcodec
+        self._fallbacks_before = 0  # preview_fallbacks of the strategies swapped out
+        self._decision_ms: list[float] = []
+        self.n_steps = 0
         self._sub_state = None
         self._poller: Poller | None = None
         self._reference_seen = False
@@ -240,7 +293,8 @@ class EmsNode(Node):
     def _make(self, name: str, path: str) -> Active:
         """A registry strategy other than dp-policy for this run (any cycle); raises
         MhemsError naming what does not fit."""
-        strategy = make_strategy(name, self._params.with_powertrain(self.powertrain), policy=path or None)
+        strategy = make_strategy(name, self._params.with_powertrain(self.powertrain), policy=path or None,
+                                 **preview_strategy_options(name, self.horizon_steps))
         if strategy.cycle_sha256 is not None and self.cycle_sha256 is not None \
                 and strategy.cycle_sha256 != self.cycle_sha256:
             raise PolicyError(f"{path}: made for cycle sha256 {strategy.cycle_sha256[:12]}, the run plays "
@@ -272,6 +326,7 @@ class EmsNode(Node):
             return
         self._reference_seen = True
         msg = msgs[0]
+        self.n_steps = int(msg.n_steps)
         pol = self.active.policy
         if self.cycle_sha256 is None:
             if pol is not None:
@@ -391,7 +446,7 @@ class EmsNode(Node):
             return False
         if not self.wait_for_nodes:
             return True
-        topics = (TOPIC_COMMAND, TOPIC_POLICY_EVENTS)
+        topics = (TOPIC_COMMAND, TOPIC_POLICY_EVENTS, TOPIC_EMS_STATS)
         ok = wait_until(lambda: not missing_subscribers(self, topics, self.wait_for_nodes),
                           timeout, context=self.context)
         if not ok:
@@ -405,9 +460,10 @@ class EmsNode(Node):
             # raw: the state is decoded by FlatCodec (1-3 us) instead of the generated class
             self._sub_state = polled_subscription(self, PlantState, TOPIC_STATE, state_qos(self.cfg),
                                                     self._group, raw=True)
-            self._poller = Poller(self, [self._sub_state, self._sub_ref])
+            self._poller = Poller(self, [self._sub_state, self._sub_ref, self._sub_preview])
             if not self._wait_for_start():
                 return EXIT_PEERS
+            self._publish_stats(False)
             freeze_gc()
             # a policy swap prepares its decision function in another thread: hand the GIL
             # back to the loop within 0.5 ms of its asking, not Python's default 5 ms
@@ -420,13 +476,15 @@ class EmsNode(Node):
 
     def _loop(self, spinner: BackgroundSpinner) -> int:
         poller = self._poller
-        sub, sub_ref = self._sub_state, self._sub_ref
+        sub, sub_ref, sub_preview = self._sub_state, self._sub_ref, self._sub_preview
         pub = self._pub_cmd
         cmd = self._cmd
         demand = self._demand
+        previews = self._previews
         held: Any = None  # newest state not answered yet (waiting for the cycle check or its demand)
         done_logged = False
         waiting_since = 0.0  # when a held state started waiting for its step's reference
+        preview_deadline = 0.0  # lockstep: until when a held state may wait for its preview
         while True:
             if self._fatal:
                 self.get_logger().fatal(f"refusing the {self.active.name}: {self._fatal}")
@@ -440,6 +498,8 @@ class EmsNode(Node):
                     self._on_references(refs)
                     if self._fatal is not None:
                         continue
+            if ready[2]:
+                self._on_previews(poller.take_all(sub_preview))
             if ready[0]:
                 msgs = poller.take_all(sub)
                 if msgs:
@@ -453,8 +513,10 @@ class EmsNode(Node):
                 held = None
                 if not done_logged:
                     done_logged = True
+                    self._publish_stats(True)
                     self.get_logger().info(
-                        f"cycle finished at step {k}: {self.commands} commands, {self.swaps} strategy swaps")
+                        f"cycle finished at step {k}: {self.commands} commands, {self.swaps} strategy swaps, "
+                        f"{self.preview_fallbacks} preview fallbacks")
                 if self.exit_when_done:
                     return 0
                 continue
@@ -462,6 +524,7 @@ class EmsNode(Node):
                 pending, self._pending = self._pending, None
                 self._last_step = k
             if pending is not None:
+                self._fallbacks_before += self.active.preview_fallbacks
                 self.active = pending
                 self.swaps += 1
                 self.get_logger().info(
@@ -469,7 +532,7 @@ class EmsNode(Node):
                     f"(sha256 {pending.sha256[:12]})")
                 self._event(k, pending.path, pending.sha256, True, "ok", pending.name)
             active = self.active
-            va = demand.pop(k, None)
+            va = demand.get(k)
             if va is None:
                 if active.needs_demand:
                     # the player publishes ahead, so this is rare: wait for the step's reference
@@ -483,18 +546,38 @@ class EmsNode(Node):
                     continue
                 va = (0.0, 0.0)
             waiting_since = 0.0
+            speeds = None
+            if active.set_preview is not None:
+                speeds = previews.pop(k, None)
+                if speeds is None and self.preview_wait_s > 0.0 and self._preview_last_step < k:
+                    # lockstep only: the preview of k may still come (previews arrive in step order)
+                    now = time.monotonic()
+                    if preview_deadline == 0.0:
+                        preview_deadline = now + self.preview_wait_s
+                    if now < preview_deadline:
+                        continue
+                    self.get_logger().warning(f"step {k}: no preview after {self.preview_wait_s} s; deciding "
+                                              f"without it", throttle_duration_sec=2.0)
+            preview_deadline = 0.0
+            demand.pop(k, None)
             held = None
             if len(demand) > 100_000:  # states skipped (a slow EMS in real time) left theirs behind
                 for old in [s for s in demand if s < k]:
                     del demand[old]
+            if len(previews) > PREVIEW_BUFFER_STEPS:
+                for old in sorted(previews)[:len(previews) - PREVIEW_BUFFER_STEPS // 2]:
+                    del previews[old]
             stamp = self._stamp = Time(sec=sec, nanosec=nanosec)
             t0 = time.perf_counter()
             try:
+                if speeds is not None:
+                    active.set_preview(k, speeds)  # a bad one is refused there: the step is counted
                 mode, sigma, feasible = active.decide(k, e_r, mode_prev, temp_c, va[0], va[1])
             except MhemsError as exc:
                 self.get_logger().error(f"step {k}: no command: {exc}", throttle_duration_sec=5.0)
                 continue
             compute_ms = (time.perf_counter() - t0) * 1e3
+            self._decision_ms.append(compute_ms)
             if not feasible:
                 self.infeasible_decisions += 1
                 self.get_logger().error(f"step {k}: no feasible control at E_r {e_r:.1f} J, phi_pre {mode_prev}, "
@@ -511,6 +594,39 @@ class EmsNode(Node):
             if not publish_or_wait(pub, cmd, 2.0):  # a full history: the recorder is far behind
                 self.get_logger().error(f"step {k}: command dropped: writer history full", throttle_duration_sec=2.0)
             self.commands += 1
+
+    def _on_previews(self, raws: list[bytes]) -> None:
+        """Keep each step's preview speeds (None for one of another step length: malformed)."""
+        codec = self._preview_codec
+        for raw in raws:
+            t = codec.decode(raw) if codec is not None else None
+            if t is None:
+                m = deserialize_message(raw, RoutePreview)
+                t = (0, 0, m.step, m.step_s, m.speed_m_s, m.provider)
+            k, step_s, speeds = int(t[2]), float(t[3]), t[4]
+            self._previews[k] = speeds if abs(step_s - self.dt_s) <= 1e-9 else None
+            if k > self._preview_last_step:
+                self._preview_last_step = k
+
+    @property
+    def preview_fallbacks(self) -> int:
+        """Steps decided without a valid preview, over every strategy the run has had."""
+        return self._fallbacks_before + self.active.preview_fallbacks
+
+    def _publish_stats(self, finished: bool) -> None:
+        """The EMS's own statistics (``/mhems/ems_stats``): the plant's fields stay 0."""
+        s = EmulationStats()
+        s.header.stamp = self._stamp
+        s.steps = self.commands
+        s.n_steps = self.n_steps
+        s.policy_swaps = self.swaps
+        s.preview_fallbacks = self.preview_fallbacks
+        t = sorted(self._decision_ms)
+        s.ems_decision_ms_p50 = percentile(t, 50.0)
+        s.ems_decision_ms_p99 = percentile(t, 99.0)
+        s.min_engine_on_s = s.min_engine_off_s = float("nan")
+        s.finished = finished
+        self._pub_stats.publish(s)
 
     def _fields(self, raw: bytes) -> tuple:
         """(k, E_r, phi_pre, theta_p, done, stamp sec, stamp nanosec) of a raw PlantState."""

@@ -20,6 +20,12 @@ Clock modes (``clock_mode``):
 Fallback (``fallback``): ``hold-last`` = the last applied command if ``step`` finds it
 feasible for the current state, else engine driving (3, 0); ``engine`` = (3, 0).
 
+The plant's guard (``mhems.model.override.GuardedPlant``, the same object as the offline
+simulation's): a command (the EMS's or the fallback) that is infeasible at the plant's state
+is overridden by the cheapest feasible action (another sigma, engine driving, a starter
+start, or full power with a trace miss whose shortfall is carried); each step's override is
+in ``PlantState.override``, the counts and the trace miss in ``EmulationStats``.
+
 Run on its own: ``python -m mhems_ros.plant_node --ros-args -p setting:=hybrid-cold
 -p clock_mode:=lockstep`` (or the console script ``mhems_plant``).
 """
@@ -37,18 +43,14 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 
-import numpy as np
-
 from mhems.drivability import DrivabilityCounter
-from mhems.model import SIGNALS, State
-from mhems.model.comfort import next_code
-from mhems.model.layout import NSIG
-from mhems.model.plant import kernel_args, step_one
+from mhems.model import SIGNALS
+from mhems.model.override import GuardedPlant, Override
 from mhems.names import (
     CLOCK_MODES, NODE_PLANT, RUN_TOPICS, TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE,
     TOPIC_STATE, TOPIC_STATS,
 )
-from mhems.params import PlantParams, load_plant_params
+from mhems.params import load_plant_params
 from mhems.settings import get_setting
 from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent
 from mhems_ros.cdr import FlatCodec
@@ -70,36 +72,12 @@ _SIGNAL_SLOTS = tuple((name, SIGNALS.index(name)) for name in SIGNAL_FIELDS)
 _FUEL_SLOT = SIGNALS.index("fuel_g")
 #: PlantState fields in the order _publish_state computes them
 _STATE_FIELDS = ("header.sec", "header.nanosec", "step", "n_steps", "time_s", "rotor_energy_j", "mode_prev",
-                 "temp_powertrain_c", "fuel_total_g", "done", "mode_applied", "sigma_applied", "fallback",
-                 "infeasible", "fuel_step_g", "speed_m_s", "accel_m_s2", *SIGNAL_FIELDS)
-_ZERO_STEP = [0, 0.0, False, False, 0.0, 0.0, 0.0] + [0.0] * len(SIGNAL_FIELDS)
+                 "temp_powertrain_c", "fuel_total_g", "done", "speed_actual_m_s", "mode_applied", "sigma_applied",
+                 "fallback", "infeasible", "override", "fuel_step_g", "speed_m_s", "accel_m_s2", *SIGNAL_FIELDS)
+_ZERO_STEP = [0, 0.0, False, False, 0, 0.0, 0.0, 0.0] + [0.0] * len(SIGNAL_FIELDS)
 assert set(_STATE_FIELDS) - {"header.sec", "header.nanosec"} | {"header"} == set(
     PlantState.get_fields_and_field_types()), "PlantState fields changed: update _STATE_FIELDS"
 
-
-class ScalarPlant:
-    """``mhems.model.step`` for one (x, u, w), without its array handling.
-
-    ``step`` broadcasts its inputs into arrays and runs the compiled per-element kernel
-    ``mhems.model.plant.step_one`` on each element; here that kernel is called directly
-    on the scalars, with one reused signal buffer: the same model and arithmetic (the
-    lockstep test checks the fuel against ``mhems.simulate.simulate``, which uses
-    ``step``), at about a tenth of the cost per call (5-40 us instead of 40-150 us).
-    """
-
-    def __init__(self, params: PlantParams) -> None:
-        self._args = kernel_args(params)
-        self.signals = np.zeros(NSIG)
-        # The first call loads the compiled kernel from numba's cache and sets up its
-        # typing context: ~0.4 s, which must not land inside the stepping loop.
-        self(State(0.0, 3, params.thermal.temp_ambient_c), (3, 0.0), 0.0, 0.0)
-
-    def __call__(self, x: State, u: tuple[int, float], v: float, a: float) -> tuple[State, bool]:
-        """x(k+1) and the infeasible flag; the step's signals are left in ``self.signals``.
-        x(k+1)'s phi_pre is the model's next previous-mode code (the mode, with its dwell lock)."""
-        e1, t1, _cost, bad = step_one(float(x[0]), float(x[1]), float(x[2]), float(u[0]), float(u[1]),
-                                      v, a, *self._args, self.signals)
-        return State(e1, int(next_code(float(x[1]), float(u[0]), self._args[0])), t1), bool(bad)
 
 _SLICE_S = 0.1  # longest single wait, so liveliness and shutdown are looked at often
 
@@ -165,7 +143,8 @@ class PlantNode(Node):
         self.setting = get_setting(g("setting").value)
         self.params = self.setting.plant(load_plant_params(g("params_file").value or None))
         self.x0 = self.setting.initial_state(self.params)
-        self._step = ScalarPlant(self.params)
+        # the plant with its guard (mhems.model.override); compiled and loaded here, not in the loop
+        self._plant = GuardedPlant(self.params)
         self.dt_s = self.params.simulation.time_step_s
         self.clock_mode = g("clock_mode").value
         self.wait_for_nodes = node_list(g("wait_for_nodes").value)
@@ -211,7 +190,8 @@ class PlantNode(Node):
         self.drivability = DrivabilityCounter(self.x0.mode_prev, self.dt_s)  # engine starts, mode switches
         self.deadline_misses = 0
         self.fallback_steps = 0
-        self.infeasible_steps = 0
+        self.infeasible_steps = 0  # commanded controls infeasible at the state (each overridden)
+        self.speed_actual_m_s = 0.0  # the car's speed at t_k (set from the reference of step 0)
         self.invalid_commands = 0  # commands with a mode outside 1..3 or sigma outside [0, 1] / NaN
         self.stale_commands = 0
         self.reference_stalls = 0
@@ -321,18 +301,18 @@ class PlantNode(Node):
                 if int(m.step) >= self.k:
                     self._refs[int(m.step)] = _Reference(m)
 
-    def _publish_state(self, signals: list[float] | None, u: tuple[int, float] | None, fb: bool,
-                       infeasible: bool, fuel_step_g: float, ref: _Reference | None) -> None:
+    def _publish_state(self, signals: list[float] | None, r: Any, fb: bool, fuel_step_g: float) -> None:
+        """Publish x(k) with the step just taken (``r``, a ``GuardedStep``; None for x(0))."""
         k = self.k
         t = self._t0_sim + k * self.dt_s
         sec = math.floor(t)
         x = self.x
         vals = [int(sec), int(round((t - sec) * 1e9)) % 1_000_000_000, k, self.n_steps, t, x.rotor_energy_j,
-                x.mode_prev, x.temp_powertrain_c, self.fuel_g, k >= self.n_steps]
+                x.mode_prev, x.temp_powertrain_c, self.fuel_g, k >= self.n_steps, self.speed_actual_m_s]
         if signals is None:  # x(0): no step taken yet
             vals += _ZERO_STEP
         else:
-            vals += [u[0], u[1], fb, infeasible, fuel_step_g, ref.speed_m_s, ref.accel_m_s2]
+            vals += [r.mode, r.sigma, fb, r.infeasible, r.override, fuel_step_g, r.speed_m_s, r.accel_m_s2]
             vals += [signals[i] for _name, i in _SIGNAL_SLOTS]
         codec = self._codec
         if codec is not None:
@@ -387,6 +367,15 @@ class PlantNode(Node):
         s.mode_switches = d["mode_switches"]
         s.min_engine_on_s = math.nan if d["min_engine_on_s"] is None else d["min_engine_on_s"]
         s.min_engine_off_s = math.nan if d["min_engine_off_s"] is None else d["min_engine_off_s"]
+        counts = self._plant.counts
+        s.overrides_sigma = counts[Override.sigma]
+        s.overrides_engine = counts[Override.engine]
+        s.overrides_starter = counts[Override.starter]
+        s.overrides_trace_miss = counts[Override.trace_miss]
+        miss = self._plant.trace_miss()
+        s.trace_miss_s = miss["seconds"]
+        s.trace_miss_max_deficit_kmh = miss["max_speed_deficit_kmh"]
+        s.trace_miss_distance_short_m = miss["distance_short_m"]
         s.finished = finished
         return s
 
@@ -399,10 +388,9 @@ class PlantNode(Node):
     # --- the step -----------------------------------------------------------------------
     def _fallback_command(self, ref: _Reference) -> tuple[int, float]:
         if self.fallback is FallbackRule.HOLD_LAST and self._last_cmd is not None:
-            _, bad = self._step(self.x, self._last_cmd, ref.speed_m_s, ref.accel_m_s2)
-            if not bad:
+            if self._plant.feasible(self.x, self._last_cmd, ref.speed_m_s, ref.accel_m_s2):
                 return self._last_cmd
-        return ENGINE_COMMAND
+        return ENGINE_COMMAND  # if infeasible too, the guard overrides it like any command
 
     def _advance(self, cmd: tuple[int, float] | None, ref: _Reference) -> None:
         """Take step k with ``cmd`` (None: fallback), publish x(k+1)."""
@@ -416,17 +404,19 @@ class PlantNode(Node):
         if fb:
             cmd = self._fallback_command(ref)
             self.fallback_steps += 1
-        x1, bad = self._step(self.x, cmd, ref.speed_m_s, ref.accel_m_s2)
-        if bad:
+        r = self._plant.step(self.x, cmd, ref.speed_m_s, ref.accel_m_s2)
+        if r.infeasible:
             self.infeasible_steps += 1
-            self.get_logger().error(f"step {self.k}: command (mode {cmd[0]}, sigma {cmd[1]:.3f}) is infeasible at "
-                                    f"the plant's state: the cycle's demand is not met "
-                                    f"({self.infeasible_steps} infeasible steps)", throttle_duration_sec=2.0)
-        self.drivability.update(cmd[0], ref.speed_m_s)
-        sig = self._step.signals.tolist()
+            self.get_logger().warning(
+                f"step {self.k}: command (mode {cmd[0]}, sigma {cmd[1]:.3f}) is infeasible at the plant's state: "
+                f"override {Override(r.override).name} (mode {r.mode}, sigma {r.sigma:.2f}; "
+                f"{self.infeasible_steps} overridden steps)", throttle_duration_sec=2.0)
+        self.drivability.update(r.mode, ref.speed_m_s)  # the reference's distance, as offline
+        sig = self._plant.signals.tolist()
         fuel = sig[_FUEL_SLOT]
         self.fuel_g += fuel
-        self.x = x1
+        self.x = r.x_next
+        self.speed_actual_m_s = r.speed_end_m_s
         self._last_cmd = cmd
         self._cmds.pop(self.k, None)
         self._pub_time.pop(self.k - 8, None)
@@ -434,7 +424,7 @@ class PlantNode(Node):
         self.k += 1
         if self.k >= self.n_steps:
             self._t_end = time.perf_counter()
-        self._publish_state(sig, cmd, fb, bad, fuel, ref)
+        self._publish_state(sig, r, fb, fuel)
 
     def _reference(self, k: int) -> _Reference:
         """The reference of step k, waiting for it if the player is behind."""
@@ -503,10 +493,13 @@ class PlantNode(Node):
             freeze_gc()
             name, sha = self._cycle
             self._t0_sim = self._refs[0].time_s
+            self._plant.reset()
+            ref0 = self._refs[0]
+            self.speed_actual_m_s = self._plant.demand(ref0.speed_m_s, ref0.accel_m_s2)[2]  # the trace's at t_0
             self.get_logger().info(
                 f"start: cycle {name} ({sha[:12]}), {self.n_steps} steps, clock {self.clock_mode}"
                 + (f" at rtf {self.rtf:g}" if self.clock_mode == "realtime" else ""))
-            self._publish_state(None, None, False, False, 0.0, None)
+            self._publish_state(None, None, False, 0.0)
             self._handshake()
             self._t_start = time.perf_counter()
             self._pub_stats.publish(self._stats(False))  # "started" (steps = 0)
@@ -521,7 +514,9 @@ class PlantNode(Node):
                 f"cycle finished: {final.steps} steps, fuel {final.fuel_g:.6f} g, rtf {final.rtf:.1f}, "
                 f"latency p50/p99/max {final.latency_ms_p50:.3f}/{final.latency_ms_p99:.3f}/"
                 f"{final.latency_ms_max:.3f} ms, deadline misses {final.deadline_misses}, fallback steps "
-                f"{final.fallback_steps}, infeasible steps {final.infeasible_steps}, engine starts {final.engine_starts}, "
+                f"{final.fallback_steps}, infeasible steps {final.infeasible_steps} (overrides "
+                f"{', '.join(f'{k} {v}' for k, v in self._plant.overrides().items())}; trace miss "
+                f"{final.trace_miss_s:g} s), engine starts {final.engine_starts}, "
                 f"mode switches {final.mode_switches}, policy swaps {final.policy_swaps}, stale commands "
                 f"{self.stale_commands}, reference stalls {self.reference_stalls}, overruns {self.overruns}, "
                 f"publish failures {self.publish_failures}")

@@ -52,9 +52,9 @@ from rclpy.qos import (
 
 from mhems.bag.errors import BagError
 from mhems_ros.recording import RECORDING_METADATA_NAME, GapCounter
-from mhems.names import NODE_RECORDER
+from mhems.names import NODE_RECORDER, RUN_TOPICS, TOPIC_EMS_STATS, TOPIC_STATS
 from mhems_ros.polling import PolledGroup
-from mhems_ros.process import die_with_parent
+from mhems_ros.process import die_with_parent, use_network
 from mhems.bag.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
     DEFAULT_TOPICS,
@@ -76,6 +76,12 @@ SUBSCRIPTION_DEPTH = 1000  # nominal only (KEEP_ALL ignores it); kept in the QoS
 # never start with less free space than this (or than 4 chunks)
 MIN_FREE_BYTES = 16 * 1024 * 1024
 IGNORED_TOPICS = ("/rosout", "/parameter_events")
+#: MCAP metadata record with the plant's last statistics (``EmulationStats`` on
+#: ``/mhems/stats``): the overrides of the plant's guard by kind and the trace miss.
+PLANT_METADATA_NAME = "mhems_plant"
+#: MCAP metadata record with the EMS's last statistics (``/mhems/ems_stats``): the steps it
+#: decided without a valid preview (``preview_fallbacks``) and its decision time.
+EMS_METADATA_NAME = "mhems_ems"
 
 
 # how often the node's services (parameters) are served between takes [s]
@@ -196,6 +202,8 @@ class RecorderNode(Node):
         self._group = PolledGroup()
         self._waitset: Any = None
         self._pending = False
+        self._last_stats: bytes | None = None  # the plant's last EmulationStats (CDR), for the metadata
+        self._last_ems_stats: bytes | None = None  # the EMS's (preview fallbacks), likewise
         self.discovery_period_s = p["discovery_period_s"]
         self.flush_period_s = p["flush_period_s"]
         now = time.monotonic()
@@ -366,6 +374,10 @@ class RecorderNode(Node):
                     break
                 data, info = taken
                 write(channel, data, info["received_timestamp"], info["source_timestamp"])
+                if name == TOPIC_STATS:
+                    self._last_stats = data
+                elif name == TOPIC_EMS_STATS:
+                    self._last_ems_stats = data
                 count(name, info.get("publication_sequence_number"))
                 n += 1
         if n:
@@ -390,6 +402,12 @@ class RecorderNode(Node):
             gaps = getattr(self, "gaps", None)
             if gaps is not None:
                 self.writer.add_metadata(RECORDING_METADATA_NAME, gaps.metadata())
+            plant = plant_metadata(getattr(self, "_last_stats", None))
+            if plant is not None:
+                self.writer.add_metadata(PLANT_METADATA_NAME, plant)
+            ems = ems_metadata(getattr(self, "_last_ems_stats", None))
+            if ems is not None:
+                self.writer.add_metadata(EMS_METADATA_NAME, ems)
             self.writer.close()
             counts = self.writer.topic_counts()
             summary = ", ".join(f"{t}: {n}" for t, n in counts.items()) or "no topics"
@@ -400,6 +418,47 @@ class RecorderNode(Node):
                    if lost else "nothing lost"),
                 file=sys.stderr,
             )
+
+
+def plant_metadata(data: bytes | None) -> dict[str, str] | None:
+    """The ``mhems_plant`` metadata record from the plant's last ``EmulationStats`` (CDR):
+    steps, fuel, whether the cycle finished, the overrides by kind (JSON), the trace miss
+    (JSON) and the infeasible (overridden) steps; None without statistics or if they do
+    not decode."""
+    if data is None:
+        return None
+    from rclpy.serialization import deserialize_message
+
+    from mhems.model.override import KINDS, trace_miss_figures
+
+    try:
+        s = deserialize_message(data, message_class(RUN_TOPICS[TOPIC_STATS]))
+    except Exception:  # noqa: BLE001 (a stats message of another version: no record rather than no bag)
+        return None
+    overrides = {k: int(getattr(s, f"overrides_{k}", 0)) for k in KINDS}
+    miss = trace_miss_figures(getattr(s, "trace_miss_s", 0.0), getattr(s, "trace_miss_max_deficit_kmh", 0.0) / 3.6,
+                              getattr(s, "trace_miss_distance_short_m", 0.0))
+    return {"steps": str(int(s.steps)), "n_steps": str(int(s.n_steps)), "finished": json.dumps(bool(s.finished)),
+            "fuel_g": repr(float(s.fuel_g)), "infeasible_steps": str(int(s.infeasible_steps)),
+            "overrides": json.dumps(overrides), "trace_miss": json.dumps(miss)}
+
+
+def ems_metadata(data: bytes | None) -> dict[str, str] | None:
+    """The ``mhems_ems`` metadata record from the EMS's last ``EmulationStats`` (CDR): its
+    commands, swaps, ``preview_fallbacks`` and decision time p50/p99 [ms]; None without
+    statistics or if they do not decode."""
+    if data is None:
+        return None
+    from rclpy.serialization import deserialize_message
+
+    try:
+        s = deserialize_message(data, message_class(RUN_TOPICS[TOPIC_EMS_STATS]))
+    except Exception:  # noqa: BLE001 (a stats message of another version: no record rather than no bag)
+        return None
+    return {"commands": str(int(s.steps)), "policy_swaps": str(int(s.policy_swaps)),
+            "preview_fallbacks": str(int(s.preview_fallbacks)), "finished": json.dumps(bool(s.finished)),
+            "ems_decision_ms_p50": repr(float(s.ems_decision_ms_p50)),
+            "ems_decision_ms_p99": repr(float(s.ems_decision_ms_p99))}
 
 
 class _StopFlag:
@@ -430,6 +489,8 @@ def main(args: list[str] | None = None) -> int:
     node: RecorderNode | None = None
     code = 0
     stop = _StopFlag()
+    if not use_network(NODE_NAME):  # before rclpy.init: the loopback profile (mhems_ros.network)
+        return 2
     try:
         # Jazzy's rclpy.init() is not a context manager
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)

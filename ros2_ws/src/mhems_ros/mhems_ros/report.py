@@ -1,7 +1,9 @@
 """The summary of an emulation (``mhems emulate``'s JSON and table): the plant's statistics
 beside the offline forward simulation of the same strategy, the recording's account, the
-nodes' exit status, and the problems that fail a finished run (exit 1): an infeasible
-step, more deadline misses than ``--max-misses``, an incomplete recording."""
+nodes' exit status, and the problems that fail a finished run (exit 1): a trace miss beyond
+the tolerance of ``params/overrides.yaml`` (the plant's guard, ``mhems.model.override``:
+overridden steps alone leave the fuel a valid figure, as offline), more deadline misses than
+``--max-misses``, an incomplete recording."""
 
 from __future__ import annotations
 
@@ -32,6 +34,26 @@ def decision_times(bag: Path | None) -> dict[str, float | None]:
     if not t:
         return dict.fromkeys(keys)
     return dict(zip(keys, (percentile(t, 50.0), percentile(t, 99.0), t[-1])))
+
+
+def ems_figures(bag: Path | None) -> dict[str, Any]:
+    """The EMS's own count of steps decided without a valid preview (``preview_fallbacks``:
+    the last ``EmulationStats`` the EMS published on ``/mhems/ems_stats``, read from the
+    recording; None without one or before the EMS's final statistics)."""
+    out: dict[str, Any] = {"preview_fallbacks": None}
+    if bag is None or not Path(bag).is_file():
+        return out
+    from mhems.bag.errors import BagError
+    from mhems.bag.reader import read_messages
+    from mhems.names import TOPIC_EMS_STATS
+
+    try:
+        last = [m for _l, _p, m in read_messages(bag, TOPIC_EMS_STATS) if m.finished]
+    except BagError:
+        return out
+    if last:
+        out["preview_fallbacks"] = int(last[-1].preview_fallbacks)
+    return out
 
 
 def summarize(config: RunConfig, result: RunResult, offline: float | None,
@@ -78,9 +100,14 @@ def summarize(config: RunConfig, result: RunResult, offline: float | None,
         "fallback_steps": int(s.fallback_steps) if s is not None else None,
         "infeasible_steps": int(s.infeasible_steps) if s is not None else None,
         "feasible": (s is not None and int(s.infeasible_steps) == 0),
+        **_guard(s),
         **_drivability(s),
         "offline_infeasible_steps": offline_infeasible_steps,
         "lookup": config.req.lookup,
+        "preview": config.provider.name if config.provider is not None else None,
+        "preview_horizon_s": config.horizon_steps * dt if config.provider is not None else None,
+        "preview_source": None if config.provider is None else "recorded" if config.req.replay else "provider",
+        **ems_figures(config.record_path if result.recording is not None else None),
         "policy_swaps": int(s.policy_swaps) if s is not None else len(swaps_ok),
         "policy_events": [{"step": int(e.step), "strategy": e.strategy, "path": e.path,
                            "policy_sha256": e.policy_sha256, "accepted": bool(e.accepted), "reason": e.reason}
@@ -102,8 +129,8 @@ def summarize(config: RunConfig, result: RunResult, offline: float | None,
         "log_dir": str(result.run_dir),
     }
     problems = []
-    if s is not None and int(s.infeasible_steps) > 0:
-        problems.append(f"{int(s.infeasible_steps)} infeasible steps")  # the demand was not met
+    if s is not None and out["fuel_valid"] is False:
+        problems.append(out["fuel_note"])  # a trace miss beyond the tolerance
     if s is not None and int(s.deadline_misses) > config.max_misses:
         problems.append(f"{int(s.deadline_misses)} deadline misses (more than --max-misses {config.max_misses}; "
                         f"achieved rtf {float(s.rtf):.1f})")
@@ -140,6 +167,20 @@ def _drivability(s: Any) -> dict[str, Any]:
             "min_engine_off_s": nan_none(s.min_engine_off_s)}
 
 
+def _guard(s: Any) -> dict[str, Any]:
+    """The plant's guard in ``EmulationStats``: ``overrides`` by kind, ``trace_miss``,
+    ``fuel_valid`` and ``fuel_note`` (None: unknown)."""
+    from mhems.model.override import KINDS, check_trace_miss, fuel_note, trace_miss_figures
+
+    if s is None:
+        return {"overrides": None, "trace_miss": None, "fuel_valid": None, "fuel_note": None}
+    overrides = {k: int(getattr(s, f"overrides_{k}")) for k in KINDS}
+    miss = trace_miss_figures(s.trace_miss_s, s.trace_miss_max_deficit_kmh / 3.6, s.trace_miss_distance_short_m)
+    problem = check_trace_miss(miss)
+    return {"overrides": overrides, "trace_miss": miss, "fuel_valid": problem is None,
+            "fuel_note": fuel_note(overrides, problem)}
+
+
 def format_summary(s: dict[str, Any]) -> str:
     """The human-readable table of ``mhems emulate``."""
     def f(x: Any, fmt: str) -> str:
@@ -161,11 +202,19 @@ def format_summary(s: dict[str, Any]) -> str:
         ("deadline misses", f(s["deadline_misses"], "d")),
         ("fallback steps", f(s["fallback_steps"], "d")),
         ("infeasible steps", f(s["infeasible_steps"], "d") + ("" if not s["infeasible_steps"] else
-                                                              "  INFEASIBLE: the demand was not met")),
+                                                              "  (commanded controls, overridden by the plant)")),
+        ("overrides", "-" if s.get("overrides") is None else
+         f"{sum(s['overrides'].values())}  (" + ", ".join(f"{k} {v}" for k, v in s["overrides"].items()) + ")"),
+        ("trace miss", "-" if s.get("trace_miss") is None else
+         f"{s['trace_miss']['seconds']:g} s behind, deficit up to {s['trace_miss']['max_speed_deficit_kmh']:.1f} "
+         f"km/h, {s['trace_miss']['distance_short_m']:.1f} m short; fuel {s['fuel_note']}"),
         ("engine starts", f"{f(s['engine_starts'], 'd')}  ({f(s['engine_starts_per_km'], '.2f')} per km; mode "
                           f"switches {f(s['mode_switches'], 'd')}; shortest engine on / off "
                           f"{f(s['min_engine_on_s'], 'g')} / {f(s['min_engine_off_s'], 'g')} s)"),
         ("policy swaps", f(s["policy_swaps"], "d")),
+        ("preview", "none" if not s.get("preview") else
+         f"{s['preview']} {s['preview_horizon_s']:g} s ({s['preview_source']}); steps decided without it "
+         f"(preview fallbacks) {f(s.get('preview_fallbacks'), 'd')}"),
         ("strategy", f"{s['strategy']} {s['policy'] or '(defaults)'} (sha256 {s['policy_sha256'][:12]})"),
         ("record", (s["record"] or "off") + ("" if s.get("record_complete") in (None, True) else
                                              f"  INCOMPLETE: {s['record_problem']}")),
@@ -187,4 +236,4 @@ def format_summary(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE", "format_summary", "summarize"]
+__all__ = ["EXIT_FAILED", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE", "ems_figures", "format_summary", "summarize"]
