@@ -44,6 +44,7 @@ import yaml
 from scipy import stats
 from scipy.optimize import OptimizeResult, least_squares
 
+from mhems import strict_json
 from mhems.cycles import Cycle
 from mhems.model.layout import CE1, CE2, CT1, CT2, packed
 from mhems.model.plant import State
@@ -624,7 +625,7 @@ def overlay_document(fit: FitResult, *, tool: str, params_files: Sequence[str] |
     return {**fit.overlay(), PROVENANCE_KEY: {
         "tool": tool, "data_file": str(Path(fit.data_file).resolve()), "data_sha256": fit.data_sha256,
         "params": [str(Path(p).resolve()) for p in (params_files or _default_files())],
-        "fit": json.loads(json.dumps(fit_stats)),
+        "fit": json.loads(strict_json.dumps(fit_stats)),
         "created_utc": now.strftime("%Y-%m-%dT%H:%M:%SZ"),
     }}
 
@@ -764,7 +765,7 @@ def synthesize(out_dir: str | os.PathLike, params: PlantParams, *, noise_rel: fl
             "temp_operating_c": top, "temp_ambient_c": amb,
             "noise": {"engine": "mu_e (1 + noise_rel N)", "transmission": "mu_t (1 + noise_rel N)",
                       "thermal": "temp_c + noise_rel (temp_operating_c - temp_ambient_c) N [K]"}}
-    files["meta"] = replace_atomically(out / "synth.json", lambda p: p.write_text(json.dumps(meta, indent=2) + "\n"))
+    files["meta"] = replace_atomically(out / "synth.json", lambda p: p.write_text(strict_json.dumps(meta, indent=2) + "\n"))
     return files
 
 

@@ -11,11 +11,17 @@ line ``mhems: error: ...`` naming the file and the line; no traceback.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Sequence
 
+from mhems import strict_json
+from mhems.outputs import add_force_argument, check_output, check_outputs, plant_inputs
 from mhems_offline.cli import _guard, _parse
+
+#: What ``mhems identify synth --out DIR`` writes into DIR (an existing DIR may hold only these).
+SYNTH_FILES = ("engine.csv", "transmission.csv", "thermal.csv", "synth.json")
+#: How every overlay ``mhems identify ... --out`` writes begins (mhems_offline.identify.write_overlay).
+OVERLAY_MARKER = "# mhems parameter overlay"
 
 _FITS = {
     "engine": "c_e1, c_e2 of the fuel multiplier mu_e (eq. 3) from temp_c,mu_e[,speed_rpm,torque_nm]",
@@ -31,6 +37,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the fit as JSON")
     p.add_argument("--out", metavar="overlay.yaml", help="write a parameter overlay of the fitted keys")
     p.add_argument("--plot", metavar="FILE.png", help="write a figure of measurement vs fit")
+    add_force_argument(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write engine.csv, transmission.csv, thermal.csv (and synth.json) "
                                    "generated from a parameter file, with noise.")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    add_force_argument(p)
     p.add_argument("--noise", type=float, default=0.01, metavar="REL",
                    help="relative noise (default 0.01): mu (1 + REL N); temperature + REL (theta_op - theta_amb) N")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
@@ -93,12 +101,19 @@ def _run_fit(args: argparse.Namespace) -> int:
     from mhems.params import load_plant_params
     from mhems_offline import identify
 
-    params = load_plant_params(args.params)
-    data = identify.read_rig_csv(args.data, args.what)
+    inputs = [args.data, *plant_inputs(args.params)]
+    cycle = None
     if args.what == "thermal":
         from mhems.cycles import load_cycle
 
-        fit = identify.fit_thermal(data, params, load_cycle(args.cycle), args.powertrain, args.temp_initial_c)
+        cycle = load_cycle(args.cycle)
+        inputs.append(cycle.path)
+    check_outputs([(args.out, "yaml", "--out", {"marker": OVERLAY_MARKER}), (args.plot, "png", "--plot")],
+                  inputs=inputs, force=args.force)
+    params = load_plant_params(args.params)
+    data = identify.read_rig_csv(args.data, args.what)
+    if cycle is not None:
+        fit = identify.fit_thermal(data, params, cycle, args.powertrain, args.temp_initial_c)
     else:
         fn = identify.fit_engine if args.what == "engine" else identify.fit_transmission
         fit = fn(data, params, args.temp_operating_c)
@@ -111,7 +126,7 @@ def _run_fit(args: argparse.Namespace) -> int:
 
         out["plot_file"] = str(plot_fit(args.plot, fit))
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(strict_json.dumps(out, indent=2))
     else:
         _print_fit(out)
     return 0
@@ -122,13 +137,16 @@ def _run_synth(args: argparse.Namespace) -> int:
     from mhems.params import load_plant_params
     from mhems_offline import identify
 
+    cycle = load_cycle(args.cycle)
+    check_output(args.out, kind="dir", force=args.force, members=SYNTH_FILES,
+                 inputs=[cycle.path, *plant_inputs(args.params)])
     params = load_plant_params(args.params)
-    files = identify.synthesize(args.out, params, noise_rel=args.noise, seed=args.seed, cycle=load_cycle(args.cycle),
+    files = identify.synthesize(args.out, params, noise_rel=args.noise, seed=args.seed, cycle=cycle,
                                 powertrain=args.powertrain, engine_points=args.engine_points,
                                 transmission_points_per_speed=args.transmission_points)
     out = {k: str(v) for k, v in files.items()}
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(strict_json.dumps(out, indent=2))
     else:
         print(f"wrote {', '.join(out.values())} (noise {args.noise:g}, seed {args.seed}, from {params.source})")
     return 0

@@ -9,13 +9,18 @@ docs/SWEEPS.md describes the spec, the executor and resumption.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from mhems import strict_json
+from mhems.outputs import add_force_argument, check_outputs
 from mhems_offline.cli import _guard, _parse
+
+#: What ``mhems sweep --out DIR`` writes into DIR (a rerun resumes it; an existing DIR may hold only these).
+SWEEP_FILES = (".lock", "parts", "spec.yaml", "results.parquet", "results.csv", "report.md", "sweep.json",
+               "sweep-*.png")
 
 
 class SweepProgress:
@@ -74,6 +79,7 @@ def sweep_parser() -> argparse.ArgumentParser:
                     help="also replace the sweep's marked block in FILE (e.g. docs/SWEEPS.md) by the report")
     ap.add_argument("--keep-failed", action="store_true", help="do not solve again the points that failed before")
     ap.add_argument("--dry-run", action="store_true", help="validate and list the points; solve nothing")
+    add_force_argument(ap)
     return ap
 
 
@@ -118,13 +124,16 @@ def sweep_main(argv: Sequence[str] | None = None) -> int:
         if args.dry_run:
             d = _plan_json(plan)
             if args.json:
-                print(json.dumps(d, indent=2))
+                print(strict_json.dumps(d, indent=2))
             else:
                 print(f"{d['points']} points ({d['spec_points']} in the spec, {d['baselines']} baselines), "
                       f"{d['solves']} DP solves, {d['states_per_stage']['min']}..{d['states_per_stage']['max']} "
                       f"states per stage; validated in {d['plan_s']:.2f} s")
             return 0
         out = Path(args.out)
+        inputs = [args.spec, *spec.cycles]
+        check_outputs([(out, "dir", "--out", {"members": SWEEP_FILES}), (args.report_into, "md", "--report-into")],
+                      inputs=inputs, force=args.force)
 
         def connect():
             kw = {} if args.dashboard is None else {"dashboard_address": args.dashboard}
@@ -159,9 +168,9 @@ def sweep_main(argv: Sequence[str] | None = None) -> int:
             if args.report_into:
                 files["report_into"] = str(splice_report(args.report_into, spec.name, text))
         d = outcome.to_json()
-        atomic_write_bytes(out / "sweep.json", (json.dumps(d, indent=2) + "\n").encode())
+        atomic_write_bytes(out / "sweep.json", (strict_json.dumps(d, indent=2) + "\n").encode())
         if args.json:
-            print(json.dumps(d, indent=2))
+            print(strict_json.dumps(d, indent=2))
         else:
             print(f"{spec.name}: {d['points']} points: {d['done']} solved, {d['skipped']} already done, "
                   f"{d['failed']} failed, in {d['wall_s']:.1f} s ({d['solves']} DP solves); table {d['table']}")

@@ -20,6 +20,7 @@ import re
 from pathlib import Path
 from typing import Any
 
+from mhems.atomic import atomic_path
 from mhems_offline.sweep_table import atomic_write_bytes
 
 LABELS = {"nedc": "NEDC", "ftp75": "FTP-75", "jc08": "JC08", "wltc_class3b_lmh": "WLTP l+m+h",
@@ -355,9 +356,10 @@ def plot_sweep(out_dir: str | os.PathLike, rows: list[dict[str, Any]], keys: lis
         fig.suptitle(f"sweep over {key} (dotted grey: conventional car, which it does not change)")
         fig.tight_layout()
         path = Path(out_dir) / f"sweep-{re.sub(r'[^A-Za-z0-9_.-]+', '_', key)}.png"
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        fig.savefig(tmp, dpi=110, format="png")
-        plt.close(fig)
-        os.replace(tmp, path)
+        try:
+            with atomic_path(path, fsync=False) as tmp:  # the temporary name does not end in .png
+                fig.savefig(tmp, dpi=110, format="png")
+        finally:
+            plt.close(fig)
         out.append(path)
     return out

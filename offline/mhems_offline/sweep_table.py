@@ -24,14 +24,17 @@ that the cold start loses).
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
 import time
 import uuid
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
+from mhems.atomic import atomic_path
 from mhems_offline.errors import SweepError
 
 FIGURE_ORDER = ("status", "success", "error", "fuel_g", "fuel_l_per_100km", "dp_fuel_g", "baseline_fuel_g",
@@ -55,21 +58,19 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
-def _finish(tmp: Path, path: Path) -> None:
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
+@contextlib.contextmanager
+def _atomic(path: Path) -> Iterator[Path]:
+    """``mhems.atomic.atomic_path`` (fsync-ed file) plus an fsync of the folder, so that a
+    resumed sweep finds every part a finished task reported."""
+    with atomic_path(path, fsync=True) as tmp:
+        yield tmp
     _fsync_dir(path.parent)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    _finish(tmp, path)
+    """Write ``data`` to ``path`` through a temporary file and a rename (``mhems.atomic``)."""
+    with _atomic(path) as tmp:
+        tmp.write_bytes(data)
     return path
 
 
@@ -99,18 +100,16 @@ def to_table(rows: list[dict[str, Any]], columns: list[str] | None = None):
 def write_parquet(path: Path, table) -> Path:
     import pyarrow.parquet as pq
 
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(table, tmp)
-    _finish(tmp, path)
+    with _atomic(path) as tmp:
+        pq.write_table(table, tmp)
     return path
 
 
 def write_csv(path: Path, table) -> Path:
     import pyarrow.csv as pcsv
 
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pcsv.write_csv(table, tmp)
-    _finish(tmp, path)
+    with _atomic(path) as tmp:
+        pcsv.write_csv(table, tmp)
     return path
 
 
@@ -151,7 +150,8 @@ class ResultTable:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._lock_fd = fd
-        for tmp in list(self.parts.glob(".*.tmp-*")) + list(self.dir.glob(".*.tmp-*")):
+        # .*.tmp: mhems.atomic's temporary names; .*.tmp-*: those of older versions
+        for tmp in [p for d in (self.parts, self.dir) for pat in (".*.tmp", ".*.tmp-*") for p in d.glob(pat)]:
             tmp.unlink(missing_ok=True)  # left by a sweep killed while writing; we hold the lock
         return self
 

@@ -217,12 +217,12 @@ def plot_tradeoff(path: str | os.PathLike, res: TradeoffResult) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix or '.png'}")
+    from mhems.atomic import atomic_path
+
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
+        with atomic_path(path, fsync=False) as tmp:  # an old PNG survives a failed write
+            fig.savefig(tmp, dpi=110, format="png")
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
     return path

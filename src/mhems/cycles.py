@@ -34,6 +34,13 @@ if TYPE_CHECKING:
 CYCLES_DIR = Path(os.environ.get("MHEMS_CYCLES_DIR", REPO_ROOT / "cycles"))
 HEADER = ("time_s", "speed_kmh")
 KMH = 1.0 / 3.6  # m/s per km/h
+#: Highest speed a cycle may ask for [km/h]: above every road car's top speed that the model's
+#: maps cover (the shipped cycles peak at 131.3 km/h, WLTC class 3b).
+MAX_SPEED_KMH = 250.0
+#: Largest |acceleration| between two samples a cycle may ask for [m/s^2] (1 Hz: 36 km/h in
+#: one second): about 1 g, what tyres on dry asphalt give; the shipped cycles stay within
+#: 3.8 m/s^2 (US06). A trace beyond it is not a drive a car can follow.
+MAX_ACCEL_M_S2 = 10.0
 
 #: Cycles of the paper that are not public: listed, never invented.
 MISSING = {"ehv": "sportive Eindhoven cycle of the paper: a measured trace that was never published"}
@@ -143,22 +150,27 @@ def perturb_speed(cycle: Cycle, sigma_m_s: float, seed: int, *, corr_time_s: flo
 
 
 def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
-    """Read and validate a cycle CSV.
+    """Read and validate a cycle CSV. Lines starting with ``#`` before the header are
+    comments (provenance), skipped.
 
     Raises
     ------
     CycleError
         Naming the file and line: not UTF-8 (a byte-order mark is accepted), wrong header,
         a row that is not two numbers, time not 0, 1, 2, ... s, a non-finite or negative
-        speed, fewer than two samples.
+        speed, a speed above ``MAX_SPEED_KMH``, a change of speed between two samples above
+        ``MAX_ACCEL_M_S2``, fewer than two samples.
     """
     lines = read_text_file(path, what="cycle", error=CycleError).splitlines()
-    if not lines or tuple(h.strip() for h in lines[0].split(",")) != HEADER:
-        got = short_repr(lines[0]) if lines else "(empty file)"
-        raise CycleError(f"{path}:1: header must be 'time_s,speed_kmh', got {got}")
+    # Leading '#' lines are comments (the provenance `mhems cycles import` writes); the
+    # samples, and so the sha256, are the same with or without them.
+    top = next((i for i, line in enumerate(lines) if not line.startswith("#")), len(lines))
+    if top == len(lines) or tuple(h.strip() for h in lines[top].split(",")) != HEADER:
+        got = short_repr(lines[top]) if top < len(lines) else "(empty file)"
+        raise CycleError(f"{path}:{top + 1}: header must be 'time_s,speed_kmh', got {got}")
     times: list[float] = []
     speeds: list[float] = []
-    for n, line in enumerate(lines[1:], start=2):
+    for n, line in enumerate(lines[top + 1:], start=top + 2):
         if not line.strip():
             continue
         parts = line.split(",")
@@ -172,6 +184,13 @@ def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
             raise CycleError(f"{path}:{n}: time_s must be {len(times)} (1 Hz from 0), got {short_repr(parts[0].strip())}")
         if not math.isfinite(v) or v < 0.0:
             raise CycleError(f"{path}:{n}: speed_kmh must be finite and >= 0, got {short_repr(parts[1].strip())}")
+        if v > MAX_SPEED_KMH:
+            raise CycleError(f"{path}:{n}: speed_kmh {v:g} is above the {MAX_SPEED_KMH:g} km/h a car can drive "
+                             f"(mhems.cycles.MAX_SPEED_KMH)")
+        if speeds and abs(v - speeds[-1]) * KMH > MAX_ACCEL_M_S2:
+            raise CycleError(f"{path}:{n}: speed_kmh {speeds[-1]:g} -> {v:g} in 1 s is an acceleration of "
+                             f"{(v - speeds[-1]) * KMH:+.3g} m/s2, beyond the +/- {MAX_ACCEL_M_S2:g} m/s2 a car can "
+                             f"meet (mhems.cycles.MAX_ACCEL_M_S2)")
         times.append(t)
         speeds.append(v)
     if len(times) < 2:

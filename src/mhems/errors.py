@@ -46,6 +46,12 @@ class FileFormatError(MhemsError, ValueError):
     """
 
 
+class OutputError(MhemsError, ValueError):
+    """An output path a command must not write (``mhems.outputs.check_output``): one of its
+    inputs, a symbolic link, an existing file of another kind, a folder that cannot be made.
+    The message names the flag, the path and the reason."""
+
+
 # --- bounded reprs for error messages --------------------------------------------------
 class _ShortRepr(reprlib.Repr):
     """``reprlib.Repr`` that never builds a long string first (a nested list of 10^8

@@ -94,7 +94,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from mhems.errors import PolicyError
+from mhems import strict_json
+from mhems.errors import PolicyError, short_repr
 from mhems.npz import MemberSpec, read_file_bounded, read_npz_arrays, read_npz_headers
 
 FORMAT = "mhems-policy"
@@ -503,23 +504,20 @@ class Policy:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the policy file (atomically: temp file + rename); sets ``sha256``."""
+        from mhems.atomic import atomic_path
+
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         try:
-            with open(tmp, "wb") as f:
-                self._write(f)
-            h = hashlib.sha256()
-            with open(tmp, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):
-                    h.update(chunk)
-            os.replace(tmp, path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(path) as tmp:  # an old policy at path survives a failed write
+                with open(tmp, "wb") as f:
+                    self._write(f)
+                h = hashlib.sha256()
+                with open(tmp, "rb") as f:
+                    for chunk in iter(lambda: f.read(1 << 20), b""):
+                        h.update(chunk)
         except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise PolicyError(f"{path}: cannot write policy file: {exc}") from exc
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+            raise PolicyError(f"{path}: cannot write policy file: {exc}") from None
         self._sha256 = h.hexdigest()
         return path
 
@@ -545,6 +543,8 @@ def _validate(p: Policy, where: str) -> None:
     m = p.control_map
     if m.dtype != np.uint8:
         raise PolicyError(f"{where}: control_map must be uint8, got {m.dtype}")
+    if not isinstance(md["with_theta"], bool):
+        raise PolicyError(f"{where}: metadata with_theta must be true or false, got {short_repr(md['with_theta'])}")
     want_ndim = 4 if md["with_theta"] else 3
     if m.ndim != want_ndim:
         raise PolicyError(f"{where}: control_map has {m.ndim} axes; with_theta={md['with_theta']} needs {want_ndim}")
@@ -652,7 +652,7 @@ def max_policy_bytes() -> int:
 
 def _parse_metadata(arr: np.ndarray, where: str) -> dict[str, Any]:
     try:
-        md = json.loads(str(arr[()]))
+        md = strict_json.loads(str(arr[()]))  # NaN / Infinity refused: with_theta: NaN is no flag
     except (ValueError, TypeError, IndexError) as exc:
         raise PolicyError(f"{where}: metadata is not valid JSON: {str(exc)[:120]}") from None
     if not isinstance(md, dict):
@@ -707,9 +707,11 @@ def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
     md = _parse_metadata(arrays["metadata"], where)
     try:
         n_steps = int(md.get("cycle_n_steps"))
-        with_theta = bool(md.get("with_theta"))
-    except (TypeError, ValueError):
-        raise PolicyError(f"{where}: metadata lacks a valid cycle_n_steps / with_theta") from None
+        with_theta = md.get("with_theta")
+        if not isinstance(with_theta, bool):  # bool("NaN") / bool(2) would pass as true
+            raise TypeError
+    except (TypeError, ValueError, OverflowError):
+        raise PolicyError(f"{where}: metadata lacks a valid cycle_n_steps / with_theta (true or false)") from None
     n_e, n_t = arrays["energy_axis_j"].size, arrays["temp_axis_c"].size
     pc = arrays["mode_prev_class"]
     n_pre = int(pc.max()) + 1 if pc.size and int(pc.max()) < 256 else 0  # rows of the class axis

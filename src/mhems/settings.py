@@ -9,7 +9,8 @@ from typing import Any
 
 from mhems.errors import SettingError, short_repr
 from mhems.model.plant import State
-from mhems.params import PARAMS_DIR, POWERTRAINS, ParameterError, PlantParams, field_spec, load_section, read_yaml
+from mhems.params import (PARAMS_DIR, POWERTRAINS, TEMP_RANGE_C, ParameterError, PlantParams, field_spec, load_section,
+                          read_yaml)
 
 DEFAULT_SETTINGS_FILE = PARAMS_DIR / "settings.yaml"
 
@@ -92,8 +93,9 @@ def parse_setting(name: str, row: object, where: str) -> Setting:
         raise ParameterError(f"{where}: {name}.mode_initial: the conventional car has mode 3 only")
     t = r.temp_initial
     if not (t in ("ambient", "operating") or (isinstance(t, (int, float)) and not isinstance(t, bool)
-                                               and -273.15 <= t < 1e4)):
-        raise ParameterError(f"{where}: {name}.temp_initial: 'ambient', 'operating' or degC (a finite number), "
+                                               and TEMP_RANGE_C[0] <= t <= TEMP_RANGE_C[1])):
+        raise ParameterError(f"{where}: {name}.temp_initial: 'ambient', 'operating' or degC (a number in "
+                             f"{TEMP_RANGE_C[0]:g} .. {TEMP_RANGE_C[1]:g}, mhems.params.TEMP_RANGE_C), "
                              f"got {short_repr(t)}")
     return Setting(str(name), r.powertrain, r.mode_initial, r.rotor_energy_fraction_initial,
                    t if isinstance(t, str) else float(t))

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from mhems import strict_json
 from mhems.errors import StrategyFileError
 from mhems.npz import MemberSpec, read_file_bounded, read_npz_arrays, read_npz_headers
 
@@ -185,6 +186,8 @@ def _validate(sf: StrategyFile, where: str) -> None:
     missing = [k for k in REQUIRED_META if k not in md]
     if missing:
         raise StrategyFileError(f"{where}: metadata lacks key {missing[0]!r}")
+    if not isinstance(md["with_theta"], bool):  # bool(NaN) would pass as true
+        raise StrategyFileError(f"{where}: metadata with_theta must be true or false, got {md['with_theta']!r:.40}")
     if md["kind"] not in KINDS:
         raise StrategyFileError(f"{where}: unknown strategy kind {md['kind']!r}; known: {', '.join(KINDS)}")
     spec = ARRAYS[md["kind"]]
@@ -246,7 +249,7 @@ def strategy_from_bytes(data: bytes, *, where: str = "strategy file") -> Strateg
             if info.file_size > 1 << 20:
                 raise StrategyFileError(f"{where}: metadata of {info.file_size} bytes is too large")
             raw = zf.read(info)
-        md = json.loads(str(np.load(io.BytesIO(raw), allow_pickle=False)[()]))
+        md = strict_json.loads(str(np.load(io.BytesIO(raw), allow_pickle=False)[()]))  # no NaN / Infinity
     except StrategyFileError:
         raise
     except Exception as exc:  # noqa: BLE001 - zipfile, zlib, numpy and json each raise their own

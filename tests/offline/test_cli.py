@@ -39,6 +39,12 @@ def test_solve_json(short_csv, tmp_path, capsys):
     assert d["states_per_stage"] == 16 * 9 * 7 and d["controls"] == 5 and d["phi_pre_classes"] == 6
     assert d["min_engine_on_s"] is None or d["min_engine_on_s"] >= 3.0
     assert d["policy_bytes"] == out.stat().st_size
+    # the names: fuel without penalties (0.5 g per engine start by default), the objective their
+    # sum, J_0 the DP's objective, the gap between them; dp_fuel_g is J_0's deprecated alias
+    assert d["penalty_g"] == pytest.approx(0.5 * d["engine_starts"], abs=1e-9)
+    assert d["objective_g"] == pytest.approx(d["fuel_g"] + d["penalty_g"], abs=2e-4)
+    assert d["interpolation_gap_g"] == pytest.approx(d["objective_g"] - d["dp_objective_g"], abs=2e-4)
+    assert d["dp_fuel_g"] == d["dp_objective_g"]
     pol = load_policy(out)
     assert pol.with_theta and pol.setting == "hybrid-cold" and pol.cycle_name == "short"
 
@@ -111,8 +117,8 @@ def test_paper_coarse(tmp_path, capsys, monkeypatch):
     runs = d["runs"]
     assert {(r["cycle"], r["setting"], r["with_theta"]) for r in runs} == {
         (c, s, True) for c in ("nedc", "jc08") for s in ("conventional-cold", "conventional-warm", "hybrid-cold",
-                                                          "hybrid-warm")} | {("nedc", "hybrid-cold", False),
-                                                                              ("jc08", "hybrid-cold", False)}
+                                                          "hybrid-warm", "hybrid-warm-empty")} | {
+        ("nedc", "hybrid-cold", False), ("jc08", "hybrid-cold", False)}
     rows = {r["cycle"]: r for r in d["per_cycle"]}
     for r in rows.values():
         assert r["cold_increase_conventional_pct"] > 0 and r["cold_increase_hybrid_pct"] > 0
@@ -121,14 +127,23 @@ def test_paper_coarse(tmp_path, capsys, monkeypatch):
     assert "EHV" in md and "not public" in md and "5.0 - 12.0 %" in md
     with (out / "results.csv").open() as f:
         rows_csv = list(csv.DictReader(f))
-    # 10 runs, the 4 hybrid runs without comfort constraints, the EHV row
-    assert len(rows_csv) == 10 + 4 + 1
-    assert sorted(r["comfort"] for r in rows_csv if r["comfort"]) == ["default"] * 10 + ["none"] * 4
+    # 12 runs (the empty-rotor warm start included), the 4 hybrid runs without comfort constraints,
+    # the 6 hybrid runs with the Fig. 7 rule toggled, the EHV row
+    assert len(rows_csv) == 12 + 4 + 6 + 1
+    assert sorted(r["comfort"] for r in rows_csv if r["comfort"]) == ["default"] * 18 + ["none"] * 4
+    assert sorted(r["engage_min_j"] for r in rows_csv if r["engage_min_j"]) == ["0.0"] * 16 + ["30000.0"] * 6
+    for r in rows.values():  # like with like, and the saving lost split into two parts that add up
+        assert r["saving_lost_rotor_points"] + r["saving_lost_temperature_points"] == pytest.approx(
+            r["saving_lost_points"])
+        assert r["no_theta_extra_objective_pct"] is not None and r["no_theta_extra_pct"] is not None
+    assert {r["cycle"] for r in d["rule_per_cycle"]} == {"nedc", "jc08"}
+    assert "## The Fig. 7 start: the flywheel engagement rule on and off" in md
+    assert "## EMS without theta on the cold plant: in fuel and in objective" in md
     assert "## Comfort constraints and drivability" in md and "engine start (phi_pre 1 -> 2, 3) 0.5 g" in md
     for r in rows.values():  # the constraints cost fuel and buy drivability
         assert r["engine_starts[hybrid-cold]"] <= r["engine_starts[hybrid-cold, free]"]
         assert r["saving_cold_pct_free"] >= r["saving_cold_pct"] - 0.5
-    assert len(list((tmp_path / "cache").glob("*.npz"))) == 10
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 10  # the empty-rotor warm start is not cached
 
 
 def test_paper_bad_cycle(tmp_path, capsys):
@@ -156,9 +171,10 @@ def test_get_or_solve_caches(tmp_path, short_csv, monkeypatch, coarse_grids):
 
 @pytest.fixture
 def impossible_csv(tmp_path):
-    """0 -> 150 km/h in one second: no powertrain can drive it."""
+    """0 -> 140 km/h in 4 s (9.7 m/s2, inside the cycle bounds of mhems.cycles): no powertrain of
+    the parameters has the 500 kW it takes."""
     p = tmp_path / "impossible.csv"
-    p.write_text("time_s,speed_kmh\n0,0\n1,0\n2,150\n3,150\n4,0\n5,0\n")
+    p.write_text("time_s,speed_kmh\n0,0\n1,0\n2,35\n3,70\n4,105\n5,140\n6,140\n7,105\n8,70\n9,35\n10,0\n11,0\n")
     return p
 
 

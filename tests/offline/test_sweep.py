@@ -323,8 +323,8 @@ def test_resume_after_a_crash_solves_only_what_is_missing(spec_dir, cluster_clie
 
 @pytest.mark.dask
 def test_failing_point_is_recorded_others_finish_exit_1(spec_dir, cluster_client, capsys, nedc):
-    """An impossible cycle (0 -> 150 km/h in 1 s) fails; the good points still finish; rerun retries it."""
-    (spec_dir / "bad.csv").write_text("time_s,speed_kmh\n0,0\n1,150\n2,150\n")
+    """An impossible cycle (0 -> 140 km/h in 4 s: 500 kW) fails; the good points still finish; rerun retries it."""
+    (spec_dir / "bad.csv").write_text("time_s,speed_kmh\n0,0\n1,35\n2,70\n3,105\n4,140\n5,140\n")
     spec = _spec(spec_dir, cycles=["short.csv", "bad.csv"], params={"flywheel.energy_max_j": [50000]})
     addr = cluster_client.scheduler.address
     out = spec_dir / "out"

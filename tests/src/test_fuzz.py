@@ -317,7 +317,7 @@ def _bag_tests_on_path():
 def test_fuzz_mcap(workdir: Path, capsys: pytest.CaptureFixture[str], data: bytes) -> None:
     p = _new(workdir, "run.mcap", data)
     csv = p.parent / "existing.csv"
-    csv.write_text("precious,csv\n")
+    csv.write_text("log_time_s,publish_time_s,precious\n")  # an earlier export: the output rule lets it be replaced
     rec = p.parent / "run.recovered.mcap"
     _run(capsys, lambda: bag_cli.main(["info", str(p)]), inputs=[p], names=["run.mcap"])
     _run(capsys, lambda: bag_cli.main(["export", str(p), "--topic", "/mhems/state", "--csv", str(csv)]),

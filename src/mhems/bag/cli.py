@@ -10,18 +10,23 @@ one line on stderr naming the culprit.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from mhems import strict_json
 from mhems.bag.errors import BagError
+from mhems.errors import OutputError
+from mhems.outputs import add_force_argument, check_output
 from mhems.names import TOPIC_STATE
 
 __all__ = ["COMMANDS", "add_commands", "build_parser", "main", "run"]
 
 #: The subcommands this module runs.
 COMMANDS = ("info", "export", "plot", "recover")
+
+#: The first columns of every CSV ``mhems bag export`` writes (mhems.bag.export).
+EXPORT_HEADER = "log_time_s,publish_time_s"
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -37,15 +42,18 @@ def add_commands(sub) -> None:
     p.add_argument("file", type=Path)
     p.add_argument("--topic", required=True, help="topic to export, e.g. /mhems/state")
     p.add_argument("--csv", required=True, type=Path, help="output CSV file")
+    add_force_argument(p)
 
     p = sub.add_parser("plot", help="PNG of v, phi, sigma, E_r, theta_p and fuel (PlantState)")
     p.add_argument("file", type=Path)
     p.add_argument("--out", required=True, type=Path, help="output PNG file")
     p.add_argument("--topic", default=TOPIC_STATE, help="PlantState topic (default %(default)s)")
+    add_force_argument(p)
 
     p = sub.add_parser("recover", help="salvage the good chunks of a truncated or damaged bag")
     p.add_argument("file", type=Path)
     p.add_argument("--out", type=Path, help="repaired file (default FILE.recovered.mcap)")
+    add_force_argument(p)
 
 
 def build_parser(prog: str = "mhems bag") -> tuple[argparse.ArgumentParser, object]:
@@ -68,21 +76,25 @@ def run(args: argparse.Namespace) -> int:
             from mhems.bag.info import bag_info, format_info
 
             info = bag_info(args.file)
-            print(json.dumps(info, indent=2) if args.json else format_info(info))
+            print(strict_json.dumps(info, indent=2) if args.json else format_info(info))
         elif args.command == "export":
             from mhems.bag.export import export_csv
 
+            check_output(args.csv, kind="csv", what="--csv", inputs=[args.file], force=args.force,
+                         header=EXPORT_HEADER)
             rows = export_csv(args.file, args.topic, args.csv)
             print(f"wrote {rows} rows of {args.topic} to {args.csv}")
         elif args.command == "plot":
             from mhems.bag.plot import plot_run
 
+            check_output(args.out, kind="png", inputs=[args.file], force=args.force)
             n = plot_run(args.file, args.out, topic=args.topic)
             print(f"plotted {n} messages of {args.topic} to {args.out}")
         elif args.command == "recover":
             from mhems.bag.recover import recover
 
             out = args.out or _default_recovered(args.file)
+            check_output(out, kind="bag", inputs=[args.file], force=args.force)
             report = recover(args.file, out)
             state = "file was complete" if report.complete else f"stopped at: {report.reason}"
             dropped = report.describe_dropped()
@@ -95,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"  dropped {line}")
         else:
             raise ValueError(f"not a command of mhems.bag.cli: {args.command}")  # programming error
-    except BagError as exc:
+    except (BagError, OutputError) as exc:
         print(f"mhems bag {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
     except BrokenPipeError:  # e.g. `mhems bag info x --json | head`

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from mhems.errors import StrategyError
 from mhems.model.comfort import decode, mode_of
 from mhems.model.jit import model_kernel, register_dependent
 from mhems.model.layout import EMAX, packed
@@ -68,6 +69,12 @@ def ecms_best(e0, pre, theta0, theta_cost, v, a, c_mode, c_sig, allow_stop, s_eq
     return bj, best
 
 
+#: Plausible equivalence factors s [g/J]: 0 (rotor energy free: the min-fuel control) up to
+#: 1e-2 g/J, about 100 times the fuel a joule costs through a 40 % engine (2.3e-5 g/J at
+#: 42.6 MJ/kg) times the losses of a round trip through the flywheel.
+LAMBDA_RANGE_G_PER_J = (0.0, 1e-2)
+
+
 class EcmsStrategy(FileStrategy):
     """A loaded ECMS strategy file bound to the plant it runs on.
 
@@ -93,6 +100,13 @@ class EcmsStrategy(FileStrategy):
         if lambda_g_per_j is not None:
             bands = np.full_like(bands, float(lambda_g_per_j))
         self._bands = [float(x) for x in bands]
+        emax = float(params.flywheel.energy_max_j)
+        for key, value, (lo, hi) in (("kp", self.kp, (0.0, 100.0)), ("e_target_j", self.e_target_j, (0.0, emax)),
+                                     ("lambda_scale", float(lambda_scale), (0.0, 100.0)),
+                                     *((("lambda_g_per_j", b, LAMBDA_RANGE_G_PER_J) for b in self._bands))):
+            if not lo <= value <= hi:  # also false for NaN
+                raise StrategyError(f"ecms: {key} is {value!r}; it must be a number in {lo:g} .. {hi:g}"
+                                    f"{'' if key != 'lambda_g_per_j' else ' g/J (after lambda_scale)'}")
         self._cm = sf.arrays["control_mode"].astype(np.int64)
         self._cs = sf.arrays["control_sigma"].astype(np.float64)
         self._table = [(int(m), float(s)) for m, s in zip(self._cm, self._cs)]

@@ -7,7 +7,8 @@ The application (``mhems_app.cli``, ``mhems_app.bag_cli``) calls ``main(argv)`` 
     mhems emulate --cycle NAME --setting SETTING [--strategy NAME] [--policy FILE]
                   --clock lockstep|realtime [--rtf X] [--params FILE] [--json] [--domain-id N]
                   [--record FILE | --no-record] [--replay BAG] [--run-id ID] [--max-misses N]
-                  [--speed-noise SIGMA --seed N]
+                  [--speed-noise SIGMA --seed N] [--preview NAME [--horizon S] [--preview-seed N]
+                  [--preview-sigma-kmh X] [--route FILE.json]]
     mhems policy load [--strategy NAME] [--policy FILE] [--domain-id N] [--run-id ID] [--timeout S]
     mhems bag pause|resume [--domain-id N] [--timeout S]   (here: bag pause|resume)
 
@@ -23,6 +24,7 @@ import os
 import sys
 from typing import Any, Sequence
 
+from mhems import strict_json
 from mhems.errors import MhemsError
 
 _ROLES = ("player", "plant", "ems", "recorder")
@@ -64,6 +66,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="driver speed error [m/s]: the player's reference deviates from the cycle by a seeded "
                         "first-order error of this standard deviation (default 0)")
     e.add_argument("--seed", type=int, default=0, help="seed of --speed-noise (default 0)")
+    from mhems.preview import provider_names
+
+    e.add_argument("--preview", metavar="NAME",
+                   help=f"route preview the player publishes on /mhems/preview: {', '.join(provider_names())} "
+                        f"(needed by --strategy mpc; with another strategy it is only recorded; markov forecasts "
+                        f"with the chain of --policy)")
+    e.add_argument("--horizon", type=float, metavar="S",
+                   help="preview horizon [s], a whole number of steps (default 15; a replay: the bag's)")
+    e.add_argument("--preview-seed", type=int, metavar="N", help="seed of the noisy preview")
+    e.add_argument("--preview-sigma-kmh", type=float, metavar="X",
+                   help="noisy preview: error standard deviation at 15 s of look-ahead [km/h]")
+    e.add_argument("--route", metavar="FILE.json", help="route preview: the route (mhems route --out; "
+                                                        "default: extracted from the cycle)")
     e.add_argument("--lookup", choices=("lookahead", "nearest"), default="lookahead",
                    help="EMS rule: the feasible control of least stage cost + cost-to-go at the actual state "
                         "(default), or the control map at the nearest grid point")
@@ -83,6 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-record", action="store_true", help="do not record")
     e.add_argument("--timeout", type=float, dest="timeout_s", help="give up after this many seconds")
     e.add_argument("--log-dir", help="keep the node logs here (default: a temporary dir, kept on failure)")
+    e.add_argument("--force", action="store_true",
+                   help="replace an existing --record file that is not a bag (never an input, never through a link)")
     e.add_argument("--log-level", choices=("debug", "info", "warn", "error", "fatal"),
                    help="ROS log level of the nodes")
     e.add_argument("--set", dest="node_params", action="append", default=[], type=_node_param,
@@ -123,11 +140,12 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         record=args.record, no_record=args.no_record, timeout_s=args.timeout_s, log_dir=args.log_dir,
         log_level=args.log_level, lookup=args.lookup, run_id=args.run_id, max_misses=args.max_misses,
         node_params=node_params, strategy=args.strategy, speed_noise_m_s=args.speed_noise,
-        speed_noise_seed=args.seed)
+        speed_noise_seed=args.seed, force=args.force, preview=args.preview, horizon_s=args.horizon,
+        preview_seed=args.preview_seed, preview_sigma_kmh=args.preview_sigma_kmh, route_file=args.route)
     launcher = Launcher(req)  # validates: raises MhemsError (exit 2)
     summary = launcher.run()
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(strict_json.dumps(summary, indent=2))
     else:
         print(format_summary(summary))
     return int(summary["exit_code"])
@@ -145,7 +163,7 @@ def _cmd_policy_load(args: argparse.Namespace) -> int:
     r = request_policy_load(args.policy, domain_id=args.domain_id, timeout_s=args.timeout, run_id=args.run_id,
                             strategy=args.strategy)
     if args.json:
-        print(json.dumps(r.__dict__, indent=2))
+        print(strict_json.dumps(r.__dict__, indent=2))
     elif r.success:
         print(f"{r.strategy or 'policy'} {r.path or '(defaults)'} (sha256 {r.policy_sha256[:12]}) accepted: "
               f"takes effect at step {r.effective_step}")

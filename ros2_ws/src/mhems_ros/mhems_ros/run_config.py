@@ -10,6 +10,7 @@ that does not fit the run, or an unwritable recording path is an error (``Launch
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import json
 import math
 import os
@@ -22,7 +23,9 @@ from typing import Any
 from mhems.errors import MhemsError
 from mhems.params import REPO_ROOT
 from mhems_ros.errors import LaunchError
-from mhems.names import CLOCK_MODES, NODE_RECORDER, RUN_TOPICS
+from mhems_ros.previews import (DEFAULT_HORIZON_S, PREVIEW_STRATEGIES, PreviewedController, preview_strategy_options,
+                                previews_from_bag, provider_options)
+from mhems.names import CLOCK_MODES, NODE_RECORDER, RUN_TOPICS, TOPIC_PREVIEW
 
 #: start order of the nodes (the plant last: it waits for the others)
 ROLES = ("recorder", "ems", "player", "plant")
@@ -33,12 +36,74 @@ MODULES = {
     "plant": "mhems_ros.plant_node",
 }
 
+@functools.lru_cache(maxsize=None)
+def node_parameters(role: str) -> frozenset[str]:
+    """The ROS parameters the node of ``role`` declares, plus rclpy's own ``use_sim_time``:
+    the literal names of the ``declare_parameter("name", ...)`` calls in its module's source.
+
+    Read from the source (about 20 ms for the four nodes) rather than by importing the node,
+    which would import rclpy and the node's dependencies in the launcher (a second or more),
+    and rather than from a copied table, which would fall behind the nodes. A node must
+    therefore declare each parameter under a literal name (every node does).
+    """
+    import ast
+    import importlib.util
+
+    spec = importlib.util.find_spec(MODULES[role])
+    if spec is None or not spec.origin:
+        return frozenset()
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+    names = {n.args[0].value for n in ast.walk(tree)
+             if isinstance(n, ast.Call) and getattr(n.func, "attr", None) == "declare_parameter" and n.args
+             and isinstance(n.args[0], ast.Constant) and isinstance(n.args[0].value, str)}
+    return frozenset(names | {"use_sim_time"})
+
+
+#: What ``--log-dir DIR`` holds (an existing DIR may hold only these: the logs of an earlier run).
+LOG_DIR_FILES = ("*.log", "*.params.yaml")
+
+
+def _ros_value(value: Any) -> bool:
+    """Whether ``value`` is a ROS parameter value: a bool, int, float or string, or a list of
+    one of them (``--set ems.delay_ms=[1, {a: b}]`` is not)."""
+    scalar = (bool, int, float, str)
+    if isinstance(value, scalar):
+        return True
+    return isinstance(value, list) and bool(value) and all(isinstance(v, scalar) for v in value) \
+        and len({bool if isinstance(v, bool) else float if isinstance(v, (int, float)) else str
+                 for v in value}) == 1
+
+
+def check_node_params(node_params: dict[str, dict[str, Any]]) -> None:
+    """``--set`` names a node of the run, a parameter it declares and a ROS value.
+
+    Raises
+    ------
+    LaunchError
+        Naming the node, the parameter and the known parameters (or the value).
+    """
+    from mhems.errors import short_repr
+
+    unknown = sorted(set(node_params) - set(ROLES))
+    if unknown:
+        raise LaunchError(f"--set: unknown node {unknown[0]!r}; expected one of {', '.join(ROLES)}")
+    for role, values in node_params.items():
+        known = node_parameters(role)
+        for name, value in values.items():
+            if known and name not in known:  # empty: the node is not installed, which the run reports
+                raise LaunchError(f"--set {role}.{name}: the {role} node has no parameter {name!r} "
+                                  f"(known: {', '.join(sorted(known))})")
+            if not _ros_value(value):
+                raise LaunchError(f"--set {role}.{name}: {short_repr(value)} is not a ROS parameter value "
+                                  f"(a bool, number or string, or a list of one kind of them)")
+
+
 #: double-typed ROS parameters of the nodes: ``--set plant.rtf=50`` passes 50.0, not the
 #: integer ROS would refuse for a double parameter
 DOUBLE_PARAMS = {
     "plant": {"rtf", "deadline_fraction", "command_timeout_s", "stats_period_s", "start_timeout_s"},
-    "ems": {"delay_ms", "start_timeout_s"},
-    "player": {"start_timeout_s", "speed_noise_m_s"},
+    "ems": {"delay_ms", "start_timeout_s", "horizon_s", "preview_wait_s"},
+    "player": {"start_timeout_s", "speed_noise_m_s", "horizon_s", "preview_sigma_kmh"},
     "recorder": {"flush_period_s", "discovery_period_s"},
 }
 
@@ -77,6 +142,17 @@ class EmulationRequest:
     #: deviates from the cycle (``mhems.cycles.perturb_speed``); 0: the cycle as it is
     speed_noise_m_s: float = 0.0
     speed_noise_seed: int = 0
+    #: replace an existing --record file of another kind (``mhems.outputs``; never an input)
+    force: bool = False
+    #: the route preview provider (``mhems.preview`` registry name) the player publishes; None: none
+    preview: str | None = None
+    #: the preview horizon [s] (a whole number of steps); None: 15 s, or the replayed bag's
+    horizon_s: float | None = None
+    #: the provider's options (None: its default): noisy's seed and error at 15 s [km/h], the
+    #: route's JSON file (markov takes --policy, the sdp strategy file, as its chain)
+    preview_seed: int | None = None
+    preview_sigma_kmh: float | None = None
+    route_file: str | None = None
 
 
 def git_revision() -> str | None:
@@ -155,9 +231,9 @@ class RunConfig:
             raise LaunchError(f"--speed-noise: must be >= 0 m/s, got {req.speed_noise_m_s}")
         if req.speed_noise_m_s and req.replay:
             raise LaunchError("--speed-noise applies to --cycle, not to a replayed reference")
-        unknown = sorted(set(req.node_params) - set(ROLES))
-        if unknown:
-            raise LaunchError(f"--set: unknown node {unknown[0]!r}; expected one of {', '.join(ROLES)}")
+        check_node_params(req.node_params)
+        if req.timeout_s is not None and not (math.isfinite(req.timeout_s) and req.timeout_s > 0):
+            raise LaunchError(f"--timeout: must be a positive number of seconds, got {req.timeout_s}")
         self.strategy_name = check_name(req.strategy)
         self.cfg = load_node_config(req.nodes_file)
         self.run_id = check_run_id(req.run_id) if req.run_id else new_run_id()
@@ -186,13 +262,16 @@ class RunConfig:
             self.series = series_from_cycle(cycle)
             self.cycle_arg = str(Path(cycle.path)) if Path(req.cycle).suffix or os.sep in req.cycle else req.cycle
             self.sim_cycle = cycle
+        self._check_outputs()
         self.policy_path = str(Path(req.policy).expanduser().resolve()) if req.policy else ""
         if self.strategy_name == "dp-policy" and not self.policy_path:
             raise LaunchError("--policy: the dp-policy strategy needs a policy file (mhems solve --out FILE)")
         if self.strategy_name != "dp-policy" and req.lookup != "lookahead":
             raise LaunchError(f"--lookup applies to --strategy dp-policy, not {self.strategy_name}")
+        self._configure_preview()
         options = {"lookup": req.lookup, "cycle_sha256": self.series.cycle_sha256,
-                   "cycle_name": self.series.cycle_name} if self.strategy_name == "dp-policy" else {}
+                   "cycle_name": self.series.cycle_name} if self.strategy_name == "dp-policy" else \
+            preview_strategy_options(self.strategy_name, self.horizon_steps)
         self.strategy = make_strategy(self.strategy_name, self.params, policy=self.policy_path or None, **options)
         if self.strategy.cycle_sha256 is not None and self.strategy.cycle_sha256 != self.series.cycle_sha256:
             from mhems.errors import PolicyError
@@ -211,9 +290,76 @@ class RunConfig:
             if importlib.util.find_spec(MODULES["recorder"]) is None:
                 raise LaunchError("the MCAP recorder (mhems_ros.recorder_node) is not installed; "
                                   "use --no-record")
-            self.record_path = Path(req.record).expanduser().resolve() if req.record else \
+            # checked by _check_outputs; not resolved: a link at --record is replaced, never followed
+            self.record_path = Path(os.path.abspath(Path(req.record).expanduser())) if req.record else \
                 default_record_path(self.series.cycle_name, self.setting.name)
             self.record_path.parent.mkdir(parents=True, exist_ok=True)
+            if self.record_path.is_symlink():  # only with --force (_check_outputs): the recorder writes in
+                self.record_path.unlink()      # place, so the link goes, its target stays as it was
+
+    def _configure_preview(self) -> None:
+        """The run's route preview, checked before any node starts: the provider (made once
+        here, so an unknown name or option is an error now; also the offline run's), or the
+        replayed bag's recorded previews; the horizon in steps; ``mpc`` needs one."""
+        from mhems.preview import check_provider_name, horizon_steps_of, make_provider
+
+        req = self.req
+        dt = self.series.dt_s
+        given = [f for f, v in (("--preview-seed", req.preview_seed), ("--preview-sigma-kmh", req.preview_sigma_kmh),
+                                ("--route", req.route_file)) if v is not None]
+        self.provider: Any = None
+        self.provider_options: dict[str, Any] = {}
+        if req.replay:
+            if req.preview or given:
+                raise LaunchError(f"{'--preview' if req.preview else given[0]}: a replay plays the previews recorded "
+                                  f"in {req.replay}; leave the preview options out")
+            self.provider = previews_from_bag(req.replay)
+            if self.provider is None and self.strategy_name in PREVIEW_STRATEGIES:
+                raise LaunchError(f"--strategy {self.strategy_name}: needs a route preview, and {req.replay} has no "
+                                  f"{TOPIC_PREVIEW} (record the run with --preview NAME)")
+            if self.provider is not None:
+                if abs(self.provider.step_s - dt) > 1e-9:
+                    raise LaunchError(f"{req.replay}: the recorded previews step by {self.provider.step_s} s, the "
+                                      f"reference by {dt} s")
+                bag_h = self.provider.horizon_steps
+                if req.horizon_s is not None and horizon_steps_of(req.horizon_s, dt) != bag_h:
+                    raise LaunchError(f"--horizon {req.horizon_s:g}: the previews of {req.replay} have "
+                                      f"{bag_h} steps ({bag_h * dt:g} s)")
+            self.horizon_steps = self.provider.horizon_steps if self.provider is not None else \
+                horizon_steps_of(req.horizon_s if req.horizon_s is not None else DEFAULT_HORIZON_S, dt)
+        else:
+            if not req.preview:
+                if self.strategy_name in PREVIEW_STRATEGIES:
+                    raise LaunchError(f"--strategy {self.strategy_name}: needs a route preview: give --preview NAME "
+                                      f"(e.g. perfect) and --horizon S")
+                if req.horizon_s is not None or given:
+                    raise LaunchError(f"{'--horizon' if req.horizon_s is not None else given[0]}: applies with "
+                                      f"--preview NAME")
+            self.horizon_steps = horizon_steps_of(req.horizon_s if req.horizon_s is not None else DEFAULT_HORIZON_S,
+                                                  dt)
+            if req.preview:
+                check_provider_name(req.preview)
+                strategy_file = self.policy_path if req.preview == "markov" else ""
+                if req.preview == "markov" and not strategy_file:
+                    raise LaunchError("--preview markov: forecasts with the Markov chain of an sdp strategy file: "
+                                      "give it as --policy")
+                self.provider_options = provider_options(req.preview_seed, req.preview_sigma_kmh,
+                                                         req.route_file or "", strategy_file)
+                self.provider = make_provider(req.preview, self.sim_cycle, self.horizon_steps,
+                                              **self.provider_options)
+
+    def _check_outputs(self) -> None:
+        """The output rule (``mhems.outputs``) for --record and --log-dir, before any node
+        starts: never an input (cycle, bag, policy, parameter files), never through a link,
+        never an existing file of another kind (--force: replaced), never a folder for a file."""
+        from mhems.outputs import check_outputs, plant_inputs
+
+        req = self.req
+        inputs = [getattr(self.sim_cycle, "path", None) if req.cycle else None, req.replay, req.policy,
+                  req.nodes_file, self.cfg.source, *plant_inputs(req.params)]
+        record = None if req.no_record or not req.record else Path(req.record).expanduser()
+        check_outputs([(record, "bag", "--record"),
+                       (req.log_dir, "dir", "--log-dir", {"members": LOG_DIR_FILES})], inputs=inputs, force=req.force)
 
     # --- offline reference ----------------------------------------------------------------
     def offline_run(self) -> tuple[float, int]:
@@ -221,8 +367,10 @@ class RunConfig:
         strategy on the same reference (``mhems.simulate.simulate``)."""
         from mhems.simulate import simulate
 
-        tr = simulate(self.sim_cycle, self.params, self.setting.initial_state(self.params),
-                      self.strategy.controller())
+        # a preview strategy gets each step's preview first, as in the EMS node
+        controller = PreviewedController(self.strategy, self.provider) \
+            if getattr(self.strategy, "needs_preview", False) else self.strategy.controller()
+        tr = simulate(self.sim_cycle, self.params, self.setting.initial_state(self.params), controller)
         return tr.fuel_g, len(tr.infeasible_steps)
 
     # --- node configuration ---------------------------------------------------------------
@@ -243,6 +391,10 @@ class RunConfig:
             "n_steps": self.series.n_steps,
             "replay": self.req.replay,
             "strategy": self.strategy_name,
+            "preview": self.provider.name if self.provider is not None else None,
+            "preview_horizon_s": self.horizon_steps * self.series.dt_s if self.provider is not None else None,
+            "preview_options": self.provider_options or None,
+            "preview_source": "recorded" if self.req.replay and self.provider is not None else None,
             "policy_path": self.policy_path or None,
             "policy_sha256": self.strategy_sha256,
             "policy_metadata": {k: v for k, v in self.policy.metadata.items() if k != "summary"}
@@ -262,15 +414,28 @@ class RunConfig:
         wait = NODE_RECORDER if self.record_path else ""
         noise = {"speed_noise_m_s": float(r.speed_noise_m_s), "speed_noise_seed": int(r.speed_noise_seed)} \
             if r.speed_noise_m_s else {}
+        horizon_s = float(self.horizon_steps * self.series.dt_s)
+        preview: dict[str, Any] = {}
+        if r.preview:  # a replay plays the bag's previews without being told
+            o = self.provider_options
+            preview = {"preview": r.preview, "horizon_s": horizon_s, "route_file": o.get("route", ""),
+                       "preview_strategy_file": o.get("strategy_file", ""),
+                       **({"preview_seed": o["seed"]} if "seed" in o else {}),
+                       **({"preview_sigma_kmh": o["sigma_kmh_at_15s"]} if "sigma_kmh_at_15s" in o else {})}
+        # lockstep: the EMS may wait for a preview still on its way (deterministic from step 0);
+        # real time never waits
+        wait_s = self.cfg.lockstep.command_timeout_s / 2 \
+            if self.provider is not None and r.clock == "lockstep" else 0.0
         out = {
             "ems": {**common, "strategy": self.strategy_name, "policy_path": self.policy_path,
                     "setting": self.setting.name, "lookup": r.lookup,
                     "params_file": params_file, "cycle_sha256": self.series.cycle_sha256,
+                    "horizon_s": horizon_s, "preview_wait_s": float(wait_s),
                     # no ROS clock in the EMS and the player: rclpy's TimeSource would wake their
                     # executor thread on every /clock (~0.4 ms of Python holding the GIL the EMS
                     # loop needs); neither uses the node clock (stamps come from the data)
                     "use_sim_time": False},
-            "player": {**common, "use_sim_time": False, **noise,
+            "player": {**common, "use_sim_time": False, **noise, **preview,
                        **({"replay_bag": str(Path(r.replay).resolve())} if r.replay else {"cycle": self.cycle_arg})},
             "plant": {**common, "setting": self.setting.name, "params_file": params_file,
                       "clock_mode": r.clock, "wait_for_nodes": wait,
@@ -296,5 +461,6 @@ class RunConfig:
         return 2 * self.cfg.start.timeout_s + 1.5 * run + 30.0
 
 
-__all__ = ["DOUBLE_PARAMS", "EmulationRequest", "MODULES", "ROLES", "RunConfig", "default_record_path",
-           "git_revision"]
+__all__ = ["DOUBLE_PARAMS", "EmulationRequest", "LOG_DIR_FILES", "MODULES", "ROLES", "RunConfig",
+           "check_node_params", "default_record_path", "git_revision",
+           "node_parameters"]

@@ -30,8 +30,8 @@ from typing import Any
 import yaml
 
 from mhems.names import NODES, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE, TOPIC_STATS
+from mhems_ros import network
 from mhems_ros.errors import LaunchError
-from mhems_ros.node_config import UDP_LOOPBACK_PROFILE
 from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS
 from mhems_ros.qos import latched_qos
 from mhems_ros.run_config import MODULES, ROLES, RunConfig
@@ -84,19 +84,18 @@ def describe_exit(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def udp_loopback_env(env: dict[str, str]) -> dict[str, str]:
-    """``env`` with the UDP-loopback profile for a node (``realtime.dds_transport``).
-
-    rmw_fastrtps puts its own transports (shared memory among them) in place of a profile's
-    under ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, so the range is SYSTEM_DEFAULT here:
-    the profile itself keeps every packet on 127.0.0.1; ROS_LOCALHOST_ONLY=1 (deprecated)
-    would put rmw's transports back in, so it goes. Raises LaunchError if it is missing.
-    """
-    if not UDP_LOOPBACK_PROFILE.is_file():
-        raise LaunchError(f"realtime.dds_transport udp-loopback: no profile {UDP_LOOPBACK_PROFILE}")
-    out = {k: v for k, v in env.items() if k != "ROS_LOCALHOST_ONLY"}
-    return {**out, "FASTRTPS_DEFAULT_PROFILES_FILE": str(UDP_LOOPBACK_PROFILE),
-            "ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"}
+def last_message(log_path: Path, max_chars: int = 300) -> str:
+    """The last non-blank line of a node's log (its exception or its error), cut to
+    ``max_chars``; "" if there is none."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 8192))
+            tail = f.read().decode("utf-8", errors="replace")
+    except OSError:
+        return ""
+    lines = [ln.strip() for ln in tail.splitlines() if ln.strip()]
+    return lines[-1][:max_chars] if lines else ""
 
 
 class Supervisor:
@@ -109,9 +108,17 @@ class Supervisor:
         self.events: list[Any] = []
         self._stop_signal = 0
 
+    def _shared_memory(self) -> bool:
+        """Whether the run's participants keep Fast DDS's shared memory: all but those of a
+        real-time run with ``realtime.dds_transport: udp-loopback`` (docs/EMULATION.md, "A
+        participant joining mid-run")."""
+        return not (self.config.req.clock == "realtime" and self.config.cfg.realtime.dds_transport == "udp-loopback")
+
     def _env(self) -> dict[str, str]:
         env = os.environ.copy()
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        # every node binds to the loopback only (mhems_ros.network; MHEMS_NETWORK=any: as is)
+        env = network.dds_env(env, shared_memory=self._shared_memory())
         if self.config.req.domain_id is not None:
             env["ROS_DOMAIN_ID"] = str(self.config.req.domain_id)
         env["MHEMS_PARENT_PID"] = str(os.getpid())
@@ -129,8 +136,6 @@ class Supervisor:
         if self.config.req.clock == "realtime":
             if role in ("plant", "ems") and rt.sched_priority > 0:
                 env = {**env, SCHED_ENV: str(rt.sched_priority)}
-            if rt.dds_transport == "udp-loopback":
-                env = udp_loopback_env(env)
         cmd = [sys.executable, "-m", MODULES[role], "--ros-args", "-r", f"__node:={name}",
                *remap_args(self.config.run_id), "--params-file", str(pfile)]
         if self.config.req.log_level:
@@ -196,9 +201,11 @@ class Supervisor:
         t_launch = time.monotonic()
         try:
             domain = req.domain_id if req.domain_id is not None else int(env.get("ROS_DOMAIN_ID", "0") or 0)
-            rclpy.init(context=ctx, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
-            node = rclpy.create_node("mhems_launcher", context=ctx, start_parameter_services=False,
-                                     namespace=run_namespace(run_id))
+            # the launcher's own participant binds to the loopback too, with its nodes' transports
+            with network.loopback_environ(shared_memory=self._shared_memory()):
+                rclpy.init(context=ctx, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+                node = rclpy.create_node("mhems_launcher", context=ctx, start_parameter_services=False,
+                                         namespace=run_namespace(run_id))
             node.create_subscription(EmulationStats, run_name(TOPIC_STATS, run_id), self._on_stats, latched_qos(1))
             node.create_subscription(PolicyEvent, run_name(TOPIC_POLICY_EVENTS, run_id), self.events.append,
                                      latched_qos(cfg.qos.event_depth))
@@ -310,6 +317,9 @@ class Supervisor:
                     continue
                 c.exited_early = True
                 refused = c.code in (EXIT_CONFIG, EXIT_PEERS)  # refused its configuration
+                if self.stats is None:  # before the plant's first step: the run cannot start
+                    return (f"{c.role} node exited ({describe_exit(c.code)}) at start"
+                            + (f": {last_message(c.log_path)}" if last_message(c.log_path) else ""))
                 if c.role in ("ems", "recorder") and not refused:
                     # a crashed EMS: the plant goes on with the fallback; a crashed recorder:
                     # the run goes on with an incomplete bag. Both are reported at the end.
@@ -317,4 +327,4 @@ class Supervisor:
                 return f"{c.role} node exited ({describe_exit(c.code)}) before the end of the cycle"
 
 
-__all__ = ["Child", "RunResult", "Supervisor", "describe_exit"]
+__all__ = ["Child", "RunResult", "Supervisor", "describe_exit", "last_message"]
