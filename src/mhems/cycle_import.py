@@ -469,32 +469,22 @@ _PROVENANCE_KEYS = ("tool", "source", "source_sha256", "options", "samples_in", 
 
 
 def check_output_path(source: str | os.PathLike[str], out: str | os.PathLike[str], *, force: bool) -> None:
-    """Refuse an ``--out`` that would harm: the input itself, a symbolic link, a directory,
-    an existing file without ``force``, a missing directory. One function, so the
-    project-wide output rule can replace it.
+    """The project's output rule (``mhems.outputs.check_output``: never the input itself, by
+    path or inode, never through a symbolic link, never a directory, a parent that can be
+    made) and, stricter, an existing file is replaced only with ``force``: a cycle file is
+    the user's data, even when it looks like one this command writes.
 
     Raises
     ------
-    CycleError
+    OutputError
         Naming ``out`` and why.
     """
-    src, dst = Path(source), Path(out)
-    if dst.is_symlink():
-        raise CycleError(f"{dst}: --out is a symbolic link; refusing to write through it")
-    if dst.exists():
-        if dst.is_dir():
-            raise CycleError(f"{dst}: --out is a directory")
-        same = dst.resolve() == src.resolve()
-        try:
-            same = same or os.path.samefile(dst, src)   # a hard link: the same inode
-        except OSError:
-            pass
-        if same:
-            raise CycleError(f"{dst}: --out is the input log itself; choose another file")
-        if not force:
-            raise CycleError(f"{dst}: exists; give --force to replace it")
-    elif not dst.parent.is_dir():
-        raise CycleError(f"{dst}: directory {dst.parent} does not exist")
+    from mhems.errors import OutputError
+    from mhems.outputs import check_output
+
+    dst = check_output(out, kind="csv", inputs=(source,), force=force, header="time_s,speed_kmh")
+    if dst.is_file() and not dst.is_symlink() and not force:
+        raise OutputError(f"{dst}: exists; give --force to replace it")
 
 
 def write_cycle_csv(path: str | os.PathLike[str], cycle: Cycle, provenance: dict[str, Any] | None = None) -> Cycle:

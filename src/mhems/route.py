@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from mhems import strict_json
 from mhems.errors import CycleError, FileFormatError, short_repr
 
 FORMAT = "mhems-route"
@@ -417,7 +418,7 @@ def save_route(route: Route, path: str | os.PathLike) -> Path:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path, fsync=False) as tmp:
-            tmp.write_text(json.dumps(route.to_dict(), indent=2) + "\n", encoding="utf-8")
+            tmp.write_text(strict_json.dumps(route.to_dict(), indent=2) + "\n", encoding="utf-8")
     except OSError as exc:
         raise FileFormatError(f"{path}: cannot write route: {exc.strerror or exc}") from None
     return path

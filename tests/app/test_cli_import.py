@@ -62,18 +62,21 @@ def test_existing_out_needs_force_and_the_input_is_never_the_out(tmp_path, log, 
     out = tmp_path / "d.csv"
     out.write_text("keep me\n")
     assert main(["cycles", "import", str(log), "--out", str(out)]) == 2
-    _one_error_line(capsys, "d.csv: exists; give --force")
+    _one_error_line(capsys, "d.csv: exists and is not a csv file this command writes")
     assert out.read_text() == "keep me\n"
     assert main(["cycles", "import", str(log), "--out", str(out), "--force", "--json"]) == 0
     assert load_cycle(out).n_steps == 237
     before = log.read_bytes()
     for target in (log, tmp_path / "." / log.name):
         assert main(["cycles", "import", str(log), "--out", str(target), "--force"]) == 2
-        _one_error_line(capsys, "is the input log itself")
+        _one_error_line(capsys, "is the input")
     link = tmp_path / "link.csv"
     link.symlink_to(tmp_path / "elsewhere.csv")
-    assert main(["cycles", "import", str(log), "--out", str(link), "--force"]) == 2
-    _one_error_line(capsys, "link.csv: --out is a symbolic link")
+    assert main(["cycles", "import", str(log), "--out", str(link)]) == 2
+    _one_error_line(capsys, "link.csv: is a symbolic link")
+    # --force replaces the link itself, never its target
+    assert main(["cycles", "import", str(log), "--out", str(link), "--force"]) == 0
+    assert not link.is_symlink() and load_cycle(link).n_steps == 237
     assert log.read_bytes() == before and not (tmp_path / "elsewhere.csv").exists()
 
 

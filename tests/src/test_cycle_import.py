@@ -19,7 +19,7 @@ from mhems.cycle_import import (
     write_cycle_csv,
 )
 from mhems.cycles import available_cycles, load_cycle, parse_cycle_csv
-from mhems.errors import CycleError
+from mhems.errors import CycleError, OutputError
 from mhems.params import REPO_ROOT
 
 MPH_KMH = 1.609344
@@ -237,24 +237,24 @@ def test_the_shipped_example_log_is_the_generator_and_imports_as_documented(tmp_
 
 # --- the output path --------------------------------------------------------------------
 def test_check_output_path(tmp_path):
+    """The project's output rule, and an existing file only with force."""
     log = _log(tmp_path, "t,speed_kmh\n0,0\n")
     check_output_path(log, tmp_path / "new.csv", force=False)
-    with pytest.raises(CycleError, match=r"log\.csv: --out is the input log itself"):
+    with pytest.raises(OutputError, match=r"log\.csv: is the input"):
         check_output_path(log, log, force=True)
     os.link(log, tmp_path / "hard.csv")
-    with pytest.raises(CycleError, match=r"hard\.csv: --out is the input log itself"):
+    with pytest.raises(OutputError, match=r"hard\.csv: is the input"):
         check_output_path(log, tmp_path / "hard.csv", force=True)
     (tmp_path / "link.csv").symlink_to(tmp_path / "elsewhere.csv")
-    with pytest.raises(CycleError, match=r"link\.csv: --out is a symbolic link"):
-        check_output_path(log, tmp_path / "link.csv", force=True)
+    with pytest.raises(OutputError, match=r"link\.csv: is a symbolic link"):
+        check_output_path(log, tmp_path / "link.csv", force=False)
     old = _log(tmp_path, "time_s,speed_kmh\n0,0\n1,0\n", "old.csv")
-    with pytest.raises(CycleError, match=r"old\.csv: exists; give --force to replace it"):
+    with pytest.raises(OutputError, match=r"old\.csv: exists; give --force to replace it"):
         check_output_path(log, old, force=False)
     check_output_path(log, old, force=True)
-    with pytest.raises(CycleError, match=r"is a directory"):
+    with pytest.raises(OutputError, match=r"is a directory"):
         check_output_path(log, tmp_path, force=True)
-    with pytest.raises(CycleError, match=r"directory .*nope does not exist"):
-        check_output_path(log, tmp_path / "nope" / "x.csv", force=False)
+    check_output_path(log, tmp_path / "nope" / "x.csv", force=False)  # a missing folder is made
 
 
 # --- bad logs ---------------------------------------------------------------------------

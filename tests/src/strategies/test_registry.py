@@ -19,8 +19,13 @@ def plant():
 
 
 def test_unknown_name_lists_the_known_ones(plant):
-    assert strategy_names() == tuple(STRATEGIES) and {"dp-policy", "rule-based", "sdp", "ecms"} <= set(STRATEGIES)
-    with pytest.raises(StrategyError, match="unknown strategy 'mpc'; known: dp-policy, ecms, rule-based, sdp"):
+    assert strategy_names() == tuple(STRATEGIES) and {"dp-policy", "rule-based", "sdp", "ecms", "mpc"} <= set(STRATEGIES)
+    with pytest.raises(StrategyError, match="unknown strategy 'mpd'; known: dp-policy, ecms, mpc, rule-based, sdp"):
+        make_strategy("mpd", plant)
+
+
+def test_mpc_needs_an_sdp_file(plant):
+    with pytest.raises(StrategyError, match="mpc needs a strategy file|sdp needs a strategy file"):
         make_strategy("mpc", plant)
 
 
