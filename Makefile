@@ -6,6 +6,8 @@
 #   make test    setup, then pytest -m "not bench" tests
 #   make bench   setup, then pytest -m bench -s tests, then every bench/*.py script
 #   make demo    setup, then .venv/bin/mhems demo $(DEMO_ARGS)
+#   make docs    setup, then regenerate the figure tables of docs/DP.md, docs/CAUSAL.md and
+#                README.md from the commands that measure them (slow: tens of minutes)
 #   make lock    re-resolve requirements.in in a throw-away venv -> requirements.lock
 #   make clean   remove .venv, the colcon build/install/log dirs, stamps, logs, caches
 #
@@ -53,10 +55,10 @@ ifeq ($(wildcard $(PY)),)
   $(shell rm -rf $(STAMPS))
 endif
 
-.PHONY: help setup test bench demo lock clean
+.PHONY: help setup test bench demo docs lock clean
 
 help:
-	@sed -n '3,11p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# \{0,1\}//'
+	@sed -n '3,13p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# \{0,1\}//'
 
 setup: $(STAMPS)/ros2_ws $(STAMPS)/project
 
@@ -106,6 +108,17 @@ bench: setup
 
 demo: setup
 	$(VENV)/bin/mhems demo $(DEMO_ARGS)
+
+# Every figure table of the docs sits between <!-- mhems-report:NAME:begin --> / end markers
+# and is written by the command that measures it (--report-into), headed by the commit, the
+# solver version and the date (tests/offline/test_docs_report.py refuses a stale solver version).
+# The runs' own outputs go to $(DOCS_OUT). Not part of `make test`.
+DOCS_OUT ?= $(CURDIR)/.cache/docs
+docs: setup
+	$(VENV)/bin/mhems paper --out $(DOCS_OUT)/paper --force --report-into docs/DP.md --report-into README.md
+	$(VENV)/bin/mhems converge --cycle nedc --setting hybrid-cold --levels 3 --report-into docs/DP.md
+	$(VENV)/bin/mhems converge --cycle jc08 --setting hybrid-cold --levels 3 --report-into docs/DP.md
+	$(VENV)/bin/mhems causal --out $(DOCS_OUT)/causal --force --report-into docs/CAUSAL.md
 
 # Re-resolve requirements.in from the index in a throw-away venv and write the lock.
 lock:

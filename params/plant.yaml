@@ -89,5 +89,12 @@ modes:
   # (both cost several % of fuel for few engine starts: docs/DP.md sec. 7).
   mode1_speed_max_kmh: .inf         # no flywheel driving (engine off) above this step-mean speed [km/h]
   switch_accel_max_m_s2: .inf       # no mode switch while the car accelerates harder than this [m/s2]
+  # The flywheel clutch Cf engages the rotor for driving (a switch from engine driving, mode 3,
+  # to mode 1 or 2) only while the rotor holds at least this energy at the start of the step [J]
+  # (a minimum rotor speed for Cf and the CVT to take the car: 30 kJ is 8 940 rpm of 20 000);
+  # below it the rotor is charged by braking only. Source: assumed, to match the paper's Fig. 7
+  # (the cold hybrid on NEDC "restricted to engine driving for the first 160 s"); [24] is not
+  # public. 0: no rule (docs/DP.md sec. 5 has the figures with it on and off).
+  flywheel_engage_min_j: 0.0
 simulation:
   time_step_s: 1.0                  # paper eq. (5): forward Euler, dt = 1 s

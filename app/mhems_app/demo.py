@@ -48,10 +48,38 @@ def optimal_policy(cycle: str, params_file: str | None, runs: dict[str, dict]) -
                              ("hybrid, DP policy (forward sim.)", dp["fuel_g"], dp["fuel_l_per_100km"])):
         print(f"{name:<34}{fuel:>9.1f}{l100:>9.3f}{(fuel / conv - 1) * 100:>+16.1f}%")
     inf = dp.get("infeasible_steps")
-    print(f"(DP optimum J_0 {dp['dp_fuel_g']:.1f} g, {dp['forward_minus_dp_pct']:+.2f} % from the forward "
-          f"simulation: J_0 interpolates the cost-to-go between grid points, the EMS decides at the actual "
-          f"state; infeasible steps {inf}" + (" - INFEASIBLE RUN" if inf else "") + ")")
+    for line in objective_lines(dp):
+        print(line)
+    print(f"infeasible steps {inf}" + (" - INFEASIBLE RUN" if inf else ""))
     return str(path), dp
+
+
+def objective_lines(dp: dict) -> list[str]:
+    """The DP run's fuel, its comfort penalties and J_0, one figure a line (a solve summary:
+    ``fuel_g``, ``penalty_g``, ``objective_g``, ``dp_objective_g``, ``interpolation_gap_g``).
+
+    The fuel excludes the penalties; J_0 is the DP's objective (fuel + penalties), so it is
+    compared with the forward run's objective, never with its fuel.
+    """
+    dp = dict(dp)
+    if dp.get("dp_objective_g") is None and dp.get("dp_fuel_g") is not None:  # a policy cached before the names
+        dp["dp_objective_g"] = dp["dp_fuel_g"]
+        gap = dp.get("forward_minus_dp_g")
+        if gap is not None and dp.get("fuel_g") is not None:
+            dp.update(interpolation_gap_g=gap, objective_g=dp["dp_objective_g"] + gap,
+                      interpolation_gap_pct=dp.get("forward_minus_dp_pct"))
+            dp["penalty_g"] = dp["objective_g"] - dp["fuel_g"]
+    f = lambda x, nd=2: "-" if x is None else f"{x:.{nd}f}"  # noqa: E731
+    starts = dp.get("engine_starts")
+    return [
+        f"{'fuel (forward simulation)':<34}{f(dp.get('fuel_g'))} g",
+        f"{'comfort penalties':<34}{f(dp.get('penalty_g'))} g"
+        + (f" ({starts} engine starts)" if starts is not None else ""),
+        f"{'objective = fuel + penalties':<34}{f(dp.get('objective_g'))} g",
+        f"{'DP optimum J_0 (objective)':<34}{f(dp.get('dp_objective_g'))} g: the objective "
+        f"{f(dp.get('interpolation_gap_g'))} g ({f(dp.get('interpolation_gap_pct'))} %) from J_0, "
+        f"which interpolates the cost-to-go between grid points (the EMS decides at the actual state)",
+    ]
 
 
 def closed_loop(cycle: str, params_file: str | None, policy: str, dp: dict) -> int:
@@ -67,8 +95,7 @@ def closed_loop(cycle: str, params_file: str | None, policy: str, dp: dict) -> i
         print(proc.stdout, file=sys.stderr)
         print(f"mhems demo: the emulation failed (exit {proc.returncode})", file=sys.stderr)
         return proc.returncode or 1
-    rows = (("DP optimum J_0(x0)", f"{dp['dp_fuel_g']:.4f} g"),
-            ("offline forward simulation", f"{out['offline_fuel_g']:.4f} g"),
+    rows = (("offline forward simulation, fuel", f"{out['offline_fuel_g']:.4f} g"),
             ("closed loop over ROS 2", f"{out['fuel_g']:.4f} g (rel. diff {out['fuel_rel_diff']:.1e})"),
             ("steps", f"{out['steps']} of {out['n_steps']}"),
             ("loop time / real-time factor", f"{out['loop_time_s']:.2f} s / {out['rtf']:.0f}x"),
@@ -77,6 +104,7 @@ def closed_loop(cycle: str, params_file: str | None, policy: str, dp: dict) -> i
             ("recording", str(out.get("record"))))
     for name, val in rows:
         print(f"{name:<34}{val}")
+    print(f"{'(DP optimum J_0, an objective)':<34}{dp['dp_objective_g']:.4f} g (fuel + penalties; not a fuel)")
     if out.get("record"):
         print(f"(inspect it: .venv/bin/mhems bag info {out['record']}; "
               f".venv/bin/mhems bag plot {out['record']} --out run.png)")

@@ -14,7 +14,12 @@ import sys
 import time
 from typing import Callable, Sequence
 
+from mhems import strict_json
 from mhems.errors import MhemsError
+from mhems.outputs import add_force_argument, check_output, plant_inputs
+
+#: What ``mhems paper --out DIR`` writes into DIR (an existing DIR may hold only these).
+PAPER_FILES = ("results.csv", "results.md", "results.json", "fig6.png", "fig7.png")
 
 
 class Progress:
@@ -83,6 +88,13 @@ def _parse(ap: argparse.ArgumentParser, argv: Sequence[str]) -> argparse.Namespa
         return int(exc.code or 0)
 
 
+def _command(name: str, argv: Sequence[str] | None) -> str:
+    """The command line of ``mhems NAME`` as run (for a generated block's header)."""
+    from mhems_offline.docs_report import command_line
+
+    return command_line(name, sys.argv[1:] if argv is None else argv)
+
+
 def _guard(fn: Callable[[], int]) -> int:
     try:
         return fn()
@@ -108,6 +120,7 @@ def solve_parser() -> argparse.ArgumentParser:
                          "cost-to-go at the actual state (default), or the control map at the nearest grid point")
     ap.add_argument("--out", required=True, metavar="FILE",
                     help="policy file to write (.npz); an existing file is kept when the solve fails")
+    add_force_argument(ap)
     ap.add_argument("--json", action="store_true", help="print the summary as JSON")
     return ap
 
@@ -125,7 +138,11 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
         from mhems_offline.problem import DPProblem
         from mhems_offline.solver import solve
 
-        problem = DPProblem(load_cycle(args.cycle), get_setting(args.setting), load_plant_params(args.params),
+        cycle = load_cycle(args.cycle)
+        # the output rule before the solve: never an input, a link or a file of another kind
+        check_output(args.out, kind="policy", inputs=[cycle.path, args.dp_params, *plant_inputs(args.params)],
+                     force=args.force)
+        problem = DPProblem(cycle, get_setting(args.setting), load_plant_params(args.params),
                             _grids(args), not args.no_theta)
         res = solve(problem, progress=Progress(f"solve {problem.cycle.name} {problem.setting.name}"),
                     lookup=args.lookup)
@@ -140,13 +157,14 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
                        policy_not_written=f"{args.out} not written: the solve "
                                           f"{'failed' if not res.success else 'is infeasible'}")
         if args.json:
-            print(json.dumps(out, indent=2))
+            print(strict_json.dumps(out, indent=2))
         else:
             w = out["warmup_s"]
             fmt = lambda x, nd: "-" if x is None else f"{x:.{nd}f}"  # noqa: E731 - None: no distance, no DP
             print(f"{out['cycle']} {out['setting']}{'' if problem.with_theta else ' (no theta)'}: "
-                  f"{out['fuel_g']:.2f} g = {fmt(out['fuel_l_per_100km'], 3)} l/100 km (DP optimum "
-                  f"{fmt(out['dp_fuel_g'], 2)} g), solve {out['solve_s']:.2f} s, "
+                  f"fuel {out['fuel_g']:.2f} g = {fmt(out['fuel_l_per_100km'], 3)} l/100 km, comfort penalties "
+                  f"{fmt(out['penalty_g'], 2)} g (objective {fmt(out['objective_g'], 2)} g; DP optimum J_0 "
+                  f"{fmt(out['dp_objective_g'], 2)} g), solve {out['solve_s']:.2f} s, "
                   f"{out['states_per_stage']} states x {out['controls']} controls per stage, infeasible steps "
                   f"{out['infeasible_steps']}, warm-up {'never' if w is None else f'{w:.0f} s'}, engine starts "
                   f"{out['engine_starts']} ({out['mode_switches']} mode switches); "
@@ -161,7 +179,14 @@ def solve_main(argv: Sequence[str] | None = None) -> int:
 def paper_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mhems paper", description="Reproduce the paper's Section VI (Fig. 6, 7).")
     ap.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    add_force_argument(ap)
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
+    ap.add_argument("--report-into", metavar="FILE.md", action="append", default=[],
+                    help="also write the tables into FILE's generated blocks (<!-- mhems-report:paper-...:begin --> "
+                         "... end; docs/DP.md, README.md: `make docs`), each headed by commit, solver version, "
+                         "date (repeatable)")
+    ap.add_argument("--no-rule-toggle", action="store_true",
+                    help="skip the hybrid runs with the Fig. 7 rule (modes.flywheel_engage_min_j) toggled")
     ap.add_argument("--jobs", type=int, default=None, metavar="N", help="parallel processes (default: cores)")
     ap.add_argument("--cycles", metavar="A,B,...", help="subset of the paper's cycles (default: all five)")
     ap.add_argument("--no-cache", action="store_true", help="do not store the policies in the policy cache")
@@ -189,14 +214,22 @@ def paper_main(argv: Sequence[str] | None = None) -> int:
         from mhems_offline.experiments import run_paper
 
         cycles = tuple(c.strip() for c in args.cycles.split(",")) if args.cycles else PAPER_CYCLES
-        for c in cycles:
-            load_cycle(c)
+        inputs = [load_cycle(c).path for c in cycles]
+        check_output(args.out, kind="dir", what="--out", inputs=[*inputs, args.dp_params, *plant_inputs(args.params)],
+                     force=args.force, members=PAPER_FILES)
+        if args.report_into:  # before the solves: the file must have the blocks to write
+            from mhems_offline.docs_report import check_blocks
+            from mhems_offline.experiments import REPORT_BLOCKS
+
+            for doc in args.report_into:
+                check_blocks(doc, REPORT_BLOCKS)
         if args.jobs is not None and args.jobs < 1:
             raise ParameterError(f"--jobs: must be >= 1, got {args.jobs}")
         if args.error_levels < 0:
             raise ParameterError(f"--error-levels: must be >= 0, got {args.error_levels}")
         kw = dict(jobs=args.jobs, params_path=args.params, grids=_grids(args), cycles=cycles,
-                  store_cache=not args.no_cache, progress=Progress("paper solves"), error_levels=args.error_levels)
+                  store_cache=not args.no_cache, progress=Progress("paper solves"), error_levels=args.error_levels,
+                  rule_toggle=not args.no_rule_toggle)
         if args.scheduler:
             from mhems_offline.executor import dask_client
 
@@ -204,8 +237,16 @@ def paper_main(argv: Sequence[str] | None = None) -> int:
                 res = run_paper(args.out, client=client, **kw)
         else:
             res = run_paper(args.out, **kw)
+        if args.report_into:
+            from mhems_offline.docs_report import splice_all
+            from mhems_offline.experiments import report_blocks
+
+            blocks = report_blocks(res)
+            for doc in args.report_into:
+                splice_all(doc, blocks, _command("paper", argv))
+            res.files["report_into"] = ", ".join(args.report_into)
         if args.json:
-            print(json.dumps(res.to_json(), indent=2))
+            print(strict_json.dumps(res.to_json(), indent=2))
         else:
             print(open(res.files["md"]).read())
             print(f"wrote {', '.join(res.files.values())}")
@@ -231,6 +272,9 @@ def converge_parser() -> argparse.ArgumentParser:
     ap.add_argument("--levels", type=int, default=3, metavar="N", help="number of grids (default 3)")
     _grid_args(ap)
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
+    ap.add_argument("--report-into", metavar="FILE.md",
+                    help="also write the table into FILE's block <!-- mhems-report:converge-CYCLE-SETTING:begin --> "
+                         "... end (docs/DP.md sec. 3: `make docs`)")
     return ap
 
 
@@ -252,10 +296,21 @@ def converge_main(argv: Sequence[str] | None = None) -> int:
             raise ParameterError(f"--levels: must be 1..8, got {args.levels}")
         problem = DPProblem(load_cycle(args.cycle), get_setting(args.setting), load_plant_params(args.params),
                             _grids(args), not args.no_theta)
+        block = f"converge-{problem.cycle.name}-{problem.setting.name}{'' if problem.with_theta else '-notheta'}"
+        if args.report_into:  # before the solves
+            from mhems_offline.docs_report import check_blocks
+
+            check_blocks(args.report_into, [block])
         res = run_converge(problem, args.levels, progress=Progress("converge levels"))
         out = res.to_json()
+        if args.report_into:
+            from mhems_offline.converge import report_table
+            from mhems_offline.docs_report import splice
+
+            splice(args.report_into, block, report_table(out), _command("converge", argv))
+            out["report_into"] = str(args.report_into)
         if args.json:
-            print(json.dumps(out, indent=2))
+            print(strict_json.dumps(out, indent=2))
         else:
             print(f"{out['cycle']} {out['setting']}{'' if out['with_theta'] else ' (no theta)'}")
             print(f"{'level':>5} {'E step J':>9} {'th step K':>9} {'states':>8} {'J0 g':>10} {'fuel g':>10} "
@@ -263,14 +318,16 @@ def converge_main(argv: Sequence[str] | None = None) -> int:
             for lv in out["levels"]:
                 f = lambda x, n: "-" if x is None else f"{x:.{n}f}"  # noqa: E731
                 print(f"{lv['level']:>5} {f(lv['energy_step_j'], 0):>9} {f(lv['temp_step_k'], 2):>9} "
-                      f"{lv['states_per_stage']:>8} {f(lv['dp_fuel_g'], 3):>10} {f(lv['fuel_g'], 3):>10} "
+                      f"{lv['states_per_stage']:>8} {f(lv['dp_objective_g'], 3):>10} {f(lv['fuel_g'], 3):>10} "
                       f"{f(lv['fuel_error_g'], 3):>8} {f(lv['fuel_minus_extrapolated_pct'], 3):>9} "
                       f"{lv['infeasible_steps']:>6} {lv['solve_s']:>8.2f}")
-            fu, dp = out["fuel_g"], out["dp_fuel_g"]
-            print(f"forward fuel: observed order {fu['observed_order']}, extrapolated {fu['extrapolated']} g"
-                  f"{' (' + fu['note'] + ')' if fu['note'] else ''}")
-            print(f"DP optimum J0: observed order {dp['observed_order']}, extrapolated {dp['extrapolated']} g"
-                  f"{' (' + dp['note'] + ')' if dp['note'] else ''}")
+            fu, dp = out["fuel_g"], out["dp_objective_g"]
+            for what, e in (("forward fuel", fu), ("DP optimum J0 (objective)", dp)):
+                head = (f"{what}: observed order {e['observed_order']}, " +
+                        (f"NOT IN THE ASYMPTOTIC RANGE: no extrapolated value, finest level's difference "
+                         f"{e['finest_difference']} g" if e["asymptotic"] is False
+                         else f"extrapolated {e['extrapolated']} g"))
+                print(head + (f" ({e['note']})" if e["note"] else ""))
         if out["infeasible"] or not out["success"]:
             print("mhems converge: a level is infeasible or has no finite optimum", file=sys.stderr)
             return 1
@@ -309,6 +366,7 @@ def tradeoff_parser() -> argparse.ArgumentParser:
     _grid_args(ap)
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     ap.add_argument("--plot", metavar="FILE.png", help="write fuel against engine starts as a PNG")
+    add_force_argument(ap)
     return ap
 
 
@@ -330,8 +388,11 @@ def tradeoff_main(argv: Sequence[str] | None = None) -> int:
         if setting.powertrain != "hybrid":
             raise ParameterError(f"--setting: {setting.name} is {setting.powertrain}: it never switches modes "
                                  f"(use a hybrid setting)")
-        problem = DPProblem(load_cycle(args.cycle), setting, load_plant_params(args.params), _grids(args),
-                            not args.no_theta)
+        cycle = load_cycle(args.cycle)
+        if args.plot:
+            check_output(args.plot, kind="png", what="--plot", force=args.force,
+                         inputs=[cycle.path, args.dp_params, *plant_inputs(args.params)])
+        problem = DPProblem(cycle, setting, load_plant_params(args.params), _grids(args), not args.no_theta)
         res = run_tradeoff(problem, _floats(args.penalties, "penalties"),
                            off_dwells_s=_floats(args.off_dwells, "off-dwells") if args.off_dwells else None,
                            on_dwells_s=_floats(args.on_dwells, "on-dwells") if args.on_dwells else None,
@@ -340,7 +401,7 @@ def tradeoff_main(argv: Sequence[str] | None = None) -> int:
         if args.plot:
             out["plot_file"] = str(plot_tradeoff(args.plot, res))
         if args.json:
-            print(json.dumps(out, indent=2))
+            print(strict_json.dumps(out, indent=2))
         else:
             f = lambda x, n: "-" if x is None else f"{x:.{n}f}"  # noqa: E731
             print(f"{out['cycle']} {out['setting']}{'' if out['with_theta'] else ' (no theta)'}: fuel against "

@@ -55,11 +55,14 @@ class DPResult(OptimizeResult):
         True when the optimum from x(0) is finite.
     message : str
         What happened, including notes on the grids and the count of dead states.
-    fun, dp_fuel_g : float
-        J_0(x0): the DP's optimal cost [g] (fuel plus switch penalties), interpolated at x(0).
-        Without theta this is the *warm model's* optimum, not a figure of the real plant.
+    fun, dp_objective_g : float
+        J_0(x0): the DP's optimal objective [g] (fuel plus switch penalties), interpolated at
+        x(0). Without theta this is the *warm model's* optimum, not a figure of the real plant.
+    dp_fuel_g : float
+        Deprecated alias of ``dp_objective_g`` (kept for one version): it is not a fuel.
     fuel_g, fuel_l_per_100km : float
-        Fuel of the forward simulation of the policy on the setting's plant (NaN if not run).
+        Fuel of the forward simulation of the policy on the setting's plant (NaN if not run);
+        penalties excluded (``penalty_g``, ``objective_g``: ``summary``).
     cost_to_go : ndarray or None
         J in float64, shape (n_steps + 1, n_E, n_class, n_theta), one row per phi_pre class
         (``class_of_code``); only when solved with ``keep_cost_to_go`` (the policy carries
@@ -167,7 +170,7 @@ class DPResult(OptimizeResult):
                         f"control (first at stage {first})")
         msgs += problem.notes()
         res = cls(
-            success=ok, status=0 if ok else 1, message="; ".join(msgs), fun=dp_cost, dp_fuel_g=dp_cost,
+            success=ok, status=0 if ok else 1, message="; ".join(msgs), fun=dp_cost, dp_objective_g=dp_cost, dp_fuel_g=dp_cost,
             cost_to_go=backward.get("J"), cost_to_go_0=J0, control_map=U, policy=policy, problem=problem,
             grids={"energy_j": problem.energy_axis_j, "temp_c": problem.temp_axis_c,
                    "sigma": problem.grids.sigma, "mode_prev": problem.mode_prev_axis},
@@ -215,11 +218,22 @@ class DPResult(OptimizeResult):
         return tr
 
     @property
+    def penalty_g(self) -> float:
+        """The comfort penalties the forward simulation incurred [g] (the sum of its
+        ``penalty_g`` signal: ``modes.switch_penalty_g`` per switch); NaN if not run."""
+        if self.trajectory is None:
+            return math.nan
+        return float(np.sum(self.trajectory.signals["penalty_g"]))
+
+    @property
     def forward_cost_g(self) -> float:
-        """Fuel plus switch penalties of the forward simulation (comparable with ``dp_fuel_g``)."""
+        """The forward simulation's objective: fuel plus switch penalties [g] (comparable
+        with ``dp_objective_g``; ``summary()["objective_g"]``)."""
         if self.trajectory is None:
             return math.nan
         return float(np.sum(self.trajectory.signals["fuel_g"]) + np.sum(self.trajectory.signals["penalty_g"]))
+
+    objective_g = forward_cost_g
 
     def for_setting(self, setting: Setting, *, simulate_forward: bool = True) -> "DPResult":
         """The same DP solution evaluated from another setting's initial state.
@@ -245,7 +259,8 @@ class DPResult(OptimizeResult):
         """Figures of the run (JSON-ready), as printed by ``mhems solve --json``."""
         p = self.problem
         fwd = self.forward_cost_g
-        gap = fwd - self.dp_fuel_g if math.isfinite(fwd) and math.isfinite(self.dp_fuel_g) else None
+        gap = fwd - self.dp_objective_g if math.isfinite(fwd) and math.isfinite(self.dp_objective_g) else None
+        gap_pct = None if gap is None or not self.dp_objective_g else 100.0 * gap / self.dp_objective_g
 
         def r(x: float | None, n: int = 4) -> float | None:
             return None if x is None or not math.isfinite(x) else round(float(x), n)
@@ -253,11 +268,16 @@ class DPResult(OptimizeResult):
         return {
             "cycle": p.cycle.name, "setting": p.setting.name, "powertrain": p.setting.powertrain,
             "with_theta": p.with_theta, "success": bool(self.success), "message": self.message,
-            # without theta, dp_fuel_g is the warm model's optimum, not a figure of the real plant
+            # without theta, dp_objective_g is the warm model's optimum, not a figure of the real plant
             "dp_model": "3-state" if p.with_theta else "warm model (theta = theta_op)",
+            # fuel_g: the forward run's fuel only; penalty_g: its comfort penalties; objective_g:
+            # their sum, what J_0 (dp_objective_g) estimates; interpolation_gap_g: objective - J_0
             "fuel_g": r(self.fuel_g), "fuel_l_per_100km": r(self.fuel_l_per_100km),
-            "dp_fuel_g": r(self.dp_fuel_g), "forward_minus_dp_g": r(gap),
-            "forward_minus_dp_pct": r(None if gap is None or not self.dp_fuel_g else 100.0 * gap / self.dp_fuel_g, 5),
+            "penalty_g": r(self.penalty_g), "objective_g": r(fwd),
+            "dp_objective_g": r(self.dp_objective_g), "interpolation_gap_g": r(gap),
+            "interpolation_gap_pct": r(gap_pct, 5),
+            # deprecated aliases, kept for one version (docs/DP.md): dp_fuel_g is J_0, not a fuel
+            "dp_fuel_g": r(self.dp_objective_g), "forward_minus_dp_g": r(gap), "forward_minus_dp_pct": r(gap_pct, 5),
             "distance_km": round(p.cycle.distance_km, 4), "solve_s": round(self.solve_s, 4),
             "forward_s": round(self.forward_s, 4), "compile_s": round(self.stats.get("compile_s", 0.0), 4),
             "model_evaluations": self.stats.get("evaluations"),

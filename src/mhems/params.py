@@ -156,7 +156,10 @@ class ModeParams:
     mode 1) the engine stays on, once stopped (entered mode 1) it stays off, for at least
     this long [s] (0: no constraint). ``mode1_speed_max_kmh``: no flywheel driving above
     this step-mean speed; ``switch_accel_max_m_s2``: no mode switch while the car
-    accelerates harder than this (``.inf`` or null: no rule).
+    accelerates harder than this (``.inf`` or null: no rule). ``flywheel_engage_min_j``: the
+    flywheel clutch engages the rotor for driving (a switch from mode 3 to mode 1 or 2) only
+    while the rotor holds at least this energy at the start of the step [J] (0: no rule;
+    assumed, to match the paper's Fig. 7).
     """
 
     switch_penalty_g: tuple[tuple[float, ...], ...] = field_spec("g", ge=0)
@@ -164,6 +167,7 @@ class ModeParams:
     engine_off_min_s: float = field_spec("s", ge=0, le=DWELL_MAX_S)
     mode1_speed_max_kmh: float | None = field_spec("km/h", ge=0, allow_inf=True)
     switch_accel_max_m_s2: float | None = field_spec("m/s2", ge=0, allow_inf=True)
+    flywheel_engage_min_j: float = field_spec("J", ge=0, source="assumed, to match the paper's Fig. 7")
 
 
 @dataclass(frozen=True)
@@ -204,7 +208,100 @@ class PlantParams:
         d = dataclasses.asdict(self)
         d.pop("source")
         d.pop("powertrain")
+        # keys added after files were hashed are left out at their neutral value: a policy,
+        # strategy or cache entry made before the key existed describes the same plant
+        for section, key in NEUTRAL_WHEN_ZERO:
+            if d[section][key] == 0.0:
+                del d[section][key]
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
+
+
+#: Parameters left out of ``PlantParams.sha256`` while they are 0 (their neutral value: the
+#: rule is off), so that the hash of every file made before they existed stays valid.
+NEUTRAL_WHEN_ZERO = (("modes", "flywheel_engage_min_j"),)
+
+#: Absolute zero [degC]: no temperature of the model may be at or below it.
+ABSOLUTE_ZERO_C = -273.15
+#: Plausible temperatures of the powertrain and its surroundings [degC]: the coldest and the
+#: hottest air a car starts in (-60 .. 60 degC) up to an engine's coolant limit (150 degC).
+TEMP_RANGE_C = (-60.0, 150.0)
+
+#: Plausible ranges of the plant's parameters, checked at load after the sign and type rules
+#: of each field (``field_spec``): "section.key" -> (lowest, highest), both inclusive (a list
+#: is checked item by item; ``.inf`` where a key allows it is not checked). A value outside
+#: is not a car: 1e308 kg, a 1 TJ flywheel, a 5 m wheel. The bounds are wide on purpose:
+#: from a 100 kg quadricycle to a 10 t van, from a 1 kJ to a 10 MJ flywheel.
+PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "vehicle.mass_hybrid_kg": (100.0, 10_000.0),
+    "vehicle.flywheel_system_mass_kg": (0.0, 1_000.0),
+    "vehicle.drag_area_m2": (0.0, 10.0),
+    "vehicle.rolling_coefficient": (0.0, 0.1),
+    "vehicle.air_density_kg_m3": (0.5, 2.0),
+    "vehicle.wheel_radius_m": (0.1, 1.5),
+    "vehicle.gravity_m_s2": (9.0, 10.5),
+    "vehicle.final_drive_ratio": (0.5, 20.0),
+    "cvt.ratio_min": (0.05, 20.0),
+    "cvt.ratio_max": (0.05, 20.0),
+    "cvt.drag_torque_nm": (0.0, 100.0),
+    "cvt.ratio_loss_factor": (0.0, 10.0),
+    "engine.displacement_m3": (1e-4, 0.02),
+    "engine.friction_mean_pressure_pa": (0.0, 1e6),
+    "engine.idle_speed_rpm": (100.0, 3_000.0),
+    "engine.min_load_speed_rpm": (100.0, 5_000.0),
+    "engine.max_speed_rpm": (1_000.0, 20_000.0),
+    "engine.max_torque_speed_rpm": (100.0, 20_000.0),
+    "engine.max_torque_nm": (1.0, 5_000.0),
+    "engine.lower_heating_value_j_kg": (1e7, 1.5e8),
+    "engine.fuel_density_kg_l": (0.05, 1.5),
+    "engine.inertia_kg_m2": (0.0, 10.0),
+    "engine.start_speed_rpm": (0.0, 3_000.0),
+    "engine.restart_margin_j": (0.0, 1e6),
+    "flywheel.energy_max_j": (1e3, 1e7),
+    "flywheel.speed_max_rpm": (100.0, 1e5),
+    "flywheel.spin_loss_linear_w_s_rad": (0.0, 100.0),
+    "flywheel.spin_loss_quadratic_w_s2_rad2": (0.0, 1.0),
+    "flywheel.gear_ratio": (0.01, 100.0),
+    "thermal.temp_ambient_c": TEMP_RANGE_C,
+    "thermal.temp_operating_c": TEMP_RANGE_C,
+    "thermal.mass_kg": (1.0, 5_000.0),
+    "thermal.area_m2": (0.0, 100.0),
+    "thermal.heat_transfer_w_m2k": (0.0, 1e4),
+    "thermal.specific_heat_j_kgk": (100.0, 5_000.0),
+    "thermal.fuel_coeff1_per_kk": (0.0, 1e3),
+    "thermal.fuel_coeff2_per_kk": (-1e3, 1e3),
+    "thermal.cvt_coeff1_per_kk": (0.0, 1e3),
+    "thermal.cvt_coeff2_per_kk": (-1e3, 1e3),
+    "thermal.exhaust_fraction_slope_s_rad": (0.0, 0.01),
+    "modes.switch_penalty_g": (0.0, 1e4),
+    "modes.mode1_speed_max_kmh": (0.0, 250.0),
+    "modes.switch_accel_max_m_s2": (0.0, 10.0),
+    "simulation.time_step_s": (1e-3, 10.0),
+}
+
+
+def check_plausible(where: str | Path, sections: typing.Mapping[str, Any]) -> None:
+    """Check the loaded sections against :data:`PLAUSIBLE` (and temperatures against
+    absolute zero).
+
+    Raises
+    ------
+    ParameterError
+        ``"<where>: <section>.<key>: ..."`` with the value and the plausible range.
+    """
+    for dotted, (lo, hi) in PLAUSIBLE.items():
+        name, _, key = dotted.partition(".")
+        value = getattr(sections[name], key)
+        items = value if isinstance(value, tuple) else (value,)
+        flat = [x for row in items for x in (row if isinstance(row, tuple) else (row,))]
+        for x in flat:
+            if x is None or x == math.inf:  # "no rule" / a forbidden switch, where the field allows it
+                continue
+            if key.endswith("_c") and x <= ABSOLUTE_ZERO_C:
+                raise ParameterError(f"{where}: {dotted}: {x!r} degC is at or below absolute zero "
+                                     f"({ABSOLUTE_ZERO_C} degC)")
+            if not lo <= x <= hi:
+                raise ParameterError(f"{where}: {dotted}: {x!r} is outside the plausible range {lo:g} .. {hi:g} "
+                                     f"(mhems.params.PLAUSIBLE)")
 
 
 POWERTRAINS = ("hybrid", "conventional")
@@ -493,7 +590,8 @@ def load_plant_params(path: ParamsPaths = None, *,
         label += " + overrides"
     where = Path(label)
     sec = load_sections(where, raw, SECTIONS)
-    _check_cross(where, sec)
+    _check_cross(where, sec)  # first: its messages are the more specific ones (c_x2 of Table I)
+    check_plausible(where, sec)
     fuel_map = None
     eng: EngineParams = sec["engine"]
     if eng.fuel_model == "map":

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
 from mhems.settings import get_setting
-from mhems_offline.converge import GCI_SAFETY, refine, richardson, run_converge
+from mhems_offline.converge import GCI_SAFETY, NOT_ASYMPTOTIC, error_estimate, refine, richardson, run_converge
 from mhems_offline.problem import DPProblem
 
 
@@ -51,17 +52,25 @@ def test_converge_on_a_short_cycle(params, nedc, default_grids):
     prob = DPProblem(nedc.window(0, 200), get_setting("hybrid-cold"), params,
                      default_grids.with_steps(5000.0, 10.0, 0.25), True)
     out = run_converge(prob, 3).to_json()
-    j0 = [lv["dp_fuel_g"] for lv in out["levels"]]
+    j0 = [lv["dp_objective_g"] for lv in out["levels"]]
+    for lv in out["levels"]:  # the names: fuel apart from the penalties, the objective their sum
+        assert lv["objective_g"] == pytest.approx(lv["fuel_g"] + lv["penalty_g"], abs=2e-4)
+        assert lv["interpolation_gap_g"] == pytest.approx(lv["objective_g"] - lv["dp_objective_g"], abs=2e-4)
+        assert lv["dp_fuel_g"] == lv["dp_objective_g"]  # the deprecated alias
     print("J0 per level", j0, "forward", [lv["fuel_g"] for lv in out["levels"]])
     assert all(b < a for a, b in zip(j0, j0[1:]))
     assert [lv["energy_step_j"] for lv in out["levels"]] == [5000.0, 2500.0, 1250.0]
     assert [lv["temp_step_k"] for lv in out["levels"]] == [10.0, 5.0, 2.5]
     assert all(lv["infeasible_steps"] == 0 for lv in out["levels"]) and not out["infeasible"]
-    dp = out["dp_fuel_g"]
-    assert dp["monotone"] and dp["extrapolated"] < j0[-1]
-    assert abs(dp["extrapolated"] - j0[-1]) <= dp["error_estimate"][-1]
-    fu = out["fuel_g"]
-    assert abs(fu["extrapolated"] - out["levels"][-1]["fuel_g"]) <= fu["error_estimate"][-1]
+    dp = out["dp_objective_g"]
+    assert dp["monotone"] and out["dp_fuel_g"] == dp
+    for e, finest in ((dp, j0[-1]), (out["fuel_g"], out["levels"][-1]["fuel_g"])):
+        if e["asymptotic"]:  # the extrapolation lies within the finest level's GCI
+            assert abs(e["extrapolated"] - finest) <= e["error_estimate"][-1]
+        else:  # not asymptotic: nothing extrapolated, the finest difference instead
+            assert e["extrapolated"] is None and e["finest_difference"] is not None
+    if dp["asymptotic"]:
+        assert dp["extrapolated"] < j0[-1]
 
 
 def test_converge_cli_json(tmp_path, capsys):
@@ -74,3 +83,43 @@ def test_converge_cli_json(tmp_path, capsys):
     assert out["levels"][1]["temp_step_k"] == 5.0
     assert converge_main(["--cycle", "nedc", "--setting", "hybrid-cold", "--levels", "0"]) == 2
     assert "--levels: must be 1..8" in capsys.readouterr().err
+
+
+def test_richardson_outside_the_asymptotic_range_gives_no_extrapolation():
+    """JC08 hybrid-cold's J_0 had an observed order of -0.51: the differences grow. Such a
+    sequence is reported as not asymptotic: no extrapolated value, no GCI, the finest
+    difference instead."""
+    v = [100.0, 99.0, 97.6]  # differences 1.0 then 1.4: order log2(1 / 1.4) = -0.49
+    ex = richardson(v)
+    assert ex.asymptotic is False and ex.extrapolated is None and ex.errors == [None] * 3
+    assert ex.order == pytest.approx(math.log2(1.0 / 1.4))
+    assert ex.finest_difference == pytest.approx(1.4)
+    assert "not in the asymptotic range" in ex.note
+    d = ex.to_dict()
+    assert d["asymptotic"] is False and d["extrapolated"] is None and d["finest_difference"] == pytest.approx(1.4)
+    # too fast (order > 4) is outside too; a stalled finest level (order +inf) as well
+    assert richardson([10.0, 9.0, 8.99]).asymptotic is False
+    assert richardson([10.0, 9.0, 9.0]).extrapolated is None
+
+
+@pytest.mark.parametrize("order,asym", [(0.49, False), (0.51, True), (3.9, True), (4.1, False)])
+def test_richardson_range_edges(order, asym):
+    h = np.array([1.0, 0.5, 0.25])
+    ex = richardson(list(10.0 + h ** order))
+    assert ex.asymptotic is asym and (ex.extrapolated is not None) is asym
+
+
+def test_error_estimate_uses_the_same_rule():
+    # two levels: first order assumed, |f_h - f_2h|
+    assert error_estimate([10.0, 10.5]) == (pytest.approx(0.5), "first order assumed")
+    # three levels of a first-order sequence (finest first): |f_h - f_2h| / (2 - 1)
+    err, basis = error_estimate([10.25, 10.5, 11.0])
+    assert err == pytest.approx(0.25) and basis == "order 1.00"
+    # second order: |f_h - f_2h| / 3
+    err, basis = error_estimate([10.0625, 10.25, 11.0])
+    assert err == pytest.approx(0.1875 / 3.0) and basis == "order 2.00"
+    # growing differences: not asymptotic, the finest difference itself
+    err, basis = error_estimate([10.0, 11.4, 12.4])
+    assert err == pytest.approx(1.4) and basis == NOT_ASYMPTOTIC
+    assert error_estimate([10.0, None]) == (None, "")
+    assert error_estimate([10.0, 10.5, None]) == (pytest.approx(0.5), "first order assumed")

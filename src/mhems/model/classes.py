@@ -62,13 +62,14 @@ class ClassTables:
 
 def _eval_key(plant, hybrid: bool, mode: int) -> tuple:
     """What a previous mode changes in ``step_one`` (lock 0): the engine start (leaving
-    mode 1), its row of the switch-penalty table and, with the acceleration rule, which
-    control is a switch."""
+    mode 1), its row of the switch-penalty table and, with the acceleration rule or the
+    flywheel engagement rule (a switch from mode 3 only), which control is a switch."""
     if not hybrid:
         return ()
     md = plant.modes
     accel_rule = md.switch_accel_max_m_s2 is not None and math.isfinite(md.switch_accel_max_m_s2)
-    return (mode == 1, tuple(md.switch_penalty_g[mode - 1]), mode if accel_rule else 0)
+    engage_rule = md.flywheel_engage_min_j > 0.0
+    return (mode == 1, tuple(md.switch_penalty_g[mode - 1]), mode if accel_rule or engage_rule else 0)
 
 
 def class_tables(plant, hybrid: bool, mode_prev_axis: Sequence[int],

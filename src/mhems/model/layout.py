@@ -20,12 +20,12 @@ SCALARS = (
     "start_eff", "use_map", "n_cand", "e_max", "j_fly", "spin_loss_lin", "spin_loss_quad", "fly_gear_ratio",
     "theta_amb", "theta_op", "heat_capacity", "c_amb", "ce1", "ce2", "ct1", "ct2", "cx1", "cx2",
     "restart_flywheel", "restart_min_j", "dwell_on_steps", "dwell_off_steps", "mode1_speed_max_m_s",
-    "switch_accel_max_m_s2",
+    "switch_accel_max_m_s2", "engage_min_j",
 )
 (DT, HYBRID, MASS, ROT, CDA, CR, RHO, RW, G, IFD, ETAFD, RMIN, RMAX, TAU0, KTAU, KI,
  WILLANS_EFF, TFRIC, WIDLE, WMIN, WMAX, LHV, ESTART, STARTEFF, USEMAP, NCAND, EMAX, JFLY, SPIN_LIN,
  SPIN_QUAD, FLY_GEAR_RATIO, TAMB, TOP, HEAT_CAPACITY, CAMB, CE1, CE2, CT1, CT2, CX1, CX2, RESTART_FLY, RESTART_MIN, DWELL_ON, DWELL_OFF,
- V1MAX, AMAX) = range(len(SCALARS))
+ V1MAX, AMAX, ENGAGE_MIN) = range(len(SCALARS))
 #: Scalars that may be +inf (a comfort rule switched off); every other one must be finite.
 MAY_BE_INF = frozenset({"mode1_speed_max_m_s", "switch_accel_max_m_s2"})
 
@@ -87,6 +87,7 @@ def pack(p: PlantParams) -> PackedParams:
         dwell_off_steps=float(dwell_steps(md.engine_off_min_s, dt)),
         mode1_speed_max_m_s=math.inf if v1 is None else v1 / 3.6,
         switch_accel_max_m_s2=math.inf if amax is None else amax,
+        engage_min_j=md.flywheel_engage_min_j,
     )
     scalars = np.array([values[k] for k in SCALARS], dtype=np.float64)
     if p.fuel_map is not None:

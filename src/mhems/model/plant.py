@@ -42,7 +42,7 @@ from mhems.model import clutch, comfort, cvt, engine, flywheel, thermal, vehicle
 from mhems.model.jit import model_inline, model_kernel
 from mhems.model.layout import (
     CE1, CE2, CT1, CT2, DT, EMAX, ESTART, ETAFD, HYBRID, FLY_GEAR_RATIO, IFD, JFLY, LHV, NSIG, RMAX, RMIN,
-    RESTART_FLY, RESTART_MIN, RW, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
+    RESTART_FLY, RESTART_MIN, RW, ENGAGE_MIN, S_FUEL, S_MUE, S_MUT, S_PA, S_PBRAKE, S_PC, S_PE, S_PEN, S_PF, S_PFD, S_PFLY, S_PHEAT,
     S_PSPIN, S_PSTART, S_PT, S_PW, S_PX, S_RATIO, S_TE, S_WE, S_WF, SIGNALS, STARTEFF, WIDLE,
     WMAX, WMIN, packed,
 )
@@ -235,6 +235,11 @@ def finish(e0, theta0, m, m_pre, hybrid, engine_on, w_e, p_e, p_t, p_c, p_rotor_
             p_e += p_start
     # engine off only while the rotor can restart it, before and after the step
     if hybrid and m == 1 and fly_restart and (e0 < P[RESTART_MIN] or e1 < P[RESTART_MIN]):
+        bad = True
+    # the flywheel clutch Cf engages the rotor for driving (mode 3 -> 1 or 2) only while the rotor
+    # holds modes.flywheel_engage_min_j at the start of the step (0: no rule); below, the rotor
+    # is charged by braking only. Assumed, to match the paper's Fig. 7 (docs/DP.md sec. 5)
+    if hybrid and m_pre == 3 and m != 3 and e0 < P[ENGAGE_MIN]:
         bad = True
     if e1 < -1e-9 or e1 > P[EMAX] * (1 + 1e-12):
         bad = True
