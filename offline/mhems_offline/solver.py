@@ -48,7 +48,7 @@ import numba
 import numpy as np
 from numba import get_thread_id, njit, prange
 
-from mhems.model.interp import Q_INF, blend, locate
+from mhems.model.interp import blend, locate, quantise_into
 from mhems.model.jit import register_dependent
 from mhems.model.plant import control_table, grid_terms, kernel_args, stage_terms, step_controls
 from mhems_offline.errors import ProblemError, SolverError
@@ -177,40 +177,11 @@ def _backward(k_lo, k_hi, v_arr, a_arr, E, e_uni, de, T, t_uni, dtk, e0, w_p0, s
 
 @njit(cache=True, _nrt=False)
 def _quantise(Jk, Qr, q_off, q_scale, r):
-    """J_k (float64, one row per phi_pre class) -> Qr (uint16, the same rows):
-    ``offset + scale * q`` with offset the stage's least finite cost and 65534 steps up to its
-    largest; +inf -> Q_INF. The step is (max - min) / 65534 of the stage (1.5 mg for a 100 g
-    spread): well below the DP's own interpolation error."""
-    nE, nK, nT = Jk.shape[0], Jk.shape[1], Jk.shape[2]
-    lo = math.inf
-    hi = -math.inf
-    for i in range(nE):
-        for c in range(nK):
-            for t in range(nT):
-                x = Jk[i, c, t]
-                if x < math.inf:
-                    if x < lo:
-                        lo = x
-                    if x > hi:
-                        hi = x
-    if lo == math.inf:
-        lo = 0.0
-        hi = 0.0
-    scale = (hi - lo) / (Q_INF - 1)
-    if scale <= 0.0:
-        scale = 1.0
+    """J_k (float64, one row per phi_pre class) -> Qr (uint16, the same rows), its offset and
+    scale into row ``r`` of ``q_off``/``q_scale`` (``mhems.model.interp.quantise_into``)."""
+    lo, scale = quantise_into(Jk, Qr)
     q_off[r] = lo
     q_scale[r] = scale
-    inv = 1.0 / scale
-    for i in range(nE):
-        for c in range(nK):
-            for t in range(nT):
-                x = Jk[i, c, t]
-                if x < math.inf:
-                    q = int((x - lo) * inv + 0.5)
-                    Qr[i, c, t] = min(q, Q_INF - 1)
-                else:
-                    Qr[i, c, t] = Q_INF
 
 
 def _uniform_step(axis: np.ndarray) -> tuple[bool, float]:

@@ -95,7 +95,8 @@ def test_lookahead_picks_a_feasible_control_where_the_nearest_grid_control_is_no
         for k in tr.infeasible_steps:
             x = (tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
             w = (p.cycle.step_speed_m_s[k], p.cycle.step_accel_m_s2[k])
-            assert step(x, (tr.mode[k], tr.sigma[k]), w, p.plant)[2]  # the map's control is infeasible here
+            # the map's (commanded) control is infeasible here; the trajectory holds the guard's override
+            assert step(x, r.policy.lookup(k, *x), w, p.plant)[2]
             m, sg, ok = decide(k, *x)
             assert ok and not step(x, (m, sg), w, p.plant)[2], (key, k)
             found += 1

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 
-from mhems.model.jit import model_inline
+from mhems.model.jit import model_inline, model_kernel
 
 #: uint16 code of +inf (an infeasible state) in a quantised cost-to-go.
 Q_INF = 65535
@@ -98,3 +98,41 @@ def interp_q(Q, c, e, t, off, scale, E, e_uni, de, T, t_uni, dtk):
         return (1.0 - fe) * _q(Q, i0, c, j0, off, scale) + fe * _q(Q, i1, c, j0, off, scale)
     return ((1.0 - fe) * ((1.0 - ft) * _q(Q, i0, c, j0, off, scale) + ft * _q(Q, i0, c, j1, off, scale))
             + fe * ((1.0 - ft) * _q(Q, i1, c, j0, off, scale) + ft * _q(Q, i1, c, j1, off, scale)))
+
+
+@model_kernel
+def quantise_into(Jk, Qr):
+    """J (float64, one row per phi_pre class) -> ``Qr`` (uint16, the same rows: the policy
+    files' layout); returns (offset, scale): ``offset + scale * q`` with the offset the least
+    finite cost and 65534 steps up to the largest, +inf -> Q_INF. The step is (max - min) /
+    65534 (1.5 mg for a 100 g spread): well below the DP's own interpolation error. The
+    solver's stages and the predictive EMS's window both store J this way."""
+    nE, nK, nT = Jk.shape[0], Jk.shape[1], Jk.shape[2]
+    lo = math.inf
+    hi = -math.inf
+    for i in range(nE):
+        for c in range(nK):
+            for t in range(nT):
+                x = Jk[i, c, t]
+                if x < math.inf:
+                    if x < lo:
+                        lo = x
+                    if x > hi:
+                        hi = x
+    if lo == math.inf:
+        lo = 0.0
+        hi = 0.0
+    scale = (hi - lo) / (Q_INF - 1)
+    if scale <= 0.0:
+        scale = 1.0
+    inv = 1.0 / scale
+    for i in range(nE):
+        for c in range(nK):
+            for t in range(nT):
+                x = Jk[i, c, t]
+                if x < math.inf:
+                    q = int((x - lo) * inv + 0.5)
+                    Qr[i, c, t] = min(q, Q_INF - 1)
+                else:
+                    Qr[i, c, t] = Q_INF
+    return lo, scale

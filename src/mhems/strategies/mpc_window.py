@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from mhems.model.interp import Q_INF, blend, locate
+from mhems.model.interp import blend, locate, quantise_into
 from mhems.model.jit import model_kernel, register_dependent
 from mhems.model.plant import stage_terms, step_controls, step_one
 
@@ -35,10 +35,8 @@ register_dependent(__file__)  # the kernel inlines the model: recompile it when 
 
 
 @model_kernel
-def _box_of(e1, t1, E, e_uni, de, T, t_uni, dtk, box):
-    """Widen ``box`` (ie_lo, ie_hi, it_lo, it_hi) to the grid points that bracket (e1, t1)."""
-    i0, i1, _fe = locate(E, e1, e_uni, de)
-    j0, j1, _ft = locate(T, t1, t_uni, dtk)
+def _widen(box, i0, i1, j0, j1):
+    """Widen ``box`` (ie_lo, ie_hi, it_lo, it_hi) to hold the index ranges i0..i1, j0..j1."""
     if i0 < box[0]:
         box[0] = i0
     if i1 > box[1]:
@@ -47,6 +45,25 @@ def _box_of(e1, t1, E, e_uni, de, T, t_uni, dtk, box):
         box[2] = j0
     if j1 > box[3]:
         box[3] = j1
+
+
+@model_kernel
+def _open(box, nE, nT):
+    """An empty box, to be widened."""
+    box[0] = nE
+    box[1] = -1
+    box[2] = nT
+    box[3] = -1
+
+
+@model_kernel
+def _close(box):
+    """A box nothing widened (no feasible successor) becomes the grid's corner."""
+    if box[1] < 0:
+        box[0] = 0
+        box[1] = 0
+        box[2] = 0
+        box[3] = 0
 
 
 @model_kernel
@@ -72,20 +89,15 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, theta_band
     nK = J.shape[2]
     # stage 1's box: the brackets of the actual state's successors under step 0
     b = boxes[1]
-    b[0] = nE
-    b[1] = -1
-    b[2] = nT
-    b[3] = -1
+    _open(b, nE, nT)
     for j in range(nC):
         e1, t1, _g, bad = step_one(e_x0, code_x0, t_x0, c_mode[j], c_sig[j], v_arr[0], a_arr[0], P, tq_w, tq_t,
                                    map_w, map_t, map_f, pen, s)
         if not bad:
-            _box_of(e1, t1, E, e_uni, de, T, t_uni, dtk, b)
-    if b[1] < 0:  # no feasible control: the lookahead will say so
-        b[0] = 0
-        b[1] = 0
-        b[2] = 0
-        b[3] = 0
+            i0, i1, _fe = locate(E, e1, e_uni, de)
+            j0, j1, _ft = locate(T, t1, t_uni, dtk)
+            _widen(b, i0, i1, j0, j1)
+    _close(b)  # no feasible control: the lookahead will say so
     t_lo = T[b[2]]
     t_hi = T[min(max(b[3], b[2] + theta_band - 1), nT - 1)]
     evals = 0
@@ -93,10 +105,7 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, theta_band
     for i in range(1, h + 1):
         b = boxes[i]
         nb = boxes[i + 1]
-        nb[0] = nE
-        nb[1] = -1
-        nb[2] = nT
-        nb[3] = -1
+        _open(nb, nE, nT)
         clamp = theta_band > 0 and i < h  # J_{h+1} is the whole terminal array
         v = v_arr[i]
         a = a_arr[i]
@@ -124,19 +133,8 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, theta_band
                         li[r, 3] = j1
                         lf[r, 0] = fe
                         lf[r, 1] = ft
-                        if i0 < nb[0]:
-                            nb[0] = i0
-                        if i1 > nb[1]:
-                            nb[1] = i1
-                        if j0 < nb[2]:
-                            nb[2] = j0
-                        if j1 > nb[3]:
-                            nb[3] = j1
-        if nb[1] < 0:
-            nb[0] = 0
-            nb[1] = 0
-            nb[2] = 0
-            nb[3] = 0
+                        _widen(nb, i0, i1, j0, j1)
+        _close(nb)
     # backward: J_i over box i from J_{i+1} (J_{h+1} = J_term)
     for i in range(h, 0, -1):
         b = boxes[i]
@@ -172,42 +170,6 @@ def solve_window(h, v_arr, a_arr, e_x0, code_x0, t_x0, gamma, J_term, theta_band
                 for it in range(nT):
                     J[1, ie, c, it] = J_term[ie, c, it]
     return evals
-
-
-@model_kernel
-def quantise_into(Jk, Qr):
-    """J (float64) -> ``Qr`` (uint16, the policy files' layout); returns (offset, scale):
-    ``offset + scale * q`` with the offset the least finite cost and 65534 steps up to the
-    largest, +inf -> Q_INF (as ``mhems_offline.solver._quantise``)."""
-    nE, nK, nT = Jk.shape[0], Jk.shape[1], Jk.shape[2]
-    lo = math.inf
-    hi = -math.inf
-    for i in range(nE):
-        for c in range(nK):
-            for t in range(nT):
-                x = Jk[i, c, t]
-                if x < math.inf:
-                    if x < lo:
-                        lo = x
-                    if x > hi:
-                        hi = x
-    if lo == math.inf:
-        lo = 0.0
-        hi = 0.0
-    scale = (hi - lo) / (Q_INF - 1)
-    if scale <= 0.0:
-        scale = 1.0
-    inv = 1.0 / scale
-    for i in range(nE):
-        for c in range(nK):
-            for t in range(nT):
-                x = Jk[i, c, t]
-                if x < math.inf:
-                    q = int((x - lo) * inv + 0.5)
-                    Qr[i, c, t] = min(q, Q_INF - 1)
-                else:
-                    Qr[i, c, t] = Q_INF
-    return lo, scale
 
 
 class Window:
@@ -268,4 +230,4 @@ def _uniform(axis: np.ndarray) -> tuple[bool, float]:
     return bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0)), float(d[0])
 
 
-__all__ = ["Window", "quantise_into", "solve_window"]
+__all__ = ["Window", "solve_window"]
