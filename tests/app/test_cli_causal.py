@@ -125,8 +125,13 @@ def test_causal_table(short, tmp_path, capsys):
     for f in ("causal.md", "causal.csv", "causal.json", "causal_gaps.png"):
         assert (out / f).stat().st_size > 0, f
     strategies = {r["strategy"] for r in d["rows"]}
-    assert strategies == {"dp", "rule-based", "sdp", "sdp-notheta", "ecms", "ecms-notheta"}
-    assert len(d["rows"]) == 3 * 6 and d["cycles"] == ["c0", "c1"] and d["unseen"] == ["c2"]
+    assert strategies == {"dp", "rule-based", "sdp", "sdp-notheta", "ecms", "ecms-notheta", "mpc-perfect",
+                          "mpc-route", "mpc-markov"}
+    assert len(d["rows"]) == 3 * 9 and d["cycles"] == ["c0", "c1"] and d["unseen"] == ["c2"]
+    mpc = [r for r in d["rows"] if r["strategy"].startswith("mpc-")]
+    assert all(r["preview_fallbacks"] == 0 and set(r["preview_rmse_kmh"]) == {"1", "5", "10", "15", "20"}
+               for r in mpc)
+    assert all(r["preview_rmse_kmh"]["5"] == 0.0 for r in mpc if r["strategy"] == "mpc-perfect")
     for r in d["rows"]:
         if r["strategy"] not in ("dp", "rule-based"):
             want = ["c0", "c1"] if r["group"] == "unseen" else [c for c in ("c0", "c1") if c != r["cycle"]]
@@ -134,14 +139,15 @@ def test_causal_table(short, tmp_path, capsys):
     assert {r["cycle"] for r in d["rows"] if r["group"] == "unseen"} == {"c2"}
     md = (out / "causal.md").read_text()
     assert "## hybrid-cold\n" in md and "# Cycles outside every training set" in md
-    assert "| overrides | warm-up DP / sdp / ecms [s] |" in md
+    assert "| overrides | warm-up DP / sdp / ecms [s] |" in md and "| mpc-route |" in md.split("\n## ")[1]
+    assert "## The route previews of the mpc columns" in md
     loo, unseen = md.split("# Cycles outside every training set")
     assert "| c0 | " in loo and "| c2 | " in unseen and "| - |" not in md.split("## Decision time")[0]
     assert "group,cycle,setting" in (out / "causal.csv").read_text()
     # a rerun takes every training from the cache
     main(["causal", "--out", str(out), "--cycles", f"{short[0]},{short[1]}", "--unseen", "none", *_SMALL, "--no-plots"])
     d = json.loads(capsys.readouterr().out)
-    assert all(t["cached"] for t in d["trainings"]) and d["unseen"] == [] and len(d["rows"]) == 2 * 6
+    assert all(t["cached"] for t in d["trainings"]) and d["unseen"] == [] and len(d["rows"]) == 2 * 9
     assert "# Cycles outside every training set" not in (out / "causal.md").read_text()
 
 
@@ -159,7 +165,7 @@ def test_preview(sdp_file, short, capsys):
     assert [r["horizon_s"] for r in d["rows"]] == [0.0, 4.0] and d["dp_fuel_g"] > 0
     for r in d["rows"]:
         assert r["gap_pct"] == pytest.approx(100 * (r["fuel_g"] / d["dp_fuel_g"] - 1), abs=1e-2)
-    assert rc == (1 if d["infeasible_runs"] else 0)
+    assert rc == (1 if d["invalid_runs"] else 0)
     assert main(["preview", "--strategy-file", str(sdp_file), "--cycle", short[2], "--setting", "hybrid-cold",
                  "--horizons", "3,x"]) == 2
     err = capsys.readouterr().err

@@ -381,7 +381,7 @@ def test_paper_through_the_dask_client_equals_the_process_pool(tmp_path, cluster
     print(f"paper: {t1 - t0:.2f} s in-process, {time.perf_counter() - t1:.2f} s on the cluster")
     fa = {(r["setting"], r["with_theta"]): r["fuel_g"] for r in a.runs}
     fb = {(r["setting"], r["with_theta"]): r["fuel_g"] for r in b.runs}
-    assert fa == fb and len(fa) == 5
+    assert fa == fb and len(fa) == 6  # with the warm start on an empty rotor (the saving lost split)
     from mhems_offline.cli import paper_main
 
     rc = paper_main(["--out", str(tmp_path / "c"), "--cycles", "nedc", "--grid", "10000,10,0.5", "--no-cache",
