@@ -204,6 +204,7 @@ def test_paper_exits_1_on_an_infeasible_run(impossible_csv, tmp_path, capsys):
     assert "allowed by --allow-infeasible" in capsys.readouterr().err
 
 
+@pytest.mark.timeout(1200)  # 30 solves at the default grids: 3-5 min idle, longer beside other work
 def test_every_paper_run_is_feasible_and_closes_its_energy_balance(tmp_path):
     """The paper's table at the default grids (15 solves): no infeasible step in any run, and
     each run's energy balance (engine work = wheel work + every loss + change of rotor
