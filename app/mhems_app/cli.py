@@ -20,7 +20,7 @@ from typing import Sequence
 from mhems import strict_json
 from mhems.errors import MhemsError
 
-ROS_COMMANDS = ("emulate", "policy")
+ROS_COMMANDS = ("emulate", "policy", "live")
 #: Subcommands of the offline package: name -> "module:function" (the function takes argv).
 OFFLINE_COMMANDS = {
     "solve": "mhems_offline.cli:solve_main",
@@ -201,7 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
                       ("causal", "leave-one-cycle-out table of the causal EMS"),
                       ("bag", "MCAP bag tools: info, play, export, plot"),
                       ("emulate", "closed-loop emulation over ROS 2"),
-                      ("policy", "swap the policy of a running emulation")):
+                      ("policy", "swap the policy of a running emulation"),
+                      ("live", "serve a running emulation to Foxglove over WebSocket")):
         sub.add_parser(name, help=hlp, add_help=False)
     return ap
 

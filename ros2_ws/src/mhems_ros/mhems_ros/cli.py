@@ -11,6 +11,8 @@ The application (``mhems_app.cli``, ``mhems_app.bag_cli``) calls ``main(argv)`` 
                   [--preview-sigma-kmh X] [--route FILE.json]]
     mhems policy load [--strategy NAME] [--policy FILE] [--domain-id N] [--run-id ID] [--timeout S]
     mhems bag pause|resume [--domain-id N] [--timeout S]   (here: bag pause|resume)
+    mhems live --run-id ID [--port PORT] [--host HOST] [--domain-id N]
+    (mhems emulate ... --live [HOST:]PORT serves the run to Foxglove, see mhems_ros.live)
 
 Exit codes: 0 ok, 1 a node failed or the run did not finish (``emulate``) / the policy was
 refused (``policy load``), 2 bad input (one line on stderr naming it), 130 interrupted.
@@ -27,7 +29,7 @@ from typing import Any, Sequence
 from mhems import strict_json
 from mhems.errors import MhemsError
 
-_ROLES = ("player", "plant", "ems", "recorder")
+_ROLES = ("player", "plant", "ems", "recorder", "live")
 
 
 def _node_param(text: str) -> tuple[str, str, Any]:
@@ -96,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--record", metavar="FILE", help="record the run to this MCAP file "
                                                       "(default: bags/<timestamp>_<cycle>_<setting>.mcap)")
     rec.add_argument("--no-record", action="store_true", help="do not record")
+    e.add_argument("--live", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
+                   help="serve the run to Foxglove over WebSocket (default 127.0.0.1:8765; PORT 0: a free one, "
+                        "printed; a HOST other than the loopback, e.g. 0.0.0.0, exposes the run to the network)")
     e.add_argument("--timeout", type=float, dest="timeout_s", help="give up after this many seconds")
     e.add_argument("--log-dir", help="keep the node logs here (default: a temporary dir, kept on failure)")
     e.add_argument("--force", action="store_true",
@@ -118,6 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--timeout", type=float, default=10.0, help="wait this long for the EMS [s]")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=_cmd_policy_load)
+    from mhems_ros.live import add_live_arguments
+
+    lv = sub.add_parser("live", help="serve a running emulation to Foxglove over WebSocket",
+                        description="Attach the live bridge (Foxglove WebSocket, foxglove.sdk.v1) to a run "
+                                    "that is already going; Ctrl-C ends it, the run goes on.")
+    add_live_arguments(lv)
+    lv.set_defaults(func=_cmd_live)
     b = sub.add_parser("bag", help="control a running bag player (mhems bag play)")
     bsub = b.add_subparsers(dest="action", required=True, metavar="ACTION")
     for action in ("pause", "resume"):
@@ -141,14 +153,38 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         log_level=args.log_level, lookup=args.lookup, run_id=args.run_id, max_misses=args.max_misses,
         node_params=node_params, strategy=args.strategy, speed_noise_m_s=args.speed_noise,
         speed_noise_seed=args.seed, force=args.force, preview=args.preview, horizon_s=args.horizon,
-        preview_seed=args.preview_seed, preview_sigma_kmh=args.preview_sigma_kmh, route_file=args.route)
+        preview_seed=args.preview_seed, preview_sigma_kmh=args.preview_sigma_kmh, route_file=args.route,
+        live=args.live)
     launcher = Launcher(req)  # validates: raises MhemsError (exit 2)
     summary = launcher.run()
+    if launcher.config.live_port is not None:
+        summary["live_port"] = launcher.config.live_port
     if args.json:
         print(strict_json.dumps(summary, indent=2))
     else:
         print(format_summary(summary))
     return int(summary["exit_code"])
+
+
+def _cmd_live(args: argparse.Namespace) -> int:
+    """``mhems live``: the bridge in the foreground, attached to a run already going, until Ctrl-C."""
+    from mhems_ros import network
+    from mhems_ros.errors import LaunchError
+    from mhems_ros.live import bridge_ros_args, parse_live_address, resolve_port
+
+    host, port = parse_live_address(f"{args.host}:{args.port}", option="--host:--port")
+    port = resolve_port(host, port, option="--host:--port")  # 0: a free one, printed below
+    ros_args = bridge_ros_args(args.run_id, host, port)
+    network.network()  # a bad MHEMS_NETWORK is an error now
+    if args.domain_id is not None:
+        if not 0 <= args.domain_id <= 232:
+            raise LaunchError(f"--domain-id: must be in 0..232, got {args.domain_id}")
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    from mhems_ros.live_bridge_node import main as bridge_main
+
+    print(f"mhems live: run {args.run_id} on ws://{host}:{port} "
+          f"(Foxglove: Open connection > Foxglove WebSocket)", file=sys.stderr, flush=True)
+    return bridge_main(ros_args)
 
 
 def _cmd_policy_load(args: argparse.Namespace) -> int:

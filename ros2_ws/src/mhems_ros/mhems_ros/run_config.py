@@ -26,11 +26,13 @@ from mhems_ros.errors import LaunchError
 from mhems_ros.previews import (DEFAULT_HORIZON_S, PREVIEW_STRATEGIES, PreviewedController, preview_strategy_options,
                                 previews_from_bag, provider_options)
 from mhems.names import CLOCK_MODES, NODE_RECORDER, RUN_TOPICS, TOPIC_PREVIEW
+from mhems_ros.live import NODE_LIVE
 
 #: start order of the nodes (the plant last: it waits for the others)
-ROLES = ("recorder", "ems", "player", "plant")
+ROLES = ("recorder", "live", "ems", "player", "plant")
 MODULES = {
     "recorder": "mhems_ros.recorder_node",
+    "live": "mhems_ros.live_bridge_node",
     "ems": "mhems_ros.ems_node",
     "player": "mhems_ros.cycle_player_node",
     "plant": "mhems_ros.plant_node",
@@ -153,6 +155,8 @@ class EmulationRequest:
     preview_seed: int | None = None
     preview_sigma_kmh: float | None = None
     route_file: str | None = None
+    #: ``--live [HOST:]PORT``: serve the run to Foxglove (``mhems_ros.live``); None: no bridge
+    live: str | None = None
 
 
 def git_revision() -> str | None:
@@ -269,6 +273,13 @@ class RunConfig:
         if self.strategy_name != "dp-policy" and req.lookup != "lookahead":
             raise LaunchError(f"--lookup applies to --strategy dp-policy, not {self.strategy_name}")
         self._configure_preview()
+        self.live_host: str | None = None
+        self.live_port: int | None = None
+        if req.live is not None:
+            from mhems_ros.live import parse_live_address, resolve_port
+
+            self.live_host, port = parse_live_address(req.live)
+            self.live_port = resolve_port(self.live_host, port)  # 0: a free port, known before the start
         options = {"lookup": req.lookup, "cycle_sha256": self.series.cycle_sha256,
                    "cycle_name": self.series.cycle_name} if self.strategy_name == "dp-policy" else \
             preview_strategy_options(self.strategy_name, self.horizon_steps)
@@ -411,7 +422,9 @@ class RunConfig:
         r = self.req
         params_file = str(Path(self.params.source).resolve())  # the nodes may run elsewhere
         common = {"nodes_file": str(Path(self.cfg.source).resolve())}
-        wait = NODE_RECORDER if self.record_path else ""
+        # the bridge too (it subscribes at its start): a viewer can see the run from step 0
+        wait = ",".join(n for n, on in ((NODE_RECORDER, self.record_path), (NODE_LIVE, self.live_port is not None))
+                        if on)
         noise = {"speed_noise_m_s": float(r.speed_noise_m_s), "speed_noise_seed": int(r.speed_noise_seed)} \
             if r.speed_noise_m_s else {}
         horizon_s = float(self.horizon_steps * self.series.dt_s)
@@ -445,6 +458,8 @@ class RunConfig:
             out["recorder"] = {"output": str(self.record_path), "topics": list(RUN_TOPICS),
                                "metadata_json": json.dumps(self.run_metadata(), sort_keys=True),
                                "use_sim_time": True}
+        if self.live_port is not None:
+            out["live"] = {"host": self.live_host, "port": self.live_port, "use_sim_time": False}
         for role, extra in r.node_params.items():
             if role in out:
                 out[role].update({k: float(v) if k in DOUBLE_PARAMS.get(role, ()) and isinstance(v, int)

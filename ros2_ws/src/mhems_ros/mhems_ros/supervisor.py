@@ -32,6 +32,7 @@ import yaml
 from mhems.names import NODES, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE, TOPIC_STATS
 from mhems_ros import network
 from mhems_ros.errors import LaunchError
+from mhems_ros.live import NODE_LIVE
 from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS
 from mhems_ros.qos import latched_qos
 from mhems_ros.run_config import MODULES, ROLES, RunConfig
@@ -126,7 +127,7 @@ class Supervisor:
         return env
 
     def _start(self, role: str, params: dict[str, Any], run_dir: Path, env: dict[str, str]) -> None:
-        name = NODES[role]
+        name = NODES.get(role) or NODE_LIVE
         pfile = run_dir / f"{role}.params.yaml"
         # keyed by the fully qualified name: the node lives in the run's namespace
         pfile.write_text(yaml.safe_dump({f"{run_namespace(self.config.run_id)}/{name}": {"ros__parameters": params}},
@@ -214,13 +215,16 @@ class Supervisor:
             if req.run_id:  # a chosen id may be taken: a fresh random one cannot be
                 self._refuse_live_run_id(node, domain)
             params = self.config.node_parameters()
+            if "live" in params:  # before the nodes start: a viewer can connect at once
+                print(f"mhems emulate: live on ws://{self.config.live_host}:{self.config.live_port} "
+                      f"(run {run_id}; Foxglove: Open connection > Foxglove WebSocket)", file=sys.stderr, flush=True)
             for role in ROLES:
                 if role in params:
                     self._start(role, params[role], run_dir, env)
             outcome = self._watch(executor, t_launch)
         finally:
             cpu = self._cpu_times()
-            self._stop(["plant", "ems", "player"], cfg.launcher.grace_s)
+            self._stop(["plant", "ems", "player", "live"], cfg.launcher.grace_s)
             self._stop(["recorder"], cfg.launcher.recorder_grace_s)
             try:
                 rclpy.try_shutdown(context=ctx)
@@ -320,7 +324,7 @@ class Supervisor:
                 if self.stats is None:  # before the plant's first step: the run cannot start
                     return (f"{c.role} node exited ({describe_exit(c.code)}) at start"
                             + (f": {last_message(c.log_path)}" if last_message(c.log_path) else ""))
-                if c.role in ("ems", "recorder") and not refused:
+                if c.role in ("ems", "recorder", "live") and not refused:
                     # a crashed EMS: the plant goes on with the fallback; a crashed recorder:
                     # the run goes on with an incomplete bag. Both are reported at the end.
                     continue
