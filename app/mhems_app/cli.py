@@ -21,19 +21,31 @@ from mhems import strict_json
 from mhems.errors import MhemsError
 
 ROS_COMMANDS = ("emulate", "policy", "live")
-#: Subcommands of the offline package: name -> "module:function" (the function takes argv).
-OFFLINE_COMMANDS = {
-    "solve": "mhems_offline.cli:solve_main",
-    "paper": "mhems_offline.cli:paper_main",
-    "converge": "mhems_offline.cli:converge_main",
-    "tradeoff": "mhems_offline.cli:tradeoff_main",
-    "identify": "mhems_offline.identify_cli:main",
-    "sweep": "mhems_offline.sweep_cli:sweep_main",
-    "train": "mhems_offline.causal_cli:train_main",
-    "evaluate": "mhems_offline.causal_cli:evaluate_main",
-    "preview": "mhems_offline.causal_cli:preview_main",
-    "causal": "mhems_offline.causal_cli:causal_main",
-}
+#: Subcommands of the offline package (``_offline_main``: plain imports, loaded when one runs).
+OFFLINE_COMMANDS = ("solve", "paper", "converge", "tradeoff", "identify", "sweep", "train", "evaluate", "preview",
+                    "causal")
+
+
+def _offline_main(name: str, argv: list[str]) -> int:
+    """Run the offline subcommand ``name`` with its arguments (its module imported only now:
+    the other commands start without numba and the DP)."""
+    if name in ("solve", "paper", "converge", "tradeoff"):
+        from mhems_offline import cli
+
+        return {"solve": cli.solve_main, "paper": cli.paper_main, "converge": cli.converge_main,
+                "tradeoff": cli.tradeoff_main}[name](argv)
+    if name == "identify":
+        from mhems_offline.identify_cli import main as identify_main
+
+        return identify_main(argv)
+    if name == "sweep":
+        from mhems_offline.sweep_cli import sweep_main
+
+        return sweep_main(argv)
+    from mhems_offline import causal_cli
+
+    return {"train": causal_cli.train_main, "evaluate": causal_cli.evaluate_main,
+            "preview": causal_cli.preview_main, "causal": causal_cli.causal_main}[name](argv)
 
 
 def _cmd_cycles(args: argparse.Namespace) -> int:
@@ -212,10 +224,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     try:
         if argv and argv[0] in OFFLINE_COMMANDS:
-            import importlib
-
-            module, func = OFFLINE_COMMANDS[argv[0]].split(":")
-            return getattr(importlib.import_module(module), func)(argv[1:])
+            return _offline_main(argv[0], argv[1:])
         if argv and argv[0] == "bag":
             from mhems_app.bag_cli import main as bag_main
 

@@ -22,7 +22,6 @@ Run::
 
 from __future__ import annotations
 
-import importlib
 import sys
 import time
 from typing import Any
@@ -44,17 +43,12 @@ from mhems.bag.reader import iter_messages, read_summary
 from mhems_interfaces.srv import SetPaused
 from mhems.names import TOPIC_CLOCK
 from mhems_ros.errors import PlayerConfigError
+from mhems_ros.polling import message_class
 from mhems_ros.process import use_network
 
 NODE_NAME = "mhems_bag_player"
 CLOCK_TOPIC = TOPIC_CLOCK
 SET_PAUSED_SERVICE = f"/{NODE_NAME}/set_paused"
-
-
-def message_class(type_name: str) -> type:
-    """``pkg/msg/Type`` -> the generated Python class."""
-    package, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
 def recorded_qos(offered_yaml: str) -> QoSProfile:

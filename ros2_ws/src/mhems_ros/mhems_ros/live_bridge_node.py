@@ -39,20 +39,13 @@ from mhems.bag.schema import SCHEMA_ENCODING, schema_text
 from mhems.names import RUN_TOPICS
 from mhems_ros.errors import LaunchError
 from mhems_ros.live import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_QUEUE_DEPTH, NODE_LIVE, LatestQueue, is_loopback
-from mhems_ros.polling import PolledGroup, polled_subscription
+from mhems_ros.polling import PolledGroup, message_class, polled_subscription
 from mhems_ros.process import run_node
 
 NODE_NAME = NODE_LIVE
 MESSAGE_ENCODING = "cdr"
 #: how long the main loop waits on the subscriptions before it checks for a stop [s]
 WAIT_S = 0.05
-
-
-def _message_class(type_name: str) -> type:
-    import importlib
-
-    package, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
 class LiveBridgeNode(Node):
@@ -80,7 +73,7 @@ class LiveBridgeNode(Node):
             schema = foxglove.Schema(name=type_name, encoding=SCHEMA_ENCODING, data=schema_text(type_name).encode())
             channel = foxglove.Channel(topic, schema=schema, message_encoding=MESSAGE_ENCODING, context=self._foxglove)
             # the canonical name; the run's remapping rules (mhems_ros.run_id) put it in the run
-            sub = polled_subscription(self, _message_class(type_name), topic, qos, group, raw=True)
+            sub = polled_subscription(self, message_class(type_name), topic, qos, group, raw=True)
             self.routes.append((sub, channel, LatestQueue(self.queue_depth), topic))
         self._wake = threading.Event()
         self._stop = threading.Event()

@@ -166,3 +166,10 @@ class BackgroundSpinner:
             pass
 
 
+def message_class(type_name: str) -> type:
+    """``pkg/msg/Type`` -> the generated Python class (what a raw subscription of a topic of
+    that type is made with: the recorder, the bag player, the live bridge)."""
+    import importlib
+
+    package, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)

@@ -24,7 +24,6 @@ Run::
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import shutil
@@ -53,7 +52,7 @@ from rclpy.qos import (
 from mhems.bag.errors import BagError
 from mhems_ros.recording import RECORDING_METADATA_NAME, GapCounter
 from mhems.names import NODE_RECORDER, RUN_TOPICS, TOPIC_EMS_STATS, TOPIC_STATS
-from mhems_ros.polling import PolledGroup
+from mhems_ros.polling import PolledGroup, message_class
 from mhems_ros.process import die_with_parent, use_network
 from mhems.bag.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
@@ -123,12 +122,6 @@ def adapted_qos(offered: list[QoSProfile]) -> QoSProfile:
         durability=DurabilityPolicy.TRANSIENT_LOCAL if transient else DurabilityPolicy.VOLATILE,
         liveliness=LivelinessPolicy.AUTOMATIC,
     )
-
-
-def message_class(type_name: str) -> type:
-    """``pkg/msg/Type`` -> the generated Python class."""
-    package, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
 def check_output(path: Path, chunk_size_bytes: int) -> None:
@@ -420,20 +413,28 @@ class RecorderNode(Node):
             )
 
 
+def _stats(data: bytes | None, topic: str):
+    """The ``EmulationStats`` of ``topic`` decoded from its CDR bytes; None without any or if
+    they do not decode (a message of another version: no record rather than no bag)."""
+    if data is None:
+        return None
+    from rclpy.serialization import deserialize_message
+
+    try:
+        return deserialize_message(data, message_class(RUN_TOPICS[topic]))
+    except Exception:  # noqa: BLE001
+        return None
+
+
 def plant_metadata(data: bytes | None) -> dict[str, str] | None:
     """The ``mhems_plant`` metadata record from the plant's last ``EmulationStats`` (CDR):
     steps, fuel, whether the cycle finished, the overrides by kind (JSON), the trace miss
     (JSON) and the infeasible (overridden) steps; None without statistics or if they do
     not decode."""
-    if data is None:
-        return None
-    from rclpy.serialization import deserialize_message
-
     from mhems.model.override import KINDS, trace_miss_figures
 
-    try:
-        s = deserialize_message(data, message_class(RUN_TOPICS[TOPIC_STATS]))
-    except Exception:  # noqa: BLE001 (a stats message of another version: no record rather than no bag)
+    s = _stats(data, TOPIC_STATS)
+    if s is None:
         return None
     overrides = {k: int(getattr(s, f"overrides_{k}", 0)) for k in KINDS}
     miss = trace_miss_figures(getattr(s, "trace_miss_s", 0.0), getattr(s, "trace_miss_max_deficit_kmh", 0.0) / 3.6,
@@ -447,13 +448,8 @@ def ems_metadata(data: bytes | None) -> dict[str, str] | None:
     """The ``mhems_ems`` metadata record from the EMS's last ``EmulationStats`` (CDR): its
     commands, swaps, ``preview_fallbacks`` and decision time p50/p99 [ms]; None without
     statistics or if they do not decode."""
-    if data is None:
-        return None
-    from rclpy.serialization import deserialize_message
-
-    try:
-        s = deserialize_message(data, message_class(RUN_TOPICS[TOPIC_EMS_STATS]))
-    except Exception:  # noqa: BLE001 (a stats message of another version: no record rather than no bag)
+    s = _stats(data, TOPIC_EMS_STATS)
+    if s is None:
         return None
     return {"commands": str(int(s.steps)), "policy_swaps": str(int(s.policy_swaps)),
             "preview_fallbacks": str(int(s.preview_fallbacks)), "finished": json.dumps(bool(s.finished)),
