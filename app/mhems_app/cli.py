@@ -12,13 +12,12 @@ Bad input ends with exit code 2 and one line on stderr naming the culprit.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from typing import Sequence
 
 from mhems import strict_json
-from mhems.errors import MhemsError
+from mhems.cli_support import guard
 
 ROS_COMMANDS = ("emulate", "policy", "live")
 #: Subcommands of the offline package (``_offline_main``: plain imports, loaded when one runs).
@@ -30,19 +29,19 @@ def _offline_main(name: str, argv: list[str]) -> int:
     """Run the offline subcommand ``name`` with its arguments (its module imported only now:
     the other commands start without numba and the DP)."""
     if name in ("solve", "paper", "converge", "tradeoff"):
-        from mhems_offline import cli
+        from mhems_offline.cli import dp as cli
 
         return {"solve": cli.solve_main, "paper": cli.paper_main, "converge": cli.converge_main,
                 "tradeoff": cli.tradeoff_main}[name](argv)
     if name == "identify":
-        from mhems_offline.identify_cli import main as identify_main
+        from mhems_offline.cli.identify import main as identify_main
 
         return identify_main(argv)
     if name == "sweep":
-        from mhems_offline.sweep_cli import sweep_main
+        from mhems_offline.cli.sweep import sweep_main
 
         return sweep_main(argv)
-    from mhems_offline import causal_cli
+    from mhems_offline.cli import causal as causal_cli
 
     return {"train": causal_cli.train_main, "evaluate": causal_cli.evaluate_main,
             "preview": causal_cli.preview_main, "causal": causal_cli.causal_main}[name](argv)
@@ -110,8 +109,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         check_output(args.trace, kind="csv", what="--trace", force=args.force,
                      inputs=[load_cycle(args.cycle).path, args.policy, *plant_inputs(args.params)],
                      header=",".join((*TRACE_STATE_COLUMNS, *SIGNALS)))
+    from mhems.cli_support import Progress
+
     out = baseline(args.cycle, args.powertrain, args.start, args.params, args.trace, strategy=args.strategy,
-                   policy=args.policy)
+                   policy=args.policy, progress=Progress("simulate"))  # drawn on a terminal only
     if args.json:
         print(strict_json.dumps(out, indent=2))
     else:
@@ -222,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    try:
+
+    def run() -> int:
         if argv and argv[0] in OFFLINE_COMMANDS:
             return _offline_main(argv[0], argv[1:])
         if argv and argv[0] == "bag":
@@ -235,15 +237,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return ros_main(argv)
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except MhemsError as exc:
-        print(f"mhems: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("mhems: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # `mhems ... --json | head`: the reader left, nothing is wrong
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+
+    return guard(run)  # the one guard (mhems.cli_support): bad input is exit 2 and one line
 
 
 if __name__ == "__main__":

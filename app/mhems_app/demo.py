@@ -35,7 +35,7 @@ def baseline_table(cycle: str, params_file: str | None) -> dict[str, dict]:
 
 
 def optimal_policy(cycle: str, params_file: str | None, runs: dict[str, dict]) -> tuple[str, dict]:
-    from mhems_offline.cache import get_or_solve
+    from mhems_offline.dp.cache import get_or_solve
 
     path, dp = get_or_solve(cycle, "hybrid-cold", params_file, with_theta=True)
     conv = runs["conventional-cold"]["fuel_g"]

@@ -16,9 +16,9 @@ See docs/DP.md for the method, the policy file format and the measured figures.
 """
 
 from mhems_offline.errors import ProblemError, SolverError
-from mhems_offline.problem import DPGrids, DPProblem, load_dp_grids
-from mhems_offline.result import DPResult
-from mhems_offline.solver import SOLVER_VERSION, solve
+from mhems_offline.dp.problem import DPGrids, DPProblem, load_dp_grids
+from mhems_offline.dp.result import DPResult
+from mhems_offline.dp.solver import SOLVER_VERSION, solve
 
 __all__ = ["DPGrids", "DPProblem", "DPResult", "ProblemError", "SOLVER_VERSION", "SolverError",
            "load_dp_grids", "solve"]

@@ -14,7 +14,7 @@ OpenMP layer honours it) is set in each local worker's environment by the nanny 
 worker imports anything (``env=`` of the nanny). On a cluster of your own, start the
 workers with ``NUMBA_NUM_THREADS`` set (``docs/SWEEPS.md``); ``task_threads()`` divides
 numba's threads by the worker's Dask threads so that concurrent tasks never oversubscribe
-the cores. Measured on this 2-core machine (``tests/offline/test_bench_sweep.py``): 2
+the cores. Measured on this 2-core machine (``tests/offline/sweep/test_bench_sweep.py``): 2
 workers x 1 thread beat 1 worker x 2 threads (docs/SWEEPS.md).
 
 Example

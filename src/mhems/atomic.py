@@ -30,7 +30,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["AtomicPath", "atomic_open", "atomic_path"]
+__all__ = ["AtomicPath", "atomic_open", "atomic_path", "atomic_write_bytes", "fsync_dir"]
 
 
 class AtomicPath:
@@ -44,6 +44,9 @@ class AtomicPath:
         The target file. Its directory must exist.
     fsync
         ``os.fsync`` the file before the rename (default True).
+    sync_dir
+        Also ``os.fsync`` the directory after the rename (default False), so that the new
+        name survives a crash (a resumable writer that reports a file as done needs it).
 
     Raises
     ------
@@ -53,9 +56,10 @@ class AtomicPath:
         If the temporary file cannot be created (directory missing or read-only).
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, fsync: bool = True) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, fsync: bool = True, sync_dir: bool = False) -> None:
         self.path = Path(path)
         self.fsync = fsync
+        self.sync_dir = sync_dir
         if self.path.is_dir():
             raise IsADirectoryError(21, "Is a directory", str(self.path))
         directory = self.path.parent
@@ -95,6 +99,8 @@ class AtomicPath:
             self.discard()
             raise
         self.done = True
+        if self.sync_dir:
+            fsync_dir(self.path.parent)
         return self.path
 
     def discard(self) -> None:
@@ -104,8 +110,23 @@ class AtomicPath:
             os.unlink(self.tmp)
 
 
+def fsync_dir(directory: str | os.PathLike[str]) -> None:
+    """``os.fsync`` a directory (its entries: a rename into it); a file system that cannot
+    sync a directory is left as it is."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str], *, fsync: bool = True) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike[str], *, fsync: bool = True, sync_dir: bool = False) -> Iterator[Path]:
     """Yield a temporary path to write; on a normal exit it is renamed to ``path``, on an
     exception it is removed and ``path`` keeps its old content.
 
@@ -114,7 +135,7 @@ def atomic_path(path: str | os.PathLike[str], *, fsync: bool = True) -> Iterator
     IsADirectoryError, OSError
         As :class:`AtomicPath`; and what the rename raises.
     """
-    target = AtomicPath(path, fsync=fsync)
+    target = AtomicPath(path, fsync=fsync, sync_dir=sync_dir)
     try:
         yield target.tmp
     except BaseException:
@@ -138,3 +159,18 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w", *, fsync: bool = 
     with atomic_path(path, fsync=fsync) as tmp:
         with open(tmp, mode, **kwargs) as f:
             yield f
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, fsync: bool = True,
+                       sync_dir: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically (:func:`atomic_path`); returns ``path``.
+
+    Raises
+    ------
+    IsADirectoryError, OSError
+        As :func:`atomic_path`.
+    """
+    path = Path(path)
+    with atomic_path(path, fsync=fsync, sync_dir=sync_dir) as tmp:
+        tmp.write_bytes(data)
+    return path

@@ -9,8 +9,10 @@ from typing import Any
 
 from mhems.errors import SettingError, short_repr
 from mhems.model.plant import State
-from mhems.params import (PARAMS_DIR, POWERTRAINS, TEMP_RANGE_C, ParameterError, PlantParams, field_spec, load_section,
-                          read_yaml)
+from mhems.config import field_spec, load_section, read_yaml
+from mhems.errors import ParameterError
+from mhems.params import POWERTRAINS, TEMP_RANGE_C, PlantParams
+from mhems.paths import PARAMS_DIR
 
 DEFAULT_SETTINGS_FILE = PARAMS_DIR / "settings.yaml"
 
@@ -68,7 +70,7 @@ def load_settings(path: str | os.PathLike | None = None) -> dict[str, Setting]:
 
 @dataclass(frozen=True)
 class _SettingRow:
-    """One mapping of ``params/settings.yaml`` (checked by ``mhems.params.load_section``)."""
+    """One mapping of ``params/settings.yaml`` (checked by ``mhems.config.load_section``)."""
 
     powertrain: str = field_spec("-", choices=POWERTRAINS)
     mode_initial: int = field_spec("-", ge=1, le=3)

@@ -56,6 +56,7 @@ def test_train_and_evaluate(sdp_file, short, capsys):
     assert rc == (0 if d["fuel_valid"] else 1) == 0 and d["trace_miss"]["seconds"] == 0.0
 
 
+@pytest.mark.slow
 def test_evaluate_rule_based_and_noise(short, capsys):
     rc = main(["evaluate", "--strategy", "rule-based", "--cycle", short[2], "--setting", "hybrid-cold", "--json",
                "--speed-noise", "0.5", "--seed", "2"])
@@ -114,6 +115,7 @@ _SMALL = ["--settings", "hybrid-cold", "--set-sdp", "energy_step_j=10000", "--se
           "--set-ecms", "scale_grid=[1.0]", "--set-ecms", "reserve_quantile_grid=[1.0]", "--json"]
 
 
+@pytest.mark.slow
 def test_causal_table(short, tmp_path, capsys):
     """The leave-one-out folds of two cycles, then the third cycle unseen (trained on both)."""
     out = tmp_path / "causal"

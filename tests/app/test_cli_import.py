@@ -11,7 +11,7 @@ import pytest
 
 from mhems.cycles import available_cycles, load_cycle
 from mhems.cycle_import import read_provenance
-from mhems.params import REPO_ROOT
+from mhems.paths import REPO_ROOT
 from mhems_app.cli import main
 
 EXAMPLE = REPO_ROOT / "docs" / "examples" / "gps_drive.csv"   # 10 Hz, mph, two dropouts, ends rolling

@@ -6,7 +6,7 @@ import pytest
 
 from mhems.cycles import load_cycle
 from mhems.params import load_plant_params
-from mhems_offline.problem import DPGrids, load_dp_grids
+from mhems_offline.dp.problem import DPGrids, load_dp_grids
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -19,6 +19,8 @@ from emulation_helpers import (
     write_cycle_window,
 )
 
+from mhems.strategies.dp_policy import lookahead_decider
+
 pytestmark = pytest.mark.ros
 
 REL_TOL = 1e-9
@@ -94,6 +96,13 @@ def _wait_for_child(proc: subprocess.Popen, module: str, timeout_s: float = 60.0
     raise AssertionError(f"no {module} child of the launcher")
 
 
+def _policy_controller(pol, plant, lookup: str = "lookahead"):
+    """The offline controller of a policy file: the dp-policy strategy, as every run builds it."""
+    from mhems.strategies import make_strategy
+
+    return make_strategy("dp-policy", plant, policy=pol, lookup=lookup).controller()
+
+
 # --- lockstep: closed loop == offline forward simulation --------------------------------
 @pytest.mark.parametrize("key, setting", [("hc_theta", "hybrid-cold"), ("hc_notheta", "hybrid-cold"),
                                           ("cc", "conventional-cold")])
@@ -104,7 +113,7 @@ def test_lockstep_fuel_equals_offline_simulation(work, ros_domain_id, key, setti
                                 str(work[key]), "--clock", "lockstep", "--no-record"], ros_domain_id)
     assert code == 0, log
     assert s["finished"] and s["steps"] == s["n_steps"] == 200
-    offline = _offline_fuel(work["cycle"], setting, load_policy(work[key]).controller(_plant(setting)))
+    offline = _offline_fuel(work["cycle"], setting, _policy_controller(load_policy(work[key]), _plant(setting)))
     assert s["offline_fuel_g"] == pytest.approx(offline, rel=1e-12)
     assert abs(s["fuel_g"] - offline) / offline < REL_TOL, (s["fuel_g"], offline)
     assert s["deadline_misses"] == 0 and s["fallback_steps"] == 0
@@ -119,7 +128,7 @@ def test_recorded_run_replays_to_the_same_fuel(work, ros_domain_id, tmp_path):
     from mhems.policy import load_policy
 
     pol = load_policy(work["hc_theta"])
-    decide = pol.decider(_plant("hybrid-cold"))
+    decide = lookahead_decider(pol, _plant("hybrid-cold"))
     bag = tmp_path / "run.mcap"
     common = ["--setting", "hybrid-cold", "--policy", str(work["hc_theta"]), "--clock", "lockstep"]
     code, s, log = run_emulate(["--cycle", str(work["cycle"]), *common, "--record", str(bag)], ros_domain_id)
@@ -288,7 +297,7 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
     assert 5 <= eff < 200, f"swap must happen mid-run, got step {eff}"
     states = {m.step: m for m in read_topic(bag, "/mhems/state")}
     plant = _plant("hybrid-cold")
-    dec = {old.sha256: old.decider(plant), new.sha256: new.decider(plant)}
+    dec = {old.sha256: lookahead_decider(old, plant), new.sha256: lookahead_decider(new, plant)}
     for c in read_topic(bag, "/mhems/command"):
         pol = new if c.step >= eff else old
         x = states[c.step]
@@ -317,7 +326,7 @@ def test_ems_lookahead_is_feasible_where_the_nearest_grid_control_is_not(work, r
 
     path = work["hc_theta"]
     plant = _plant("hybrid-cold")
-    near = simulate_with(work["cycle"], plant, load_policy(path).controller(lookup="nearest"))
+    near = simulate_with(work["cycle"], plant, _policy_controller(load_policy(path), plant, "nearest"))
     assert near.infeasible_steps, "the test needs a policy whose nearest-grid control is infeasible somewhere"
     common = ["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy", str(path),
               "--clock", "lockstep", "--no-record"]
@@ -329,7 +338,7 @@ def test_ems_lookahead_is_feasible_where_the_nearest_grid_control_is_not(work, r
     code, s, log = run_emulate(common, ros_domain_id)
     assert code == 0, log
     assert s["infeasible_steps"] == 0 and s["feasible"] and s["lookup"] == "lookahead"
-    offline = _offline_fuel(work["cycle"], "hybrid-cold", load_policy(path).controller(plant))
+    offline = _offline_fuel(work["cycle"], "hybrid-cold", _policy_controller(load_policy(path), plant))
     assert abs(s["fuel_g"] - offline) / offline < REL_TOL
 
 
@@ -342,6 +351,7 @@ def simulate_with(cycle: Path, plant, controller):
 
 
 # --- real time ----------------------------------------------------------------------------------
+@pytest.mark.serial
 def test_realtime_at_high_rtf_reports_statistics(work, ros_domain_id):
     code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                                 str(work["hc_theta"]), "--clock", "realtime", "--rtf", "50", "--no-record",
@@ -355,6 +365,7 @@ def test_realtime_at_high_rtf_reports_statistics(work, ros_domain_id):
           f"{s['latency_ms_p99']:.2f} ms, deadline misses {s['deadline_misses']}")
 
 
+@pytest.mark.serial
 def test_realtime_slow_ems_misses_deadlines_without_hanging(work, ros_domain_id):
     """A 45 ms EMS at a 20 ms period: the run finishes on the fallback, reports the misses and
     the achieved rtf, and fails (exit 1) because the misses exceed --max-misses (default 0)."""
@@ -374,6 +385,7 @@ def test_realtime_slow_ems_misses_deadlines_without_hanging(work, ros_domain_id)
 
 
 # --- failures -----------------------------------------------------------------------------------
+@pytest.mark.serial  # counts files in /dev/shm: another run beside it would add its own
 def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=15",

@@ -14,7 +14,8 @@ import pytest
 
 from emulation_helpers import run_emulate, solve_policy, start_emulate, write_cycle_window
 
-pytestmark = pytest.mark.ros
+# serial: the launcher and the tests count and remove files in /dev/shm, machine-wide
+pytestmark = [pytest.mark.ros, pytest.mark.serial]
 
 SHM = Path("/dev/shm")
 #: a file this old is past any minimum age; a file dated this far ahead stays "young" however

@@ -15,6 +15,8 @@ from emulation_helpers import (
     StallProbe, StatsWatcher, finish, solve_policy, start_emulate, write_cycle_window,
 )
 
+from mhems.strategies.dp_policy import lookahead_decider
+
 pytestmark = pytest.mark.ros
 
 QUICK_RUNS = 16
@@ -24,6 +26,7 @@ QUICK_RUNS = 16
 # (no output in 120 s; seen before, rarely; unexplained). A hang now fails with the stacks of the
 # launcher and its nodes (emulation_helpers.hung_diagnosis), which tests/conftest.py prints
 # even when the rerun passes: the next one says where it hung.
+@pytest.mark.serial
 @pytest.mark.flaky(reruns=1)
 def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
     """16 short real-time runs, two at a time in one domain (run ids keep them apart): the EMS
@@ -47,6 +50,7 @@ def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
     assert time.monotonic() - t0 < 240
 
 
+@pytest.mark.serial  # counts files in /dev/shm: another run beside it would add its own
 def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
     """The child-prepared, mapped policy gives the same decisions as load_policy's, leaves
     nothing in /dev/shm, and needs no numba compilation; a bad file is refused with the reason."""
@@ -64,7 +68,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
     path = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
     params = load_plant_params()
     ref = load_policy(path)
-    decide_ref = ref.decider(params.with_powertrain("hybrid"))
+    decide_ref = lookahead_decider(ref, params.with_powertrain("hybrid"))
     decide_ref(0, 0.0, 3, 20.0)
     n_sigs = len(best_control.signatures)
     req = PrepareRequest(str(path), ref.cycle_sha256, "nedc120", None, "hybrid", "hybrid-cold", "lookahead")
@@ -85,6 +89,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
         prepare_decider(PrepareRequest(str(path), "00" * 32, "other", None, "hybrid", None, "lookahead"), params)
 
 
+@pytest.mark.serial  # counts files in /dev/shm: another run beside it would add its own
 def test_policy_worker_answers_again_and_survives_its_failures(tmp_path):
     """The standing policy worker: the same process answers every request; one killed between
     swaps is replaced by the next request; one that times out is killed, what it left in
@@ -153,6 +158,7 @@ def _ems_children(run_id: str) -> set[tuple[int, str]]:
     return kids
 
 
+@pytest.mark.serial
 def test_participants_joining_mid_run_cost_no_miss(ros_domain_id, ros_node, tmp_path):
     """Three DDS participants join and leave the domain during a real-time run at rtf 20 (as a
     `mhems policy load` or a `ros2 topic echo` does). With Fast DDS's shared memory each join
@@ -188,6 +194,7 @@ def test_participants_joining_mid_run_cost_no_miss(ros_domain_id, ros_node, tmp_
           f"{s['latency_ms_max']:.2f} ms")
 
 
+@pytest.mark.serial
 def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path):
     """A swap of a full-grid policy (the map is 5.6 MB: loading it in the EMS's process held the
     GIL for 50-130 ms, more than the 50 ms period) during a real-time run at rtf 20. A
@@ -245,6 +252,7 @@ def _policies(pid: str) -> dict[int, int]:
     return out
 
 
+@pytest.mark.serial
 def test_runs_starting_beside_a_real_time_run_cost_it_no_miss(ros_domain_id, ros_node, tmp_path):
     """Two short runs start, one after the other, beside a real-time run at rtf 20. Their
     plant and EMS construct themselves (0.5-0.7 s of CPU each) under normal scheduling and

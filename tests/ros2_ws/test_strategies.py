@@ -14,6 +14,8 @@ from emulation_helpers import (
     write_cycle_window,
 )
 
+from mhems.strategies.dp_policy import lookahead_decider
+
 pytestmark = pytest.mark.ros
 
 REL_TOL = 1e-9
@@ -116,7 +118,7 @@ def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, 
     assert code == 0, log
     assert s["policy_swaps"] == 2 and 5 <= eff1 < eff2 < 200
     plant = _plant()
-    dec = {first.sha256: first.decider(plant), last.sha256: last.decider(plant)}
+    dec = {first.sha256: lookahead_decider(first, plant), last.sha256: lookahead_decider(last, plant)}
     rules_sha = file_sha256(RULES)
     states = {m.step: m for m in read_topic(bag, "/mhems/state")}
     refs = {m.step: m for m in read_topic(bag, "/mhems/reference")}
@@ -168,7 +170,7 @@ def causal_files(work, tmp_path_factory) -> dict:
     """An sdp and an ecms file trained (coarse) on the 200 s window of NEDC and the first
     200 s of JC08, to be run on the NEDC window: a cycle of the training set is enough to
     check the loop; docs/CAUSAL.md has the figures on unseen cycles."""
-    from mhems_offline.causal import train_ecms, train_sdp
+    from mhems_offline.causal.train import train_ecms, train_sdp
 
     d = tmp_path_factory.mktemp("causal")
     jc = write_cycle_window(d, "jc08", 200)

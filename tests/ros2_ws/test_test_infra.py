@@ -6,6 +6,8 @@ import os
 import time
 from pathlib import Path
 
+import pytest
+
 
 def test_environment_is_local_and_logs_are_temporary():
     assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
@@ -98,6 +100,7 @@ stuck_in_the_launcher()
 """
 
 
+@pytest.mark.slow
 def test_a_hung_run_fails_with_the_stacks_of_the_launcher_and_its_nodes(tmp_path):
     """``finish`` on a run that does not end: the test fails (it used to raise TimeoutExpired with no
     output and leave the processes running) with where each process was stuck, and nothing is left."""

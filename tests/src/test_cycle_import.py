@@ -20,7 +20,7 @@ from mhems.cycle_import import (
 )
 from mhems.cycles import available_cycles, load_cycle, parse_cycle_csv
 from mhems.errors import CycleError, OutputError
-from mhems.params import REPO_ROOT
+from mhems.paths import REPO_ROOT
 
 MPH_KMH = 1.609344
 EXAMPLE = REPO_ROOT / "docs" / "examples" / "gps_drive.csv"

@@ -25,7 +25,8 @@ from mhems.bag.reader import read_messages
 from mhems_app.cli import main as mhems_main
 from mhems.errors import FileFormatError, MhemsError
 from mhems.npz import read_npz
-from mhems.params import DEFAULT_PLANT_FILE, PARAMS_DIR
+from mhems.params import DEFAULT_PLANT_FILE
+from mhems.paths import PARAMS_DIR
 
 REPO = Path(__file__).resolve().parents[2]
 SECONDS = 60.0  # per command: catches hangs and blow-ups (0.01-0.3 s idle; 26 s seen with a sweep and a DP running beside it)
@@ -201,6 +202,7 @@ def warm_solver(workdir: Path) -> None:
 CSV_TOKENS = ["nan", "inf", "-1", "1e400", "9" * 5000, "abc", "", " ", "0x10", "1,2", "1;2", "é", "\x00", "3.6e1"]
 
 
+@pytest.mark.slow
 @settings(max_examples=200, **FUZZ)
 @given(data=st.one_of(byte_mutations(CYCLE.encode()), text_mutations(CYCLE, CSV_TOKENS),
                       st.binary(max_size=300), st.just(b"")))
@@ -239,6 +241,7 @@ def _bomb() -> str:
 YAML_TOKENS = BAD_TOKENS + [_bomb()]
 
 
+@pytest.mark.slow
 @settings(max_examples=300, **FUZZ)
 @given(data=st.one_of(text_mutations(PLANT, YAML_TOKENS), byte_mutations(PLANT.encode())))
 def test_fuzz_params_yaml(workdir: Path, capsys: pytest.CaptureFixture[str], data: bytes) -> None:
@@ -312,6 +315,7 @@ def _bag_tests_on_path():
     sys.path.remove(str(Path(__file__).parent / "bag"))
 
 
+@pytest.mark.slow
 @settings(max_examples=200, **FUZZ)
 @given(data=_bag_inputs())
 def test_fuzz_mcap(workdir: Path, capsys: pytest.CaptureFixture[str], data: bytes) -> None:

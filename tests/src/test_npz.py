@@ -18,7 +18,7 @@ from mhems.npz import MemberSpec, read_npz, read_npz_arrays, read_npz_headers
 from mhems.policy import Policy, make_metadata
 
 #: The members of a policy file (without cost-to-go), as mhems.policy reads them.
-from mhems.policy import _SPECS as POLICY_MEMBERS  # noqa: E402
+from mhems.policy.format import MEMBER_SPECS as POLICY_MEMBERS  # noqa: E402
 
 MiB = 1 << 20
 

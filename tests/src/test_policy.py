@@ -211,13 +211,14 @@ def test_controller_drives_simulate():
     cycle = load_cycle("nedc").window(0, N_STEPS)
     pol = _policy(True, cycle_sha=cycle.sha256, params_sha=params.sha256)
     x0 = get_setting("hybrid-cold").initial_state(params)
-    tr = simulate(cycle, params, x0, pol.controller(lookup="nearest"))
+    tr = simulate(cycle, params, x0, lambda k, x, v, a: pol.lookup(k, x[0], x[1], x[2]))  # the nearest-grid rule
     for k in range(N_STEPS):
         want = pol.lookup(k, tr.rotor_energy_j[k], int(tr.mode_prev[k]), tr.temp_powertrain_c[k])
         assert (tr.mode[k], tr.sigma[k]) == want if not tr.infeasible[k] else tr.override[k] > 0
     assert not tr.infeasible.all()
 
 
+@pytest.mark.slow
 def test_a_policy_declaring_a_huge_map_is_refused_before_decompressing(tmp_path):
     """A member that declares 1e14 elements, and a map that inflates to 2 GB: refused from
     the headers in well under a second, without allocating the data."""

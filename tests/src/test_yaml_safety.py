@@ -1,4 +1,4 @@
-"""Every YAML file mhems reads follows mhems.strict_yaml: no anchors/aliases, no duplicate
+"""Every YAML file mhems reads follows mhems.config.strict_yaml: no anchors/aliases, no duplicate
 keys, string keys, bounded nesting; errors name the file and the line, on one line, and
 never print an unbounded value."""
 from __future__ import annotations
@@ -11,9 +11,11 @@ import pytest
 
 from mhems_app.cli import main
 from mhems.errors import ParameterError
-from mhems.params import DEFAULT_PLANT_FILE, PARAMS_DIR, load_plant_params, read_yaml
+from mhems.config import read_yaml
+from mhems.params import DEFAULT_PLANT_FILE, load_plant_params
+from mhems.paths import PARAMS_DIR
 from mhems.settings import load_settings
-from mhems.strict_yaml import YamlRuleError, load_strict
+from mhems.config.strict_yaml import YamlRuleError, load_strict
 
 REPO = Path(__file__).resolve().parents[2]
 PLANT = Path(DEFAULT_PLANT_FILE).read_text()
@@ -28,7 +30,7 @@ def _bomb() -> str:
 
 
 def _load_dp(path: Path):
-    from mhems_offline.problem import load_dp_grids
+    from mhems_offline.dp.problem import load_dp_grids
 
     return load_dp_grids(path)
 
@@ -170,7 +172,7 @@ def test_settings_temperature_must_be_finite(tmp_path: Path) -> None:
         load_settings(s)
 
 
-# Reads of YAML that do not go through mhems.strict_yaml, each with its reason. Owned by
+# Reads of YAML that do not go through mhems.config.strict_yaml, each with its reason. Owned by
 # the ROS-node work (ros2_ws is not changed here): listed so that a new one is noticed.
 _OTHER_YAML_READS = {
     "ros2_ws/src/mhems_ros/mhems_ros/cli.py": "a --param value typed on the command line, not a file",
@@ -184,7 +186,7 @@ def test_every_yaml_read_goes_through_the_strict_loader() -> None:
     for root in ("src", "offline", "ros2_ws/src"):
         for path in (REPO / root).rglob("*.py"):
             rel = str(path.relative_to(REPO))
-            if rel == "src/mhems/strict_yaml.py":
+            if rel == "src/mhems/config/strict_yaml.py":
                 continue
             if pattern.search(path.read_text(encoding="utf-8")):
                 found[rel] = True
@@ -192,7 +194,7 @@ def test_every_yaml_read_goes_through_the_strict_loader() -> None:
     # and the loaders of the project's files use read_yaml (which is load_strict)
     users = {str(p.relative_to(REPO)) for root in ("src", "offline", "ros2_ws/src")
              for p in (REPO / root).rglob("*.py") if "read_yaml(" in p.read_text(encoding="utf-8")}
-    assert users >= {"offline/mhems_offline/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/node_config.py",
+    assert users >= {"offline/mhems_offline/dp/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/node_config.py",
                      "src/mhems/params.py", "src/mhems/settings.py"}
 
 

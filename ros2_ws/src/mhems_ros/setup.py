@@ -17,8 +17,8 @@ setup(
     description="ROS 2 nodes of the mhems flywheel-hybrid EMS emulation.",
     license="Apache-2.0",
     entry_points={
-        # Node executables are added here by the node authors, e.g.
-        # "plant_node = mhems_ros.plant_node:main",
+        # one executable per node (ros2 run mhems_ros <name>); the launcher runs them with
+        # python -m mhems_ros.<module>
         "console_scripts": [
             "recorder_node = mhems_ros.recorder_node:main",
             "bag_player_node = mhems_ros.bag_player_node:main",

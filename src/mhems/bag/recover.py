@@ -68,7 +68,7 @@ def _summary_records(path: Path) -> tuple[dict[int, Schema], dict[int, Channel]]
 
 
 def _qos(text: str, where: str) -> list[Any]:
-    from mhems.strict_yaml import YamlRuleError, load_strict
+    from mhems.config.strict_yaml import YamlRuleError, load_strict
 
     if not text:
         return []

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from mhems.bag.errors import SchemaNotFoundError
 from mhems.names import RUN_TOPICS
+from mhems.paths import ROS_PACKAGES_DIR
 
 __all__ = [
     "KNOWN_TOPIC_TYPES",
@@ -129,11 +130,6 @@ def normalize_type(type_name: str) -> str:
     return "/".join(parts)
 
 
-def _repo_root() -> Path:
-    # src/mhems/bag/schema.py -> repository root
-    return Path(__file__).resolve().parents[3]
-
-
 def search_dirs(package: str) -> list[Path]:
     """Directories that may hold ``<Type>.msg`` of ``package``, in lookup order."""
     prefixes = [Path(sys.prefix)]
@@ -141,7 +137,7 @@ def search_dirs(package: str) -> list[Path]:
         if entry and Path(entry) not in prefixes:
             prefixes.append(Path(entry))
     dirs = [prefix / "share" / package / "msg" for prefix in prefixes]
-    dirs.append(_repo_root() / "ros2_ws" / "src" / package / "msg")
+    dirs.append(ROS_PACKAGES_DIR / package / "msg")
     return dirs
 
 

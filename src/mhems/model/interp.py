@@ -1,6 +1,6 @@
 """Linear interpolation of a cost-to-go on the DP's grid, shared by the DP and the lookahead.
 
-The DP (``mhems_offline.solver``) interpolates J_{k+1} at the successor of every (state,
+The DP (``mhems_offline.dp.solver``) interpolates J_{k+1} at the successor of every (state,
 control) pair; the forward simulation and the EMS node choose, at the actual off-grid
 state, the control that minimises stage cost + J_{k+1} (``mhems.model.lookahead``). Both
 use these functions, so a decision at a grid point is the DP's own.

@@ -51,7 +51,9 @@ from mhems.model.comfort import CODE_MAX, decode, next_code
 from mhems.model.jit import model_kernel
 from mhems.model.layout import AMAX, DT, DWELL_OFF, DWELL_ON, NSIG, RESTART_FLY, V1MAX
 from mhems.model.plant import State, kernel_args, step_one
-from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_sections, read_yaml
+from mhems.config import field_spec, load_sections, read_yaml
+from mhems.params import PlantParams
+from mhems.paths import PARAMS_DIR
 
 
 class Override(enum.IntEnum):

@@ -46,6 +46,7 @@ from mhems.model.layout import (
     S_PSPIN, S_PSTART, S_PT, S_PW, S_PX, S_RATIO, S_TE, S_WE, S_WF, SIGNALS, STARTEFF, WIDLE,
     WMAX, WMIN, packed,
 )
+from mhems.model.layout import CX1, CX2, HEAT_CAPACITY, TAMB, TFRIC, TOP, USEMAP, WILLANS_EFF  # the DP's fast entry
 from mhems.params import PlantParams
 
 
@@ -451,6 +452,148 @@ def stage_terms(v, a, mu_t_of, P, tq_w, tq_t, map_w, map_t, map_f, op):
             op[it, 3] = p_t
             op[it, 4] = p_c
     return p_w, w_out, p_out
+
+
+@model_inline
+def mode2_willans_row(out_e, out_t, out_g, j_lo, j_hi, c_sig, e0, theta0, m_pre, ok, w_e, p_cvt_in, p_t, p_c, t_drive, t_spare,
+                      spin, mu_e, p_a, P, pen):
+    """``finish`` of hybrid driving (mode 2) for the controls ``j_lo .. j_hi - 1`` (sigma
+    ``c_sig[j]``) of one state and phi_pre ``m_pre``, under the Willans line (``P[USEMAP]`` 0):
+    ``out_e[j], out_t[j], out_g[j]`` = (E_r', theta', stage cost), the cost +inf where
+    ``step_one`` reports the control infeasible (``ok`` False: ``mode2_drive`` or a comfort
+    rule forbids mode 2 here). The DP's fast entry (``mhems_offline.dp.solver``).
+
+    The same operations in the same order as ``mode2_engine`` then ``finish`` (so the results
+    equal ``step_controls`` bit for bit; tests/offline/dp/test_kernel.py), arranged so that the
+    loop over sigma vectorises: what does not depend on sigma is computed once, every
+    branch that does is a select, and the outputs are three 1-D arrays (stores into the rows
+    of one 2-D array keep LLVM from vectorising).
+    """
+    hybrid = P[HYBRID] > 0.5
+    dt = P[DT]
+    spin_dt = spin * dt
+    fly_restart = P[RESTART_FLY] > 0.5
+    start = hybrid and m_pre == 1  # leaving mode 1: an engine start
+    p_start = P[ESTART] / dt if start else 0.0
+    sub_start = start and fly_restart  # paid by the rotor
+    add_start = start and not fly_restart  # paid by a starter motor (fuel)
+    p_f_start = p_start / P[STARTEFF] if add_start else 0.0
+    e_start = P[ESTART]
+    bad0 = not ok
+    if hybrid and m_pre == 3 and e0 < P[ENGAGE_MIN]:
+        bad0 = True
+    penalty = pen[m_pre - 1, 1] if hybrid else 0.0
+    if penalty == math.inf:
+        bad0 = True
+    e_max = P[EMAX]
+    e_hi = P[EMAX] * (1 + 1e-12)
+    tf_w = P[TFRIC] * w_e
+    eff = P[WILLANS_EFF]
+    cx = P[CX1] - P[CX2] * w_e  # thermal.exhaust_w's factor
+    hot = theta0 >= P[TOP]
+    t_op = P[TOP]
+    t_amb = P[TAMB]
+    cap = P[HEAT_CAPACITY]
+    lhv = P[LHV]
+    # unsigned indices: numba wraps a signed index that could be negative (a select per
+    # access), which turns the row's stores into scalar ones (3x slower, measured)
+    for j in range(np.uint64(j_lo), np.uint64(j_hi)):
+        t_e = t_drive + c_sig[j] * t_spare
+        p_e = t_e * w_e
+        e1 = e0 + (p_e - p_cvt_in) * dt - spin_dt
+        bad = bad0
+        if sub_start:
+            bad = bad | (e1 < e_start)
+            e1 = e1 - e_start
+        p_e_run = p_e
+        if add_start:
+            p_e = p_e + p_start
+        bad = bad | (e1 < -1e-9) | (e1 > e_hi)
+        e1 = min(max(e1, 0.0), e_max)
+        if not hybrid:
+            e1 = 0.0
+        p_f = mu_e * ((p_e_run + tf_w) / eff + p_f_start)
+        p_x = cx * p_f if p_f > 0.0 else 0.0
+        p_heat = (p_f - p_e - p_x) + p_t + p_c + p_start - p_a
+        t1 = min(max(theta0 + p_heat * dt / cap, t_amb), t_op)
+        out_e[j] = e1
+        out_t[j] = t_op if hot else t1
+        out_g[j] = math.inf if bad else p_f * dt / lhv * 1000.0 + penalty
+
+
+@model_inline
+def step_controls_soa(out, e0, theta0, mu_e, mu_t, p_a, w_p0, spin, v, a, p_w, w_out, p_out, op,
+                      cls_rep, c_mode, c_sig, has_mode, j2_lo, j2_hi, P, tq_w, tq_t, map_w, map_t, map_f, pen):
+    """``step_controls`` with its results in structure-of-arrays form: ``out[c, 0, j]``,
+    ``out[c, 1, j]``, ``out[c, 2, j]`` = (E_r', theta', stage cost) of the phi_pre code
+    ``cls_rep[c]`` and control j (``out`` of shape (groups, 3, >= controls)).
+
+    The controls ``j2_lo .. j2_hi - 1`` must be mode 2 (the sigma row, ascending j): under
+    the Willans line they are evaluated by ``mode2_willans_row`` (a loop that vectorises);
+    every other control, and all of them with a tabulated fuel map, as in ``step_controls``.
+    Same pieces and the same arithmetic, so the same bits (tests/offline/dp/test_kernel.py).
+    """
+    nC = c_mode.shape[0]
+    hybrid = P[HYBRID] > 0.5
+    willans = P[USEMAP] < 0.5
+    # mode 1
+    ok1 = False
+    pt1 = pc1 = rin1 = ps1 = 0.0
+    if has_mode[0]:
+        ok1, pt1, pc1, _r, rin1, ps1 = mode1(e0, w_p0, spin, w_out, p_out, mu_t, P)
+    # mode 2, up to sigma
+    ok2 = False
+    we2 = pin2 = pt2 = pc2 = ps2 = td2 = tsp2 = 0.0
+    if has_mode[1]:
+        ok2, we2, pin2, pt2, pc2, _r, ps2, td2, tsp2 = mode2_drive(w_p0, w_out, p_out, mu_t, P, tq_w, tq_t)
+    # mode 3
+    ok3 = has_mode[2]
+    we3 = pe3 = pt3 = pc3 = rin3 = ps3 = 0.0
+    if ok3:
+        if p_out > 0.0:
+            ok3 = op[0] > 0.5
+            we3, pe3, pt3, pc3 = op[1], op[2], op[3], op[4]
+            ps3 = p_out
+        else:
+            we3, pt3, pc3, _r, rin3, ps3 = mode3_coast(e0, w_p0, spin, w_out, p_out, mu_t, hybrid, P)
+    for c in range(cls_rep.shape[0]):
+        code = cls_rep[c]
+        m_pre = comfort.decode(code)[0]
+        f1, f2, f3 = comfort.allowed_modes(code, v, a, P)
+        ok1c = ok1 and f1
+        ok2c = ok2 and f2
+        ok3c = ok3 and f3
+        oc = out[c]
+        r_lo = j2_lo if willans else 0
+        r_hi = j2_hi if willans else 0
+        if r_hi > r_lo:
+            mode2_willans_row(oc[0], oc[1], oc[2], r_lo, r_hi, c_sig, e0, theta0, m_pre, ok2c, we2, pin2, pt2, pc2, td2, tsp2,
+                              spin, mu_e, p_a, P, pen)
+        for j in range(nC):
+            if r_lo <= j < r_hi:
+                continue
+            m = c_mode[j]
+            oc[2, j] = math.inf
+            if m == 1:
+                if not ok1c:
+                    continue
+                on, w_e, p_e, p_t, p_c, rin, ps = False, 0.0, 0.0, pt1, pc1, rin1, ps1
+            elif m == 2:
+                if not ok2c:
+                    continue
+                p_e, rin = mode2_engine(c_sig[j], we2, pin2, td2, tsp2, P)
+                on, w_e, p_t, p_c, ps = True, we2, pt2, pc2, ps2
+            else:
+                if not ok3c:
+                    continue
+                on, w_e, p_e, p_t, p_c, rin, ps = True, we3, pe3, pt3, pc3, rin3, ps3
+            e1, t1, fuel, penalty, bad = finish(e0, theta0, m, m_pre, hybrid, on, w_e, p_e, p_t, p_c, rin, ps, spin,
+                                                mu_e, p_a, p_w, p_out, P, map_w, map_t, map_f, pen)[:5]
+            if bad:
+                continue
+            oc[0, j] = e1
+            oc[1, j] = t1
+            oc[2, j] = fuel + penalty
 
 
 @model_kernel

@@ -41,6 +41,7 @@ import os
 from typing import Any, Callable, NamedTuple, Protocol
 
 from mhems.errors import StrategyError
+from mhems.textfiles import open_input
 
 #: name -> "module:factory"; the factory is ``make(params, *, policy=None, **options)``.
 STRATEGIES: dict[str, str] = {
@@ -100,7 +101,7 @@ def check_name(name: str) -> str:
 def file_sha256(path: str | os.PathLike) -> str:
     """sha256 (hex) of a file's bytes; StrategyError naming the file if it cannot be read."""
     try:
-        with open(path, "rb") as f:
+        with open_input(path) as f:
             return hashlib.file_digest(f, "sha256").hexdigest()
     except OSError as exc:
         raise StrategyError(f"{path}: cannot read: {exc.strerror or exc}") from None

@@ -43,7 +43,7 @@ class MpcStrategy(SdpStrategy):
     needs_preview = True
 
     def __init__(self, sf: StrategyFile, params: Any, *, horizon_steps: int = 15, theta_band: int = 3,
-                 trust: float = 1.0, **sdp_options: Any):
+                 trust: float = 1.0, window_kernel: str = "cached", **sdp_options: Any):
         if isinstance(horizon_steps, bool) or not isinstance(horizon_steps, (int, np.integer)) \
                 or not 1 <= int(horizon_steps) <= MAX_HORIZON_STEPS:
             raise StrategyError(f"mpc: horizon must be 1 .. {MAX_HORIZON_STEPS} steps, got {horizon_steps!r}")
@@ -58,6 +58,9 @@ class MpcStrategy(SdpStrategy):
         if isinstance(trust, bool) or not isinstance(trust, (int, float)) or not 0.0 <= trust <= 1.0:
             raise StrategyError(f"mpc: trust must be a number in 0 .. 1, got {trust!r}")
         self.trust = float(trust)
+        #: the window DP's kernel (``mhems.strategies.mpc_window.KERNELS``): "cached" (default) or
+        #: "reference" (the kernel before the stage cache: the same decisions, slower)
+        self.window_kernel = window_kernel
         #: steps decided without a valid preview (as the SDP)
         self.preview_fallbacks = 0
         #: steps decided with the preview
@@ -89,7 +92,7 @@ class MpcStrategy(SdpStrategy):
         self.dt_s = float(p.simulation.time_step_s)
         self.lock = dwell_steps(p.modes.engine_off_min_s, self.dt_s)
         self._window = Window(a["energy_axis_j"], a["temp_axis_c"], int(self._q.shape[2]), tables.kernel_arrays(),
-                              c_mode, c_sig, has_mode, self._kargs, self.horizon_steps - 1)
+                              c_mode, c_sig, has_mode, self._kargs, self.horizon_steps - 1, self.window_kernel)
         self._wv = np.zeros(self.horizon_steps)
         self._wa = np.zeros(self.horizon_steps)
         self._terminal: dict[int, np.ndarray] = {}
@@ -142,10 +145,12 @@ class MpcStrategy(SdpStrategy):
 
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> MpcStrategy:
     """``policy``: an sdp strategy file (or its path, required). Options: ``horizon_steps``
-    (default 15) and the SDP's ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2``."""
+    (default 15), ``theta_band`` (default 3), ``trust`` (default 1), ``window_kernel``
+    ("cached", the default, or "reference": the same decisions, slower) and the SDP's
+    ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2``."""
     strategy = make_causal(MpcStrategy, "sdp", params, policy, options,
-                           ("horizon_steps", "theta_band", "trust", "drive_efficiency", "reserve_power_w",
-                            "accel_margin_m_s2"))
+                           ("horizon_steps", "theta_band", "trust", "window_kernel", "drive_efficiency",
+                            "reserve_power_w", "accel_margin_m_s2"))
     if strategy.hybrid:  # the window kernel loaded now (from numba's cache), not in a real-time loop
         x = (0.5 * params.flywheel.energy_max_j, 2, params.thermal.temp_ambient_c)
         for v in (0.0, 10.0):

@@ -34,7 +34,9 @@ from mhems.model import State, step
 from mhems.model.comfort import dwell_steps, mode_of
 from mhems.model.layout import packed
 from mhems.model.vehicle import wheel_power_w
-from mhems.params import PARAMS_DIR, PlantParams, field_spec, load_sections, read_yaml
+from mhems.config import field_spec, load_sections, read_yaml
+from mhems.params import PlantParams
+from mhems.paths import PARAMS_DIR
 
 DEFAULT_STRATEGIES_FILE = PARAMS_DIR / "strategies.yaml"
 

@@ -13,9 +13,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 import mhems
 from mhems.model.jit import ModelCacheLocator, model_source_sha256
-from mhems.params import PARAMS_DIR
+from mhems.paths import PARAMS_DIR
 
 PROBE = ("from mhems.model import step; from mhems.params import load_plant_params; "
          "p = load_plant_params(); print(float(step((50e3, 3, 40.0), (3, 0.0), (15.0, 0.5), p)[1]))")
@@ -28,6 +30,7 @@ def _fuel(pkg_root: Path) -> float:
     return float(r.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_editing_a_model_file_recompiles_its_callers(tmp_path):
     src = Path(mhems.__file__).resolve().parent
     dst = tmp_path / "mhems"
@@ -44,9 +47,10 @@ def test_editing_a_model_file_recompiles_its_callers(tmp_path):
 
 def test_locator_covers_the_model_and_its_registered_callers():
     from mhems.model import plant
-    from mhems_offline import solver
+    from mhems_offline.dp import kernel_ref, solver
 
     loc = ModelCacheLocator.from_function(plant.step_one.py_func, plant.__file__)
     assert loc is not None and loc.get_source_stamp()[1] == model_source_sha256()
-    assert ModelCacheLocator.from_function(solver._backward.py_func, solver.__file__) is not None
+    assert ModelCacheLocator.from_function(solver._sweep.py_func, solver.__file__) is not None
+    assert ModelCacheLocator.from_function(kernel_ref.backward_ref.py_func, kernel_ref.__file__) is not None
     assert ModelCacheLocator.from_function(_fuel, __file__) is None  # anything else: numba's own

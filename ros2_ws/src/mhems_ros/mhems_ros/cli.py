@@ -21,7 +21,6 @@ refused (``policy load``), 2 bad input (one line on stderr naming it), 130 inter
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from typing import Any, Sequence

@@ -8,12 +8,14 @@ for ``dp-policy``; a thresholds YAML for ``rule-based``, empty: ``params/strateg
 A strategy that carries its cycle (``dp-policy``) is checked against the run's cycle; a
 causal one runs on any cycle, on the demand of the reference of the step it answers.
 
-For ``dp-policy``, ``lookup`` "lookahead" (default): the feasible control of least stage cost
-+ interpolated cost-to-go at the actual state (``Policy.decider``, the same rule as the offline
-forward simulation, so a lockstep run reproduces its fuel); "nearest": the control map at the
-nearest grid point (``Policy.lookup``). With or without theta, as the policy was solved. A
-state where no control is feasible gets engine driving, logged (the plant flags the step). When several states are queued (a slow EMS in real time) only
-the newest is answered: a command for a state the plant has left behind is useless.
+Every strategy, ``dp-policy`` included, is built by the registry (``make_strategy``), as
+offline. For ``dp-policy`` (``mhems.strategies.dp_policy``), ``lookup`` "lookahead" (default):
+the feasible control of least stage cost + interpolated cost-to-go at the actual state, the
+same rule as the offline forward simulation, so a lockstep run reproduces its fuel; "nearest":
+the control map at the nearest grid point (``Policy.lookup``). With or without theta, as the policy was
+solved. A state where no control is feasible gets engine driving, logged (the plant flags the
+step). When several states are queued (a slow EMS in real time) only the newest is answered:
+a command for a state the plant has left behind is useless.
 
 Validation. At start the policy (``policy_path``) is loaded with the run's plant-parameter
 hash (``params_file``), the powertrain of ``setting`` and, when known, the cycle hash
@@ -26,7 +28,8 @@ Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPol
 cycle and parameter hashes, readable, right format version, same powertrain). A policy file
 is prepared by the policy worker (a child process started with the EMS) and mapped here
 (``mhems_ros.policy_prep``: loading in this process held the GIL the loop needs for up to
-0.7 s); another strategy is built in the service thread. The service / parameter thread
+0.7 s) and its decision function handed to the ``dp-policy`` strategy; another strategy is
+built in the service thread. The service / parameter thread
 waits for it. Strategies swap with each other as policies do. A good one replaces the running policy at the next step
 boundary (the ``effective_step`` of the reply), which is logged with the step index and
 published as ``PolicyEvent`` on ``/mhems/policy_events``; a bad one is refused with its
@@ -50,97 +53,100 @@ when the plant reports the cycle done.
 ``delay_ms`` (test parameter) sleeps that long before each command is published, to
 provoke deadline misses.
 
+The decision path (active strategy, swaps at a step boundary, preview hand-over, decision
+times) is :class:`mhems_ros.core.ems_loop.EmsLoop`, without rclpy; this node declares the
+parameters, validates the files against the run, wires the topics and converts messages.
+
 Run on its own: ``python -m mhems_ros.ems_node --ros-args -p policy_path:=FILE
--p setting:=hybrid-cold [-p strategy:=NAME]`` (or the console script ``mhems_ems``).
+-p setting:=hybrid-cold [-p strategy:=NAME]`` (or ``ros2 run mhems_ros ems_node ...``, the
+console script ``ems_node`` of ``setup.py``).
 """
 
 from __future__ import annotations
 
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from builtin_interfaces.msg import Time
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-
-from builtin_interfaces.msg import Time
 from rclpy.serialization import deserialize_message
 
+import mhems.strategies.dp_policy  # noqa: F401 - imported now: a swap to dp-policy imports nothing
 from mhems.cycles import load_cycle
 from mhems.errors import MhemsError, PolicyError
 from mhems.names import (NODE_EMS, SERVICE_LOAD_POLICY, TOPIC_COMMAND, TOPIC_EMS_STATS, TOPIC_POLICY_EVENTS,
                          TOPIC_PREVIEW, TOPIC_REFERENCE, TOPIC_STATE)
-from mhems.preview import MAX_HORIZON_STEPS, horizon_steps_of
 from mhems.params import load_plant_params
 from mhems.policy import Policy, load_policy
+from mhems.preview import MAX_HORIZON_STEPS, horizon_steps_of
 from mhems.settings import get_setting
 from mhems.strategies import check_name, make_strategy
-
 from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent, RoutePreview
 from mhems_interfaces.srv import LoadPolicy
 from mhems_ros.cdr import FlatCodec, PreviewCodec
+from mhems_ros.core.ems_loop import ActiveStrategy, EmsLoop, Waiting, warm_up
 from mhems_ros.node_config import load_node_config
 from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_STR, accept, descriptor, reject
 from mhems_ros.peers import missing_subscribers, node_list, wait_until
 from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
+from mhems_ros.previews import preview_strategy_options
 from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS, freeze_gc, run_node
 from mhems_ros.qos import command_qos, latched_qos, reference_qos, state_qos
 from mhems_ros.recording import keep_all, publish_or_wait
-from mhems_ros.previews import preview_strategy_options
-from mhems_ros.timing import percentile
 
-#: previews kept at most (the player publishes ~64 steps ahead; older ones are dropped as
-#: the loop passes them)
-PREVIEW_BUFFER_STEPS = 4096
-
-
-class Active:
-    """The strategy in use: ``decide(k, E_r, phi_pre, theta_p, v, a) -> (mode, sigma, feasible)``;
-    ``set_preview(k, speeds)`` for a strategy that reads a preview (else None), and the
-    strategy object (its ``preview_fallbacks`` counter)."""
-
-    __slots__ = ("name", "path", "sha256", "decide", "needs_demand", "policy", "set_preview", "strategy")
-
-    def __init__(self, name: str, path: str, sha256: str, decide: Any, needs_demand: bool,
-                 policy: Policy | None = None, set_preview: Any = None, strategy: Any = None) -> None:
-        self.name, self.path, self.sha256, self.decide = name, path, sha256, decide
-        self.needs_demand, self.policy = needs_demand, policy
-        self.set_preview, self.strategy = set_preview, strategy
-
-    @property
-    def preview_fallbacks(self) -> int:
-        return int(getattr(self.strategy, "preview_fallbacks", 0))
-
-    @classmethod
-    def of_policy(cls, policy: Policy, decide: Any, path: str) -> "Active":
-        return cls("dp-policy", path, policy.sha256, lambda k, e, p, t, _v, _a: decide(k, e, p, t), False, policy)
-
-    @classmethod
-    def of_strategy(cls, strategy: Any, path: str) -> "Active":
-        command = strategy.command
-        reads_preview = bool(getattr(strategy, "needs_preview", False))
-        return cls(strategy.name, path, strategy.sha256,
-                   lambda k, e, p, t, v, a: command(k, (e, p, t), v, a), bool(strategy.needs_demand),
-                   set_preview=strategy.set_preview if reads_preview else None, strategy=strategy)
+_LOOKUPS = ("lookahead", "nearest")
 
 
 class EmsNode(Node):
-    """The EMS controller. Construct, then :meth:`run`; raises MhemsError (PolicyError
-    for a policy that does not fit the run) or ParameterException on a bad configuration."""
+    """The EMS controller: ROS parameters, topics, the swap service and messages around
+    :class:`mhems_ros.core.ems_loop.EmsLoop`. Construct, then :meth:`run`; raises MhemsError
+    (PolicyError for a policy that does not fit the run) or ParameterException on a bad
+    configuration."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_EMS, **kwargs)
         self._ready = False
-        self._lock = threading.Lock()
-        d = descriptor
-        self.declare_parameter("nodes_file", "", d(
+        self.declare_parameter("nodes_file", "", descriptor(
             "node defaults YAML (empty: params/nodes.yaml)", P_STR, read_only=True))
         self.cfg = cfg = load_node_config(self.get_parameter("nodes_file").value)
         self.add_on_set_parameters_callback(self._on_set)
         self.add_post_set_parameters_callback(self._post_set)
+        self._declare_parameters(cfg)
+        g = self.get_parameter
+        self._configure_run()
+        self.core = EmsLoop(self._start_strategy(g("strategy").value, g("policy_path").value), self.dt_s,
+                            float(g("preview_wait_s").value))
+        self.delay_s = float(g("delay_ms").value) / 1000.0
+        self.exit_when_done = bool(g("exit_when_done").value)
+        self.wait_for_nodes = node_list(g("wait_for_nodes").value)
+        self._make_endpoints(cfg)
+        self.n_steps = 0
+        self._reference_seen = False
+        self._fatal: str | None = None
+        self._param_policy: ActiveStrategy | None = None
+        self._stamp = PolicyEvent().header.stamp  # sim time of the last state answered
+        # the policy worker a swap uses: started now, not by the first swap in real time
+        # (its start held the loop's GIL until the child's exec: mhems_ros.policy_prep)
+        from mhems_ros.policy_prep import WORKER
+
+        WORKER.start()
+        self._ready = True
+        a = self.core.active
+        if a.policy is not None:
+            self.get_logger().info(
+                f"EMS ready: dp-policy {a.path} (sha256 {a.sha256[:12]}, setting {a.policy.setting}, "
+                f"{'with' if a.policy.with_theta else 'without'} theta, cycle {a.policy.cycle_name})")
+        else:
+            self.get_logger().info(f"EMS ready: {a.name} {a.path or '(defaults)'} (sha256 {a.sha256[:12]})")
+
+    def _declare_parameters(self, cfg: Any) -> None:
+        """Every parameter but ``nodes_file``. (Literal ``declare_parameter`` calls:
+        ``run_config.node_parameters`` reads the names from here.)"""
+        d = descriptor
         self.declare_parameter("strategy", "dp-policy", d(
             "EMS strategy (mhems.strategies registry); swap it with the load_policy service",
             P_STR, read_only=True))
@@ -177,15 +183,16 @@ class EmsNode(Node):
             "lockstep: wait up to this long for a preview of the step that may still come; 0: never wait "
             "(real time)", P_DOUBLE, lo=0.0, hi=60.0, read_only=True))
 
+    def _configure_run(self) -> None:
+        """The run the strategies are checked against: plant parameters, powertrain, cycle."""
         g = self.get_parameter
         self.lookup_rule = g("lookup").value
-        if self.lookup_rule not in ("lookahead", "nearest"):
+        if self.lookup_rule not in _LOOKUPS:
             raise PolicyError(f"lookup: unknown rule {self.lookup_rule!r}; expected lookahead or nearest")
         params = load_plant_params(g("params_file").value or None)
         self._params = params
         self.dt_s = float(params.simulation.time_step_s)
         self.horizon_steps = horizon_steps_of(g("horizon_s").value, self.dt_s)
-        self.preview_wait_s = float(g("preview_wait_s").value)
         self.params_sha256 = params.sha256
         setting_name = g("setting").value
         self.powertrain = get_setting(setting_name).powertrain if setting_name else None
@@ -198,23 +205,25 @@ class EmsNode(Node):
                 raise PolicyError(f"cycle {c.name!r} has sha256 {c.sha256[:12]} but cycle_sha256 is "
                                   f"{self.cycle_sha256[:12]}")
             self.cycle_name, self.cycle_sha256 = c.name, c.sha256
-        path = g("policy_path").value
-        name = check_name(g("strategy").value)
+
+    def _start_strategy(self, name: str, path: str) -> ActiveStrategy:
+        """The strategy at the start; a policy file is loaded here (before the loop)."""
+        name = check_name(name)
         if not path and name == "dp-policy":
             raise PolicyError("policy_path: no policy file given (strategy dp-policy)")
         if name == "dp-policy":
-            pol, decide = self._validate(path)
+            pol = self._load_policy(path)
             if self.powertrain is None:
                 self.powertrain = pol.powertrain
-            self.active = Active.of_policy(pol, decide, str(Path(path).resolve()))
-        else:
-            if self.powertrain is None:
-                raise PolicyError(f"setting: required for strategy {name} (the run's powertrain)")
-            self.active = self._make(name, str(Path(path).resolve()) if path else "")
-        self.delay_s = float(g("delay_ms").value) / 1000.0
-        self.exit_when_done = bool(g("exit_when_done").value)
-        self.wait_for_nodes = node_list(g("wait_for_nodes").value)
+            active = self._make(name, str(Path(path).resolve()), policy=pol)
+            if self.lookup_rule == "lookahead":
+                warm_up(active)  # compile/load before the loop
+            return active
+        if self.powertrain is None:
+            raise PolicyError(f"setting: required for strategy {name} (the run's powertrain)")
+        return self._make(name, str(Path(path).resolve()) if path else "")
 
+    def _make_endpoints(self, cfg: Any) -> None:
         self._pub_cmd = None  # created once the plant's state publisher is matched (see run)
         self._pub_events = self.create_publisher(PolicyEvent, TOPIC_POLICY_EVENTS,
                                                  latched_qos(cfg.qos.event_depth))
@@ -224,32 +233,17 @@ class EmsNode(Node):
         # the demand (v, a) of each step, for causal strategies; polled by the loop (a callback
         # would wake the executor thread on every reference, holding the GIL the loop needs)
         self._sub_ref = polled_subscription(self, DriveReference, TOPIC_REFERENCE, reference_qos(cfg),
-                                              self._group)
-        self._demand: dict[int, tuple[float, float]] = {}
+                                            self._group)
         # the preview of each step (raw: decoded by PreviewCodec), polled like the reference
         self._sub_preview = polled_subscription(self, RoutePreview, TOPIC_PREVIEW, reference_qos(cfg),
                                                 self._group, raw=True)
-        self._previews: dict[int, Any] = {}  # step -> speeds float64 (H,), or None (malformed)
-        self._preview_last_step = -1  # the newest step a preview arrived for
         pcodec = PreviewCodec()
         problem = pcodec.verify()
         if problem:
             self.get_logger().warning(f"RoutePreview fast CDR disabled ({problem}); using rclpy deserialization")
         self._preview_codec = None if problem else pcodec
-        self._fallbacks_before = 0  # preview_fallbacks of the strategies swapped out
-        self._decision_ms: list[float] = []
-        self.n_steps = 0
         self._sub_state = None
         self._poller: Poller | None = None
-        self._reference_seen = False
-        self._fatal: str | None = None
-        self._pending: Active | None = None
-        self._param_policy: Active | None = None
-        self.infeasible_decisions = 0
-        self._last_step = -1
-        self._stamp = PolicyEvent().header.stamp  # sim time of the last state answered
-        self.swaps = 0
-        self.commands = 0
         self._cmd = EmsCommand()
         codec = FlatCodec(PlantState)
         problem = codec.verify()
@@ -258,24 +252,11 @@ class EmsNode(Node):
         self._codec = None if problem else codec
         self._slots = [codec.slot(n) for n in ("step", "rotor_energy_j", "mode_prev", "temp_powertrain_c", "done",
                                                  "header.sec", "header.nanosec")]
-        # the policy worker a swap uses: started now, not by the first swap in real time
-        # (its start held the loop's GIL until the child's exec: mhems_ros.policy_prep)
-        from mhems_ros.policy_prep import WORKER
-
-        WORKER.start()
-        self._ready = True
-        a = self.active
-        if a.policy is not None:
-            self.get_logger().info(
-                f"EMS ready: dp-policy {a.path} (sha256 {a.sha256[:12]}, setting {a.policy.setting}, "
-                f"{'with' if a.policy.with_theta else 'without'} theta, cycle {a.policy.cycle_name})")
-        else:
-            self.get_logger().info(f"EMS ready: {a.name} {a.path or '(defaults)'} (sha256 {a.sha256[:12]})")
 
     # --- validation ---------------------------------------------------------------------
-    def _validate(self, path: str) -> tuple[Policy, Any]:
-        """Load ``path``, check it against the run and prepare its decision function (all off
-        the loop's thread); raises PolicyError naming the mismatch."""
+    def _load_policy(self, path: str) -> Policy:
+        """Load ``path`` and check it against the run (off the loop's thread); raises
+        PolicyError naming the mismatch."""
         pol = load_policy(path, expect_cycle_sha256=self.cycle_sha256,
                           expect_params_sha256=self.params_sha256, cycle_name=self.cycle_name,
                           expect_powertrain=self.powertrain)
@@ -283,29 +264,28 @@ class EmsNode(Node):
             self.get_logger().warning(
                 f"{path}: policy solved for setting {pol.setting!r}, the run uses {self.setting_name!r} "
                 f"(same powertrain and cycle: allowed, e.g. a warm policy on a cold start)")
-        if self.lookup_rule == "nearest":
-            near = pol.lookup
-            return pol, lambda k, e, p, t: (*near(k, e, p, t), True)
-        decide = pol.decider(self._params.with_powertrain(self.powertrain or pol.powertrain))
-        decide(0, 0.0, int(pol.mode_prev_axis[-1]), float(pol.temp_axis_c[0]))  # compile/load before the loop
-        return pol, decide
+        return pol
 
-    def _make(self, name: str, path: str) -> Active:
-        """A registry strategy other than dp-policy for this run (any cycle); raises
-        MhemsError naming what does not fit."""
-        strategy = make_strategy(name, self._params.with_powertrain(self.powertrain), policy=path or None,
-                                 **preview_strategy_options(name, self.horizon_steps))
+    def _make(self, name: str, path: str, policy: Policy | None = None, decide: Any = None) -> ActiveStrategy:
+        """The registry's strategy ``name`` for this run (``dp-policy``: on ``policy``, with
+        ``decide`` if prepared already); raises MhemsError naming what does not fit."""
+        options = preview_strategy_options(name, self.horizon_steps)
+        source: Any = path or None
+        if name == "dp-policy":
+            options.update(lookup=self.lookup_rule, decide=decide)
+            source = policy
+        strategy = make_strategy(name, self._params.with_powertrain(self.powertrain), policy=source, **options)
         if strategy.cycle_sha256 is not None and self.cycle_sha256 is not None \
                 and strategy.cycle_sha256 != self.cycle_sha256:
             raise PolicyError(f"{path}: made for cycle sha256 {strategy.cycle_sha256[:12]}, the run plays "
                               f"{self.cycle_sha256[:12]}")
-        return Active.of_strategy(strategy, path)
+        return ActiveStrategy(strategy, path)
 
-    def _prepare_swap(self, name: str, path: str) -> Active:
+    def _prepare_swap(self, name: str, path: str) -> ActiveStrategy:
         """What the start does, for a swap while the loop runs. A policy file is loaded and
         checked by the policy worker (a child process) and mapped here
         (``mhems_ros.policy_prep``), since loading it in this process held the GIL the loop
-        needs for up to 0.7 s."""
+        needs for up to 0.7 s; its prepared decision function goes to the strategy."""
         if name != "dp-policy":
             return self._make(name, path)
         from mhems_ros.policy_prep import PrepareRequest, prepare_decider
@@ -316,26 +296,27 @@ class EmsNode(Node):
                              params_file=self.get_parameter("params_file").value or None,
                              powertrain=self.powertrain, setting=self.setting_name, lookup=self.lookup_rule)
         pol, decide = prepare_decider(req, self._params, self.get_logger().warning)
-        return Active.of_policy(pol, decide, path)
+        return self._make(name, path, policy=pol, decide=decide)
 
     def _on_references(self, msgs: list[DriveReference]) -> None:
         """Keep each step's demand; check the cycle on the first reference (loop thread)."""
+        add = self.core.add_demand
         for msg in msgs:
-            self._demand[int(msg.step)] = (msg.speed_m_s, msg.accel_m_s2)
+            add(msg.step, msg.speed_m_s, msg.accel_m_s2)
         if self._reference_seen:
             return
         self._reference_seen = True
         msg = msgs[0]
         self.n_steps = int(msg.n_steps)
-        pol = self.active.policy
+        pol = self.core.active.policy
         if self.cycle_sha256 is None:
             if pol is not None:
                 try:
-                    pol.check(msg.cycle_sha256, cycle_name=msg.cycle_name, where=self.active.path)
+                    pol.check(msg.cycle_sha256, cycle_name=msg.cycle_name, where=self.core.active.path)
                 except PolicyError as exc:
                     self._fatal = str(exc)  # the cycle stays unknown: no command is ever sent
                     return
-            with self._lock:
+            with self.core.lock:
                 self.cycle_name, self.cycle_sha256 = msg.cycle_name, msg.cycle_sha256
         elif msg.cycle_sha256 == self.cycle_sha256:
             if self.cycle_name is None:
@@ -357,12 +338,9 @@ class EmsNode(Node):
         ev.strategy = strategy
         self._pub_events.publish(ev)
 
-    def _schedule(self, new: Active) -> int:
+    def _schedule(self, new: ActiveStrategy) -> int:
         """Make ``new`` pending for the next step boundary; returns that step."""
-        with self._lock:
-            old = self._pending
-            self._pending = new
-            eff = self._last_step + 1
+        eff, old = self.core.schedule(new)
         if old is not None:
             self._event(eff, old.path, old.sha256, False, f"superseded by {new.path} before step {eff}", old.name)
         self.get_logger().info(f"{new.name} {new.path or '(defaults)'} (sha256 {new.sha256[:12]}) validated; "
@@ -370,14 +348,13 @@ class EmsNode(Node):
         return eff
 
     def _refuse(self, path: str, reason: str, strategy: str) -> None:
-        with self._lock:
-            step = self._last_step + 1
+        step = self.core.next_step()
         self.get_logger().error(f"{strategy} {path} refused (the running strategy stays): {reason}")
         self._event(step, path, _file_sha(path), False, reason, strategy)
 
     def _on_load_policy(self, req: LoadPolicy.Request, resp: LoadPolicy.Response) -> LoadPolicy.Response:
         path = str(Path(req.path).expanduser().resolve()) if req.path else ""
-        name = req.strategy or self.active.name
+        name = req.strategy or self.core.active.name
         try:
             new = self._prepare_swap(check_name(name), path)
         except MhemsError as exc:
@@ -385,8 +362,7 @@ class EmsNode(Node):
             resp.success = False
             resp.message = str(exc)
             resp.policy_sha256 = _file_sha(path) if path else ""
-            with self._lock:
-                resp.effective_step = self._last_step + 1
+            resp.effective_step = self.core.next_step()
             return resp
         eff = self._schedule(new)
         resp.success = True
@@ -399,14 +375,12 @@ class EmsNode(Node):
         for p in params:
             if p.name == "policy_path" and self._ready:
                 path = str(Path(p.value).expanduser().resolve()) if p.value else ""
-                name = self.active.name
+                name = self.core.active.name
                 try:
                     self._param_policy = self._prepare_swap(name, path)
                 except MhemsError as exc:
                     self._refuse(path or p.value, str(exc), name)
                     return reject(str(exc))
-            elif p.name == "use_sim_time":
-                pass
         return accept()
 
     def _post_set(self, params: list[Parameter]) -> None:
@@ -448,7 +422,7 @@ class EmsNode(Node):
             return True
         topics = (TOPIC_COMMAND, TOPIC_POLICY_EVENTS, TOPIC_EMS_STATS)
         ok = wait_until(lambda: not missing_subscribers(self, topics, self.wait_for_nodes),
-                          timeout, context=self.context)
+                        timeout, context=self.context)
         if not ok:
             log.fatal("still missing: " + "; ".join(missing_subscribers(self, topics, self.wait_for_nodes)))
         return ok
@@ -459,7 +433,7 @@ class EmsNode(Node):
         try:
             # raw: the state is decoded by FlatCodec (1-3 us) instead of the generated class
             self._sub_state = polled_subscription(self, PlantState, TOPIC_STATE, state_qos(self.cfg),
-                                                    self._group, raw=True)
+                                                  self._group, raw=True)
             self._poller = Poller(self, [self._sub_state, self._sub_ref, self._sub_preview])
             if not self._wait_for_start():
                 return EXIT_PEERS
@@ -479,15 +453,13 @@ class EmsNode(Node):
         sub, sub_ref, sub_preview = self._sub_state, self._sub_ref, self._sub_preview
         pub = self._pub_cmd
         cmd = self._cmd
-        demand = self._demand
-        previews = self._previews
-        held: Any = None  # newest state not answered yet (waiting for the cycle check or its demand)
+        core = self.core
+        log = self.get_logger()
+        held: Any = None  # newest state not answered yet (waiting for the cycle check or its inputs)
         done_logged = False
-        waiting_since = 0.0  # when a held state started waiting for its step's reference
-        preview_deadline = 0.0  # lockstep: until when a held state may wait for its preview
         while True:
             if self._fatal:
-                self.get_logger().fatal(f"refusing the {self.active.name}: {self._fatal}")
+                log.fatal(f"refusing the {core.active.name}: {self._fatal}")
                 return EXIT_CONFIG
             ready = poller.wait(0.5)
             if spinner.error is not None:
@@ -514,86 +486,45 @@ class EmsNode(Node):
                 if not done_logged:
                     done_logged = True
                     self._publish_stats(True)
-                    self.get_logger().info(
-                        f"cycle finished at step {k}: {self.commands} commands, {self.swaps} strategy swaps, "
-                        f"{self.preview_fallbacks} preview fallbacks")
+                    log.info(f"cycle finished at step {k}: {core.commands} commands, {core.swaps} strategy swaps, "
+                             f"{core.preview_fallbacks} preview fallbacks")
                 if self.exit_when_done:
                     return 0
                 continue
-            with self._lock:
-                pending, self._pending = self._pending, None
-                self._last_step = k
-            if pending is not None:
-                self._fallbacks_before += self.active.preview_fallbacks
-                self.active = pending
-                self.swaps += 1
-                self.get_logger().info(
-                    f"{pending.name} swapped in at step {k}: {pending.path or '(defaults)'} "
-                    f"(sha256 {pending.sha256[:12]})")
-                self._event(k, pending.path, pending.sha256, True, "ok", pending.name)
-            active = self.active
-            va = demand.get(k)
-            if va is None:
-                if active.needs_demand:
-                    # the player publishes ahead, so this is rare: wait for the step's reference
-                    now = time.monotonic()
-                    if waiting_since == 0.0:
-                        waiting_since = now
-                    elif now - waiting_since > 1.0:
-                        waiting_since = now
-                        self.get_logger().warning(f"step {k}: waiting for its reference (the demand) on "
-                                                  f"{TOPIC_REFERENCE}")
-                    continue
-                va = (0.0, 0.0)
-            waiting_since = 0.0
-            speeds = None
-            if active.set_preview is not None:
-                speeds = previews.pop(k, None)
-                if speeds is None and self.preview_wait_s > 0.0 and self._preview_last_step < k:
-                    # lockstep only: the preview of k may still come (previews arrive in step order)
-                    now = time.monotonic()
-                    if preview_deadline == 0.0:
-                        preview_deadline = now + self.preview_wait_s
-                    if now < preview_deadline:
-                        continue
-                    self.get_logger().warning(f"step {k}: no preview after {self.preview_wait_s} s; deciding "
-                                              f"without it", throttle_duration_sec=2.0)
-            preview_deadline = 0.0
-            demand.pop(k, None)
-            held = None
-            if len(demand) > 100_000:  # states skipped (a slow EMS in real time) left theirs behind
-                for old in [s for s in demand if s < k]:
-                    del demand[old]
-            if len(previews) > PREVIEW_BUFFER_STEPS:
-                for old in sorted(previews)[:len(previews) - PREVIEW_BUFFER_STEPS // 2]:
-                    del previews[old]
-            stamp = self._stamp = Time(sec=sec, nanosec=nanosec)
-            t0 = time.perf_counter()
-            try:
-                if speeds is not None:
-                    active.set_preview(k, speeds)  # a bad one is refused there: the step is counted
-                mode, sigma, feasible = active.decide(k, e_r, mode_prev, temp_c, va[0], va[1])
-            except MhemsError as exc:
-                self.get_logger().error(f"step {k}: no command: {exc}", throttle_duration_sec=5.0)
+            new = core.begin_step(k)
+            if new is not None:
+                log.info(f"{new.name} swapped in at step {k}: {new.path or '(defaults)'} (sha256 {new.sha256[:12]})")
+                self._event(k, new.path, new.sha256, True, "ok", new.name)
+            inputs = core.inputs(k)
+            if type(inputs) is Waiting:
+                if inputs.warn:
+                    log.warning(f"step {k}: waiting for its reference (the demand) on {TOPIC_REFERENCE}")
                 continue
-            compute_ms = (time.perf_counter() - t0) * 1e3
-            self._decision_ms.append(compute_ms)
-            if not feasible:
-                self.infeasible_decisions += 1
-                self.get_logger().error(f"step {k}: no feasible control at E_r {e_r:.1f} J, phi_pre {mode_prev}, "
-                                        f"theta_p {temp_c:.2f} C: engine driving sent "
-                                        f"({self.infeasible_decisions} such steps)", throttle_duration_sec=2.0)
+            if inputs.preview_timed_out:
+                log.warning(f"step {k}: no preview after {core.preview_wait_s} s; deciding without it",
+                            throttle_duration_sec=2.0)
+            held = None
+            stamp = self._stamp = Time(sec=sec, nanosec=nanosec)
+            try:
+                d = core.decide(k, e_r, mode_prev, temp_c, inputs)
+            except MhemsError as exc:
+                log.error(f"step {k}: no command: {exc}", throttle_duration_sec=5.0)
+                continue
+            if not d.feasible:
+                log.error(f"step {k}: no feasible control at E_r {e_r:.1f} J, phi_pre {mode_prev}, "
+                          f"theta_p {temp_c:.2f} C: engine driving sent "
+                          f"({core.infeasible_decisions} such steps)", throttle_duration_sec=2.0)
             if self.delay_s > 0.0:
                 time.sleep(self.delay_s)
             cmd.header.stamp = stamp
             cmd.step = k
-            cmd.mode = mode
-            cmd.sigma = sigma
-            cmd.policy_sha256 = active.sha256
-            cmd.compute_time_ms = compute_ms
+            cmd.mode = d.mode
+            cmd.sigma = d.sigma
+            cmd.policy_sha256 = d.sha256
+            cmd.compute_time_ms = d.compute_ms
             if not publish_or_wait(pub, cmd, 2.0):  # a full history: the recorder is far behind
-                self.get_logger().error(f"step {k}: command dropped: writer history full", throttle_duration_sec=2.0)
-            self.commands += 1
+                log.error(f"step {k}: command dropped: writer history full", throttle_duration_sec=2.0)
+            core.sent()
 
     def _on_previews(self, raws: list[bytes]) -> None:
         """Keep each step's preview speeds (None for one of another step length: malformed)."""
@@ -603,27 +534,19 @@ class EmsNode(Node):
             if t is None:
                 m = deserialize_message(raw, RoutePreview)
                 t = (0, 0, m.step, m.step_s, m.speed_m_s, m.provider)
-            k, step_s, speeds = int(t[2]), float(t[3]), t[4]
-            self._previews[k] = speeds if abs(step_s - self.dt_s) <= 1e-9 else None
-            if k > self._preview_last_step:
-                self._preview_last_step = k
-
-    @property
-    def preview_fallbacks(self) -> int:
-        """Steps decided without a valid preview, over every strategy the run has had."""
-        return self._fallbacks_before + self.active.preview_fallbacks
+            self.core.add_preview(t[2], t[3], t[4])
 
     def _publish_stats(self, finished: bool) -> None:
         """The EMS's own statistics (``/mhems/ems_stats``): the plant's fields stay 0."""
+        v = self.core.stats()
         s = EmulationStats()
         s.header.stamp = self._stamp
-        s.steps = self.commands
+        s.steps = v.steps
         s.n_steps = self.n_steps
-        s.policy_swaps = self.swaps
-        s.preview_fallbacks = self.preview_fallbacks
-        t = sorted(self._decision_ms)
-        s.ems_decision_ms_p50 = percentile(t, 50.0)
-        s.ems_decision_ms_p99 = percentile(t, 99.0)
+        s.policy_swaps = v.policy_swaps
+        s.preview_fallbacks = v.preview_fallbacks
+        s.ems_decision_ms_p50 = v.ems_decision_ms_p50
+        s.ems_decision_ms_p99 = v.ems_decision_ms_p99
         s.min_engine_on_s = s.min_engine_off_s = float("nan")
         s.finished = finished
         self._pub_stats.publish(s)
@@ -649,7 +572,7 @@ def _file_sha(path: str) -> str:
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``mhems_ems`` / ``python -m mhems_ros.ems_node``."""
+    """Entry point of the console script ``ems_node`` and of ``python -m mhems_ros.ems_node``."""
     return run_node(EmsNode, NODE_EMS, args)
 
 

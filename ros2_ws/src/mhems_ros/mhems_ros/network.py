@@ -27,7 +27,7 @@ import os
 from pathlib import Path
 from typing import Iterator, Mapping, MutableMapping
 
-from mhems.params import PARAMS_DIR
+from mhems.paths import PARAMS_DIR
 from mhems_ros.errors import LaunchError
 from mhems_ros.node_config import UDP_LOOPBACK_PROFILE
 

@@ -1,6 +1,6 @@
 """The node defaults of ``params/nodes.yaml`` (``NodeConfig``) and the plant's fallback rule.
 
-One section loader (``mhems.params.load_sections``) checks the file: an unknown section or
+One section loader (``mhems.config.load_sections``) checks the file: an unknown section or
 key, a missing one or a bad value is an error naming the file and the dotted key.
 """
 
@@ -11,8 +11,9 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from mhems.config import field_spec, load_sections, read_yaml
 from mhems.errors import ParameterError
-from mhems.params import PARAMS_DIR, field_spec, load_sections, read_yaml
+from mhems.paths import PARAMS_DIR
 
 DEFAULT_NODES_FILE = PARAMS_DIR / "nodes.yaml"
 #: realtime.dds_transport: udp-loopback (the profile below for the run's nodes) or default

@@ -11,11 +11,11 @@ worker thread and any switch interval). Now:
    with the EMS, before the loop, under normal scheduling: the EMS itself may be SCHED_FIFO;
    :class:`PrepWorker`) runs the library's whole check --
    ``load_policy`` with the run's cycle and parameter hashes and powertrain, and
-   ``Policy.decider`` for the lookahead -- and writes the decoded arrays, uncompressed, to
+   ``mhems.strategies.dp_policy.lookahead_decider`` for the lookahead -- and writes the decoded arrays, uncompressed, to
    one file in ``/dev/shm``;
 2. the EMS maps that file (``mmap``, read-only) and builds the ``Policy`` on the mapped
    arrays without checking them again (the child did, on the same bytes: see
-   :func:`_prevalidated`), then the decision function, whose first call runs the already
+   ``Policy(..., prevalidated=True)``), then the decision function, whose first call runs the already
    compiled kernel (same array types, so numba compiles nothing). Nothing of this holds the
    GIL for more than about a millisecond.
 
@@ -93,6 +93,7 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
     """
     from mhems.params import load_plant_params
     from mhems.policy import load_policy
+    from mhems.strategies.dp_policy import lookahead_decider
 
     try:
         pol = load_policy(req.path, expect_cycle_sha256=req.cycle_sha256,
@@ -100,7 +101,7 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
                           cycle_name=req.cycle_name, expect_powertrain=req.powertrain)
         if req.lookup == "lookahead":
             params = load_plant_params(req.params_file or None).with_powertrain(req.powertrain or pol.powertrain)
-            pol.decider(params)  # raises PolicyError: no cost-to-go, other parameters
+            lookahead_decider(pol, params)  # raises PolicyError: no cost-to-go, other parameters
     except PolicyError as exc:
         return {"ok": False, "reason": str(exc)}
     warning = None
@@ -276,27 +277,6 @@ def _reap(pid: int, flags: int) -> int | None:
 WORKER = PrepWorker()
 
 
-_PATCH_LOCK = threading.Lock()
-
-
-@contextlib.contextmanager
-def _prevalidated():
-    """``Policy(...)`` without ``mhems.policy._validate``, for arrays the child has checked.
-
-    The check is the one GIL-bound cost (a bincount over the whole map); the rest of the
-    constructor is kept as it is. TODO(policy.py): a constructor that takes validated arrays.
-    """
-    import mhems.policy as mp
-
-    with _PATCH_LOCK:
-        orig = mp._validate
-        mp._validate = lambda _p, _where: None
-        try:
-            yield
-        finally:
-            mp._validate = orig
-
-
 def load_prepared(manifest: dict[str, Any]) -> Any:
     """The ``Policy`` of a child's manifest, on the mapped arrays (the file is unlinked)."""
     from mhems.policy import CostToGo, Policy
@@ -317,10 +297,11 @@ def load_prepared(manifest: dict[str, Any]) -> Any:
     ctg = None
     if "ctg.q" in arrays:
         ctg = CostToGo(*(arrays[f"ctg.{k}"] for k in _COST_ARRAYS))
-    with _prevalidated():
-        return Policy(*(arrays[k] for k in _POLICY_ARRAYS), manifest["metadata"], manifest["sha256"],
-                      where=manifest.get("path", "policy"), cost_to_go=ctg,
-                      **{k: arrays[k] for k in _EXTRA_ARRAYS if k in arrays})
+    # the child checked these arrays on the same bytes: the check (a bincount over the whole
+    # map, the one GIL-bound cost) is not run again
+    return Policy(*(arrays[k] for k in _POLICY_ARRAYS), manifest["metadata"], manifest["sha256"],
+                  where=manifest.get("path", "policy"), cost_to_go=ctg, prevalidated=True,
+                  **{k: arrays[k] for k in _EXTRA_ARRAYS if k in arrays})
 
 
 def prepare_decider(req: PrepareRequest, params: Any, log_warning: Callable[[str], None] | None = None):
@@ -329,16 +310,17 @@ def prepare_decider(req: PrepareRequest, params: Any, log_warning: Callable[[str
     ``decide(k, E_r, phi_pre, theta_p) -> (mode, sigma, feasible)`` as the EMS uses it.
     Raises PolicyError with the reason of a refused file.
     """
+    from mhems.strategies.dp_policy import lookahead_decider, nearest_decider
+
     manifest = WORKER.request(req)
     if manifest.get("warning") and log_warning is not None:
         log_warning(manifest["warning"])
     manifest["path"] = req.path
     pol = load_prepared(manifest)
     if req.lookup == "nearest":
-        near = pol.lookup
-        decide = lambda k, e, p, t: (*near(k, e, p, t), True)  # noqa: E731
+        decide = nearest_decider(pol)
     else:
-        decide = pol.decider(params.with_powertrain(req.powertrain or pol.powertrain))
+        decide = lookahead_decider(pol, params.with_powertrain(req.powertrain or pol.powertrain))
     decide(0, 0.0, int(pol.mode_prev_axis[-1]), float(pol.temp_axis_c[0]))  # the compiled kernel, loaded
     return pol, decide
 

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from mhems.errors import MhemsError
-from mhems.params import REPO_ROOT
+from mhems.paths import REPO_ROOT
 from mhems_ros.errors import LaunchError
 from mhems_ros.previews import (DEFAULT_HORIZON_S, PREVIEW_STRATEGIES, PreviewedController, preview_strategy_options,
                                 previews_from_bag, provider_options)

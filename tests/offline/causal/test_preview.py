@@ -1,0 +1,52 @@
+"""``mhems preview`` (mhems_offline.causal.preview): the mpc over perfect and noisy previews, on
+short problems with known answers."""
+
+from __future__ import annotations
+
+import pytest
+
+from mhems.errors import ParameterError
+from mhems_offline.causal.train import train_sdp
+from mhems_offline.causal.preview import evaluate_preview, plot_noise
+
+COARSE = {"energy_step_j": 10000.0, "temp_step_k": 20.0, "sigma_step": 0.5, "max_iter": 60, "gamma": 0.95}
+
+
+@pytest.fixture(scope="module")
+def sdp(nedc, tmp_path_factory):
+    sf, _ = train_sdp([nedc.window(0, 200), nedc.window(200, 400)], "hybrid-cold", options=COARSE)
+    return sf.save(tmp_path_factory.mktemp("preview") / "sdp.npz")
+
+
+@pytest.fixture(scope="module")
+def urban(nedc, tmp_path_factory):
+    """NEDC's first two urban phases as a user cycle (its DP solves in seconds)."""
+    c = nedc.window(0, 200)
+    path = tmp_path_factory.mktemp("cyc") / "urban.csv"
+    path.write_text("time_s,speed_kmh\n" + "".join(f"{int(t)},{v!r}\n" for t, v in zip(c.time_s, c.speed_kmh.tolist())))
+    return str(path)
+
+
+@pytest.mark.slow
+def test_horizons_and_noise(sdp, urban, tmp_path, monkeypatch):
+    """H = 0 and H = 1 are the SDP; 5 s of perfect preview saves fuel; the noisy preview's
+    RMSE grows with its sigma, at 0 it is the perfect preview's run; the plot is written."""
+    monkeypatch.setenv("MHEMS_CACHE_DIR", str(tmp_path / "cache"))
+    out = evaluate_preview(sdp, urban, "hybrid-cold", horizons_s=[0, 1, 5], noise_kmh=[0, 4], noise_horizon_s=5)
+    by = {r["horizon_s"]: r for r in out["rows"]}
+    assert by[0.0]["fuel_g"] == by[1.0]["fuel_g"]
+    assert by[5.0]["fuel_g"] < by[0.0]["fuel_g"] and by[5.0]["preview_fallbacks"] == 0
+    n0, n4 = out["noise_rows"]
+    assert n0["rmse_kmh_15s"] == 0.0 and n0["fuel_g"] == by[5.0]["fuel_g"]
+    assert n4["rmse_kmh_15s"] > 1.0 and out["invalid_runs"] == 0
+    png = plot_noise(tmp_path / "noise.png", out)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_bad_horizons_and_noise(sdp, urban, tmp_path, monkeypatch):
+    monkeypatch.setenv("MHEMS_CACHE_DIR", str(tmp_path / "cache"))
+    with pytest.raises(ParameterError, match="whole number"):
+        evaluate_preview(sdp, urban, "hybrid-cold", horizons_s=[2.5])
+    with pytest.raises(ParameterError, match="noise-kmh"):
+        evaluate_preview(sdp, urban, "hybrid-cold", horizons_s=[0], noise_kmh=[-1])
