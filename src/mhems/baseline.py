@@ -7,19 +7,20 @@ Default: the rule-based baseline (conventional car: engine driving throughout; h
 from __future__ import annotations
 
 import os
-from typing import Sequence
+from typing import Callable, Sequence
 
 
 def baseline(cycle: str, powertrain: str, start: str, params_file: str | Sequence[str] | None = None,
              trace_csv: str | os.PathLike | None = None, *, strategy: str = "rule-based",
-             policy: str | os.PathLike | None = None) -> dict:
+             policy: str | os.PathLike | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
     """Forward simulation of ``strategy``; the summary of ``mhems simulate --json``.
 
     ``params_file`` may be a list (a plant file and overlays, later wins); ``trace_csv``
     receives the per-step trace (``mhems.simulate.write_trace_csv``); ``policy`` is the file
     of ``dp-policy``. The summary carries the plant's ``overrides`` by kind, the
     ``trace_miss`` and ``fuel_valid`` (False only for a trace miss beyond the tolerance of
-    ``params/overrides.yaml``; ``mhems simulate`` then exits 1).
+    ``params/overrides.yaml``; ``mhems simulate`` then exits 1). ``progress``: as
+    ``mhems.simulate.simulate``'s.
     """
     from mhems.cycles import load_cycle
     from mhems.params import load_plant_params
@@ -33,7 +34,7 @@ def baseline(cycle: str, powertrain: str, start: str, params_file: str | Sequenc
     s = make_strategy(strategy, params, policy=policy)
     if getattr(s, "policy", None) is not None:
         s.policy.check(c.sha256, cycle_name=c.name, where=str(policy))
-    tr = simulate(c, params, setting.initial_state(params), s.controller())
+    tr = simulate(c, params, setting.initial_state(params), s.controller(), progress=progress)
     name = strategy if powertrain == "hybrid" or strategy != "rule-based" else "engine driving (mode 3)"
     out = {"setting": setting.name, "powertrain": powertrain, "start": start, "strategy": name,
            "policy": s.source, **tr.summary(), "params_sha256": params.sha256, "cycle_sha256": c.sha256}

@@ -25,13 +25,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mhems.errors import CycleError, ParameterError, short_repr
-from mhems.params import REPO_ROOT
+from mhems.paths import CYCLES_DIR
 from mhems.textfiles import read_text_file
 
 if TYPE_CHECKING:
     from mhems.params import PlantParams
 
-CYCLES_DIR = Path(os.environ.get("MHEMS_CYCLES_DIR", REPO_ROOT / "cycles"))
 HEADER = ("time_s", "speed_kmh")
 KMH = 1.0 / 3.6  # m/s per km/h
 #: Highest speed a cycle may ask for [km/h]: above every road car's top speed that the model's
@@ -41,6 +40,9 @@ MAX_SPEED_KMH = 250.0
 #: one second): about 1 g, what tyres on dry asphalt give; the shipped cycles stay within
 #: 3.8 m/s^2 (US06). A trace beyond it is not a drive a car can follow.
 MAX_ACCEL_M_S2 = 10.0
+#: Most samples a cycle may have: 48 h at 1 Hz, far beyond any drive (the longest shipped
+#: cycle has 1 800). Bounds the work a command takes on before it starts.
+MAX_CYCLE_SAMPLES = 172_801
 
 #: Cycles of the paper that are not public: listed, never invented.
 MISSING = {"ehv": "sportive Eindhoven cycle of the paper: a measured trace that was never published"}
@@ -159,7 +161,7 @@ def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
         Naming the file and line: not UTF-8 (a byte-order mark is accepted), wrong header,
         a row that is not two numbers, time not 0, 1, 2, ... s, a non-finite or negative
         speed, a speed above ``MAX_SPEED_KMH``, a change of speed between two samples above
-        ``MAX_ACCEL_M_S2``, fewer than two samples.
+        ``MAX_ACCEL_M_S2``, fewer than two samples, more than ``MAX_CYCLE_SAMPLES``.
     """
     lines = read_text_file(path, what="cycle", error=CycleError).splitlines()
     # Leading '#' lines are comments (the provenance `mhems cycles import` writes); the
@@ -174,6 +176,9 @@ def parse_cycle_csv(path: Path, name: str | None = None) -> Cycle:
         if not line.strip():
             continue
         parts = line.split(",")
+        if len(times) >= MAX_CYCLE_SAMPLES:
+            raise CycleError(f"{path}:{n}: more than {MAX_CYCLE_SAMPLES} samples (48 h at 1 Hz, "
+                             f"mhems.cycles.MAX_CYCLE_SAMPLES); refused")
         if len(parts) != 2:
             raise CycleError(f"{path}:{n}: expected 2 columns 'time_s,speed_kmh', got {short_repr(line)}")
         try:

@@ -48,6 +48,7 @@ import numpy as np
 from numpy.lib import format as npy_format
 
 from mhems.errors import FileFormatError, MhemsError, short_repr
+from mhems.textfiles import open_input
 
 __all__ = ["MAX_HEADER_BYTES", "MemberHeader", "MemberSpec", "read_file_bounded", "read_npz", "read_npz_arrays",
            "read_npz_headers"]
@@ -201,10 +202,10 @@ def read_file_bounded(path: str | os.PathLike, *, max_bytes: int, what: str, err
     directory or unreadable one (``limit_hint`` follows the limit, e.g. its variable)."""
     where = str(path)
     try:
-        size = os.stat(path).st_size
-        if size > max_bytes:
-            raise error(f"{where}: {size} bytes is more than a {what} may hold ({max_bytes}{limit_hint})")
-        with open(path, "rb") as f:
+        with open_input(path) as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > max_bytes:
+                raise error(f"{where}: {size} bytes is more than a {what} may hold ({max_bytes}{limit_hint})")
             return f.read()
     except FileNotFoundError:
         raise error(f"{where}: no such {what}") from None

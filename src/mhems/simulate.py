@@ -149,7 +149,12 @@ class Trajectory:
         }
 
 
-def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controller) -> Trajectory:
+#: Steps between two calls of ``simulate``'s progress callback.
+PROGRESS_EVERY = 2000
+
+
+def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controller,
+             progress: Callable[[int, int], None] | None = None) -> Trajectory:
     """Run ``controller`` in closed loop with the plant over ``cycle``.
 
     Parameters
@@ -160,6 +165,9 @@ def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controlle
         Called once per step with the step index, the state and the cycle's (v, a): the
         trace's demand, as the EMS node gets it from the player (so the closed loop equals
         this), also while the car is behind the trace.
+    progress
+        Called as ``progress(done, n_steps)`` every ``PROGRESS_EVERY`` steps and at the end
+        (a long cycle takes a minute: 48 h at 1 Hz, ``mhems.cycles.MAX_CYCLE_SAMPLES``).
 
     Returns
     -------
@@ -201,6 +209,10 @@ def simulate(cycle: Cycle, params: PlantParams, x0: State, controller: Controlle
         mode[k], sigma[k], inf[k], over[k] = r.mode, r.sigma, r.infeasible, r.override
         speed[k + 1] = r.speed_end_m_s
         sig[:, k] = plant.signals
+        if progress is not None and (k + 1) % PROGRESS_EVERY == 0:
+            progress(k + 1, n)
+    if progress is not None:
+        progress(n, n)
     return Trajectory(cycle, e, pre, th, mode, sigma, inf, {name: sig[i] for i, name in enumerate(SIGNALS)},
                       temp_operating_c=params.thermal.temp_operating_c,
                       fuel_density_kg_l=params.engine.fuel_density_kg_l,

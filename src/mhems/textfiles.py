@@ -8,15 +8,47 @@ a leading byte-order mark accepted, a size limit, and errors that name the file.
 
 from __future__ import annotations
 
+import errno
 import os
+import stat
 from pathlib import Path
+from typing import BinaryIO
 
 from mhems.errors import MhemsError
 
-__all__ = ["MAX_TEXT_BYTES", "read_text_file"]
+__all__ = ["MAX_TEXT_BYTES", "NotRegularFileError", "open_input", "read_text_file"]
 
 #: Default size limit of a text input [bytes]: far above any cycle, map or parameter file.
 MAX_TEXT_BYTES = 64 * 1024 * 1024
+
+
+class NotRegularFileError(OSError):
+    """An input that is a FIFO, a socket or a device (``open_input``)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+def open_input(path: str | os.PathLike[str]) -> BinaryIO:
+    """``open(path, "rb")`` for an input file, refusing anything but a regular file: a FIFO
+    would block the command forever (opening one waits for a writer; here it is opened without
+    waiting), a device or a socket would feed it without end. A directory raises
+    IsADirectoryError as ``open`` does; the others :class:`NotRegularFileError`, whose text
+    says what the file is, so callers report it like any unreadable input."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), str(path))
+        if not stat.S_ISREG(mode):
+            kind = ("a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode)
+                    else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "not a regular file")
+            raise NotRegularFileError(errno.EINVAL, f"{kind}, not a regular file; refused", str(path))
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
 def read_text_file(path: str | os.PathLike[str], *, what: str, error: type[MhemsError],
@@ -45,7 +77,7 @@ def read_text_file(path: str | os.PathLike[str], *, what: str, error: type[Mhems
     """
     path = Path(path)
     try:
-        with path.open("rb") as f:
+        with open_input(path) as f:
             data = f.read(max_bytes + 1)
     except OSError as exc:
         raise error(f"{path}: cannot read {what}: {exc.strerror or exc}") from None

@@ -128,10 +128,10 @@ def test_setting_temperature_must_be_plausible(tmp_path) -> None:
 
 # --- with_theta NaN, ECMS lambda ---------------------------------------------------------
 def test_policy_metadata_with_theta_nan_is_refused() -> None:
-    from mhems.policy import _parse_metadata
+    from mhems.policy.format import parse_metadata
 
     with pytest.raises(PolicyError, match="not valid JSON"):
-        _parse_metadata(np.array('{"with_theta": NaN}'), "p.npz")
+        parse_metadata(np.array('{"with_theta": NaN}'), "p.npz")
 
 
 def test_strategy_file_with_theta_must_be_a_bool() -> None:
@@ -286,3 +286,52 @@ def test_identify_synth_out_an_existing_file_is_a_clear_error(tmp_path, capsys) 
     rc, _out, err, _took = _run(["identify", "synth", "--out", str(f)], capsys)
     assert rc == 2 and "is an existing file, not a folder" in err, err
     assert f.read_text() == "mine\n"
+
+
+# --- inputs that are not regular files (item 2) -------------------------------------------
+@pytest.fixture
+def fifo(tmp_path) -> Path:
+    import os
+
+    p = tmp_path / "pipe"
+    os.mkfifo(p)
+    return p
+
+
+@pytest.mark.parametrize("argv, what", [
+    (["simulate", "--cycle", "{in}", "--powertrain", "hybrid", "--start", "cold"], "cycle"),
+    (["solve", "--cycle", "nedc", "--setting", "hybrid-cold", "--params", "{in}", "--out", "{tmp}/p.npz"],
+     "parameter file"),
+    (["evaluate", "--strategy-file", "{in}", "--cycle", "nedc", "--setting", "hybrid-cold"], "strategy file"),
+    (["emulate", "--cycle", "nedc", "--setting", "hybrid-cold", "--policy", "{in}", "--clock", "lockstep",
+      "--no-record"], "policy file"),
+    (["emulate", "--setting", "hybrid-cold", "--replay", "{in}", "--strategy", "rule-based", "--clock", "lockstep",
+      "--no-record"], "not a regular file"),
+    (["cycles", "import", "{in}", "--out", "{tmp}/c.csv"], "GPS log"),
+    (["bag", "info", "{in}"], "not a regular file"),
+    (["bag", "recover", "{in}", "--out", "{tmp}/r.mcap"], "not a regular file"),
+])
+@pytest.mark.slow  # a fresh process each (a regression would hang the test's own process)
+def test_a_fifo_given_as_an_input_is_refused_at_once(fifo, tmp_path, argv, what) -> None:
+    """A FIFO given as an input used to block the command forever (opening it waits for a
+    writer). Exit 2 naming the file."""
+    _refused_not_regular(str(fifo), tmp_path, argv, what)
+
+
+@pytest.mark.parametrize("argv, what", [
+    (["simulate", "--cycle", "{in}", "--powertrain", "hybrid", "--start", "cold"], "cycle"),
+    (["bag", "info", "{in}"], "not a regular file"),
+])
+def test_a_device_given_as_an_input_is_refused(tmp_path, argv, what) -> None:
+    """/dev/zero would feed a reader without end."""
+    _refused_not_regular("/dev/zero", tmp_path, argv, what)
+
+
+def _refused_not_regular(src: str, tmp_path: Path, argv: list[str], what: str) -> None:
+    cmd = [a.replace("{in}", src).replace("{tmp}", str(tmp_path)) for a in argv]
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "mhems_app.cli", *cmd], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, (cmd, p.stdout, p.stderr)
+    assert src in p.stderr and "not a regular file" in p.stderr and what in p.stderr, p.stderr
+    assert "Traceback" not in p.stderr
+    assert time.monotonic() - t0 < 30

@@ -22,7 +22,7 @@ H = 15
 def work(tmp_path_factory) -> dict:
     """A 200 s NEDC window and a very coarse sdp file trained on it (the loop is checked,
     not the figures: docs/CAUSAL.md has those)."""
-    from mhems_offline.causal import train_sdp
+    from mhems_offline.causal.train import train_sdp
 
     d = tmp_path_factory.mktemp("preview")
     cyc = write_cycle_window(d, "nedc", 200)
@@ -161,6 +161,16 @@ def test_missing_and_malformed_previews_are_counted(work, recorded, tmp_path, ro
                                ros_domain_id, timeout_s=120)
     assert code == 0 and s is not None, log[-3000:]
     assert s["preview_fallbacks"] == 200
+
+
+def test_without_a_recording_the_ems_figures_come_from_its_statistics(work, ros_domain_id):
+    """--no-record: the preview fallbacks and the decision times are the EMS's final
+    statistics (/mhems/ems_stats) as the launcher received them (no max there)."""
+    code, s, log = run_emulate(_args(work, "--preview", "perfect", "--horizon", str(H), "--no-record",
+                                     "--set", "player.preview_drop_every=10"), ros_domain_id, timeout_s=120)
+    assert code == 0 and s is not None, log[-3000:]
+    assert s["record"] is None and s["preview_fallbacks"] == 20
+    assert 0 < s["ems_decision_ms_p50"] <= s["ems_decision_ms_p99"] and s["ems_decision_ms_max"] is None
 
 
 @pytest.mark.parametrize("extra, message", [

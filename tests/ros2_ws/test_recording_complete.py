@@ -153,3 +153,45 @@ def test_a_run_whose_recorder_died_says_its_recording_is_incomplete(ros_domain_i
     assert s["finished"] and s["record_complete"] is False
     assert "no account of the recording" in s["record_problem"], s["record_problem"]
     assert any(p.startswith("incomplete recording") for p in s["problems"]), s["problems"]
+    # the recorder is the failed node, not the plant whose writer it left unacknowledged (issue 26, item 7)
+    assert "mhems_plant" not in s["failed_nodes"] and s["exit_status"]["mhems_plant"] == 0, (
+        s["exit_status"], s["forced_stop"], s.get("log_tail"))
+
+
+def test_a_killed_plant_s_steps_are_the_bag_s(ros_domain_id, ros_node, tmp_path):
+    """Regression (issue 26, item 7): the JSON's steps came from the plant's last periodic
+    statistics and lagged the bag (935 against 1016); now they are the recording's states."""
+    from mhems.bag.reader import read_messages
+
+    cyc = write_cycle_window(tmp_path, "nedc", 200)
+    policy = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
+    import psutil
+
+    bag = tmp_path / "plantcut.mcap"
+    proc = start_emulate(["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(policy),
+                          "--clock", "lockstep", "--record", str(bag), "--set", "ems.delay_ms=15"],
+                         ros_domain_id, run_id="plantcut")
+    try:
+        StatsWatcher(ros_node("plantcut_watch"), "plantcut").wait_for(lambda m: m.steps >= 20, 90.0, proc)
+        plant = [c for c in psutil.Process(proc.pid).children() if "plant_node" in " ".join(c.cmdline())]
+        assert plant, "no plant child"
+        plant[0].kill()
+    finally:
+        code, s, log = finish(proc)
+    assert code == 1 and not s["finished"] and "mhems_plant" in s["failed_nodes"], log
+    states = [m.step for _l, _p, m in read_messages(bag, "/mhems/state")]
+    # never behind the bag; equal to it when the plant's last statistics lagged (the usual case)
+    assert s["steps"] >= len(states) - 1 == max(states), (s["steps"], len(states))
+    assert s["steps_source"] == "plant statistics" or s["steps"] == len(states) - 1, s["steps_source"]
+
+
+def test_the_summary_takes_a_dead_plant_s_steps_from_the_recording_when_it_holds_more():
+    from types import SimpleNamespace
+
+    from mhems_ros.report import _steps
+
+    rec = {"received": {"/mhems/state": 1017}}  # state 0, then one per step: 1016 steps
+    assert _steps(SimpleNamespace(steps=935), False, rec) == {"steps": 1016, "steps_source": "recording"}
+    assert _steps(SimpleNamespace(steps=1016), False, rec)["steps_source"] == "plant statistics"
+    assert _steps(SimpleNamespace(steps=935), True, rec) == {"steps": 935, "steps_source": "plant statistics"}
+    assert _steps(None, False, None) == {"steps": 0, "steps_source": "plant statistics"}

@@ -6,8 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mhems.cycles import CYCLES_DIR, available_cycles, load_cycle, parse_cycle_csv
+from mhems.cycles import available_cycles, load_cycle, parse_cycle_csv
 from mhems.errors import CycleError
+from mhems.paths import CYCLES_DIR
 
 
 def _sources_table():
@@ -78,3 +79,16 @@ def test_hash_depends_on_content_only(tmp_path):
     b.write_text("time_s, speed_kmh\n0.0,0.00\n1,3.60\n")
     assert load_cycle(a).sha256 == load_cycle(b).sha256
     assert load_cycle(a).sha256 != load_cycle("nedc").sha256
+
+
+def test_a_cycle_longer_than_48_hours_is_refused_with_the_limit(tmp_path) -> None:
+    from mhems.cycles import MAX_CYCLE_SAMPLES, parse_cycle_csv
+
+    ok = tmp_path / "two_days.csv"
+    ok.write_text("time_s,speed_kmh\n" + "".join(f"{i},0\n" for i in range(MAX_CYCLE_SAMPLES)))
+    assert parse_cycle_csv(ok).n_steps == MAX_CYCLE_SAMPLES - 1
+    bad = tmp_path / "too_long.csv"
+    bad.write_text(ok.read_text() + f"{MAX_CYCLE_SAMPLES},0\n")
+    with pytest.raises(CycleError, match=f"too_long.csv:{MAX_CYCLE_SAMPLES + 2}: more than {MAX_CYCLE_SAMPLES} "
+                                         r"samples \(48 h at 1 Hz"):
+        parse_cycle_csv(bad)

@@ -168,3 +168,22 @@ def test_cli_a_trace_miss_beyond_the_tolerance_exits_1_with_the_figures(tmp_path
     assert rows[0].endswith(",override") and rows[1].endswith(",4") and rows[-1].endswith(",")
     assert main(args) == 1
     assert "fuel INVALID" in capsys.readouterr().out
+
+
+def test_simulate_reports_its_progress(tmp_path) -> None:
+    """Every PROGRESS_EVERY steps and at the end (a long cycle takes a minute)."""
+    from mhems.cycles import parse_cycle_csv
+    from mhems.params import load_plant_params
+    from mhems.settings import get_setting
+    from mhems.simulate import PROGRESS_EVERY, simulate
+    from mhems.strategies import make_strategy
+
+    n = 2 * PROGRESS_EVERY + 5
+    p = tmp_path / "long.csv"
+    p.write_text("time_s,speed_kmh\n" + "".join(f"{i},{(i % 60) * 0.5:g}\n" for i in range(n + 1)))
+    setting = get_setting("hybrid-cold")
+    plant = setting.plant(load_plant_params())
+    seen: list[tuple[int, int]] = []
+    simulate(parse_cycle_csv(p), plant, setting.initial_state(plant), make_strategy("rule-based", plant).controller(),
+             progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(PROGRESS_EVERY, n), (2 * PROGRESS_EVERY, n), (n, n)]

@@ -101,3 +101,24 @@ def test_cli_non_utf8_cycle_and_params_exit_2(tmp_path: Path, capsys: pytest.Cap
         assert main([*command, *args, *extra]) == 2
         err = capsys.readouterr().err
         assert name in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_open_input_refuses_a_fifo_without_blocking_and_names_a_directory(tmp_path: Path) -> None:
+    import os
+
+    from mhems.textfiles import NotRegularFileError, open_input
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(NotRegularFileError, match="a FIFO, not a regular file; refused"):
+        open_input(fifo)  # returns at once: opened without waiting for a writer
+    with pytest.raises(CycleError, match="pipe: cannot read cycle: a FIFO, not a regular file"):
+        read_text_file(fifo, what="cycle", error=CycleError)
+    with pytest.raises(IsADirectoryError):
+        open_input(tmp_path)
+    with pytest.raises(NotRegularFileError, match="a device"):
+        open_input("/dev/null")
+    f = tmp_path / "ok.txt"
+    f.write_bytes(b"abc")
+    with open_input(f) as fh:
+        assert fh.read() == b"abc"

@@ -69,6 +69,8 @@ def _check_file(path: Path) -> None:
         raise BagError(f"{path}: no such file")
     if path.is_dir():
         raise BagError(f"{path}: is a directory, expected an .mcap file")
+    if not path.is_file():  # a FIFO would block the reader, a device feed it without end
+        raise BagError(f"{path}: not a regular file (a FIFO, a socket or a device); refused")
     if path.stat().st_size < _MIN_SIZE:
         raise BagError(f"{path}: not an MCAP file (too short: {path.stat().st_size} bytes)")
 

@@ -388,6 +388,8 @@ def scan(path: str | os.PathLike[str], state: ScanState | None = None, *, strict
         raise BagError(f"{path}: no such file")
     if path.is_dir():
         raise BagError(f"{path}: is a directory, expected an .mcap file")
+    if not path.is_file():
+        raise BagError(f"{path}: not a regular file (a FIFO, a socket or a device); refused")
     try:
         with path.open("rb") as f:
             size = os.fstat(f.fileno()).st_size

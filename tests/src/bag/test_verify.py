@@ -311,3 +311,20 @@ def test_data_section_crc_covers_the_metadata(tmp_path: Path, capsys: pytest.Cap
 def test_info_reports_the_verification(tmp_path: Path) -> None:
     info = bag_info(_bag(tmp_path))
     assert info["verified"] == {"chunks": info["chunk_count"], "messages": 3 * N + 2, "crc_ok": True}
+
+
+@pytest.mark.ros
+def test_replay_refuses_a_flipped_byte_in_a_metadata_record_as_bag_info_does(tmp_path: Path) -> None:
+    """Regression (issue 26, item 7): the replay read only the messages (chunk CRCs), so a
+    flipped byte in the run's metadata record went through; `bag info` caught it."""
+    from mhems_ros.references import series_from_bag
+
+    good = _bag(tmp_path)
+    with good.open("rb") as f:
+        index = next(m for m in make_reader(f).get_summary().metadata_indexes if m.name == "mhems_run")
+    bad = _flip(good, index.offset + index.length - 12)  # inside its key/value map
+    series_from_bag(good)  # the good bag replays
+    with pytest.raises(BagError):
+        bag_info(bad)
+    with pytest.raises(BagError, match=r"replay: cannot take the reference from .*flipped\.mcap: .*"):
+        series_from_bag(bad)

@@ -63,16 +63,31 @@ def publish_or_wait(pub: Any, msg: Any, wait_s: float) -> bool:
             pub.wait_for_all_acked(Duration(seconds=0.05))
 
 
+#: Topics whose readers did not acknowledge a flush within its time (a reader gone, e.g. a
+#: killed recorder): a later flush of this process does not wait for them again.
+_UNACKED: set[str] = set()
+
+
 def flush(node: Any, timeout_s: float) -> list[str]:
     """Wait (in total at most ``timeout_s``) until every writer of ``node`` has been
-    acknowledged by all its reliable readers; returns the topics still unacknowledged."""
+    acknowledged by all its reliable readers; returns the topics still unacknowledged.
+
+    A topic that was late once is not waited for again (``_UNACKED``): the plant flushes at
+    the end of its cycle and again in its teardown, and a dead reader would otherwise cost
+    both waits -- more than the launcher's grace (the wait holds the interpreter, so the
+    teardown watchdog of ``mhems_ros.process`` cannot cut it short)."""
     deadline = time.monotonic() + timeout_s
     late = []
     for pub in list(node.publishers):
+        topic = getattr(pub, "topic_name", None)
+        if topic in _UNACKED:
+            late.append(topic)
+            continue
         remaining = max(0.0, deadline - time.monotonic())
         try:
             if not pub.wait_for_all_acked(Duration(seconds=remaining)):
-                late.append(pub.topic_name)
+                late.append(topic)
+                _UNACKED.add(topic)
         except Exception:  # noqa: BLE001 - context gone already: nothing left to flush
             return late
     return late

@@ -52,12 +52,17 @@ def series_from_bag(path: str | Path) -> ReferenceSeries:
     Raises
     ------
     BagError
-        If the bag cannot be read, has no reference topic or messages, mixes cycles, or
+        If the bag cannot be read or fails a CRC (of a chunk, or of the data section, which
+        covers the metadata records), has no reference topic or messages, mixes cycles, or
         misses steps.
     """
-    from mhems.bag.reader import read_messages
+    from mhems.bag.reader import read_messages, verify_bag
 
     path = Path(path)
+    try:  # every CRC, the data section's too (it covers the metadata records), as `bag info` does
+        verify_bag(path)
+    except BagError as exc:
+        raise BagError(f"replay: cannot take the reference from {path}: {exc}") from None
     by_step: dict[int, Any] = {}
     names: set[tuple[str, str]] = set()
     n_steps: set[int] = set()

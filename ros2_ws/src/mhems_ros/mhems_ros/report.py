@@ -17,43 +17,62 @@ from mhems_ros.supervisor import RunResult, describe_exit
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
-def decision_times(bag: Path | None) -> dict[str, float | None]:
-    """p50 / p99 / max of the EMS's per-step decision time [ms] (``EmsCommand.compute_time_ms``
-    of the recording; None without one)."""
+def decision_times(bag: Path | None, ems_stats: Any = None) -> dict[str, float | None]:
+    """p50 / p99 / max of the EMS's per-step decision time [ms]: from the recording
+    (``EmsCommand.compute_time_ms`` of every step), else p50 / p99 from the EMS's final
+    statistics (``ems_stats``: ``/mhems/ems_stats``; no max there); None without either."""
     keys = ("ems_decision_ms_p50", "ems_decision_ms_p99", "ems_decision_ms_max")
-    if bag is None or not Path(bag).is_file():
-        return dict.fromkeys(keys)
-    from mhems.bag.errors import BagError
-    from mhems.bag.reader import read_messages
-    from mhems.names import TOPIC_COMMAND
+    t: list[float] = []
+    if bag is not None and Path(bag).is_file():
+        from mhems.bag.errors import BagError
+        from mhems.bag.reader import read_messages
+        from mhems.names import TOPIC_COMMAND
 
-    try:
-        t = sorted(float(m.compute_time_ms) for _l, _p, m in read_messages(bag, TOPIC_COMMAND))
-    except BagError:
-        return dict.fromkeys(keys)
-    if not t:
-        return dict.fromkeys(keys)
-    return dict(zip(keys, (percentile(t, 50.0), percentile(t, 99.0), t[-1])))
+        try:
+            t = sorted(float(m.compute_time_ms) for _l, _p, m in read_messages(bag, TOPIC_COMMAND))
+        except BagError:
+            t = []
+    if t:
+        return dict(zip(keys, (percentile(t, 50.0), percentile(t, 99.0), t[-1])))
+    if ems_stats is not None and int(ems_stats.steps) > 0:  # steps: the commands it sent
+        return dict(zip(keys, (float(ems_stats.ems_decision_ms_p50), float(ems_stats.ems_decision_ms_p99), None)))
+    return dict.fromkeys(keys)
 
 
-def ems_figures(bag: Path | None) -> dict[str, Any]:
-    """The EMS's own count of steps decided without a valid preview (``preview_fallbacks``:
-    the last ``EmulationStats`` the EMS published on ``/mhems/ems_stats``, read from the
-    recording; None without one or before the EMS's final statistics)."""
+def ems_figures(bag: Path | None, ems_stats: Any = None) -> dict[str, Any]:
+    """The EMS's own count of steps decided without a valid preview (``preview_fallbacks``):
+    the last final ``EmulationStats`` the EMS published on ``/mhems/ems_stats``, read from the
+    recording, else as the launcher received it (``ems_stats``); None without either."""
     out: dict[str, Any] = {"preview_fallbacks": None}
-    if bag is None or not Path(bag).is_file():
-        return out
-    from mhems.bag.errors import BagError
-    from mhems.bag.reader import read_messages
-    from mhems.names import TOPIC_EMS_STATS
+    last: list[Any] = []
+    if bag is not None and Path(bag).is_file():
+        from mhems.bag.errors import BagError
+        from mhems.bag.reader import read_messages
+        from mhems.names import TOPIC_EMS_STATS
 
-    try:
-        last = [m for _l, _p, m in read_messages(bag, TOPIC_EMS_STATS) if m.finished]
-    except BagError:
-        return out
+        try:
+            last = [m for _l, _p, m in read_messages(bag, TOPIC_EMS_STATS) if m.finished]
+        except BagError:
+            last = []
     if last:
         out["preview_fallbacks"] = int(last[-1].preview_fallbacks)
+    elif ems_stats is not None:
+        out["preview_fallbacks"] = int(ems_stats.preview_fallbacks)
     return out
+
+
+def _steps(s: Any, finished: bool, recording: dict[str, Any] | None) -> dict[str, Any]:
+    """The steps the plant took: its statistics' count, published every ``stats_period_s``;
+    for a plant that died before the end, the recording's count of states when it holds more
+    (the plant publishes state 0 and then one state per step), so the summary does not lag
+    the bag."""
+    from mhems.names import TOPIC_STATE
+
+    steps = int(s.steps) if s is not None else 0
+    recorded = int((recording or {}).get("received", {}).get(TOPIC_STATE, 0)) - 1
+    if not finished and recorded > steps:
+        return {"steps": recorded, "steps_source": "recording"}
+    return {"steps": steps, "steps_source": "plant statistics"}
 
 
 def summarize(config: RunConfig, result: RunResult, offline: float | None,
@@ -89,7 +108,7 @@ def summarize(config: RunConfig, result: RunResult, offline: float | None,
         "fuel_g": fuel,
         "offline_fuel_g": offline,
         "fuel_rel_diff": (abs(fuel - offline) / abs(offline)) if fuel is not None and offline else None,
-        "steps": int(s.steps) if s is not None else 0,
+        **_steps(s, finished, result.recording),
         "n_steps": config.series.n_steps,
         "rtf": float(s.rtf) if s is not None else None,
         "loop_time_s": (s.steps * dt / s.rtf) if s is not None and s.rtf > 0 else None,
@@ -107,7 +126,7 @@ def summarize(config: RunConfig, result: RunResult, offline: float | None,
         "preview": config.provider.name if config.provider is not None else None,
         "preview_horizon_s": config.horizon_steps * dt if config.provider is not None else None,
         "preview_source": None if config.provider is None else "recorded" if config.req.replay else "provider",
-        **ems_figures(config.record_path if result.recording is not None else None),
+        **ems_figures(config.record_path if result.recording is not None else None, result.ems_stats),
         "policy_swaps": int(s.policy_swaps) if s is not None else len(swaps_ok),
         "policy_events": [{"step": int(e.step), "strategy": e.strategy, "path": e.path,
                            "policy_sha256": e.policy_sha256, "accepted": bool(e.accepted), "reason": e.reason}
@@ -117,7 +136,7 @@ def summarize(config: RunConfig, result: RunResult, offline: float | None,
         "record_received": None if result.recording is None else result.recording["received"],
         "record_lost": None if result.recording is None else result.recording["lost"],
         "record_problem": None if result.recording is None else result.recording["problem"],
-        **decision_times(config.record_path if result.recording is not None else None),
+        **decision_times(config.record_path if result.recording is not None else None, result.ems_stats),
         "max_misses": config.max_misses,
         "exit_status": status,
         "cpu_s": result.cpu_s,

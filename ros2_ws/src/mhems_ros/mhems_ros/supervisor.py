@@ -29,11 +29,11 @@ from typing import Any
 
 import yaml
 
-from mhems.names import NODES, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE, TOPIC_STATS
+from mhems.names import NODES, TOPIC_EMS_STATS, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE, TOPIC_STATS
 from mhems_ros import network
 from mhems_ros.errors import LaunchError
 from mhems_ros.live import NODE_LIVE
-from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS
+from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS, STOP_GRACE_ENV
 from mhems_ros.qos import latched_qos
 from mhems_ros.run_config import MODULES, ROLES, RunConfig
 from mhems_ros.run_id import remap_args, run_name, run_namespace
@@ -71,6 +71,7 @@ class RunResult:
     run_dir: Path
     shm_removed: list[str] = field(default_factory=list)
     shm_removed_at_start: list[str] = field(default_factory=list)
+    ems_stats: Any = None  # the EMS's final statistics (/mhems/ems_stats), None if it sent none
 
 
 def describe_exit(code: int | None) -> str:
@@ -98,6 +99,9 @@ def last_message(log_path: Path, max_chars: int = 300) -> str:
     lines = [ln.strip() for ln in tail.splitlines() if ln.strip()]
     return lines[-1][:max_chars] if lines else ""
 
+#: How long a finished run waits for the EMS's final statistics after the plant's [s].
+EMS_STATS_WAIT_S = 1.0
+
 
 class Supervisor:
     """Runs one ``RunConfig``: :meth:`run` (blocking) returns its ``RunResult``."""
@@ -106,6 +110,7 @@ class Supervisor:
         self.config = config
         self.children: dict[str, Child] = {}
         self.stats: Any = None
+        self.ems_stats: Any = None
         self.events: list[Any] = []
         self._stop_signal = 0
 
@@ -134,6 +139,9 @@ class Supervisor:
                                         sort_keys=True))
         log_path = run_dir / f"{role}.log"
         rt = self.config.cfg.realtime
+        launcher = self.config.cfg.launcher
+        # the node bounds its own teardown within the grace it gets here (process.arm_teardown_watchdog)
+        env = {**env, STOP_GRACE_ENV: str(launcher.recorder_grace_s if role == "recorder" else launcher.grace_s)}
         if self.config.req.clock == "realtime":
             if role in ("plant", "ems") and rt.sched_priority > 0:
                 env = {**env, SCHED_ENV: str(rt.sched_priority)}
@@ -157,6 +165,13 @@ class Supervisor:
             alive = [c for c in kids if c.proc.poll() is None]
             if not alive:
                 break
+            if sig == signal.SIGKILL:  # their stacks first, into their logs: what hung (process.py)
+                for c in alive:
+                    try:
+                        os.kill(c.proc.pid, signal.SIGUSR1)
+                    except ProcessLookupError:
+                        pass
+                time.sleep(0.3)
             for c in alive:
                 if label:
                     c.forced = label
@@ -208,6 +223,8 @@ class Supervisor:
                 node = rclpy.create_node("mhems_launcher", context=ctx, start_parameter_services=False,
                                          namespace=run_namespace(run_id))
             node.create_subscription(EmulationStats, run_name(TOPIC_STATS, run_id), self._on_stats, latched_qos(1))
+            node.create_subscription(EmulationStats, run_name(TOPIC_EMS_STATS, run_id), self._on_ems_stats,
+                                     latched_qos(cfg.qos.event_depth))
             node.create_subscription(PolicyEvent, run_name(TOPIC_POLICY_EVENTS, run_id), self.events.append,
                                      latched_qos(cfg.qos.event_depth))
             executor = SingleThreadedExecutor(context=ctx)
@@ -222,6 +239,8 @@ class Supervisor:
                 if role in params:
                     self._start(role, params[role], run_dir, env)
             outcome = self._watch(executor, t_launch)
+            if outcome == "finished":
+                self._await_ems_stats(executor)
         finally:
             cpu = self._cpu_times()
             self._stop(["plant", "ems", "player", "live"], cfg.launcher.grace_s)
@@ -236,7 +255,7 @@ class Supervisor:
                 signal.signal(s, h)
         return RunResult(outcome=outcome, stats=self.stats, events=list(self.events), children=dict(self.children),
                          cpu_s=cpu, recording=self._recording_result(), run_dir=run_dir,
-                         shm_removed=removed, shm_removed_at_start=removed_at_start)
+                         shm_removed=removed, shm_removed_at_start=removed_at_start, ems_stats=self.ems_stats)
 
     def _recording_result(self) -> dict[str, Any] | None:
         """What the recorder received and lost per topic (from the bag it closed), and whether
@@ -305,6 +324,19 @@ class Supervisor:
 
     def _on_stats(self, msg: Any) -> None:
         self.stats = msg
+
+    def _on_ems_stats(self, msg: Any) -> None:
+        if msg.finished:
+            self.ems_stats = msg
+
+    def _await_ems_stats(self, executor: Any, wait_s: float = EMS_STATS_WAIT_S) -> None:
+        """The EMS publishes its final statistics when it sees the plant's last state, just
+        after the plant's: wait for them a moment (a run without a recording has no other
+        source of the preview fallbacks and the decision times)."""
+        ems = self.children.get("ems")
+        deadline = time.monotonic() + wait_s
+        while self.ems_stats is None and ems is not None and ems.proc.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
 
     def _watch(self, executor: Any, t_launch: float) -> str:
         deadline = t_launch + self.config.timeout_s()
