@@ -3,7 +3,8 @@
 #   make setup   .venv with the pinned packages (requirements.lock), the project
 #                installed editable, and ros2_ws built with colcon into .venv
 #                (idempotent: stamp files under .stamps/, a no-op re-run takes ~1 s)
-#   make test    setup, then pytest -m "not bench" tests
+#   make check   setup, then ruff and the fast tests (not slow, ros or bench) in parallel: <= 90 s
+#   make test    setup, then every test but the benchmarks (in parallel, then the real-time runs)
 #   make bench   setup, then pytest -m bench -s tests, then every bench/*.py script
 #   make demo    setup, then .venv/bin/mhems demo $(DEMO_ARGS)
 #   make docs    setup, then regenerate the figure tables of docs/DP.md, docs/CAUSAL.md and
@@ -55,10 +56,10 @@ ifeq ($(wildcard $(PY)),)
   $(shell rm -rf $(STAMPS))
 endif
 
-.PHONY: help setup test bench demo docs lock clean
+.PHONY: help setup lint check test bench demo docs lock clean
 
 help:
-	@sed -n '3,13p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# \{0,1\}//'
+	@sed -n '3,14p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# \{0,1\}//'
 
 setup: $(STAMPS)/ros2_ws $(STAMPS)/project
 
@@ -95,8 +96,34 @@ $(STAMPS)/ros2_ws: $(STAMPS)/venv $(WS_SOURCES) $(CMAKE_FIX) Makefile
 	cd / && $(PY) -c 'import mhems_interfaces.msg, mhems_interfaces.srv, mhems_ros, rclpy'
 	@touch $@
 
+# The tiers (markers in pyproject.toml): `slow` (a test over ~10 s), `ros` (rclpy and the
+# nodes), `serial` (needs the machine to itself: a ROS run on the wall clock, or a check of
+# machine-wide state such as /dev/shm), `bench` (benchmarks). `make check` is the edit-test
+# loop: lint, the layer contract and every test that is neither slow nor ros nor bench, on
+# $(JOBS) workers. `make test` is everything but bench: first all but the serial tests on
+# $(JOBS) workers (lockstep runs are exact whatever the load), then the serial ones alone;
+# both parts always run, and the slowest tests of each are listed (--durations). Before
+# them, every compiled kernel is built once into numba's cache (scripts/warm_jit.py): a fresh
+# clone would otherwise compile the same kernels in every worker and pool process at once.
+JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 1 ] && echo $$n || echo 0)
+DURATIONS ?= 25
+RUFF_PATHS := src offline app ros2_ws/src tests scripts
+
+lint: setup
+	$(VENV)/bin/ruff check $(RUFF_PATHS)
+
+check: lint
+	$(PY) -m pytest -q -m "not slow and not ros and not bench" -n $(JOBS) --dist loadfile --timeout=$(PYTEST_TIMEOUT) \
+	  --durations=10 $(PYTEST_ARGS) tests
+
 test: setup
-	$(PY) -m pytest -m "not bench" --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS) tests
+	$(PY) scripts/warm_jit.py
+	@rc=0; \
+	$(PY) -m pytest -m "not serial and not bench" -n $(JOBS) --dist loadfile --timeout=$(PYTEST_TIMEOUT) \
+	  --durations=$(DURATIONS) $(PYTEST_ARGS) tests || rc=$$?; \
+	$(PY) -m pytest -m "serial and not bench" --timeout=$(PYTEST_TIMEOUT) --durations=$(DURATIONS) \
+	  $(PYTEST_ARGS) tests || rc=$$((rc ? rc : $$?)); \
+	exit $$rc
 
 # pytest exit code 5 (no bench test collected yet) is not a failure here. Then every
 # bench/*.py script, if that folder exists, is run with the venv python.
@@ -111,7 +138,7 @@ demo: setup
 
 # Every figure table of the docs sits between <!-- mhems-report:NAME:begin --> / end markers
 # and is written by the command that measures it (--report-into), headed by the commit, the
-# solver version and the date (tests/offline/test_docs_report.py refuses a stale solver version).
+# solver version and the date (tests/offline/studies/test_docs_report.py refuses a stale solver version).
 # The runs' own outputs go to $(DOCS_OUT). Not part of `make test`.
 DOCS_OUT ?= $(CURDIR)/.cache/docs
 docs: setup
