@@ -283,10 +283,21 @@ def _uniform_step(axis: np.ndarray) -> tuple[bool, float]:
     return bool(np.allclose(d, d[0], rtol=1e-12, atol=0.0)), float(d[0])
 
 
+def _writable(x: np.ndarray) -> np.ndarray:
+    """A C-contiguous float64 copy of ``x`` that may be written (``kernel_inputs``)."""
+    return np.array(x, dtype=np.float64, order="C", copy=True)
+
+
 def kernel_inputs(problem: DPProblem) -> dict:
-    """Arrays of the problem in the form the kernels (``_sweep``, ``backward_ref``) take them."""
-    E = np.ascontiguousarray(problem.energy_axis_j, dtype=np.float64)
-    T = np.ascontiguousarray(problem.temp_axis_c, dtype=np.float64)
+    """Arrays of the problem in the form the kernels (``_sweep``, ``backward_ref``) take them.
+
+    The cycle's and the grid's arrays are passed as fresh writable copies: numba compiles one
+    version of a kernel per argument type, and a read-only array (a cached cycle's, an axis
+    of the problem) is another type than a writable one. Passed as they come, the callers
+    needed 8 compiled versions of the sweep (4 of the reference kernel), about a minute each
+    on a fresh clone; now one."""
+    E = _writable(problem.energy_axis_j)
+    T = _writable(problem.temp_axis_c)
     e_uni, de = _uniform_step(E)
     t_uni, dtk = _uniform_step(T)
     ka = problem._classes.kernel_arrays()
@@ -294,8 +305,8 @@ def kernel_inputs(problem: DPProblem) -> dict:
     rotor, temp = grid_terms(E, T, kargs)
     c_mode, c_sig, has_mode = control_table(problem.controls, problem.hybrid)  # valid by construction (DPProblem)
     return dict(
-        v=np.ascontiguousarray(problem.cycle.step_speed_m_s, dtype=np.float64),
-        a=np.ascontiguousarray(problem.cycle.step_accel_m_s2, dtype=np.float64),
+        v=_writable(problem.cycle.step_speed_m_s),
+        a=_writable(problem.cycle.step_accel_m_s2),
         E=E, e_uni=e_uni, de=de, T=T, t_uni=t_uni, dtk=dtk, **ka, c_mode=c_mode, c_sig=c_sig, has_mode=has_mode,
         kargs=kargs, rotor=rotor, temp=temp,
     )

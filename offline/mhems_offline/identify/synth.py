@@ -20,6 +20,11 @@ from mhems_offline.identify.overlay import replace_atomically
 from mhems_offline.identify.rig import KEYS, RIG_OPERATING_POINTS, RIG_SPEEDS_KMH
 
 
+#: Most rows ``synthesize`` writes per table (engine) or per rig speed (transmission): a rig
+#: log of 1 Hz for 11 days, far more than a fit needs (the defaults are 2500 and 6000).
+MAX_SYNTH_POINTS = 1_000_000
+
+
 def synthesize(out_dir: str | os.PathLike, params: PlantParams, *, noise_rel: float = 0.01, seed: int = 0,
                cycle: Cycle | None = None, powertrain: str = "conventional", engine_points: int = 2500,
                transmission_points_per_speed: int = 6000) -> dict[str, Path]:
@@ -75,6 +80,10 @@ def synthesize(out_dir: str | os.PathLike, params: PlantParams, *, noise_rel: fl
     if engine_points < 4 or transmission_points_per_speed < 4:
         raise IdentificationError(f"synthetic data: need at least 4 points, got {engine_points}, "
                                   f"{transmission_points_per_speed}")
+    for flag, n in (("--engine-points", engine_points), ("--transmission-points", transmission_points_per_speed)):
+        if n > MAX_SYNTH_POINTS:  # checked before any work: 1e9 rows grew to 16 GB
+            raise IdentificationError(f"{flag}: at most {MAX_SYNTH_POINTS} rows, got {n} "
+                                      f"(mhems_offline.identify.synth.MAX_SYNTH_POINTS)")
     cycle = cycle if cycle is not None else load_cycle("nedc")
     rng = np.random.default_rng(seed)
     th = params.thermal

@@ -276,6 +276,18 @@ def test_synth_refuses_negative_noise(tmp_path, capsys):
     assert "--noise: must be finite and >= 0" in capsys.readouterr().err
 
 
+def test_synth_refuses_a_row_count_beyond_its_bound_before_any_work(tmp_path, capsys):
+    """Regression (issue 26, item 2): --engine-points 1000000000 grew to 16 GB in 75 s."""
+    import time
+
+    t0 = time.monotonic()
+    for flag in ("--engine-points", "--transmission-points"):
+        assert main(["synth", "--out", str(tmp_path / "o"), flag, "1000000000"]) == 2
+        assert f"{flag}: at most 1000000 rows, got 1000000000" in capsys.readouterr().err
+    out = tmp_path / "o"
+    assert time.monotonic() - t0 < 10 and not (out.exists() and any(out.iterdir()))  # nothing written
+
+
 def test_unwritable_outputs_are_one_clear_line(rig, tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("")
