@@ -197,7 +197,8 @@ def run_converge(problem: DPProblem, levels: int = 3, *,
     ProblemError
         If a level would not fit in memory (checked before that level is solved).
     """
-    from mhems_offline.dp.solver import check_memory, solve
+    from mhems_offline.dp.memory import check_memory
+    from mhems_offline.dp.solver import solve
 
     if levels < 1:
         raise ValueError("levels must be >= 1")

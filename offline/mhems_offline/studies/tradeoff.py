@@ -87,7 +87,8 @@ def run_tradeoff(problem: DPProblem, penalties_g: Sequence[float] = DEFAULT_PENA
     """
     from mhems.errors import ParameterError
     from mhems.params import DWELL_MAX_S
-    from mhems_offline.dp.solver import check_memory, solve
+    from mhems_offline.dp.memory import check_memory
+    from mhems_offline.dp.solver import solve
 
     base = problem.params
     md = base.modes

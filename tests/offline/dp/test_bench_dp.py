@@ -58,7 +58,7 @@ REFERENCE = textwrap.dedent(r"""
         out["map_bytes"] = int(res.policy.control_map.nbytes)
         out["cost_to_go_bytes"] = int(res.policy.cost_to_go.q.nbytes)
     elif what == "long":
-        from mhems_offline.dp.solver import memory_estimate_bytes
+        from mhems_offline.dp.memory import memory_estimate_bytes
         out["estimate_bytes"] = memory_estimate_bytes(prob)
         res = solve(prob)
         out.update(res.summary())
