@@ -154,7 +154,13 @@ def ros_context(ros_domain_id: int):
     try:
         yield context
     finally:
-        rclpy.try_shutdown(context=context)
+        # Destroyed, not only shut down: the DDS participant lives until then and maps the
+        # ports of every node it talked to, which would count as held in /dev/shm.
+        try:
+            rclpy.try_shutdown(context=context)
+            context.destroy()
+        except Exception:  # noqa: BLE001 - a test may have destroyed it already
+            pass
 
 
 @pytest.fixture

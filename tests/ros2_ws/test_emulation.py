@@ -386,22 +386,24 @@ def test_realtime_slow_ems_misses_deadlines_without_hanging(work, ros_domain_id)
 
 # --- failures -----------------------------------------------------------------------------------
 @pytest.mark.serial  # counts files in /dev/shm: another run beside it would add its own
-def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ros_node):
+def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ros_context, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=15",
                           "--max-misses", "200"], ros_domain_id, run_id="killtest")
-    from mhems_ros.shm import shm_names as _shm_names, stale_segments as stale_shm
+    from mhems_ros.shm import shm_names as _shm_names
 
     kids = []
     shm_before = _shm_names()
     try:
-        watch = StatsWatcher(ros_node("kill_test"), "killtest")
+        watch_node = ros_node("kill_test")
+        watch = StatsWatcher(watch_node, "killtest")
         ems = _wait_for_child(proc, "mhems_ros.ems_node")
         watch.wait_for(lambda m: m.steps >= 10, 90.0, proc)
         kids = _children(proc)
         ems.kill()  # SIGKILL: no goodbye to DDS
     finally:
         code, s, log = finish(proc)
+    t_end = time.time()
     assert code == 1, log
     assert s["finished"] and s["steps"] == 200, "the plant keeps stepping on the fallback"
     assert s["exit_status"]["mhems_ems"] == -signal.SIGKILL
@@ -409,8 +411,23 @@ def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ro
     assert s["fallback_steps"] > 0 and s["deadline_misses"] >= s["fallback_steps"] - 1
     assert s["exit_status"]["mhems_plant"] == 0 and s["exit_status"]["mhems_player"] == 0
     _assert_gone(kids)
-    left = [p.name for p in stale_shm(_shm_names() - shm_before)]
-    assert not left, f"Fast DDS segments of killed nodes left in /dev/shm: {left}"
+    # Nothing of the killed run may be left once the next run has started (issue 26). This
+    # test's own participant (the stats watcher) wrote to the run's ports, and a port a live
+    # process maps is held: the launcher's end-of-run clean had to keep those. The watcher goes
+    # first (a participant lives until its context is destroyed), then the next start's clean,
+    # with the launcher's own rule and age guard, must find every one of the run's files stale.
+    from mhems_ros.shm import DEFAULT_MIN_AGE_S, clean_stale
+
+    import rclpy
+
+    watch_node.destroy_node()
+    rclpy.try_shutdown(context=ros_context)
+    ros_context.destroy()
+    new = _shm_names() - shm_before
+    time.sleep(max(0.0, DEFAULT_MIN_AGE_S - (time.time() - t_end)))
+    clean_stale(None, min_age_s=DEFAULT_MIN_AGE_S)
+    left = sorted(new & _shm_names())
+    assert not left, f"Fast DDS files of the killed run left in /dev/shm after the next start: {left}"
 
 
 def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domain_id, ros_node, spawn_peer):
@@ -483,11 +500,10 @@ def test_sigkill_of_the_launcher_leaves_no_node_running(work, ros_domain_id, ros
     _assert_gone(kids, timeout_s=15.0)
 
 
-# Reruns once: in one clean-clone run of 846 tests the plant exited 1 on SIGINT, its rclpy
-# `take` raising "RuntimeError: Unable to convert call argument '0'" as the signal arrived
-# mid-call (pybind11 turns the pending KeyboardInterrupt into that error). Open: run_node
-# should see such an error during a shutdown signal as the interrupt it is.
-@pytest.mark.flaky(reruns=1)
+# No rerun: once in 846 tests the plant exited 1 on SIGINT, its rclpy `take` raising
+# "RuntimeError: Unable to convert call argument '0'" as the signal arrived mid-call (pybind11
+# turns the pending KeyboardInterrupt into that error); mhems_ros.process now takes such an
+# error during a stop signal as the stop (`run_node`).
 def test_sigint_to_the_launcher_stops_everything(work, ros_domain_id, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--set", "ems.delay_ms=20",

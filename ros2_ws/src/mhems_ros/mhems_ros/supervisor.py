@@ -245,10 +245,16 @@ class Supervisor:
             cpu = self._cpu_times()
             self._stop(["plant", "ems", "player", "live"], cfg.launcher.grace_s)
             self._stop(["recorder"], cfg.launcher.recorder_grace_s)
-            try:
-                rclpy.try_shutdown(context=ctx)
-            except Exception:  # noqa: BLE001 - shutting down anyway
-                pass
+            # The launcher's own participant goes before the clean: it maps the ports of the
+            # nodes it talked to, and a file a live process maps is held, so the clean would
+            # keep a killed node's ports. A participant lives until its context is destroyed,
+            # not merely shut down.
+            for close in (lambda: executor.shutdown(), lambda: node.destroy_node(),
+                          lambda: rclpy.try_shutdown(context=ctx), ctx.destroy):
+                try:
+                    close()
+                except Exception:  # noqa: BLE001 - shutting down anyway (or never made)
+                    pass
             # the segments of this run's killed children (every child has exited by now)
             removed = clean_stale(shm_names() - shm_before, min_age_s=1.0)
             for s, h in old.items():
