@@ -49,7 +49,7 @@ from mhems.params import PlantParams
 from mhems.settings import Setting
 from mhems.model.interp import Q_INF
 from mhems.strategies.causal import CRUISE_ACCEL_M_S2
-from mhems_offline.errors import ProblemError
+from mhems_offline.errors import ProblemError, SolverError
 from mhems_offline.dp.problem import NO_CONTROL, DPGrids, DPProblem
 
 #: Default cell edges of the step-mean speed [m/s] (the first cell is standstill).
@@ -235,21 +235,24 @@ def chain_problem(chain: MarkovChain, setting: Setting, params: PlantParams, gri
 
 
 class StageKernel:
-    """The deterministic DP's compiled stage backup (``kernel_ref.backward_ref``: the sweep
-    of the solver before the kernel of issue 25, which gives the same bits) over the grids of
-    ``problem``, for ``n`` stage inputs set in place (``v``, ``a`` [m/s, m/s2]).
+    """The deterministic DP's compiled stage backup (the solver's kernel, ``solver._sweep``,
+    or with ``kernel="ref"`` the one of solver version 3.0.0, ``kernel_ref.backward_ref``: the
+    same bits) over the grids of ``problem``, for ``n`` stage inputs set in place (``v``,
+    ``a`` [m/s, m/s2]).
 
     ``backup(i, J_next)`` is one stage: J_i(x) = min_u g(x, u, v_i, a_i) + J_next(f(x, u));
     the control map of stage i lands in ``U[i]``. ``shape`` is (n_E, n_class, n_theta).
     """
 
-    def __init__(self, problem: DPProblem, n: int):
-        import numba
+    def __init__(self, problem: DPProblem, n: int, kernel: str = "fast"):
+        import inspect
 
         from mhems_offline.dp import kernel_ref
         from mhems_offline.dp import solver as sv
 
-        self._backward = kernel_ref.backward_ref
+        if kernel not in sv.KERNELS:
+            raise SolverError(f"kernel {kernel!r}: not one of {', '.join(sv.KERNELS)}")
+        self._backward = kernel_ref.backward_ref if kernel == "ref" else sv._sweep
         ki = sv.kernel_inputs(problem)
         nE, nT = ki["E"].size, ki["T"].size
         ncls = ki["succ"].shape[0]
@@ -258,15 +261,13 @@ class StageKernel:
         self.a = np.zeros(n)
         self.ring = np.zeros((2, nE, ncls, nT))
         self.U = np.full((n, nE, ncls, nT), NO_CONTROL, dtype=np.uint8)
-        n_buf = numba.config.NUMBA_NUM_THREADS
-        rows = ki["ev_rep"].size * ki["c_mode"].size + 16
-        work = (np.zeros((nT, 5)), np.empty((n_buf, rows, 3)), np.zeros((n_buf, rows, 4), dtype=np.int64),
-                np.zeros((n_buf, rows, 2)), np.zeros(nE * nT, dtype=np.int64))
-        self._head = (self.v, self.a, ki["E"], ki["e_uni"], ki["de"], ki["T"], ki["t_uni"], ki["dtk"], *ki["rotor"],
-                      *ki["temp"], ki["ev_rep"], ki["ev_lo"], ki["ev_hi"], ki["succ"], ki["ctl_ptr"], ki["ctl_j"],
-                      ki["counts"], ki["c_mode"], ki["c_sig"], ki["has_mode"], *ki["kargs"], self.ring, False, self.U,
-                      np.empty((n, nE, ncls, nT), dtype=np.uint16), np.zeros(n), np.ones(n),
-                      np.zeros(n, dtype=np.int64), *work, sv.FULL)
+        kw = sv.kernel_arguments(ki, self.v, self.a, J=self.ring, full=False, U=self.U,
+                                 Q=np.empty((n, nE, ncls, nT), dtype=np.uint16), q_off=np.zeros(n),
+                                 q_scale=np.ones(n), dead=np.zeros(n, dtype=np.int64), kernel=kernel)
+        # positionally: value iteration calls one stage at a time, hundreds of thousands of
+        # times, and numba binds keyword arguments on every call
+        names = list(inspect.signature(self._backward.py_func).parameters)[2:]  # after k_lo, k_hi
+        self._head = tuple(kw[name] for name in names)
 
     def load(self) -> None:
         """Compile the kernel, or load it from numba's cache (a backup of no stage)."""

@@ -353,21 +353,8 @@ def run_backward(problem: DPProblem, *, what: int = FULL, block: int = 64, keep_
     q_scale = np.ones(n)
     Q[n - 1] = 0  # J_n = 0 (no final-state cost)
     dead = np.zeros(n, dtype=np.int64)
-    e0, w_p0, spin = ki["rotor"]
-    mu_e, mu_t, p_a = ki["temp"]
-    P, tq_w, tq_t, map_w, map_t, map_f, pen = ki["kargs"]
-    # by name: the kernel's 46 arguments cannot be passed out of order (numba binds keywords
-    # once per call, of which a solve makes n / block)
-    kw = dict(v_arr=ki["v"], a_arr=ki["a"], E=ki["E"], e_uni=ki["e_uni"], de=ki["de"], T=ki["T"],
-              t_uni=ki["t_uni"], dtk=ki["dtk"], e0=e0, w_p0=w_p0, spin=spin, mu_e=mu_e, mu_t=mu_t, p_a=p_a,
-              ev_rep=ki["ev_rep"], ev_lo=ki["ev_lo"], ev_hi=ki["ev_hi"], succ=ki["succ"], ctl_ptr=ki["ctl_ptr"],
-              ctl_j=ki["ctl_j"], counts=ki["counts"], c_mode=ki["c_mode"], c_sig=ki["c_sig"],
-              has_mode=ki["has_mode"], P=P, tq_w=tq_w, tq_t=tq_t, map_w=map_w, map_t=map_t, map_f=map_f, pen=pen,
-              J=J, full=keep_cost_to_go, U=U, Q=Q, q_off=q_off, q_scale=q_scale, dead=dead,
-              op=np.zeros((nT, 5)), dead_s=np.zeros(nE * nT, dtype=np.int64), what=what)
-    kw.update(_work_ref(ki) if kernel == "ref" else _work(ki))
-    if kernel != "ref":
-        kw["Jflat"] = J.reshape(J.shape[0], -1)  # a view: the kernel reads J_{k+1} at flat offsets
+    kw = kernel_arguments(ki, ki["v"], ki["a"], J=J, full=keep_cost_to_go, U=U, Q=Q, q_off=q_off,
+                          q_scale=q_scale, dead=dead, kernel=kernel, what=what)
     fn = backward_ref if kernel == "ref" else _sweep
     # an empty sweep compiles the kernel (or loads it from numba's cache) outside the timing
     tc = time.perf_counter()
@@ -417,6 +404,32 @@ def _work(ki: dict) -> dict:
         j2_lo = j2_hi = 0
     return dict(outs=np.zeros((n_buf, ki["ev_rep"].size, 3, width)), locs=np.zeros((n_buf, 4, width), dtype=np.uint64),
                 fr=np.zeros((n_buf, 3, width)), j2_lo=j2_lo, j2_hi=j2_hi)
+
+
+def kernel_arguments(ki: dict, v_arr: np.ndarray, a_arr: np.ndarray, *, J: np.ndarray, full: bool,
+                     U: np.ndarray, Q: np.ndarray, q_off: np.ndarray, q_scale: np.ndarray, dead: np.ndarray,
+                     kernel: str = "fast", what: int = FULL) -> dict:
+    """The keyword arguments of ``kernel`` ("fast": ``_sweep``, "ref": ``backward_ref``) over the
+    arrays of :func:`kernel_inputs` ``ki``, for the stage demands ``v_arr``, ``a_arr`` [m/s,
+    m/s2] and the output arrays (``J``: every stage when ``full``, else a ring of two stages;
+    ``U``, ``Q``, ``q_off``, ``q_scale``, ``dead``: one entry per stage). By name: the kernels'
+    46 arguments cannot be passed out of order (numba binds keywords once per call). Shared by
+    :func:`run_backward` and the SDP's stage backup (``mhems_offline.causal.sdp.StageKernel``)."""
+    e0, w_p0, spin = ki["rotor"]
+    mu_e, mu_t, p_a = ki["temp"]
+    P, tq_w, tq_t, map_w, map_t, map_f, pen = ki["kargs"]
+    kw = dict(v_arr=v_arr, a_arr=a_arr, E=ki["E"], e_uni=ki["e_uni"], de=ki["de"], T=ki["T"],
+              t_uni=ki["t_uni"], dtk=ki["dtk"], e0=e0, w_p0=w_p0, spin=spin, mu_e=mu_e, mu_t=mu_t, p_a=p_a,
+              ev_rep=ki["ev_rep"], ev_lo=ki["ev_lo"], ev_hi=ki["ev_hi"], succ=ki["succ"], ctl_ptr=ki["ctl_ptr"],
+              ctl_j=ki["ctl_j"], counts=ki["counts"], c_mode=ki["c_mode"], c_sig=ki["c_sig"],
+              has_mode=ki["has_mode"], P=P, tq_w=tq_w, tq_t=tq_t, map_w=map_w, map_t=map_t, map_f=map_f, pen=pen,
+              J=J, full=full, U=U, Q=Q, q_off=q_off, q_scale=q_scale, dead=dead,
+              op=np.zeros((ki["T"].size, 5)), dead_s=np.zeros(ki["E"].size * ki["T"].size, dtype=np.int64),
+              what=what)
+    kw.update(_work_ref(ki) if kernel == "ref" else _work(ki))
+    if kernel != "ref":
+        kw["Jflat"] = J.reshape(J.shape[0], -1)  # a view: the kernel reads J_{k+1} at flat offsets
+    return kw
 
 
 def solve(problem: DPProblem, *, progress: Callable[[int, int], None] | None = None,

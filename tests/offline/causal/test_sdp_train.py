@@ -62,6 +62,32 @@ def test_one_bin_undiscounted_equals_the_stationary_dp(params):
     np.testing.assert_array_equal(res.J[0], dp.cost_to_go_0)
 
 
+def test_stage_backup_of_the_fast_kernel_equals_the_reference_bit_for_bit(params, nedc):
+    """The SDP's stage backup runs the solver's kernel (``_sweep``): over a chain of NEDC's bins,
+    the default comfort constraints and three value iterations, J and the control map equal
+    those of the 3.0.0 kernel (``kernel_ref``) bit for bit, so a trained file does not change."""
+    from mhems_offline.causal.sdp import StageKernel, chain_problem
+    from mhems_offline.dp.problem import NO_CONTROL
+
+    chain = estimate_chain([nedc])
+    grids = DPGrids.from_steps(5000.0, 10.0, 0.25, energy_max_j=150_000.0, temp_min_c=20.0, temp_max_c=80.0)
+    problem = chain_problem(chain, get_setting("hybrid-cold"), params, grids, True)
+    n = chain.n_bins
+    out = {}
+    for kernel in ("fast", "ref"):
+        k = StageKernel(problem, n, kernel=kernel)
+        k.v[:] = chain.bin_speed_m_s
+        k.a[:] = chain.bin_accel_m_s2
+        J = np.zeros((n, *k.shape))
+        for _ in range(3):
+            Jx = expectation(chain.transition, J)
+            J = np.stack([k.backup(i, 0.99 * Jx[i]).copy() for i in range(n)])
+        out[kernel] = (J, k.U.copy())
+    assert np.isfinite(out["ref"][0]).any() and (out["ref"][1] != NO_CONTROL).any()
+    np.testing.assert_array_equal(out["fast"][0], out["ref"][0])
+    np.testing.assert_array_equal(out["fast"][1], out["ref"][1])
+
+
 def test_value_iteration_converges_and_the_file_runs(params, nedc, tmp_path):
     train = [nedc.window(0, 200), nedc.window(200, 400)]
     sf, s = train_sdp(train, "hybrid-cold", options=dict(COARSE_SDP, gamma=0.95, tol_g=1e-3, max_iter=400))
