@@ -18,6 +18,8 @@ from pathlib import Path
 
 from mhems.bag import cli as bag_cli
 from mhems.bag.errors import BagError
+from mhems.limits import (MAX_BAG_RATE, MAX_DOMAIN_ID, MAX_TIMEOUT_S, MIN_BAG_RATE, bounded_float, bounded_int,
+                          document)
 
 __all__ = ["build_parser", "main"]
 
@@ -27,7 +29,8 @@ def build_parser(prog: str = "mhems bag") -> argparse.ArgumentParser:
     parser, sub = bag_cli.build_parser(prog)
     p = sub.add_parser("play", help="republish a bag onto its topics (ROS 2 node)")
     p.add_argument("file", type=Path)
-    p.add_argument("--rate", type=float, default=1.0, help="speed factor (default %(default)s)")
+    p.add_argument("--rate", type=bounded_float("MAX_BAG_RATE", MIN_BAG_RATE, MAX_BAG_RATE), default=1.0,
+                   help="speed factor (default %(default)s)")
     p.add_argument("--loop", action="store_true", help="start again at the end")
     p.add_argument("--topics", nargs="+", metavar="TOPIC", help="only these topics")
     p.add_argument("--clock", action="store_true", help="publish /clock from the log times")
@@ -35,8 +38,11 @@ def build_parser(prog: str = "mhems bag") -> argparse.ArgumentParser:
                    help="hold before the first message until `mhems bag resume`")
     for name, hlp in (("pause", "pause a running `mhems bag play`"), ("resume", "resume a paused `mhems bag play`")):
         p = sub.add_parser(name, help=hlp)
-        p.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the player (default: the environment's)")
-        p.add_argument("--timeout", type=float, default=10.0, help="wait this long for the player [s]")
+        p.add_argument("--domain-id", type=bounded_int("MAX_DOMAIN_ID", 0, MAX_DOMAIN_ID),
+                       help="ROS_DOMAIN_ID of the player (default: the environment's)")
+        p.add_argument("--timeout", type=bounded_float("MAX_TIMEOUT_S", 0.0, MAX_TIMEOUT_S, lo_open=True), default=10.0,
+                       help="wait this long for the player [s]")
+    document(parser)  # the limits in --help
     return parser
 
 

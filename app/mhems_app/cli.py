@@ -17,7 +17,8 @@ import sys
 from typing import Sequence
 
 from mhems import strict_json
-from mhems.cli_support import guard
+from mhems.cli_support import guard, parse
+from mhems.limits import MAX_GAP_S, MAX_ZONE_LENGTH_M, MIN_GAP_S, bounded_float, document
 
 ROS_COMMANDS = ("emulate", "policy", "live")
 #: Subcommands of the offline package (``_offline_main``: plain imports, loaded when one runs).
@@ -91,7 +92,8 @@ def _add_cycles_import(cycles: argparse.ArgumentParser) -> None:
     p.add_argument("--time-col", metavar="C", help="time column (seconds or ISO 8601; default: detected)")
     p.add_argument("--speed-col", metavar="C", help="speed column (default: detected)")
     p.add_argument("--speed-unit", choices=("kmh", "mph", "m/s"), help="default: the speed column's suffix")
-    p.add_argument("--max-gap-s", type=float, default=5.0, metavar="S",
+    p.add_argument("--max-gap-s", type=bounded_float("MAX_GAP_S", MIN_GAP_S, MAX_GAP_S), default=5.0,
+                   metavar="S",
                    help="longest dropout that is interpolated; longer ones are refused (default %(default)g)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--json", action="store_true")
@@ -194,7 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("cycle", metavar="CYCLE", help="cycle name (file stem in cycles/) or CSV path")
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", metavar="FILE.json", help="write the route JSON (for --preview route --route FILE)")
-    p.add_argument("--zone-length-m", type=float, metavar="M", default=500.0,
+    p.add_argument("--zone-length-m", type=bounded_float("MAX_ZONE_LENGTH_M", 0.0, MAX_ZONE_LENGTH_M),
+                   metavar="M", default=500.0,
                    help="cut each segment into speed zones of about M metres, 0: one speed per segment "
                         "(default %(default)s, as --preview route draws the map)")
     p.set_defaults(func=_cmd_route)
@@ -217,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
                       ("policy", "swap the policy of a running emulation"),
                       ("live", "serve a running emulation to Foxglove over WebSocket")):
         sub.add_parser(name, help=hlp, add_help=False)
+    document(ap)  # the limits in --help
     return ap
 
 
@@ -235,7 +239,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             from mhems_ros.cli import main as ros_main
 
             return ros_main(argv)
-        args = build_parser().parse_args(argv)
+        args = parse(build_parser(), argv)  # a usage error: its exit code (2), one line printed
+        if isinstance(args, int):
+            return args
         return args.func(args)
 
     return guard(run)  # the one guard (mhems.cli_support): bad input is exit 2 and one line

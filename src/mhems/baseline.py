@@ -31,9 +31,9 @@ def baseline(cycle: str, powertrain: str, start: str, params_file: str | Sequenc
     setting = get_setting(f"{powertrain}-{start}")
     params = setting.plant(load_plant_params(params_file))
     c = load_cycle(cycle)
-    s = make_strategy(strategy, params, policy=policy)
-    if getattr(s, "policy", None) is not None:
-        s.policy.check(c.sha256, cycle_name=c.name, where=str(policy))
+    # a DP policy is checked against this cycle as it is loaded, before anything is built on it
+    run_cycle = {"cycle_sha256": c.sha256, "cycle_name": c.name, "cycle_n_steps": c.n_steps}
+    s = make_strategy(strategy, params, policy=policy, **(run_cycle if strategy == "dp-policy" else {}))
     tr = simulate(c, params, setting.initial_state(params), s.controller(), progress=progress)
     name = strategy if powertrain == "hybrid" or strategy != "rule-based" else "engine driving (mode 3)"
     out = {"setting": setting.name, "powertrain": powertrain, "start": start, "strategy": name,

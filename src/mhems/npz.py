@@ -6,8 +6,9 @@ check, and unknown members are silently kept. :func:`read_npz` checks everything
 *before* reading array data:
 
 1. the zip directory: only the expected members, each once, no encryption;
-2. each member's declared uncompressed size (``ZipInfo.file_size``) and, summed, against
-   ``max_bytes``;
+2. each member's declared uncompressed size (``ZipInfo.file_size``) against its own limit
+   (``MemberSpec.max_bytes``; a string member: ``MAX_TEXT_MEMBER_BYTES`` unless it says
+   otherwise) and, summed, against ``max_bytes``;
 3. each ``.npy`` header (read from the member stream, nothing else is decompressed):
    version 1.0 or 2.0, header at most 10 000 bytes, no object dtype (no pickles), no
    structured or sub-array dtype, dtype kind / item size / rank as the
@@ -50,11 +51,15 @@ from numpy.lib import format as npy_format
 from mhems.errors import FileFormatError, MhemsError, short_repr
 from mhems.textfiles import open_input
 
-__all__ = ["MAX_HEADER_BYTES", "MemberHeader", "MemberSpec", "read_file_bounded", "read_npz", "read_npz_arrays",
-           "read_npz_headers"]
+__all__ = ["MAX_HEADER_BYTES", "MAX_TEXT_MEMBER_BYTES", "MemberHeader", "MemberSpec", "read_file_bounded",
+           "read_member_bounded", "read_npz", "read_npz_arrays", "read_npz_headers"]
 
 #: Largest ``.npy`` header accepted (numpy's own limit for untrusted files).
 MAX_HEADER_BYTES = 10_000
+#: Largest string member (a JSON metadata text) a ``MemberSpec`` without its own
+#: ``max_bytes`` accepts [bytes, as declared uncompressed]: a metadata text of a few kB
+#: that declares 1 GB is a bomb (a 1.2 MB one inflated to 3.1 GB as a str and its JSON).
+MAX_TEXT_MEMBER_BYTES = 4 << 20
 _COMPRESSIONS = {zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA}
 # what zipfile and the decompressors raise on damaged data
 _ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, zlib.error, lzma.LZMAError,
@@ -76,11 +81,21 @@ class MemberSpec:
         Allowed item sizes in bytes (``(8,)`` for float64); None allows any (strings).
     ndims
         Allowed numbers of axes (``(0,)`` a scalar, ``(3, 4)`` either).
+    max_bytes
+        Most bytes the member may declare uncompressed (header and data); None: only the
+        archive's ``max_bytes`` (or, for a string member, ``MAX_TEXT_MEMBER_BYTES``).
     """
 
     kinds: str
     itemsizes: tuple[int, ...] | None = None
     ndims: tuple[int, ...] = (1,)
+    max_bytes: int | None = None
+
+    def limit_bytes(self) -> int | None:
+        """The member's own size limit (None: none beyond the archive's)."""
+        if self.max_bytes is not None:
+            return self.max_bytes
+        return MAX_TEXT_MEMBER_BYTES if set(self.kinds) & set("US") else None
 
 
 @dataclass(frozen=True)
@@ -195,6 +210,22 @@ def _parse_header(f: IO[bytes], info: zipfile.ZipInfo, name: str, spec: MemberSp
                         info.file_size, info.compress_size)
 
 
+def read_member_bounded(zf: zipfile.ZipFile, info: zipfile.ZipInfo, max_bytes: int) -> bytes | None:
+    """The bytes of one zip member, or None when it declares more than ``max_bytes``.
+
+    Never ``zf.read(info)``: zipfile inflates a whole compressed block in one call, up to
+    2 GiB, before it cuts the result to the declared size, so a member that declares 2 kB
+    and inflates to 1 GiB costs 1 GiB. ``read(n)`` inflates at most ``n`` bytes per call.
+    Errors (a bad CRC, damaged data) are zipfile's and zlib's.
+    """
+    if info.file_size > max_bytes:
+        return None
+    with zf.open(info) as f:
+        data = _read_exact(f, info.file_size)
+        f.read(1)  # at the declared end: zipfile checks the CRC here
+    return data
+
+
 def read_file_bounded(path: str | os.PathLike, *, max_bytes: int, what: str, error: type[MhemsError],
                       limit_hint: str = "") -> bytes:
     """The bytes of the ``what`` file ``path`` (e.g. "policy file"), refused before reading
@@ -248,6 +279,10 @@ def read_npz_headers(source: Source, members: Mapping[str, MemberSpec], *, max_b
         infos = _members(zf, set(members), where, error)
         total = 0
         for name, info in infos.items():
+            own = members[name].limit_bytes()
+            if own is not None and info.file_size > own:  # before anything is inflated
+                raise error(f"{where}: member {info.filename} declares {info.file_size} bytes uncompressed; "
+                            f"it may hold at most {own} bytes")
             total += info.file_size
             if info.file_size > max_bytes or total > max_bytes:
                 raise error(f"{where}: member {info.filename} declares {info.file_size} bytes uncompressed; "

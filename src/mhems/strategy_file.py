@@ -39,7 +39,7 @@ import numpy as np
 
 from mhems import strict_json
 from mhems.errors import StrategyFileError
-from mhems.npz import MemberSpec, read_file_bounded, read_npz_arrays, read_npz_headers
+from mhems.npz import MemberSpec, read_file_bounded, read_member_bounded, read_npz_arrays, read_npz_headers
 
 FORMAT = "mhems-strategy"
 FORMAT_VERSION = 1
@@ -246,9 +246,11 @@ def strategy_from_bytes(data: bytes, *, where: str = "strategy file") -> Strateg
             if "metadata" not in names:
                 raise StrategyFileError(f"{where}: not a strategy file (member 'metadata' missing)")
             info = zf.getinfo("metadata.npy")
-            if info.file_size > 1 << 20:
+            # bounded: a member that declares a small size may inflate to far more (zf.read
+            # would inflate it whole before cutting it to the declared size)
+            raw = read_member_bounded(zf, info, 1 << 20)
+            if raw is None:
                 raise StrategyFileError(f"{where}: metadata of {info.file_size} bytes is too large")
-            raw = zf.read(info)
         md = strict_json.loads(str(np.load(io.BytesIO(raw), allow_pickle=False)[()]))  # no NaN / Infinity
     except StrategyFileError:
         raise

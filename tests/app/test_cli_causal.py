@@ -171,7 +171,7 @@ def test_preview(sdp_file, short, capsys):
     assert main(["preview", "--strategy-file", str(sdp_file), "--cycle", short[2], "--setting", "hybrid-cold",
                  "--horizons", "3,x"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("mhems: error: --horizons") and err.count("\n") == 1
+    assert err.startswith("mhems: error: argument --horizons: 'x' is not a number") and err.count("\n") == 1
 
 
 @pytest.mark.parametrize("preview", ["perfect", "route", "markov", "noisy"])

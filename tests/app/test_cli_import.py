@@ -89,7 +89,6 @@ def test_existing_out_needs_force_and_the_input_is_never_the_out(tmp_path, log, 
     (b"", [], ["log.csv:1: empty GPS log"]),
     (b"time,lat,lon\n0,1,2\n", [], ["log.csv:1: no speed column found among 'time', 'lat', 'lon'"]),
     (b"time,speed_mph\n0,0\n1,12\n", ["--speed-col", "v"], ["log.csv:1: no column 'v' (--speed-col)"]),
-    (b"time,speed_mph\n0,0\n1,12\n2,0\n", ["--max-gap-s", "0.5"], ["max gap must be a finite number >= 1 s"]),
 ])
 def test_bad_log_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, body, args, needles):
     p = tmp_path / "log.csv"
@@ -97,6 +96,17 @@ def test_bad_log_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, body
     assert main(["cycles", "import", str(p), "--out", str(tmp_path / "out.csv"), *args]) == 2
     _one_error_line(capsys, *needles)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["log.csv"]   # no output, no temporary file
+
+
+def test_a_max_gap_out_of_range_is_refused_as_the_arguments_are_parsed(tmp_path, capsys):
+    """--max-gap-s is bounded by mhems.limits (1 .. 3600 s): a usage error before the log is read."""
+    p = tmp_path / "log.csv"
+    p.write_bytes(b"time,speed_mph\n0,0\n1,12\n2,0\n")
+    assert main(["cycles", "import", str(p), "--out", str(tmp_path / "out.csv"), "--max-gap-s", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert "argument --max-gap-s: 0.5 is below the lower limit 1 (allowed 1 .. 3600)" in err, err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["log.csv"]
 
 
 def test_cycles_listing_unchanged(capsys):

@@ -204,9 +204,9 @@ def _emulate(cycle: Path, *extra: str) -> list[str]:
 @pytest.mark.parametrize("extra,match", [
     (["--no-record", "--set", "ems.nope=1"], r"--set ems\.nope: the ems node has no parameter 'nope' \(known: .*delay_ms"),
     (["--no-record", "--set", "ems.delay_ms=[1, {a: b}]"], r"--set ems\.delay_ms: .* is not a ROS parameter value"),
-    (["--no-record", "--timeout", "nan"], r"--timeout: must be a positive number of seconds, got nan"),
-    (["--no-record", "--timeout", "-1"], r"--timeout: must be a positive number of seconds, got -1"),
-    (["--no-record", "--timeout", "0"], r"--timeout: must be a positive number"),
+    (["--no-record", "--timeout", "nan"], r"argument --timeout: 'nan' is not a finite number"),
+    (["--no-record", "--timeout", "-1"], r"argument --timeout: -1 is not above the lower limit 0 \(allowed > 0 \.\. 3600\)"),
+    (["--no-record", "--timeout", "0"], r"argument --timeout: 0 is not above the lower limit 0"),
 ])
 def test_emulate_refuses_before_any_node_starts(cycle, capsys, extra, match) -> None:
     import re

@@ -12,6 +12,9 @@ bag/test_verify.py, test_npz.py and test_simulate.py.
 from __future__ import annotations
 
 import itertools
+import json
+import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -147,9 +150,17 @@ def _run(capsys: pytest.CaptureFixture[str], fn, *, inputs: list[Path], names: l
     before_in = {p: p.read_bytes() for p in inputs}
     before_out = {p: p.read_bytes() for p in outputs if p.is_file()}
     t0 = time.perf_counter()
-    rc = fn()  # an exception here is a traceback: the test fails with it
+    try:
+        rc = fn()  # an exception here is a traceback: the test fails with it
+    except BaseException:
+        _log("traceback", time.perf_counter() - t0)
+        raise
     elapsed = time.perf_counter() - t0
     err = capsys.readouterr().err
+    lost = any(p.read_bytes() != d for p, d in before_in.items()) or (
+        rc != 0 and any(p.read_bytes() != d for p, d in before_out.items()))
+    _log("hang" if elapsed >= SECONDS else "traceback" if "Traceback" in err else "files lost" if lost
+         else "clear error" if rc != 0 else "accepted", elapsed)
     assert elapsed < SECONDS, f"{elapsed:.1f} s"
     assert rc in codes, (rc, err)
     if rc != 0:
@@ -165,6 +176,16 @@ def _run(capsys: pytest.CaptureFixture[str], fn, *, inputs: list[Path], names: l
         assert not [q for q in p.parent.iterdir() if q.name.endswith(".tmp")], "temporary file left"
     event(f"exit {rc}" + (f": {_kind(err)}" if rc else ""))
     return rc
+
+
+def _log(outcome: str, elapsed: float) -> None:
+    """One line per input into ``$MHEMS_FUZZ_LOG`` (scripts/fuzz_table.py counts them)."""
+    path = os.environ.get("MHEMS_FUZZ_LOG")
+    if path:
+        test = os.environ.get("PYTEST_CURRENT_TEST", "?").split("::")[-1].split(" ")[0]
+        with open(path, "a") as f:
+            f.write(json.dumps({"test": test, "outcome": outcome, "elapsed_s": round(elapsed, 3),
+                                "peak_rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}) + "\n")
 
 
 def _kind(err: str) -> str:

@@ -280,6 +280,28 @@ class StageKernel:
         return self.ring[i & 1]
 
 
+#: Bytes per (bin, state) that value iteration holds at its peak: J, J_new, the expectation
+#: and the final J_next (float64 each), the control map and the previous one (uint8), the
+#: kernel's quantised history (uint16), two finiteness masks (bool) and a difference (float64).
+SDP_BYTES_PER_STATE = 4 * 8 + 2 + 2 + 2 + 8
+
+
+def check_sdp_memory(problem: DPProblem, n_bins: int) -> int:
+    """Bytes value iteration over ``n_bins`` bins of ``problem``'s grids needs; ProblemError,
+    before anything is allocated, when that exceeds ``dp.memory.memory_limit_bytes`` (a grid
+    step of 2 J and 0.001 K asked for 402 GiB and died in numpy)."""
+    from mhems_offline.dp.memory import memory_limit_bytes
+
+    need = n_bins * problem.states_per_stage * SDP_BYTES_PER_STATE + 64 * 2**20
+    limit = memory_limit_bytes()
+    if need > limit:
+        raise ProblemError(
+            f"SDP training: value iteration needs about {need / 2**30:.2f} GiB ({n_bins} bins x "
+            f"{problem.states_per_stage} states) but {limit / 2**30:.2f} GiB is available: coarsen the "
+            f"grids (energy_step_j, temp_step_k)")
+    return need
+
+
 def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: DPGrids, *, with_theta: bool = True,
               gamma: float = 0.995, tol_g: float = 1e-3, max_iter: int = 3000, min_iter: int = 1,
               stable_iter: int = 0, risk: float = 0.0,
@@ -311,6 +333,7 @@ def solve_sdp(chain: MarkovChain, setting: Setting, params: PlantParams, grids: 
         raise ProblemError(f"solve_sdp: max_iter must be >= 1, got {max_iter!r}")
     problem = chain_problem(chain, setting, params, grids, with_theta)
     n = chain.n_bins
+    check_sdp_memory(problem, n)
     kern = StageKernel(problem, n)
     kern.v[:] = chain.bin_speed_m_s
     kern.a[:] = chain.bin_accel_m_s2

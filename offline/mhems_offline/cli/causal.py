@@ -18,6 +18,13 @@ from typing import Any, Sequence
 from mhems import strict_json
 from mhems.outputs import add_force_argument, check_output, plant_inputs
 from mhems.cli_support import Progress, guard, parse
+from mhems.limits import (MAX_HORIZON_S, MAX_PREVIEW_SIGMA_KMH, MAX_SEED, MAX_SPEED_NOISE_M_S, bounded_float,
+                          bounded_int, document, number_list)
+
+#: argparse types of the bounded options (mhems.limits)
+_SEED = bounded_int("MAX_SEED", 0, MAX_SEED)
+_HORIZON = bounded_float("MAX_HORIZON_S", 0.0, MAX_HORIZON_S, lo_open=True)
+_SIGMA = bounded_float("MAX_PREVIEW_SIGMA_KMH", 0.0, MAX_PREVIEW_SIGMA_KMH)
 
 #: Default cycles of ``mhems causal --unseen``: two EPA cycles that share nothing with the
 #: paper's five (cycles/SOURCES.md): aggressive (US06) and highway (HWFET) driving.
@@ -71,6 +78,7 @@ def train_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", required=True, metavar="FILE", help="strategy file to write (.npz)")
     add_force_argument(ap)
     ap.add_argument("--json", action="store_true", help="print the training summary as JSON")
+    document(ap)
     return ap
 
 
@@ -129,12 +137,14 @@ def evaluate_parser() -> argparse.ArgumentParser:
     ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
     ap.add_argument("--params", metavar="FILE", action="append", help="plant parameter YAML (overlays: repeat)")
     add_preview_arguments(ap)
-    ap.add_argument("--speed-noise", type=float, default=0.0, metavar="SIGMA_M_S",
+    ap.add_argument("--speed-noise", type=bounded_float("MAX_SPEED_NOISE_M_S", 0.0, MAX_SPEED_NOISE_M_S), default=0.0,
+                    metavar="SIGMA_M_S",
                     help="perturb the speed trace (coloured noise of this standard deviation [m/s]); the gap is "
                          "reported with and without it")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the speed perturbation (default 0)")
+    ap.add_argument("--seed", type=_SEED, default=0, help="seed of the speed perturbation (default 0)")
     ap.add_argument("--no-dp", action="store_true", help="do not solve the DP optimum (no dp_fuel_g, gap_pct)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    document(ap)
     return ap
 
 
@@ -145,10 +155,10 @@ def add_preview_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--preview", metavar="NAME", choices=provider_names(),
                     help=f"route preview handed to the strategy each step: {', '.join(provider_names())} "
                          "(required by --strategy mpc)")
-    ap.add_argument("--horizon", type=float, default=15.0, metavar="S",
+    ap.add_argument("--horizon", type=_HORIZON, default=15.0, metavar="S",
                     help="preview look-ahead [s], a whole number of steps (default %(default)s)")
-    ap.add_argument("--preview-seed", type=int, default=0, metavar="N", help="seed of --preview noisy (default 0)")
-    ap.add_argument("--preview-sigma-kmh", type=float, default=None, metavar="X",
+    ap.add_argument("--preview-seed", type=_SEED, default=0, metavar="N", help="seed of --preview noisy (default 0)")
+    ap.add_argument("--preview-sigma-kmh", type=_SIGMA, default=None, metavar="X",
                     help="--preview noisy: the forecast error's standard deviation at 15 s ahead [km/h]")
     ap.add_argument("--route", metavar="FILE.json", help="--preview route: the route (mhems route --out); "
                                                          "default: the route extracted from the cycle itself")
@@ -229,17 +239,19 @@ def preview_parser() -> argparse.ArgumentParser:
     ap.add_argument("--strategy-file", required=True, metavar="FILE", help="sdp strategy file of mhems train")
     ap.add_argument("--cycle", required=True, help="cycle name (cycles/) or CSV path")
     ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
-    ap.add_argument("--horizons", default="0,1,3,5,10,20", metavar="S,...",
+    ap.add_argument("--horizons", type=number_list(bounded_float("MAX_HORIZON_S", 0.0, MAX_HORIZON_S)),
+                    default="0,1,3,5,10,20", metavar="S,...",
                     help="perfect-preview horizons [s], whole steps (default 0,1,3,5,10,20; 0 is the SDP itself)")
-    ap.add_argument("--noise-kmh", default="", metavar="X,...",
+    ap.add_argument("--noise-kmh", type=number_list(_SIGMA, allow_empty=True), default="", metavar="X,...",
                     help="noisy previews: the forecast error's standard deviation at 15 s ahead [km/h], e.g. "
                          "0,1,2,4,8 (default none)")
-    ap.add_argument("--noise-horizon", type=float, default=15.0, metavar="S",
+    ap.add_argument("--noise-horizon", type=_HORIZON, default=15.0, metavar="S",
                     help="the horizon of the noisy previews [s] (default %(default)s)")
-    ap.add_argument("--seed", type=int, default=1, help="seed of the noisy previews (default 1)")
+    ap.add_argument("--seed", type=_SEED, default=1, help="seed of the noisy previews (default 1)")
     ap.add_argument("--plot", metavar="FILE.png", help="plot the gap against the noisy preview's RMSE at 15 s")
     ap.add_argument("--params", metavar="FILE", action="append", help="plant parameter YAML (overlays: repeat)")
     ap.add_argument("--json", action="store_true", help="print the result as JSON")
+    document(ap)
     return ap
 
 
@@ -317,6 +329,7 @@ def causal_parser() -> argparse.ArgumentParser:
     ap.add_argument("--report-into", metavar="FILE.md",
                     help="also write the tables into FILE's block <!-- mhems-report:causal-loo:begin --> ... end "
                          "(docs/CAUSAL.md: `make docs`), headed by commit, solver version and date")
+    document(ap)
     return ap
 
 

@@ -14,18 +14,39 @@ from typing import Sequence
 
 from mhems import strict_json
 from mhems.cli_support import Progress, guard, parse
+from mhems.limits import (MAX_DWELL_S, MAX_ERROR_LEVELS, MAX_GRID_E_STEP_J, MAX_GRID_THETA_STEP_K, MAX_JOBS,
+                          MAX_GRID_SIGMA_STEP, MAX_LEVELS, MAX_PENALTY_G, MIN_GRID_STEP, bounded_float, bounded_int,
+                          document, number_list)
 from mhems.outputs import add_force_argument, check_output, plant_inputs
 
 #: What ``mhems paper --out DIR`` writes into DIR (an existing DIR may hold only these).
 PAPER_FILES = ("results.csv", "results.md", "results.json", "fig6.png", "fig7.png")
 
 
+#: argparse types of the grid steps (mhems.limits); too fine a grid is refused by the grids'
+#: per-axis limit and by check_memory, before anything is allocated
+_E_STEP = bounded_float("MAX_GRID_E_STEP_J", MIN_GRID_STEP, MAX_GRID_E_STEP_J)
+_THETA_STEP = bounded_float("MAX_GRID_THETA_STEP_K", MIN_GRID_STEP, MAX_GRID_THETA_STEP_K)
+_SIGMA_STEP = bounded_float("MAX_GRID_SIGMA_STEP", MIN_GRID_STEP, MAX_GRID_SIGMA_STEP)
+
+
+def _grid_steps(text: str) -> str:
+    """``--grid E,THETA,SIGMA``: three steps, each in range (the text is kept: ``_grids`` splits it)."""
+    parts = str(text).split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected E_STEP_J,THETA_STEP_K,SIGMA_STEP (three numbers), got "
+                                         f"{str(text)[:60]!r}")
+    for t, p in zip((_E_STEP, _THETA_STEP, _SIGMA_STEP), parts):
+        t(p)
+    return text
+
+
 def _grid_args(ap: argparse.ArgumentParser) -> None:
-    ap.add_argument("--grid", metavar="E_STEP_J,THETA_STEP_K,SIGMA_STEP",
+    ap.add_argument("--grid", type=_grid_steps, metavar="E_STEP_J,THETA_STEP_K,SIGMA_STEP",
                     help="grid steps, e.g. 1000,2,0.05 (default: params/dp.yaml)")
-    ap.add_argument("--e-step", type=float, metavar="J", help="rotor-energy grid step [J]")
-    ap.add_argument("--theta-step", type=float, metavar="K", help="temperature grid step [K]")
-    ap.add_argument("--sigma-step", type=float, metavar="-", help="power-split grid step [-]")
+    ap.add_argument("--e-step", type=_E_STEP, metavar="J", help="rotor-energy grid step [J]")
+    ap.add_argument("--theta-step", type=_THETA_STEP, metavar="K", help="temperature grid step [K]")
+    ap.add_argument("--sigma-step", type=_SIGMA_STEP, metavar="-", help="power-split grid step [-]")
     ap.add_argument("--dp-params", metavar="FILE", help="DP grid YAML (default params/dp.yaml)")
     ap.add_argument("--params", metavar="FILE", action="append",
                     help="plant parameter YAML; repeat for overlays, later wins (default params/plant.yaml)")
@@ -74,6 +95,7 @@ def solve_parser() -> argparse.ArgumentParser:
                     help="policy file to write (.npz); an existing file is kept when the solve fails")
     add_force_argument(ap)
     ap.add_argument("--json", action="store_true", help="print the summary as JSON")
+    document(ap)
     return ap
 
 
@@ -139,18 +161,21 @@ def paper_parser() -> argparse.ArgumentParser:
                          "date (repeatable)")
     ap.add_argument("--no-rule-toggle", action="store_true",
                     help="skip the hybrid runs with the Fig. 7 rule (modes.flywheel_engage_min_j) toggled")
-    ap.add_argument("--jobs", type=int, default=None, metavar="N", help="parallel processes (default: cores)")
+    ap.add_argument("--jobs", type=bounded_int("MAX_JOBS", 1, MAX_JOBS), default=None, metavar="N",
+                    help="parallel processes (default: cores)")
     ap.add_argument("--cycles", metavar="A,B,...", help="subset of the paper's cycles (default: all five)")
     ap.add_argument("--no-cache", action="store_true", help="do not store the policies in the policy cache")
     ap.add_argument("--allow-infeasible", action="store_true",
                     help="exit 0 even if a run of the table has an infeasible step (it is still marked)")
-    ap.add_argument("--error-levels", type=int, default=1, metavar="N",
+    ap.add_argument("--error-levels", type=bounded_int("MAX_ERROR_LEVELS", 0, MAX_ERROR_LEVELS), default=1,
+                    metavar="N",
                     help="refinements per cycle for the discretisation error of each figure (hybrid cold and warm, "
                          "and without theta, on grids with E and theta steps halved N times; 0: none; default 1)")
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="run the solves on a Dask scheduler (tcp://host:8786 or a scheduler file) instead of "
                          "local processes")
     _grid_args(ap)
+    document(ap)
     return ap
 
 
@@ -221,12 +246,14 @@ def converge_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cycle", required=True, help="cycle name (cycles/) or CSV path")
     ap.add_argument("--setting", required=True, help="a Table II setting")
     ap.add_argument("--no-theta", action="store_true", help="the warm model without the temperature state")
-    ap.add_argument("--levels", type=int, default=3, metavar="N", help="number of grids (default 3)")
+    ap.add_argument("--levels", type=bounded_int("MAX_LEVELS", 1, MAX_LEVELS), default=3, metavar="N",
+                    help="number of grids (default 3)")
     _grid_args(ap)
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     ap.add_argument("--report-into", metavar="FILE.md",
                     help="also write the table into FILE's block <!-- mhems-report:converge-CYCLE-SETTING:begin --> "
                          "... end (docs/DP.md sec. 3: `make docs`)")
+    document(ap)
     return ap
 
 
@@ -300,6 +327,9 @@ def _floats(text: str, what: str) -> list[float]:
     return vals
 
 
+_DWELLS = number_list(bounded_float("MAX_DWELL_S", 0.0, MAX_DWELL_S))
+
+
 def tradeoff_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mhems tradeoff",
                                  description="Fuel against drivability: DP solves over a range of per-start "
@@ -308,17 +338,19 @@ def tradeoff_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cycle", required=True, help="cycle name (cycles/) or CSV path")
     ap.add_argument("--setting", required=True, help="a hybrid Table II setting")
     ap.add_argument("--no-theta", action="store_true", help="the warm model without the temperature state")
-    ap.add_argument("--penalties", default="0,1,2,5,10", metavar="G,...",
+    ap.add_argument("--penalties", type=number_list(bounded_float("MAX_PENALTY_G", 0.0, MAX_PENALTY_G)),
+                    default="0,1,2,5,10", metavar="G,...",
                     help="per-start penalties [g] (phi_pre 1 -> 2, 3 of modes.switch_penalty_g; default 0,1,2,5,10; "
                          "the parameters' own penalty is added)")
-    ap.add_argument("--off-dwells", metavar="S,...",
+    ap.add_argument("--off-dwells", type=_DWELLS, metavar="S,...",
                     help="minimum engine-off times [s] to sweep as well (default: the parameters' own)")
-    ap.add_argument("--on-dwells", metavar="S,...",
+    ap.add_argument("--on-dwells", type=_DWELLS, metavar="S,...",
                     help="minimum engine-on times [s] to sweep as well (default: the parameters' own)")
     _grid_args(ap)
     ap.add_argument("--json", action="store_true", help="print the table as JSON")
     ap.add_argument("--plot", metavar="FILE.png", help="write fuel against engine starts as a PNG")
     add_force_argument(ap)
+    document(ap)
     return ap
 
 

@@ -17,6 +17,12 @@ from typing import Sequence
 from mhems import strict_json
 from mhems.outputs import add_force_argument, check_output, check_outputs, plant_inputs
 from mhems.cli_support import guard, parse
+from mhems.limits import MAX_NOISE_REL, MAX_SEED, MAX_TEMP_C, MIN_TEMP_C, bounded_float, bounded_int, document
+from mhems_offline.identify.synth import MAX_SYNTH_POINTS
+
+#: argparse types of the bounded options (mhems.limits)
+_TEMP = bounded_float("MAX_TEMP_C", MIN_TEMP_C, MAX_TEMP_C)
+_POINTS = bounded_int("mhems_offline.identify.synth.MAX_SYNTH_POINTS", 4, MAX_SYNTH_POINTS)
 
 #: What ``mhems identify synth --out DIR`` writes into DIR (an existing DIR may hold only these).
 SYNTH_FILES = ("engine.csv", "transmission.csv", "thermal.csv", "synth.json")
@@ -46,32 +52,35 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("engine", "transmission"):
         p = sub.add_parser(name, help=f"fit {_FITS[name]}", description=f"Fit {_FITS[name]}.")
         _common(p)
-        p.add_argument("--temp-operating-c", type=float, metavar="C",
+        p.add_argument("--temp-operating-c", type=_TEMP, metavar="C",
                        help="operating temperature theta_op [C] (default: the parameter file's)")
     p = sub.add_parser("thermal", help=f"fit {_FITS['thermal']}", description=f"Fit {_FITS['thermal']}.")
     _common(p)
     p.add_argument("--cycle", required=True, help="the cycle the rig drove: name (cycles/) or CSV path")
     p.add_argument("--powertrain", required=True, choices=("conventional", "hybrid"))
-    p.add_argument("--temp-initial-c", type=float, metavar="C",
+    p.add_argument("--temp-initial-c", type=_TEMP, metavar="C",
                    help="theta_p at t = 0 of the simulation [C] (default: thermal.temp_ambient_c)")
     p = sub.add_parser("synth", help="write synthetic rig data from a parameter file",
                        description="Write engine.csv, transmission.csv, thermal.csv (and synth.json) "
                                    "generated from a parameter file, with noise.")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     add_force_argument(p)
-    p.add_argument("--noise", type=float, default=0.01, metavar="REL",
+    p.add_argument("--noise", type=bounded_float("MAX_NOISE_REL", 0.0, MAX_NOISE_REL), default=0.01,
+                   metavar="REL",
                    help="relative noise (default 0.01): mu (1 + REL N); temperature + REL (theta_op - theta_amb) N")
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (default 0)")
+    p.add_argument("--seed", type=bounded_int("MAX_SEED", 0, MAX_SEED), default=0, metavar="N",
+                   help="random seed (default 0)")
     p.add_argument("--params", action="append", metavar="FILE",
                    help="the truth: plant parameter YAML; repeat for overlays (default params/plant.yaml)")
     p.add_argument("--cycle", default="nedc", help="cycle of the thermal trace (default nedc)")
     p.add_argument("--powertrain", default="conventional", choices=("conventional", "hybrid"),
                    help="powertrain of the thermal trace (default conventional, as the paper's rig)")
-    p.add_argument("--engine-points", type=int, default=2500, metavar="N",
+    p.add_argument("--engine-points", type=_POINTS, default=2500, metavar="N",
                    help="engine rows from theta_amb to theta_op (default 2500; 5 %% more above it)")
-    p.add_argument("--transmission-points", type=int, default=6000, metavar="N",
+    p.add_argument("--transmission-points", type=_POINTS, default=6000, metavar="N",
                    help="transmission rows per rig speed (default 6000)")
     p.add_argument("--json", action="store_true", help="print the written files as JSON")
+    document(ap)
     return ap
 
 

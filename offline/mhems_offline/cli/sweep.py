@@ -17,6 +17,7 @@ from typing import Any, Sequence
 from mhems import strict_json
 from mhems.outputs import add_force_argument, check_outputs
 from mhems.cli_support import guard, parse
+from mhems.limits import MAX_THREADS, MAX_WORKERS, bounded_int, document
 
 #: What ``mhems sweep --out DIR`` writes into DIR (a rerun resumes it; an existing DIR may hold only these).
 SWEEP_FILES = (".lock", "parts", "spec.yaml", "results.parquet", "results.csv", "report.md", "sweep.json",
@@ -67,8 +68,9 @@ def sweep_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", metavar="DIR", help="output directory (a rerun resumes it); required unless --dry-run")
     ap.add_argument("--scheduler", metavar="ADDRESS",
                     help="a running Dask scheduler (tcp://host:8786) or its scheduler file (default: a local cluster)")
-    ap.add_argument("--workers", type=int, metavar="N", help="local cluster: worker processes (default: cores)")
-    ap.add_argument("--threads", type=int, metavar="T",
+    ap.add_argument("--workers", type=bounded_int("MAX_WORKERS", 1, MAX_WORKERS), metavar="N",
+                    help="local cluster: worker processes (default: cores)")
+    ap.add_argument("--threads", type=bounded_int("MAX_THREADS", 1, MAX_THREADS), metavar="T",
                     help="local cluster: numba threads per worker (default: cores // workers)")
     ap.add_argument("--dashboard", default=None, metavar="HOST:PORT",
                     help="local cluster: dashboard address (default 127.0.0.1:8787, another port if taken)")
@@ -80,6 +82,7 @@ def sweep_parser() -> argparse.ArgumentParser:
     ap.add_argument("--keep-failed", action="store_true", help="do not solve again the points that failed before")
     ap.add_argument("--dry-run", action="store_true", help="validate and list the points; solve nothing")
     add_force_argument(ap)
+    document(ap)
     return ap
 
 
@@ -91,6 +94,15 @@ def _plan_json(plan) -> dict[str, Any]:
                                  "max": max(r.problem.states_per_stage for r in runs)},
             "runs": [{k: v for k, v in r.meta().items() if k not in ("solve_key", "baseline_key", "warm_key")}
                      for r in runs]}
+
+
+def _check_memory(plan) -> None:
+    """Refuse the sweep, before any cluster starts, if its largest DP solve would not fit in
+    memory (``mhems_offline.dp.memory.check_memory``: the same refusal as ``mhems solve``)."""
+    from mhems_offline.dp.memory import check_memory, memory_estimate_bytes
+
+    if plan.runs:
+        check_memory(max((r.problem for r in plan.runs), key=memory_estimate_bytes))
 
 
 def _usage_error(ap: argparse.ArgumentParser, msg: str) -> int:
@@ -123,6 +135,7 @@ def sweep_main(argv: Sequence[str] | None = None) -> int:
                                          "cluster's own workers run the tasks")
         spec = load_spec(args.spec)
         plan = spec.plan()
+        _check_memory(plan)  # a point too large for this machine fails here, not in a worker
         if args.dry_run:
             d = _plan_json(plan)
             if args.json:

@@ -62,14 +62,14 @@ import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Callable
 
 import numpy as np
 
 from mhems import strict_json
 from mhems.atomic import atomic_path
 from mhems.errors import PolicyError, short_repr
-from mhems.npz import MemberSpec, read_file_bounded, read_npz_arrays, read_npz_headers
+from mhems.npz import MemberSpec, read_file_bounded, read_member_bounded, read_npz_arrays, read_npz_headers
 
 FORMAT = "mhems-policy"
 FORMAT_VERSION = 3
@@ -246,14 +246,24 @@ def save(p: Any, path: str | os.PathLike) -> tuple[Path, str]:
     return path, h.hexdigest()
 
 
+#: Largest metadata member [bytes, declared uncompressed]: a real one is 2-3 kB of JSON
+#: (4 bytes per character as a numpy str); a metadata bomb declares gigabytes.
+MAX_METADATA_BYTES = 1 << 20
+#: Largest small member (an axis, the control table, a per-step row) [bytes]: a grid axis
+#: has at most 100 000 points, a cycle at most MAX_CYCLE_SAMPLES steps (1.4 MB as float64).
+MAX_SMALL_MEMBER_BYTES = 16 << 20
+#: Most steps a policy may declare (``cycle_n_steps``): a cycle's own limit.
+MAX_POLICY_STEPS = 172_801  # = mhems.cycles.MAX_CYCLE_SAMPLES (a test holds them equal)
+_S = MAX_SMALL_MEMBER_BYTES
 #: What each member may hold (checked from the headers before any array data is read).
-MEMBER_SPECS = {"metadata": MemberSpec("U", None, (0,)), "control_map": MemberSpec("u", (1,), (3, 4)),
-          "control_mode": MemberSpec("u", (1,), (1,)), "control_sigma": MemberSpec("f", (8,), (1,)),
-          "energy_axis_j": MemberSpec("f", (8,), (1,)), "mode_prev_axis": MemberSpec("u", (1,), (1,)),
-          "mode_prev_class": MemberSpec("u", (1,), (1,)), "temp_axis_c": MemberSpec("f", (8,), (1,))}
-_COST_SPECS = {"cost_to_go_delta": MemberSpec("u", (2,), (4,)), "cost_offset_g": MemberSpec("f", (8,), (1,)),
-               "cost_scale_g": MemberSpec("f", (8,), (1,)), "step_speed_m_s": MemberSpec("f", (8,), (1,)),
-               "step_accel_m_s2": MemberSpec("f", (8,), (1,))}
+MEMBER_SPECS = {"metadata": MemberSpec("U", None, (0,), MAX_METADATA_BYTES),
+                "control_map": MemberSpec("u", (1,), (3, 4)),
+                "control_mode": MemberSpec("u", (1,), (1,), _S), "control_sigma": MemberSpec("f", (8,), (1,), _S),
+                "energy_axis_j": MemberSpec("f", (8,), (1,), _S), "mode_prev_axis": MemberSpec("u", (1,), (1,), _S),
+                "mode_prev_class": MemberSpec("u", (1,), (1,), _S), "temp_axis_c": MemberSpec("f", (8,), (1,), _S)}
+_COST_SPECS = {"cost_to_go_delta": MemberSpec("u", (2,), (4,)), "cost_offset_g": MemberSpec("f", (8,), (1,), _S),
+               "cost_scale_g": MemberSpec("f", (8,), (1,), _S), "step_speed_m_s": MemberSpec("f", (8,), (1,), _S),
+               "step_accel_m_s2": MemberSpec("f", (8,), (1,), _S)}
 _BIG = ("control_map", "cost_to_go_delta")
 
 
@@ -286,10 +296,9 @@ def _peek_version(data: bytes, where: str) -> None:
     its members are checked against this version's layout; unreadable metadata: left to later."""
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
-            info = zf.getinfo("metadata.npy")
-            if info.file_size > 1 << 20:
+            raw = read_member_bounded(zf, zf.getinfo("metadata.npy"), MAX_METADATA_BYTES)  # never zf.read: a bomb
+            if raw is None:
                 return
-            raw = zf.read(info)
         md = json.loads(str(np.load(io.BytesIO(raw), allow_pickle=False)[()]))
     except Exception:  # noqa: BLE001 - a damaged member is reported by the strict read that follows
         return
@@ -298,7 +307,9 @@ def _peek_version(data: bytes, where: str) -> None:
                           f"version {FORMAT_VERSION} (solve the policy again)")
 
 
-def read_members(data: bytes, *, where: str = "policy") -> tuple[dict[str, np.ndarray], dict[str, Any], str]:
+def read_members(data: bytes, *, where: str = "policy",
+                 check_metadata: Callable[[dict[str, Any]], None] | None = None,
+                 ) -> tuple[dict[str, np.ndarray], dict[str, Any], str]:
     """The members of policy file bytes, the metadata and the bytes' SHA-256.
 
     Nothing large is decompressed before it is known to fit: the members and their ``.npy``
@@ -306,6 +317,10 @@ def read_members(data: bytes, *, where: str = "policy") -> tuple[dict[str, np.nd
     declared sizes within ``max_policy_bytes``), then the small members are read, and the
     declared shapes of the map and the cost-to-go are checked against the metadata and the
     axes before those two are read. ``cost_to_go_delta`` is returned decoded (``q``).
+
+    ``check_metadata(md)``, when given, runs on the metadata before the map and the
+    cost-to-go are inflated: a policy for another cycle or plant is refused in
+    milliseconds, not after seconds of decompression (it raises ``PolicyError``).
 
     Raises
     ------
@@ -336,6 +351,12 @@ def read_members(data: bytes, *, where: str = "policy") -> tuple[dict[str, np.nd
             raise TypeError
     except (TypeError, ValueError, OverflowError):
         raise PolicyError(f"{where}: metadata lacks a valid cycle_n_steps / with_theta (true or false)") from None
+    if not 1 <= n_steps <= MAX_POLICY_STEPS or isinstance(md.get("cycle_n_steps"), bool) \
+            or md.get("cycle_n_steps") != n_steps:  # 8000.5, true, "8000": no step count
+        raise PolicyError(f"{where}: metadata cycle_n_steps {short_repr(md.get('cycle_n_steps'))} is not a whole "
+                          f"number of steps in 1 .. {MAX_POLICY_STEPS} (mhems.policy.format.MAX_POLICY_STEPS)")
+    if check_metadata is not None:
+        check_metadata(md)
     n_e, n_t = arrays["energy_axis_j"].size, arrays["temp_axis_c"].size
     pc = arrays["mode_prev_class"]
     n_pre = int(pc.max()) + 1 if pc.size and int(pc.max()) < 256 else 0  # rows of the class axis
@@ -371,5 +392,6 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
     return parse_metadata(arr["metadata"], where)
 
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "LOOKUPS", "MEMBER_SPECS", "NO_CONTROL", "make_metadata", "max_policy_bytes",
+__all__ = ["FORMAT", "FORMAT_VERSION", "LOOKUPS", "MAX_METADATA_BYTES", "MAX_POLICY_STEPS",
+           "MAX_SMALL_MEMBER_BYTES", "MEMBER_SPECS", "NO_CONTROL", "make_metadata", "max_policy_bytes",
            "parse_metadata", "read_members", "read_metadata", "save", "validate", "write"]

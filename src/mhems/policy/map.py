@@ -35,7 +35,7 @@ import bisect
 import io
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -303,21 +303,11 @@ class Policy:
     # --- checks and I/O ---------------------------------------------------------------
     def check(self, expect_cycle_sha256: str | None = None, expect_params_sha256: str | None = None, *,
               cycle_name: str | None = None, expect_powertrain: str | None = None,
-              where: str = "policy") -> None:
-        """Raise ``PolicyError`` naming the mismatch if the policy is for another problem."""
-        md = self.metadata
-        if expect_cycle_sha256 is not None and md["cycle_sha256"] != expect_cycle_sha256:
-            run = f"{cycle_name!r} (sha256 {_short(expect_cycle_sha256)})" if cycle_name else \
-                f"a cycle with sha256 {_short(expect_cycle_sha256)}"
-            raise PolicyError(f"{where}: policy was solved for cycle {md['cycle']!r} (sha256 "
-                              f"{_short(md['cycle_sha256'])}) but the run uses {run}")
-        if expect_params_sha256 is not None and md["params_sha256"] != expect_params_sha256:
-            raise PolicyError(f"{where}: policy was solved for plant parameters sha256 "
-                              f"{_short(md['params_sha256'])} ({md.get('params_source') or 'unknown file'}) "
-                              f"but the run uses parameters sha256 {_short(expect_params_sha256)}")
-        if expect_powertrain is not None and md["powertrain"] != expect_powertrain:
-            raise PolicyError(f"{where}: policy was solved for the {md['powertrain']} powertrain but the run "
-                              f"uses the {expect_powertrain} powertrain")
+              expect_n_steps: int | None = None, where: str = "policy") -> None:
+        """Raise ``PolicyError`` naming the mismatch if the policy is for another problem
+        (:func:`check_metadata` on its metadata)."""
+        check_metadata(self.metadata, expect_cycle_sha256, expect_params_sha256, cycle_name=cycle_name,
+                       expect_powertrain=expect_powertrain, expect_n_steps=expect_n_steps, where=where)
 
     def to_bytes(self) -> bytes:
         """The policy file's bytes (format version 3)."""
@@ -331,9 +321,36 @@ class Policy:
         return path
 
 
+def check_metadata(md: dict[str, Any], expect_cycle_sha256: str | None = None,
+                   expect_params_sha256: str | None = None, *, cycle_name: str | None = None,
+                   expect_powertrain: str | None = None, expect_n_steps: int | None = None,
+                   where: str = "policy") -> None:
+    """Raise ``PolicyError`` naming the mismatch if the policy metadata ``md`` is for another
+    problem: another cycle (its hash), other plant parameters, another powertrain, or other
+    steps than the run's cycle (``expect_n_steps``: a file that claims the cycle's hash with
+    other steps is forged or damaged). Runs on the metadata alone, so ``load_policy`` refuses
+    a wrong file before its map is inflated."""
+    if expect_cycle_sha256 is not None and md["cycle_sha256"] != expect_cycle_sha256:
+        run = f"{cycle_name!r} (sha256 {_short(expect_cycle_sha256)})" if cycle_name else \
+            f"a cycle with sha256 {_short(expect_cycle_sha256)}"
+        raise PolicyError(f"{where}: policy was solved for cycle {md['cycle']!r} (sha256 "
+                          f"{_short(md['cycle_sha256'])}) but the run uses {run}")
+    if expect_n_steps is not None and int(md["cycle_n_steps"]) != int(expect_n_steps):
+        run = f"{cycle_name!r}" if cycle_name else "the run's cycle"
+        raise PolicyError(f"{where}: policy declares {md['cycle_n_steps']} steps but {run} has "
+                          f"{expect_n_steps}")
+    if expect_params_sha256 is not None and md["params_sha256"] != expect_params_sha256:
+        raise PolicyError(f"{where}: policy was solved for plant parameters sha256 "
+                          f"{_short(md['params_sha256'])} ({md.get('params_source') or 'unknown file'}) "
+                          f"but the run uses parameters sha256 {_short(expect_params_sha256)}")
+    if expect_powertrain is not None and md["powertrain"] != expect_powertrain:
+        raise PolicyError(f"{where}: policy was solved for the {md['powertrain']} powertrain but the run "
+                          f"uses the {expect_powertrain} powertrain")
+
+
 def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
                 expect_params_sha256: str | None = None, *, cycle_name: str | None = None,
-                expect_powertrain: str | None = None) -> Policy:
+                expect_powertrain: str | None = None, expect_n_steps: int | None = None) -> Policy:
     """Read, validate and (optionally) match a policy file.
 
     Parameters
@@ -347,6 +364,8 @@ def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
         Name of the run's cycle, used in the mismatch message.
     expect_powertrain
         When given, "hybrid" or "conventional".
+    expect_n_steps
+        When given, the steps of the run's cycle: the policy must declare as many.
 
     Returns
     -------
@@ -362,16 +381,17 @@ def load_policy(path: str | os.PathLike, expect_cycle_sha256: str | None = None,
     where = str(path)
     data = read_file_bounded(path, max_bytes=fmt.max_policy_bytes(), what="policy file", error=PolicyError,
                              limit_hint="; MHEMS_POLICY_MAX_BYTES")
-    pol = policy_from_bytes(data, where=where)
-    pol.check(expect_cycle_sha256, expect_params_sha256, cycle_name=cycle_name,
-              expect_powertrain=expect_powertrain, where=where)
-    return pol
+    return policy_from_bytes(data, where=where, check=lambda md: check_metadata(
+        md, expect_cycle_sha256, expect_params_sha256, cycle_name=cycle_name, expect_powertrain=expect_powertrain,
+        expect_n_steps=expect_n_steps, where=where))
 
 
-def policy_from_bytes(data: bytes, *, where: str = "policy") -> Policy:
+def policy_from_bytes(data: bytes, *, where: str = "policy",
+                      check: Callable[[dict[str, Any]], None] | None = None) -> Policy:
     """Parse and validate policy file bytes (see ``load_policy`` and
-    :func:`mhems.policy.format.read_members`)."""
-    arrays, md, sha = fmt.read_members(data, where=where)
+    :func:`mhems.policy.format.read_members`); ``check(metadata)`` runs before the map and the
+    cost-to-go are inflated (e.g. :func:`check_metadata` against the run)."""
+    arrays, md, sha = fmt.read_members(data, where=where, check_metadata=check)
     ctg = None
     if "cost_to_go_delta" in arrays:
         ctg = CostToGo(arrays["cost_to_go_delta"], arrays["cost_offset_g"], arrays["cost_scale_g"],
@@ -386,4 +406,4 @@ def save_policy(policy: Policy, path: str | os.PathLike) -> Path:
     return policy.save(path)
 
 
-__all__ = ["FALLBACK_CONTROL", "Axis", "CostToGo", "Policy", "load_policy", "policy_from_bytes", "save_policy"]
+__all__ = ["FALLBACK_CONTROL", "Axis", "CostToGo", "Policy", "check_metadata", "load_policy", "policy_from_bytes", "save_policy"]

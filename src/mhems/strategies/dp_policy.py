@@ -134,8 +134,8 @@ class DpPolicyStrategy:
 
 
 def make(params: Any, *, policy: Policy | str | os.PathLike | None = None, lookup: str = "lookahead",
-         cycle_sha256: str | None = None, cycle_name: str | None = None, decide: Decider | None = None,
-         **options: Any) -> DpPolicyStrategy:
+         cycle_sha256: str | None = None, cycle_name: str | None = None, cycle_n_steps: int | None = None,
+         decide: Decider | None = None, **options: Any) -> DpPolicyStrategy:
     """``policy``: a ``Policy`` or the path of a policy file (required); ``cycle_sha256`` /
     ``cycle_name``: the run's cycle, which the policy must have been solved for; ``decide``:
     a decision function already prepared for this policy on ``params`` with ``lookup``
@@ -143,14 +143,15 @@ def make(params: Any, *, policy: Policy | str | os.PathLike | None = None, looku
     on arrays its policy worker checked), None: built here."""
     if options:
         raise StrategyError(f"dp-policy: unknown option {sorted(options)[0]!r} "
-                            f"(known: policy, lookup, cycle_sha256, cycle_name, decide)")
+                            f"(known: policy, lookup, cycle_sha256, cycle_name, cycle_n_steps, decide)")
     if policy is None:
         raise StrategyError("dp-policy needs a policy file (mhems solve --out FILE; --policy FILE)")
     source = None
     if not isinstance(policy, Policy):
         source = str(policy)
         policy = load_policy(policy, expect_cycle_sha256=cycle_sha256, expect_params_sha256=params.sha256,
-                             cycle_name=cycle_name, expect_powertrain=params.powertrain)
-    elif cycle_sha256 is not None:
-        policy.check(cycle_sha256, cycle_name=cycle_name, where=source or "policy")
+                             cycle_name=cycle_name, expect_powertrain=params.powertrain,
+                             expect_n_steps=cycle_n_steps)
+    elif cycle_sha256 is not None or cycle_n_steps is not None:
+        policy.check(cycle_sha256, cycle_name=cycle_name, expect_n_steps=cycle_n_steps, where=source or "policy")
     return DpPolicyStrategy(policy, params, lookup, source, decide)

@@ -144,3 +144,15 @@ def test_perturb_speed(nedc):
     assert perturb_speed(nedc, 0.0, 1).sha256 == nedc.sha256
     with pytest.raises(CycleError, match="speed noise"):
         perturb_speed(nedc, -1.0, 0)
+
+
+def test_value_iteration_too_big_for_memory_is_refused_before_any_allocation(params, monkeypatch):
+    """A grid fine enough to need more than the memory limit is a ProblemError naming the
+    need, the bins and the states, raised before the kernel's arrays exist."""
+    from mhems_offline.errors import ProblemError
+
+    monkeypatch.setenv("MHEMS_DP_MEMORY_LIMIT_BYTES", str(200 * 2**20))
+    grids = DPGrids.from_steps(100.0, 0.5, 0.5, energy_max_j=150_000.0, temp_min_c=20.0, temp_max_c=80.0)
+    chain = estimate_chain([constant_cycle(30.0, 20), constant_cycle(50.0, 20)])
+    with pytest.raises(ProblemError, match=r"value iteration needs about .* GiB \(\d+ bins x \d+ states\)"):
+        solve_sdp(chain, get_setting("hybrid-cold"), params, grids, max_iter=1)

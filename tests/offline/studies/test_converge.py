@@ -83,7 +83,7 @@ def test_converge_cli_json(tmp_path, capsys):
     assert rc == 0 and len(out["levels"]) == 2 and out["fuel_g"]["order_assumed"]
     assert out["levels"][1]["temp_step_k"] == 5.0
     assert converge_main(["--cycle", "nedc", "--setting", "hybrid-cold", "--levels", "0"]) == 2
-    assert "--levels: must be 1..8" in capsys.readouterr().err
+    assert "argument --levels: 0 is below the lower limit 1 (allowed 1 .. 8)" in capsys.readouterr().err
 
 
 def test_richardson_outside_the_asymptotic_range_gives_no_extrapolation():

@@ -75,9 +75,9 @@ def test_tradeoff_text_table(short_csv, capsys):
 
 
 @pytest.mark.parametrize("args,match", [
-    (["--penalties", "a,b"], "--penalties: expected comma-separated numbers"),
-    (["--penalties", "-1"], "--penalties: values must be finite and >= 0"),
-    (["--off-dwells", "90"], "--off-dwells: at most 60 s"),
+    (["--penalties", "a,b"], "argument --penalties: 'a' is not a number"),
+    (["--penalties", "-1"], "argument --penalties: -1 is below the lower limit 0 (allowed 0 .. 1000)"),
+    (["--off-dwells", "90"], "argument --off-dwells: 90 is above the limit 60 (mhems.limits.MAX_DWELL_S)"),
     (["--setting", "conventional-cold"], "conventional: it never switches modes"),
 ])
 def test_tradeoff_bad_input_exit_2(short_csv, capsys, args, match):

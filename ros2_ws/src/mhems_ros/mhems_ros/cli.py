@@ -26,6 +26,8 @@ import sys
 from typing import Any, Sequence
 
 from mhems import strict_json
+from mhems import limits as L
+from mhems.limits import bounded_float, bounded_int, document
 from mhems.errors import MhemsError
 
 _ROLES = ("player", "plant", "ems", "recorder", "live")
@@ -63,20 +65,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"EMS strategy: {', '.join(strategy_names())} (default %(default)s)")
     e.add_argument("--policy", help="the strategy's file: a policy (mhems solve) for dp-policy, a strategy file "
                                     "(mhems train), a thresholds YAML for rule-based (default params/strategies.yaml)")
-    e.add_argument("--speed-noise", type=float, default=0.0, metavar="SIGMA", dest="speed_noise",
+    e.add_argument("--speed-noise", type=bounded_float("MAX_SPEED_NOISE_M_S", 0.0, L.MAX_SPEED_NOISE_M_S), default=0.0, metavar="SIGMA", dest="speed_noise",
                    help="driver speed error [m/s]: the player's reference deviates from the cycle by a seeded "
                         "first-order error of this standard deviation (default 0)")
-    e.add_argument("--seed", type=int, default=0, help="seed of --speed-noise (default 0)")
+    e.add_argument("--seed", type=bounded_int("MAX_SEED", 0, L.MAX_SEED), default=0, help="seed of --speed-noise (default 0)")
     from mhems.preview import provider_names
 
     e.add_argument("--preview", metavar="NAME",
                    help=f"route preview the player publishes on /mhems/preview: {', '.join(provider_names())} "
                         f"(needed by --strategy mpc; with another strategy it is only recorded; markov forecasts "
                         f"with the chain of --policy)")
-    e.add_argument("--horizon", type=float, metavar="S",
+    e.add_argument("--horizon", type=bounded_float("MAX_HORIZON_S", 0.0, L.MAX_HORIZON_S, lo_open=True), metavar="S",
                    help="preview horizon [s], a whole number of steps (default 15; a replay: the bag's)")
-    e.add_argument("--preview-seed", type=int, metavar="N", help="seed of the noisy preview")
-    e.add_argument("--preview-sigma-kmh", type=float, metavar="X",
+    e.add_argument("--preview-seed", type=bounded_int("MAX_SEED", 0, L.MAX_SEED), metavar="N", help="seed of the noisy preview")
+    e.add_argument("--preview-sigma-kmh", type=bounded_float("MAX_PREVIEW_SIGMA_KMH", 0.0, L.MAX_PREVIEW_SIGMA_KMH), metavar="X",
                    help="noisy preview: error standard deviation at 15 s of look-ahead [km/h]")
     e.add_argument("--route", metavar="FILE.json", help="route preview: the route (mhems route --out; "
                                                         "default: extracted from the cycle)")
@@ -84,14 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="EMS rule: the feasible control of least stage cost + cost-to-go at the actual state "
                         "(default), or the control map at the nearest grid point")
     e.add_argument("--clock", required=True, choices=("lockstep", "realtime"))
-    e.add_argument("--rtf", type=float, help="real-time factor for --clock realtime (default: params/nodes.yaml)")
+    e.add_argument("--rtf", type=bounded_float("MAX_RTF", L.MIN_RTF, L.MAX_RTF), help="real-time factor for --clock realtime (default: params/nodes.yaml)")
     e.add_argument("--params", help="plant parameter YAML (default params/plant.yaml)")
     e.add_argument("--nodes-params", dest="nodes_file", help="node defaults YAML (default params/nodes.yaml)")
     e.add_argument("--json", action="store_true", help="print the summary as JSON")
-    e.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the run (default: the environment's)")
+    e.add_argument("--domain-id", type=bounded_int("MAX_DOMAIN_ID", 0, L.MAX_DOMAIN_ID), help="ROS_DOMAIN_ID of the run (default: the environment's)")
     e.add_argument("--run-id", help="the run's id: its nodes, topics and services live under /mhems/RUN_ID "
                                     "(default: a fresh random id; runs in one domain never mix)")
-    e.add_argument("--max-misses", type=int, help="exit 1 if the run has more deadline misses than this "
+    e.add_argument("--max-misses", type=bounded_int("MAX_MISSES", 0, L.MAX_MISSES), help="exit 1 if the run has more deadline misses than this "
                                                   "(default: realtime.max_deadline_misses of params/nodes.yaml, 0)")
     rec = e.add_mutually_exclusive_group()
     rec.add_argument("--record", metavar="FILE", help="record the run to this MCAP file "
@@ -100,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--live", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
                    help="serve the run to Foxglove over WebSocket (default 127.0.0.1:8765; PORT 0: a free one, "
                         "printed; a HOST other than the loopback, e.g. 0.0.0.0, exposes the run to the network)")
-    e.add_argument("--timeout", type=float, dest="timeout_s", help="give up after this many seconds")
+    e.add_argument("--timeout", type=bounded_float("MAX_TIMEOUT_S", 0.0, L.MAX_TIMEOUT_S, lo_open=True), dest="timeout_s", help="give up after this many seconds")
     e.add_argument("--log-dir", help="keep the node logs here (default: a temporary dir, kept on failure)")
     e.add_argument("--force", action="store_true",
                    help="replace an existing --record file that is not a bag (never an input, never through a link)")
@@ -117,9 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "empty for rule-based: params/strategies.yaml)")
     pl.add_argument("--strategy", default="", metavar="NAME",
                     help="swap to this strategy of the registry (default: the running one)")
-    pl.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the emulation")
+    pl.add_argument("--domain-id", type=bounded_int("MAX_DOMAIN_ID", 0, L.MAX_DOMAIN_ID), help="ROS_DOMAIN_ID of the emulation")
     pl.add_argument("--run-id", help="the emulation's run id (default: the only one running in the domain)")
-    pl.add_argument("--timeout", type=float, default=10.0, help="wait this long for the EMS [s]")
+    pl.add_argument("--timeout", type=bounded_float("MAX_TIMEOUT_S", 0.0, L.MAX_TIMEOUT_S, lo_open=True), default=10.0, help="wait this long for the EMS [s]")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=_cmd_policy_load)
     from mhems_ros.live import add_live_arguments
@@ -133,9 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
     bsub = b.add_subparsers(dest="action", required=True, metavar="ACTION")
     for action in ("pause", "resume"):
         ba = bsub.add_parser(action, help=f"{action} the bag player")
-        ba.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the player")
-        ba.add_argument("--timeout", type=float, default=10.0, help="wait this long for the player [s]")
+        ba.add_argument("--domain-id", type=bounded_int("MAX_DOMAIN_ID", 0, L.MAX_DOMAIN_ID), help="ROS_DOMAIN_ID of the player")
+        ba.add_argument("--timeout", type=bounded_float("MAX_TIMEOUT_S", 0.0, L.MAX_TIMEOUT_S, lo_open=True), default=10.0, help="wait this long for the player [s]")
         ba.set_defaults(func=_cmd_bag_set_paused)
+    document(ap)
     return ap
 
 
@@ -226,7 +229,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2, its one line already printed)
+        return int(exc.code or 0)
     try:
         return args.func(args)
     except MhemsError as exc:

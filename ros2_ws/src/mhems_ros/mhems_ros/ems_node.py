@@ -198,13 +198,14 @@ class EmsNode(Node):
         self.powertrain = get_setting(setting_name).powertrain if setting_name else None
         self.setting_name = setting_name or None
         self.cycle_name: str | None = None
+        self.cycle_n_steps: int | None = None
         self.cycle_sha256: str | None = g("cycle_sha256").value or None
         if g("cycle").value:
             c = load_cycle(g("cycle").value)
             if self.cycle_sha256 and self.cycle_sha256 != c.sha256:
                 raise PolicyError(f"cycle {c.name!r} has sha256 {c.sha256[:12]} but cycle_sha256 is "
                                   f"{self.cycle_sha256[:12]}")
-            self.cycle_name, self.cycle_sha256 = c.name, c.sha256
+            self.cycle_name, self.cycle_sha256, self.cycle_n_steps = c.name, c.sha256, c.n_steps
 
     def _start_strategy(self, name: str, path: str) -> ActiveStrategy:
         """The strategy at the start; a policy file is loaded here (before the loop)."""
@@ -259,7 +260,7 @@ class EmsNode(Node):
         PolicyError naming the mismatch."""
         pol = load_policy(path, expect_cycle_sha256=self.cycle_sha256,
                           expect_params_sha256=self.params_sha256, cycle_name=self.cycle_name,
-                          expect_powertrain=self.powertrain)
+                          expect_powertrain=self.powertrain, expect_n_steps=self.cycle_n_steps)
         if self.setting_name and pol.setting != self.setting_name:
             self.get_logger().warning(
                 f"{path}: policy solved for setting {pol.setting!r}, the run uses {self.setting_name!r} "
@@ -294,7 +295,8 @@ class EmsNode(Node):
             raise PolicyError("dp-policy: empty path")
         req = PrepareRequest(path=path, cycle_sha256=self.cycle_sha256, cycle_name=self.cycle_name,
                              params_file=self.get_parameter("params_file").value or None,
-                             powertrain=self.powertrain, setting=self.setting_name, lookup=self.lookup_rule)
+                             powertrain=self.powertrain, setting=self.setting_name, lookup=self.lookup_rule,
+                             n_steps=self.cycle_n_steps)
         pol, decide = prepare_decider(req, self._params, self.get_logger().warning)
         return self._make(name, path, policy=pol, decide=decide)
 

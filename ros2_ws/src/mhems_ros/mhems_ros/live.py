@@ -131,12 +131,14 @@ class LatestQueue:
 
 def add_live_arguments(ap: Any) -> None:
     """The options of ``mhems live`` on the argparse parser ``ap``."""
+    from mhems.limits import MAX_DOMAIN_ID, MAX_PORT, bounded_int
+
     ap.add_argument("--run-id", required=True, help="the run's id (mhems emulate --run-id, or its summary)")
-    ap.add_argument("--port", type=int, default=DEFAULT_PORT, help="port (default %(default)s; 0: a free one)")
+    ap.add_argument("--port", type=bounded_int("MAX_PORT", 0, MAX_PORT), default=DEFAULT_PORT, help="port (default %(default)s; 0: a free one)")
     ap.add_argument("--host", default=DEFAULT_HOST,
                     help="address to bind (default %(default)s, the loopback only; 0.0.0.0 exposes the run "
                          "to every host that reaches this one)")
-    ap.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID of the run (default: the environment's)")
+    ap.add_argument("--domain-id", type=bounded_int("MAX_DOMAIN_ID", 0, MAX_DOMAIN_ID), help="ROS_DOMAIN_ID of the run (default: the environment's)")
 
 
 def bridge_ros_args(run_id: str, host: str, port: int) -> list[str]:

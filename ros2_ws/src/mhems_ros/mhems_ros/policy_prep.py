@@ -61,6 +61,7 @@ class PrepareRequest:
     powertrain: str | None
     setting: str | None
     lookup: str
+    n_steps: int | None = None  # the run's cycle's steps (None: not checked)
 
 
 def _out_dir(directory: Path) -> Path:
@@ -98,7 +99,8 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
     try:
         pol = load_policy(req.path, expect_cycle_sha256=req.cycle_sha256,
                           expect_params_sha256=load_plant_params(req.params_file or None).sha256,
-                          cycle_name=req.cycle_name, expect_powertrain=req.powertrain)
+                          cycle_name=req.cycle_name, expect_powertrain=req.powertrain,
+                          expect_n_steps=req.n_steps)
         if req.lookup == "lookahead":
             params = load_plant_params(req.params_file or None).with_powertrain(req.powertrain or pol.powertrain)
             lookahead_decider(pol, params)  # raises PolicyError: no cost-to-go, other parameters

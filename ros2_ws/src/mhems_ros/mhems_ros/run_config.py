@@ -281,7 +281,8 @@ class RunConfig:
             self.live_host, port = parse_live_address(req.live)
             self.live_port = resolve_port(self.live_host, port)  # 0: a free port, known before the start
         options = {"lookup": req.lookup, "cycle_sha256": self.series.cycle_sha256,
-                   "cycle_name": self.series.cycle_name} if self.strategy_name == "dp-policy" else \
+                   "cycle_name": self.series.cycle_name, "cycle_n_steps": self.series.n_steps} \
+            if self.strategy_name == "dp-policy" else \
             preview_strategy_options(self.strategy_name, self.horizon_steps)
         self.strategy = make_strategy(self.strategy_name, self.params, policy=self.policy_path or None, **options)
         if self.strategy.cycle_sha256 is not None and self.strategy.cycle_sha256 != self.series.cycle_sha256:
