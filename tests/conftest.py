@@ -14,6 +14,8 @@ Fixtures:
   ros_domain_id  a ROS domain id in 0..101, distinct for each test of the session
                  (per pytest-xdist worker a disjoint block); also exported as
                  ROS_DOMAIN_ID for child processes started during the test.
+  new_ros_domain_id  factory: new_ros_domain_id() -> one more id of that sequence (not
+                 exported; any scope), for a run alone in its domain or shared by a module.
   ros_context    an initialised rclpy Context on that domain, without signal handlers;
                  try_shutdown in teardown.
   ros_node       factory: ros_node("name") -> rclpy Node on ros_context, destroyed in
@@ -72,6 +74,16 @@ def _stale_ros2_ws_sources() -> list[str]:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "ros: needs rclpy and the built mhems_interfaces")
+    # Each of N xdist workers gets cores // N numba threads for its in-process solves: with
+    # every worker running numba's default (one thread per core) the parallel sections of N
+    # workers oversubscribe the cores and stall on each other at every DP stage (a whole-cycle
+    # kernel test: 35.8 s of wall for 1.9 s of CPU). Subprocesses (CLI runs, nodes, pools)
+    # keep their own settings; numba.config.NUMBA_NUM_THREADS is unchanged.
+    n_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1") or 1)
+    if os.environ.get("PYTEST_XDIST_WORKER") and n_workers > 1:
+        import numba
+
+        numba.set_num_threads(max(1, min(numba.config.NUMBA_NUM_THREADS, (os.cpu_count() or 1) // n_workers)))
     config.addinivalue_line("markers", "bench: slow benchmark; skipped by make test, run by make bench")
     stale = _stale_ros2_ws_sources()
     if stale:
@@ -133,11 +145,22 @@ _BLOCK_START, _BLOCK_SIZE = _domain_block()
 _DOMAIN_SEQ = itertools.count(os.getpid() % _BLOCK_SIZE)
 
 
+def _next_domain_id() -> int:
+    return _BLOCK_START + next(_DOMAIN_SEQ) % _BLOCK_SIZE
+
+
 @pytest.fixture
 def ros_domain_id(monkeypatch: pytest.MonkeyPatch) -> int:
-    domain_id = _BLOCK_START + next(_DOMAIN_SEQ) % _BLOCK_SIZE
+    domain_id = _next_domain_id()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain_id))
     return domain_id
+
+
+@pytest.fixture(scope="session")
+def new_ros_domain_id():
+    """Factory: another domain id of the same sequence at each call (not exported), for a run
+    that must be alone in its domain beside the test's own, or for a module-scoped run."""
+    return _next_domain_id
 
 
 @pytest.fixture

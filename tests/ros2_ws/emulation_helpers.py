@@ -157,6 +157,7 @@ class StatsWatcher:
         from mhems_ros.run_id import run_name
 
         self.last: Any = None
+        self.node = node
         node.create_subscription(EmulationStats, run_name(TOPIC_STATS, run_id), self._on, latched_qos(1))
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
@@ -174,6 +175,37 @@ class StatsWatcher:
                 raise AssertionError(f"emulation ended early (exit {proc.returncode}): "
                                      f"{proc.stderr.read() if proc.stderr else ''}")
         raise AssertionError(f"timed out after {timeout_s} s; last stats: {self.last}")
+
+
+def set_ems_delay(watch: StatsWatcher, run_id: str | None, delay_ms: float, proc: subprocess.Popen,
+                  timeout_s: float = 30.0) -> bool:
+    """Set ``delay_ms`` of the EMS of run ``proc`` (``/mhems/<run_id>/mhems_ems``) through its
+    parameter service, from the watcher's node. False if the run ended first (nothing left to
+    speed up); fails the test if the live EMS refuses it or does not answer.
+
+    A test slows a lockstep run (``--set ems.delay_ms=...``) so that it is still going while
+    the test makes its service calls; once they are made, ``delay_ms=0`` lets the rest of the
+    run go at full speed: the fuel of a lockstep run does not depend on its pace."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from mhems_ros.run_id import run_namespace
+
+    client = AsyncParameterClient(watch.node, f"{run_namespace(run_id)}/mhems_ems" if run_id else "/mhems_ems")
+    deadline = time.monotonic() + timeout_s
+    while not client.wait_for_services(timeout_sec=0.5):
+        if proc.poll() is not None:
+            return False
+        assert time.monotonic() < deadline, f"no parameter services of the live EMS of run {run_id}"
+    fut = client.set_parameters([Parameter("delay_ms", value=float(delay_ms))])
+    while not fut.done() and proc.poll() is None and time.monotonic() < deadline:
+        watch.executor.spin_until_future_complete(fut, timeout_sec=0.5)
+    if not fut.done():
+        assert proc.poll() is not None, f"ems delay_ms={delay_ms} of run {run_id}: no answer in {timeout_s} s"
+        return False
+    res = fut.result().results[0]
+    assert res.successful, f"ems delay_ms={delay_ms} of run {run_id} refused: {res.reason}"
+    return True
 
 
 def read_topic(bag: Path, topic: str) -> list[Any]:

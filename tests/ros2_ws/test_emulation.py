@@ -104,13 +104,24 @@ def _policy_controller(pol, plant, lookup: str = "lookahead"):
 
 
 # --- lockstep: closed loop == offline forward simulation --------------------------------
-@pytest.mark.parametrize("key, setting", [("hc_theta", "hybrid-cold"), ("hc_notheta", "hybrid-cold"),
-                                          ("cc", "conventional-cold")])
-def test_lockstep_fuel_equals_offline_simulation(work, ros_domain_id, key, setting):
+LOCKSTEP_CASES = [("hc_theta", "hybrid-cold"), ("hc_notheta", "hybrid-cold"), ("cc", "conventional-cold")]
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(work, new_ros_domain_id) -> dict:
+    """The three lockstep runs of the next test, started together, each in a domain of its own
+    (lockstep runs are exact whatever the load: one run's wall time instead of three)."""
+    procs = {key: start_emulate(["--cycle", str(work["cycle"]), "--setting", setting, "--policy", str(work[key]),
+                                 "--clock", "lockstep", "--no-record"], new_ros_domain_id())
+             for key, setting in LOCKSTEP_CASES}
+    return {key: finish(p) for key, p in procs.items()}
+
+
+@pytest.mark.parametrize("key, setting", LOCKSTEP_CASES)
+def test_lockstep_fuel_equals_offline_simulation(work, lockstep_runs, key, setting):
     from mhems.policy import load_policy
 
-    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", setting, "--policy",
-                                str(work[key]), "--clock", "lockstep", "--no-record"], ros_domain_id)
+    code, s, log = lockstep_runs[key]
     assert code == 0, log
     assert s["finished"] and s["steps"] == s["n_steps"] == 200
     offline = _offline_fuel(work["cycle"], setting, _policy_controller(load_policy(work[key]), _plant(setting)))
@@ -161,15 +172,16 @@ def test_recorded_run_replays_to_the_same_fuel(work, ros_domain_id, tmp_path):
     assert sorted(m.step for m in rb_states) == list(range(201)), "rosbags sees every step's state"
     assert max(rb_states, key=lambda m: m.step).fuel_total_g == s["fuel_g"]
 
-    code, r, log = run_emulate(["--replay", str(bag), *common, "--no-record"], ros_domain_id)
+    # the two replays of the bag at once (each its own run id; lockstep: exact whatever the load)
+    other = ["--setting", "hybrid-cold", "--policy", str(work["hc_notheta"]), "--clock", "lockstep"]
+    replays = [start_emulate(["--replay", str(bag), *args, "--no-record"], ros_domain_id) for args in (common, other)]
+    (code, r, log), (code_o, o, log_o) = [finish(p) for p in replays]
     assert code == 0, log
     assert r["cycle"] == s["cycle"] and r["cycle_sha256"] == s["cycle_sha256"]
     assert r["fuel_g"] == s["fuel_g"], "replaying the run's own bag reproduces its fuel exactly"
     assert abs(r["offline_fuel_g"] - s["offline_fuel_g"]) / s["offline_fuel_g"] < REL_TOL
 
-    other = ["--setting", "hybrid-cold", "--policy", str(work["hc_notheta"]), "--clock", "lockstep"]
-    code, o, log = run_emulate(["--replay", str(bag), *other, "--no-record"], ros_domain_id)
-    assert code == 0, log
+    assert code_o == 0, log_o
     assert o["cycle_sha256"] == s["cycle_sha256"] and o["policy_sha256"] != s["policy_sha256"]
     # another policy drives the recorded reference: its fuel is that policy's own offline run (on
     # this 200 s cold window the comfort constraints keep the engine on, so both may coincide)
@@ -178,24 +190,51 @@ def test_recorded_run_replays_to_the_same_fuel(work, ros_domain_id, tmp_path):
 
 
 # --- refusals -------------------------------------------------------------------------------
-def _run_node(module: str, params: list[str], domain_id: int, timeout_s: float = 60.0):
+def _node_args(module: str, params: list[str]) -> list[str]:
     args = [sys.executable, "-m", module, "--ros-args"]
     for p in params:
         args += ["-p", p]
-    return subprocess.run(args, capture_output=True, text=True, timeout=timeout_s, env=child_env(domain_id))
+    return args
+
+
+def _run_node(module: str, params: list[str], domain_id: int, timeout_s: float = 60.0):
+    return subprocess.run(_node_args(module, params), capture_output=True, text=True, timeout=timeout_s,
+                          env=child_env(domain_id))
+
+
+def _run_nodes(commands: list[list[str]], domain_id: int, timeout_s: float = 60.0) -> list[subprocess.CompletedProcess]:
+    """Each command at once (nodes that refuse their parameters at start: each exits on its own
+    check, whatever the others do), then their results in order, as ``subprocess.run`` gives."""
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(domain_id))
+             for c in commands]
+    out = []
+    try:
+        for c, p in zip(commands, procs):
+            stdout, stderr = p.communicate(timeout=timeout_s)
+            out.append(subprocess.CompletedProcess(c, p.returncode, stdout, stderr))
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    return out
 
 
 def test_ems_refuses_a_policy_of_another_cycle_or_parameter_set(work, ros_domain_id):
-    p = _run_node("mhems_ros.ems_node", [f"policy_path:={work['other_cycle']}", f"cycle:={work['cycle']}",
-                                         "setting:=hybrid-cold"], ros_domain_id)
+    cycle, params, powertrain = _run_nodes([
+        _node_args("mhems_ros.ems_node", [f"policy_path:={work['other_cycle']}", f"cycle:={work['cycle']}",
+                                          "setting:=hybrid-cold"]),
+        _node_args("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", f"params_file:={work['other_params']}",
+                                          "setting:=hybrid-cold"]),
+        _node_args("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", "setting:=conventional-cold"])],
+        ros_domain_id)
+    p = cycle
     assert p.returncode == 2, p.stderr
     assert "solved for cycle 'nedc120'" in p.stderr and "'nedc200'" in p.stderr
-    p = _run_node("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", f"params_file:={work['other_params']}",
-                                         "setting:=hybrid-cold"], ros_domain_id)
+    p = params
     assert p.returncode == 2, p.stderr
     assert "plant parameters sha256" in p.stderr
-    p = _run_node("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", "setting:=conventional-cold"],
-                  ros_domain_id)
+    p = powertrain
     assert p.returncode == 2 and "hybrid powertrain" in p.stderr, p.stderr
 
 
@@ -225,16 +264,20 @@ def test_replay_of_a_bag_without_reference_is_refused(work, ros_domain_id, tmp_p
 
 
 def test_plant_refuses_bad_parameters_at_start(ros_domain_id):
-    p = _run_node("mhems_ros.plant_node", ["clock_mode:=sometimes"], ros_domain_id)
-    assert p.returncode == 2 and "clock_mode" in p.stderr and "sometimes" in p.stderr, p.stderr
     script = Path(sys.prefix) / "lib" / "mhems_ros" / "plant_node"  # the console script (colcon layout)
     assert script.exists(), f"console script {script} not installed"
-    p = subprocess.run([str(script), "--ros-args", "-p", "fallback:=pray"], capture_output=True, text=True,
-                       timeout=60, env=child_env(ros_domain_id))
+    clock, fallback, rtf, setting = _run_nodes([
+        _node_args("mhems_ros.plant_node", ["clock_mode:=sometimes"]),
+        [str(script), "--ros-args", "-p", "fallback:=pray"],
+        _node_args("mhems_ros.plant_node", ["rtf:=-1.0"]),
+        _node_args("mhems_ros.plant_node", ["setting:=hybrid-lukewarm"])], ros_domain_id)
+    p = clock
+    assert p.returncode == 2 and "clock_mode" in p.stderr and "sometimes" in p.stderr, p.stderr
+    p = fallback
     assert p.returncode == 2 and "fallback" in p.stderr and "pray" in p.stderr, p.stderr
-    p = _run_node("mhems_ros.plant_node", ["rtf:=-1.0"], ros_domain_id)
+    p = rtf
     assert p.returncode == 2 and "rtf" in p.stderr, p.stderr
-    p = _run_node("mhems_ros.plant_node", ["setting:=hybrid-lukewarm"], ros_domain_id)
+    p = setting
     assert p.returncode == 2 and "unknown setting 'hybrid-lukewarm'" in p.stderr, p.stderr
 
 
@@ -330,12 +373,14 @@ def test_ems_lookahead_is_feasible_where_the_nearest_grid_control_is_not(work, r
     assert near.infeasible_steps, "the test needs a policy whose nearest-grid control is infeasible somewhere"
     common = ["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy", str(path),
               "--clock", "lockstep", "--no-record"]
-    code, s, log = run_emulate([*common, "--lookup", "nearest"], ros_domain_id)
+    # the nearest-grid run and the lookahead one at once (each its own run id; lockstep: exact)
+    runs = [start_emulate(args, ros_domain_id) for args in ([*common, "--lookup", "nearest"], common)]
+    (code, s, log), lookahead = [finish(p) for p in runs]
     assert code == 0 and s["finished"], log
     assert s["infeasible_steps"] == len(near.infeasible_steps) and not s["feasible"]
     assert s["overrides"] == near.overrides and sum(s["overrides"].values()) == len(near.infeasible_steps)
     assert s["fuel_valid"] and abs(s["fuel_g"] - near.fuel_g) / near.fuel_g < REL_TOL
-    code, s, log = run_emulate(common, ros_domain_id)
+    code, s, log = lookahead
     assert code == 0, log
     assert s["infeasible_steps"] == 0 and s["feasible"] and s["lookup"] == "lookahead"
     offline = _offline_fuel(work["cycle"], "hybrid-cold", _policy_controller(load_policy(path), plant))

@@ -12,7 +12,8 @@ import sys
 import pytest
 
 from emulation_helpers import (
-    StatsWatcher, child_env, finish, read_topic, run_emulate, solve_policy, start_emulate, write_cycle_window,
+    StatsWatcher, child_env, finish, read_topic, run_emulate, set_ems_delay, solve_policy, start_emulate,
+    write_cycle_window,
 )
 
 pytestmark = pytest.mark.ros
@@ -57,24 +58,28 @@ def test_run_id_names_and_rules():
             check_run_id(bad)
 
 
-def test_two_runs_in_one_domain_give_their_solo_results(two_policies, ros_domain_id, tmp_path):
+def test_two_runs_in_one_domain_give_their_solo_results(two_policies, ros_domain_id, new_ros_domain_id, tmp_path):
     from mhems.bag.reader import read_metadata
     from mhems.policy import load_policy
 
     cyc, pols = two_policies
     common = ["--cycle", str(cyc), "--setting", "hybrid-warm", "--clock", "lockstep"]
-    solo = {}
-    for key, pol in pols.items():
-        code, s, log = run_emulate([*common, "--policy", str(pol), "--no-record"], ros_domain_id)
-        assert code == 0, log
-        solo[key] = s["fuel_g"]
-    assert solo["a"] != solo["b"], "the test needs two policies with different fuels"
-
+    # each solo run alone in a domain of its own, started with the pair: no participant of the
+    # pair's domain can reach it, and lockstep runs are exact whatever the load (one run's wall
+    # time instead of three)
+    solo_procs = {key: start_emulate([*common, "--policy", str(pol), "--no-record"], new_ros_domain_id())
+                  for key, pol in pols.items()}
     # together, in the same domain; 25 ms per command (5 s a run) so that the two loops overlap even
     # when one starts seconds after the other on a loaded machine
     procs = {key: start_emulate([*common, "--policy", str(pol), "--record", str(tmp_path / f"{key}.mcap"),
                                  "--set", "ems.delay_ms=25"], ros_domain_id) for key, pol in pols.items()}
+    solo_runs = {key: finish(p) for key, p in solo_procs.items()}
     runs = {key: finish(p) for key, p in procs.items()}
+    solo = {}
+    for key, (code, s, log) in solo_runs.items():
+        assert code == 0, log
+        solo[key] = s["fuel_g"]
+    assert solo["a"] != solo["b"], "the test needs two policies with different fuels"
     windows = {}
     for key, (code, s, log) in runs.items():
         assert code == 0, log
@@ -108,13 +113,15 @@ def test_a_live_run_id_is_refused_and_policy_load_names_the_runs(two_policies, r
     first = start_emulate([*args, "--set", "ems.delay_ms=200"], ros_domain_id, run_id="dup")  # 40 s of loop: still live under load
     second = None
     try:
-        StatsWatcher(ros_node("dup_watch"), "dup").wait_for(lambda m: m.steps >= 3, 90.0, first)
+        watch_first = StatsWatcher(ros_node("dup_watch"), "dup")
+        watch_first.wait_for(lambda m: m.steps >= 3, 90.0, first)
         code, s, log = run_emulate([*args, "--run-id", "dup"], ros_domain_id)
         assert code == 2 and s is None, log
         assert "--run-id dup: another run with this id is live on ROS domain" in log, log
         # a second run under another id: `mhems policy load` without --run-id cannot tell them apart
         second = start_emulate([*args, "--set", "ems.delay_ms=100"], ros_domain_id, run_id="other")
-        StatsWatcher(ros_node("other_watch"), "other").wait_for(lambda m: m.steps >= 3, 90.0, second)
+        watch_second = StatsWatcher(ros_node("other_watch"), "other")
+        watch_second.wait_for(lambda m: m.steps >= 3, 90.0, second)
         p = subprocess.run([sys.executable, "-m", "mhems_app.cli", "policy", "load", "--policy", str(pols["a"]),
                             "--domain-id", str(ros_domain_id), "--timeout", "20"], capture_output=True, text=True,
                            timeout=60, env=child_env(ros_domain_id))
@@ -124,6 +131,9 @@ def test_a_live_run_id_is_refused_and_policy_load_names_the_runs(two_policies, r
                             "--domain-id", str(ros_domain_id), "--run-id", "other", "--timeout", "30"],
                            capture_output=True, text=True, timeout=90, env=child_env(ros_domain_id))
         assert p.returncode == 0 and "takes effect at step" in p.stdout, p.stderr
+        # every call made: the rest of both runs at full speed (their delays only kept them live)
+        set_ems_delay(watch_first, "dup", 0.0, first)
+        set_ems_delay(watch_second, "other", 0.0, second)
     finally:
         code, s, log = finish(first)
         if second is not None:

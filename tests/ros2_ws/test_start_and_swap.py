@@ -50,7 +50,8 @@ def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
     assert time.monotonic() - t0 < 240
 
 
-@pytest.mark.serial  # counts files in /dev/shm: another run beside it would add its own
+# Not serial: it checks only the /dev/shm files of its own policy worker (named by the worker's
+# pid, mhems_ros.policy_prep), which no other test's run can add to.
 def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
     """The child-prepared, mapped policy gives the same decisions as load_policy's, leaves
     nothing in /dev/shm, and needs no numba compilation; a bad file is refused with the reason."""
@@ -62,7 +63,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
     from mhems.model.lookahead import best_control
     from mhems.params import load_plant_params
     from mhems.policy import load_policy
-    from mhems_ros.policy_prep import PrepareRequest, prepare_decider
+    from mhems_ros.policy_prep import WORKER, PrepareRequest, prepare_decider
 
     cyc = write_cycle_window(tmp_path, "nedc", 120, stem="nedc120")
     path = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
@@ -79,7 +80,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
         k = int(rng.integers(0, ref.n_steps))
         x = (float(rng.uniform(0, ref.energy_axis_j[-1])), int(rng.integers(1, 4)), float(rng.uniform(0, 90)))
         assert decide(k, *x) == decide_ref(k, *x)
-    assert not glob.glob("/dev/shm/mhems-policy-*")
+    assert WORKER.pid is not None and not glob.glob(f"/dev/shm/mhems-policy-{WORKER.pid}-*")
     bad = tmp_path / "bad.npz"
     bad.write_bytes(path.read_bytes()[:200])
     with pytest.raises(PolicyError, match="corrupt"):
@@ -89,7 +90,8 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
         prepare_decider(PrepareRequest(str(path), "00" * 32, "other", None, "hybrid", None, "lookahead"), params)
 
 
-@pytest.mark.serial  # counts files in /dev/shm: another run beside it would add its own
+# Not serial: it checks only the /dev/shm files of its own workers (named by the worker's pid,
+# mhems_ros.policy_prep), which no other test's run can add to.
 def test_policy_worker_answers_again_and_survives_its_failures(tmp_path):
     """The standing policy worker: the same process answers every request; one killed between
     swaps is replaced by the next request; one that times out is killed, what it left in
@@ -118,9 +120,10 @@ def test_policy_worker_answers_again_and_survives_its_failures(tmp_path):
         os.kill(first, signal.SIGKILL)
         os.waitid(os.P_PID, first, os.WEXITED | os.WNOWAIT)  # dead, not yet reaped
         assert answered(worker) and worker.pid not in (None, first)
-        with pytest.raises(PolicyError, match=r"not prepared within 0\.001 s \(worker pid \d+"):
+        timed_out = worker.pid
+        with pytest.raises(PolicyError, match=rf"not prepared within 0\.001 s \(worker pid {timed_out}\b"):
             worker.request(req, timeout_s=0.001)
-        assert worker.pid is None and not glob.glob("/dev/shm/mhems-policy-*")
+        assert worker.pid is None and not glob.glob(f"/dev/shm/mhems-policy-{timed_out}-*")
         assert answered(worker)
         last = worker.pid
     finally:

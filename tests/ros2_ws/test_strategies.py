@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from emulation_helpers import (
-    REPO, StatsWatcher, child_env, finish, read_topic, run_emulate, solve_policy, start_emulate,
+    REPO, StatsWatcher, child_env, finish, read_topic, set_ems_delay, solve_policy, start_emulate,
     write_cycle_window,
 )
 
@@ -48,12 +48,27 @@ def _offline(cycle, controller) -> float:
     return simulate(cycle, p, get_setting("hybrid-cold").initial_state(p), controller).fuel_g
 
 
-def test_rule_based_in_the_loop_equals_its_offline_simulation(work, ros_domain_id):
+@pytest.fixture(scope="module")
+def rule_based_runs(work, new_ros_domain_id, tmp_path_factory) -> dict:
+    """The two rule-based lockstep runs the next two tests read, started together (each in a
+    domain of its own; lockstep runs are exact whatever the load): the clean trace, and the
+    driver off the trace (recorded)."""
+    bag = tmp_path_factory.mktemp("noisy") / "noisy.mcap"
+    common = ["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "rule-based",
+              "--clock", "lockstep"]
+    procs = {"clean": start_emulate([*common, "--no-record"], new_ros_domain_id()),
+             "noisy": start_emulate([*common, "--speed-noise", "0.5", "--seed", "7", "--record", str(bag)],
+                                    new_ros_domain_id())}
+    out = {key: finish(p) for key, p in procs.items()}
+    out["noisy_bag"] = bag
+    return out
+
+
+def test_rule_based_in_the_loop_equals_its_offline_simulation(work, rule_based_runs):
     from mhems.cycles import load_cycle
     from mhems.strategies import make_strategy
 
-    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "rule-based",
-                                "--clock", "lockstep", "--no-record"], ros_domain_id)
+    code, s, log = rule_based_runs["clean"]
     assert code == 0, log
     assert s["strategy"] == "rule-based" and s["policy"] is None and s["infeasible_steps"] == 0
     offline = _offline(load_cycle(work["cycle"]), make_strategy("rule-based", _plant()).controller())
@@ -61,14 +76,12 @@ def test_rule_based_in_the_loop_equals_its_offline_simulation(work, ros_domain_i
     assert s["offline_fuel_g"] == pytest.approx(offline, rel=1e-12)
 
 
-def test_a_driver_off_the_trace_is_seeded_and_simulated_alike(work, ros_domain_id, tmp_path):
+def test_a_driver_off_the_trace_is_seeded_and_simulated_alike(work, rule_based_runs):
     from mhems.cycles import load_cycle, perturb_speed
     from mhems.strategies import make_strategy
 
-    bag = tmp_path / "noisy.mcap"
-    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "rule-based",
-                                "--speed-noise", "0.5", "--seed", "7", "--clock", "lockstep", "--record", str(bag)],
-                               ros_domain_id)
+    bag = rule_based_runs["noisy_bag"]
+    code, s, log = rule_based_runs["noisy"]
     assert code == 0, log
     noisy = perturb_speed(load_cycle(work["cycle"]), 0.5, 7)
     refs = read_topic(bag, "/mhems/reference")
@@ -113,6 +126,7 @@ def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, 
         assert r.success, r.message
         eff2 = r.effective_step
         watch.executor.spin_once(timeout_sec=0.1)
+        set_ems_delay(watch, rid, 0.0, proc)  # every call made: the rest of the run at full speed
     finally:
         code, s, log = finish(proc)
     assert code == 0, log
@@ -152,15 +166,16 @@ def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, 
 
 
 def test_an_unknown_strategy_or_a_missing_policy_is_refused_before_any_node_starts(work, ros_domain_id):
-    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "psychic",
-                                "--clock", "lockstep", "--no-record"], ros_domain_id, timeout_s=60)
+    common = ["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--clock", "lockstep", "--no-record"]
+    # the three refusals at once: none of them starts a node
+    procs = [start_emulate([*common, *args], ros_domain_id) for args in
+             (["--strategy", "psychic"], [], ["--strategy", "rule-based", "--policy", str(work["hc_theta"])])]
+    unknown, missing, extra = [finish(p, timeout_s=60) for p in procs]
+    code, s, log = unknown
     assert code == 2 and s is None and re.search(r"unknown strategy 'psychic'; known: dp-policy, .*rule-based", log)
-    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold",
-                                "--clock", "lockstep", "--no-record"], ros_domain_id, timeout_s=60)
+    code, s, log = missing
     assert code == 2 and "the dp-policy strategy needs a policy file" in log
-    code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "rule-based",
-                                "--policy", str(work["hc_theta"]), "--clock", "lockstep", "--no-record"],
-                               ros_domain_id, timeout_s=60)
+    code, s, log = extra
     assert code == 2 and "rule-based takes no policy file" in log
 
 
@@ -169,15 +184,22 @@ def test_an_unknown_strategy_or_a_missing_policy_is_refused_before_any_node_star
 def causal_files(work, tmp_path_factory) -> dict:
     """An sdp and an ecms file trained (coarse) on the 200 s window of NEDC and the first
     200 s of JC08, to be run on the NEDC window: a cycle of the training set is enough to
-    check the loop; docs/CAUSAL.md has the figures on unseen cycles."""
+    check the loop; docs/CAUSAL.md has the figures on unseen cycles. Cheap on purpose (the loop
+    is checked, not the strategies' figures): the sdp discounts more (gamma 0.9, 23 iterations
+    instead of ~600 at 0.995: 16 s of CPU to 1 s), the ecms is fitted on the DPs of the test
+    grids, not the default ones, and tunes over 2 x 1 x 2 instead of 3 x 3 x 4 candidates."""
+    from mhems_offline import load_dp_grids
     from mhems_offline.causal.train import train_ecms, train_sdp
+
+    from emulation_helpers import TEST_GRID_STEPS
 
     d = tmp_path_factory.mktemp("causal")
     jc = write_cycle_window(d, "jc08", 200)
     cycles = [str(work["cycle"]), str(jc)]
     sdp, _ = train_sdp(cycles, "hybrid-cold", options={"energy_step_j": 10_000.0, "temp_step_k": 10.0,
-                                                       "sigma_step": 0.25})
-    ecms, _ = train_ecms(cycles, "hybrid-cold")
+                                                       "sigma_step": 0.25, "gamma": 0.9, "tol_g": 0.05})
+    ecms, _ = train_ecms(cycles, "hybrid-cold", grids=load_dp_grids().with_steps(**TEST_GRID_STEPS),
+                         options={"kp_grid": [0.0, 1.0], "scale_grid": [1.0], "reserve_quantile_grid": [1.0, 0.95]})
     return {"sdp": sdp.save(d / "sdp.npz"), "ecms": ecms.save(d / "ecms.npz")}
 
 
@@ -195,6 +217,9 @@ def test_causal_strategies_in_the_loop_equal_evaluate_and_swap_with_each_other(w
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "sdp",
                           "--policy", str(causal_files["sdp"]), "--clock", "lockstep", "--record", str(bag),
                           "--set", f"ems.delay_ms={SWAP_DELAY_MS}"], ros_domain_id, run_id=rid)
+    # and without a swap (below), started now beside it: its own run id, exact whatever the load
+    plain = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "sdp",
+                           "--policy", str(causal_files["sdp"]), "--clock", "lockstep", "--no-record"], ros_domain_id)
     try:
         watch = StatsWatcher(ros_node("causal_swap_test"), rid)
         watch.wait_for(lambda m: m.steps >= 5, 90.0, proc)
@@ -205,8 +230,12 @@ def test_causal_strategies_in_the_loop_equal_evaluate_and_swap_with_each_other(w
                                 timeout_s=30.0)
         assert r.success, r.message
         eff = r.effective_step
+        set_ems_delay(watch, rid, 0.0, proc)  # every call made: the rest of the run at full speed
     finally:
-        code, s, log = finish(proc)
+        try:
+            code, s, log = finish(proc)
+        finally:
+            plain_result = finish(plain)
     assert code == 0, log
     assert s["strategy"] == "sdp" and s["policy_swaps"] == 1 and 5 <= eff < 200
     assert s["ems_decision_ms_p99"] is not None and s["ems_decision_ms_p99"] < 50.0
@@ -220,8 +249,6 @@ def test_causal_strategies_in_the_loop_equal_evaluate_and_swap_with_each_other(w
     offline = _offline(load_cycle(work["cycle"]), switched)
     assert abs(s["fuel_g"] - offline) / offline < REL_TOL
     # and without a swap, the loop equals `mhems evaluate`'s forward simulation
-    code, s2, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--strategy", "sdp",
-                                 "--policy", str(causal_files["sdp"]), "--clock", "lockstep", "--no-record"],
-                                ros_domain_id)
+    code, s2, log = plain_result
     assert code == 0, log
     assert abs(s2["fuel_g"] - _offline(load_cycle(work["cycle"]), sdp.controller())) / s2["fuel_g"] < REL_TOL
