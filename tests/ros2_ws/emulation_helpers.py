@@ -83,12 +83,24 @@ def _children(pid: int) -> list[int]:
         return []
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie is not alive)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+
+def descendants(pid: int) -> set[int]:
+    """``pid`` and every process below it, now (from /proc)."""
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        out.add(p)
+        todo += _children(p)
+    return out
 
 
 def hung_diagnosis(proc: subprocess.Popen, timeout_s: float) -> str:
@@ -112,7 +124,7 @@ def hung_diagnosis(proc: subprocess.Popen, timeout_s: float) -> str:
             os.killpg(pid, signal.SIGKILL)
     for pid in kids:  # not the test's children: wait until the kernel has them gone (or a zombie)
         end = time.monotonic() + 10.0
-        while time.monotonic() < end and _alive(pid):
+        while time.monotonic() < end and alive(pid):
             time.sleep(0.05)
     try:
         out, err = proc.communicate(timeout=10)

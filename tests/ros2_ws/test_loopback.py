@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from emulation_helpers import REPO, child_env, finish, start_emulate, write_cycle_window
+from emulation_helpers import REPO, child_env, descendants, finish, start_emulate, write_cycle_window
 
 pytestmark = pytest.mark.ros
 
@@ -138,19 +138,6 @@ def test_bad_network_is_refused_before_anything_runs(monkeypatch, capsys):
     assert "MHEMS_NETWORK='everywhere': expected one of loopback, any" in err and "Traceback" not in err
 
 
-def _descendants(pid: int) -> set[int]:
-    out, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        out.add(p)
-        try:
-            with open(f"/proc/{p}/task/{p}/children") as f:
-                todo += [int(x) for x in f.read().split()]
-        except OSError:
-            pass
-    return out
-
-
 def _cmdline(pid: int) -> str:
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as f:
@@ -187,7 +174,7 @@ class SocketWatch:
         self._thread.join(timeout=10)
 
     def sample(self) -> None:
-        pids = set().union(*(_descendants(r) for r in self.roots)) if self.roots else set()
+        pids = set().union(*(descendants(r) for r in self.roots)) if self.roots else set()
         for proto, flag in (("udp", "-Huapn"), ("tcp", "-Htapn")):
             text = subprocess.run([self.ss, flag], capture_output=True, text=True, check=True).stdout
             for _, addr, owners in parse_ss(text, proto):

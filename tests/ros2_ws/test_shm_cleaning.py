@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from emulation_helpers import run_emulate, solve_policy, start_emulate, write_cycle_window
+from emulation_helpers import alive, descendants, run_emulate, solve_policy, start_emulate, write_cycle_window
 
 # serial: the launcher and the tests count and remove files in /dev/shm, machine-wide
 pytestmark = [pytest.mark.ros, pytest.mark.serial]
@@ -102,19 +102,6 @@ def test_launcher_removes_stale_segments_at_start_only(short_run, ros_domain_id)
             p.unlink(missing_ok=True)
 
 
-def _descendants(pid: int) -> set[int]:
-    out, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        out.add(p)
-        try:
-            with open(f"/proc/{p}/task/{p}/children") as f:
-                todo += [int(x) for x in f.read().split()]
-        except OSError:
-            pass
-    return out
-
-
 def _fastdds_files_of(pids: set[int]) -> set[str]:
     """The /dev/shm Fast DDS files that these processes map or have open."""
     out = set()
@@ -135,14 +122,6 @@ def _fastdds_files_of(pids: set[int]) -> set[str]:
     return {n for n in out if n.startswith(("fastrtps_", "sem.fastrtps_"))}
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 @pytest.mark.parametrize("kill", ["launcher", "all"])
 def test_a_sigkilled_run_leaves_no_segment_after_the_next_start(kill, short_run, ros_domain_id):
     """A run SIGKILLed -- its launcher alone (the nodes stop on PDEATHSIG, each closing its
@@ -155,7 +134,7 @@ def test_a_sigkilled_run_leaves_no_segment_after_the_next_start(kill, short_run,
     try:
         deadline = time.monotonic() + 90.0
         while time.monotonic() < deadline and proc.poll() is None:
-            tree = _descendants(proc.pid)
+            tree = descendants(proc.pid)
             files |= _fastdds_files_of(tree)
             holders = {p for p in tree if _fastdds_files_of({p})}
             if len(holders) >= 4:  # launcher, EMS, player, plant: every participant is up
@@ -163,7 +142,7 @@ def test_a_sigkilled_run_leaves_no_segment_after_the_next_start(kill, short_run,
             time.sleep(0.2)
         assert proc.poll() is None and len(tree) >= 4, "the run ended or never started its nodes"
         time.sleep(1.0)  # a few steps: the nodes have written to each other's ports
-        tree = _descendants(proc.pid)
+        tree = descendants(proc.pid)
         files |= _fastdds_files_of(tree)
     finally:
         for pid in ([proc.pid] if kill == "launcher" else sorted(tree)):
@@ -173,9 +152,9 @@ def test_a_sigkilled_run_leaves_no_segment_after_the_next_start(kill, short_run,
                 pass
         proc.communicate(timeout=30)
     end = time.monotonic() + 30.0
-    while time.monotonic() < end and any(_alive(p) for p in tree):
+    while time.monotonic() < end and any(alive(p) for p in tree):
         time.sleep(0.1)
-    assert not any(_alive(p) for p in tree), "the killed run's processes are still there"
+    assert not any(alive(p) for p in tree), "the killed run's processes are still there"
     left = {n for n in files if (SHM / n).exists()}
     assert left, "the killed run left nothing in /dev/shm: the test would prove nothing"
     # every file past the start-up clean's minimum age, from its own date (not a fixed sleep)

@@ -124,6 +124,6 @@ def test_a_hung_run_fails_with_the_stacks_of_the_launcher_and_its_nodes(tmp_path
     assert "did not end within 1 s" in text and "stuck_in_the_launcher" in text, text
     assert "node up" in text and "stuck_in_the_node" in text, text
     assert proc.poll() is not None
-    from emulation_helpers import _alive
+    from emulation_helpers import alive
 
-    assert kids and not any(_alive(k) for k in kids)
+    assert kids and not any(alive(k) for k in kids)
