@@ -170,6 +170,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mhems.route import ZONE_LENGTH_M
+
     ap = argparse.ArgumentParser(prog="mhems", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = sub.add_parser("cycles", help="list the drive cycles with their statistics; import a GPS log")
@@ -197,9 +199,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", metavar="FILE.json", help="write the route JSON (for --preview route --route FILE)")
     p.add_argument("--zone-length-m", type=bounded_float("MAX_ZONE_LENGTH_M", 0.0, MAX_ZONE_LENGTH_M),
-                   metavar="M", default=500.0,
-                   help="cut each segment into speed zones of about M metres, 0: one speed per segment "
-                        "(default %(default)s, as --preview route draws the map)")
+                   metavar="M", default=ZONE_LENGTH_M,
+                   help="shortest speed zone [m]: zones start at the trace's speed changes and are at least "
+                        "M metres long, 0: one speed per segment (default %(default)s, as --preview route "
+                        "draws the map)")
     p.set_defaults(func=_cmd_route)
     p = sub.add_parser("demo", help="the quick-start demo on built-in defaults")
     p.add_argument("--cycle", default="nedc")

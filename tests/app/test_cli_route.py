@@ -48,9 +48,10 @@ def test_route_speed_zones(capsys):
     assert main(["route", "nedc", "--zone-length-m", "1000", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
     eudc = d["segments"][-1]["zones"]
-    assert [round(z["speed_m_s"] * 3.6, 1) for z in eudc][0] == 70.0 and len(eudc) == 5
+    # zones of at least 1000 m at the trace's speed changes: 70, 50, 70, then the climb to 120 km/h
+    assert [round(z["speed_m_s"] * 3.6, 1) for z in eudc] == [70.0, 50.0, 70.0, 100.0, 114.0]
     assert d["source"]["zone_length_m"] == 1000.0
     assert main(["route", "nedc", "--zone-length-m", "1000"]) == 0
     assert "speed zones (17, about 1000 m): 0 m 15.0," in capsys.readouterr().out
     assert main(["route", "nedc", "--zone-length-m", "-3"]) == 2
-    assert "speed zone length must be >= 10 m, got -3.0" in capsys.readouterr().err
+    assert "argument --zone-length-m: -3 is below the lower limit 0" in capsys.readouterr().err

@@ -184,7 +184,7 @@ def test_route_bad_json_file_names_file_line_and_column(tmp_path):
 
 # --- route: the provider ----------------------------------------------------------------
 def test_route_preview_reproduces_trapezoid_trips(trapezoids):
-    p = make_provider("route", trapezoids, 20, blend_s=0.0)  # the map's kinematics alone
+    p = make_provider("route", trapezoids, 20, blend_s=0.0, dwell="stop")  # the map's kinematics alone, its dwells a timetable
     for k in range(trapezoids.n_steps + 1):
         assert_allclose(p.predict(k), trace_window(trapezoids, k, 20), atol=1e-9, err_msg=f"step {k}")
     r = preview_rmse_kmh(p, trapezoids)
@@ -212,7 +212,7 @@ def test_route_preview_from_a_file_and_never_reads_ahead(tmp_path):
 def test_route_preview_physics_of_one_segment():
     # a map: stop at 0 (stand 2 s), 100 m to the destination at 10 m/s, a = 2, b = 1 m/s2
     route = Route("m", np.array([0.0, 100.0]), np.array([2.0, 0.0]), np.array([10.0]), 2.0, 1.0)
-    p = make_provider("route", _cycle(np.zeros(40)), 30, route=route, blend_s=0.0)
+    p = make_provider("route", _cycle(np.zeros(40)), 30, route=route, blend_s=0.0, dwell="stop")
     out = np.zeros(30)
     p.profile(0.0, 0.0, 0.0, out)
     # stand 2 s, 5 s up to 10 m/s (25 m), brake 10 s (50 m), so cruise 25 m = 2.5 s in between
@@ -240,7 +240,7 @@ def _zoned_trip() -> tuple[Cycle, Route]:
 
 def test_route_preview_follows_speed_zones():
     c, route = _zoned_trip()
-    p = make_provider("route", c, 20, route=route, blend_s=0.0)  # the map's kinematics alone
+    p = make_provider("route", c, 20, route=route, blend_s=0.0, dwell="stop")  # the map's kinematics alone
     for k in range(c.n_steps + 1):
         assert_allclose(p.predict(k), trace_window(c, k, 20), atol=1e-9, err_msg=f"step {k}")
     # without its zones the map is one segment at 15 m/s: the profile misses the trace
@@ -262,8 +262,8 @@ def test_route_zones_json_round_trip_and_checks(tmp_path):
     d["segments"][0]["zones"] = [{"from_m": 5.0, "speed_m_s": 10.0}]
     with pytest.raises(FileFormatError, match=r"zones\[0\].from_m: the first zone starts at the segment's start"):
         Route.from_dict(d)
-    # drawn from a drive: the NEDC's extra-urban segment gets its 70 .. 120 km/h
-    n = extract_route(load_cycle("nedc"), zone_length_m=1000.0)
+    # drawn from a drive in fixed boxes: the NEDC's extra-urban segment gets its 70 .. 120 km/h
+    n = extract_route(load_cycle("nedc"), zone_length_m=1000.0, zones="fixed")
     zs, zv = n.speed_zones()
     eudc = zv[zs >= n.stop_distance_m[-2]] * 3.6
     assert eudc[0] == pytest.approx(70.0) and eudc.max() == pytest.approx(120.0) and eudc.size >= 4
