@@ -12,8 +12,10 @@ when
    exactly as the plant will check them). a_x is the present acceleration, raised by the
    margin ``accel_margin_m_s2`` unless the car is braking (a below the cruise band,
    ``CRUISE_ACCEL_M_S2``): a driver on the accelerator may press harder within the lock; and
-2. the rotor holds a reserve for the rest of the lock, on top of the restart energy: the
-   larger of (a) the wheel power at the present speed with the present acceleration plus
+2. the rotor holds a reserve for the rest of the lock, on top of what it must keep (the
+   restart energy, or, at speed, the energy below which its speed on the primary shaft is
+   under ``ratio_min`` x the CVT output speed at the lock's last speed, so that it cannot
+   drive the car at all: 12.5 kJ at 78 km/h): the larger of (a) the wheel power at the present speed with the present acceleration plus
    the margin, the power that holds the present speed plus the margin (a deceleration that
    ends: a stop while braking at 80 km/h, followed by cruising, ran the rotor dry on FTP-75)
    or ``reserve_power_w``, held for the rest of the lock at ``drive_efficiency`` from rotor
@@ -27,6 +29,10 @@ The margin (default 0.1 m/s2, ``mhems_offline.causal``) is the smallest of 0.05,
 0.2, 0.3 with which no fold's SDP has an infeasible step on its own training cycles
 (docs/CAUSAL.md sec. 3); 0 is the guard of strategy files trained before it.
 
+``mhems.strategies.stop_guard.StopGuard`` asks these rules for every file strategy, with the
+margin raised by the driver's own recent variability, and, for the predictive EMS, the SDP's
+chain too.
+
 The SDP adds its own, statistical guard (its expected cost-to-go is +inf where a demand
 the chain can reach from this bin makes the stop a dead end).
 
@@ -39,7 +45,7 @@ from __future__ import annotations
 
 from mhems.model.comfort import decode, dwell_steps, mode_of, next_code
 from mhems.model.jit import model_kernel, register_dependent
-from mhems.model.layout import DT, RESTART_MIN, packed
+from mhems.model.layout import DT, FLY_GEAR_RATIO, IFD, JFLY, RESTART_MIN, RMIN, RW, packed
 from mhems.model.plant import kernel_args, step_one
 from mhems.model.vehicle import wheel_power_w
 
@@ -97,7 +103,8 @@ class StopReserve:
     """``allows_stop(e_r, v, a)``: whether the rotor may carry an engine stop (the reserve,
     rule 2 of the module); ``holds(state, v, a)``: both rules."""
 
-    __slots__ = ("n_rest", "p_floor", "eta", "margin", "e_min", "dt", "P", "kargs", "s", "t_v", "t_a", "t_j")
+    __slots__ = ("n_rest", "p_floor", "eta", "margin", "e_min", "dt", "P", "kargs", "s", "t_v", "t_a", "t_j",
+                 "k_ratio")
 
     def __init__(self, params, reserve_power_w: float, drive_efficiency: float, reserve_table=None, *,
                  accel_margin_m_s2: float = 0.0, kargs=None, scratch=None):
@@ -116,36 +123,50 @@ class StopReserve:
         self.P = packed(params).scalars
         self.e_min = float(self.P[RESTART_MIN])
         self.dt = float(self.P[DT])
+        # E_r below which the rotor cannot drive the car at speed v: k_ratio v^2 (its speed on the
+        # primary shaft below ratio_min x the CVT output speed, cvt.drive)
+        P = self.P
+        self.k_ratio = 0.5 * float(P[JFLY]) * (float(P[FLY_GEAR_RATIO]) * float(P[RMIN]) * float(P[IFD])
+                                               / float(P[RW])) ** 2
         ve, ae, vals = reserve_table if reserve_table is not None else ((), (), ((0.0,),))
         self.t_v = [float(x) for x in ve]
         self.t_a = [float(x) for x in ae]
         self.t_j = [[float(x) for x in row] for row in vals]
 
-    def reserve_j(self, v: float, a: float) -> float:
+    def reserve_j(self, v: float, a: float, extra_m_s2: float = 0.0) -> float:
+        """Rule 2's reserve [J]; ``extra_m_s2``: a margin on top of the file's (the driver's
+        own variability, ``stop_guard.StopGuard``)."""
         if self.n_rest <= 0:
             return self.e_min
         import bisect
 
         # the present demand, or holding the present speed (a deceleration that ends), each
         # with the acceleration raised by the margin
-        m = self.margin
+        m = self.margin + extra_m_s2
         p_w = max(float(wheel_power_w(v, a + m, self.P)), float(wheel_power_w(v, m, self.P)), self.p_floor, 0.0)
         table = self.t_j[bisect.bisect_right(self.t_v, v)][bisect.bisect_right(self.t_a, a)]
-        return self.e_min + max(self.n_rest * p_w * self.dt / self.eta, table)
+        # what the rotor must keep: the restart energy, or, at speed, the energy below which it
+        # cannot drive the car at the lock's last speed (HWFET: a stop at 77 km/h on 31 kJ left
+        # 11 kJ, below the 12.5 kJ of 78 km/h, and the plant started the engine by the starter)
+        v_end = v + max(self.lock_accel(a, extra_m_s2), 0.0) * self.n_rest * self.dt
+        keep = max(self.e_min, self.k_ratio * v_end * v_end)
+        return keep + max(self.n_rest * p_w * self.dt / self.eta, table)
 
-    def allows_stop(self, e_r: float, v: float, a: float) -> bool:
-        return e_r >= self.reserve_j(v, a)
+    def allows_stop(self, e_r: float, v: float, a: float, extra_m_s2: float = 0.0) -> bool:
+        return e_r >= self.reserve_j(v, a, extra_m_s2)
 
-    def holds(self, state, v: float, a: float) -> bool:
-        """Both rules of the module for an engine stop at ``state`` with the demand (v, a)."""
+    def holds(self, state, v: float, a: float, extra_m_s2: float = 0.0) -> bool:
+        """Both rules of the module for an engine stop at ``state`` with the demand (v, a)
+        (``extra_m_s2``: as ``reserve_j``)."""
         e = float(state[0])
-        return self.allows_stop(e, v, a) and bool(stop_holds(e, float(state[1]), float(state[2]), v, a,
-                                                            self.lock_accel(a), *self.kargs, self.s))
+        return self.allows_stop(e, v, a, extra_m_s2) and bool(stop_holds(
+            e, float(state[1]), float(state[2]), v, a, self.lock_accel(a, extra_m_s2), *self.kargs, self.s))
 
-    def lock_accel(self, a: float) -> float:
+    def lock_accel(self, a: float, extra_m_s2: float = 0.0) -> float:
         """The acceleration the lock's later steps are followed at (rule 1): the present one,
-        plus the margin unless the car is braking."""
-        return a if a < -CRUISE_ACCEL_M_S2 else a + self.margin
+        plus the margin unless the car is braking; plus ``extra_m_s2`` always (a driver whose
+        acceleration jumps may let go of the brake and press the accelerator within the lock)."""
+        return (a if a < -CRUISE_ACCEL_M_S2 else a + self.margin) + extra_m_s2
 
 
 def reserve_table(cycles, params, speed_edges_m_s, accel_edges_m_s2, drive_efficiency: float,
@@ -268,6 +289,9 @@ def make_causal(cls, kind: str, params, policy, options: dict, known: tuple[str,
         policy, kind=kind, powertrain=params.powertrain, params_sha256=params.sha256)
     strategy = cls(sf, params, **options)
     warm_up(strategy.command, params)  # the compiled model loaded now, not in a real-time loop
+    guard = getattr(strategy, "stop_guard", None)
+    if guard is not None:
+        guard.reset()  # the warm-up's demands are not the run's
     return strategy
 
 

@@ -29,12 +29,13 @@ from typing import Any
 import numpy as np
 
 from mhems.errors import StrategyError
-from mhems.model.comfort import decode, mode_of
+from mhems.model.comfort import decode
 from mhems.model.jit import model_kernel, register_dependent
 from mhems.model.layout import EMAX, packed
 from mhems.model.plant import step_one
 from mhems.strategies import Command
 from mhems.strategies.causal import FileStrategy, fallback, make_causal
+from mhems.strategies.stop_guard import StopGuard
 from mhems.strategy_file import StrategyFile
 
 register_dependent(__file__)  # the kernel inlines the model: recompile it when the model changes
@@ -113,6 +114,8 @@ class EcmsStrategy(FileStrategy):
         self._theta_op = float(params.thermal.temp_operating_c)
         self._warm = not sf.with_theta
         self._emax = float(packed(params).scalars[EMAX])
+        #: the engine-stop guard (``mhems.strategies.stop_guard``; no chain: the ECMS has none)
+        self.stop_guard = StopGuard(self.reserve)
 
     def equivalence(self, e_r: float, theta_c: float) -> float:
         """s(E_r, theta) [g/J]."""
@@ -120,12 +123,14 @@ class EcmsStrategy(FileStrategy):
         return self._bands[band] * max(0.0, 1.0 + self.kp * (self.e_target_j - e_r) / self._emax)
 
     def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
-        # k is deliberately unused: the decision depends on the state and this step's demand only
+        # the decision depends on the state and this step's demand (and, through the stop guard,
+        # on the variability of the demands of the steps before)
         if not self.hybrid:
             return Command(3, 0.0, True)
         e, pre, th = float(state[0]), int(state[1]), float(state[2])
         v, a = float(speed_m_s), float(accel_m_s2)
-        allow = mode_of(pre) == 1 or self.reserve.holds((e, pre, th), v, a)
+        self.stop_guard.observe(k, v, a)
+        allow = self.stop_guard.allows_stop((e, pre, th), v, a)
         j, _c = ecms_best(e, float(pre), th, self._theta_op if self._warm else th, v, a, self._cm, self._cs, allow,
                           self.equivalence(e, th), *self._kargs, self._s)
         if j < 0:

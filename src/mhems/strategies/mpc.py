@@ -30,8 +30,12 @@ from mhems.preview import MAX_HORIZON_STEPS, check_preview
 from mhems.strategies import Command
 from mhems.strategies.causal import make_causal
 from mhems.strategies.sdp import SdpStrategy
+from mhems.strategies.stop_guard import PreviewTrust
 from mhems.errors import StrategyError
 from mhems.strategy_file import StrategyFile
+
+#: The mpc's engine-stop checks (``stop_guard`` option; see ``MpcStrategy``).
+STOP_GUARDS = ("window", "present", "chain")
 
 
 class MpcStrategy(SdpStrategy):
@@ -43,7 +47,8 @@ class MpcStrategy(SdpStrategy):
     needs_preview = True
 
     def __init__(self, sf: StrategyFile, params: Any, *, horizon_steps: int = 15, theta_band: int = 3,
-                 trust: float = 1.0, window_kernel: str = "cached", **sdp_options: Any):
+                 trust: float = 1.0, window_kernel: str = "cached", stop_guard: str = "window",
+                 **sdp_options: Any):
         if isinstance(horizon_steps, bool) or not isinstance(horizon_steps, (int, np.integer)) \
                 or not 1 <= int(horizon_steps) <= MAX_HORIZON_STEPS:
             raise StrategyError(f"mpc: horizon must be 1 .. {MAX_HORIZON_STEPS} steps, got {horizon_steps!r}")
@@ -61,6 +66,14 @@ class MpcStrategy(SdpStrategy):
         #: the window DP's kernel (``mhems.strategies.mpc_window.KERNELS``): "cached" (default) or
         #: "reference" (the kernel before the stage cache: the same decisions, slower)
         self.window_kernel = window_kernel
+        #: how an engine stop is checked (``STOP_GUARDS``): "window" (default) the window's own
+        #: check of the engine-off lock on the preview (plus the SDP's present-demand reserve
+        #: when the window is shorter than the lock); "present" the SDP's present-demand
+        #: reserve always; "chain" that and the SDP's own cost-to-go of the present bin, unless
+        #: the preview has lately been right at the lock's length ahead (``PreviewTrust``)
+        if stop_guard not in STOP_GUARDS:
+            raise StrategyError(f"mpc: stop_guard must be one of {', '.join(STOP_GUARDS)}, got {stop_guard!r}")
+        self.stop_guard_mode = stop_guard
         #: steps decided without a valid preview (as the SDP)
         self.preview_fallbacks = 0
         #: steps decided with the preview
@@ -68,6 +81,8 @@ class MpcStrategy(SdpStrategy):
         self._preview_k = -1
         self._preview: np.ndarray | None = None
         self._build_window()
+        #: whether the preview has lately been right at the lock's length ahead (the stop guard's chain check)
+        self.preview_trust = PreviewTrust(self.lock, self.horizon_steps, self.dt_s)
 
     def _build_window(self) -> None:
         """The window DP's layout from the file: its grids, controls and phi_pre classes, checked
@@ -113,6 +128,8 @@ class MpcStrategy(SdpStrategy):
             self.preview_fallbacks += int(self.hybrid)
             return super().command(k, state, speed_m_s, accel_m_s2)
         self.preview_steps += 1
+        self.stop_guard.observe(k, speed_m_s, accel_m_s2)  # as the SDP's command does
+        self.preview_trust.record(k, self._preview, speed_m_s, accel_m_s2)
         return self.decide_window(state, float(speed_m_s), float(accel_m_s2), self._preview)
 
     def window_demand(self, speed_m_s: float, accel_m_s2: float, preview_m_s: np.ndarray):
@@ -140,17 +157,29 @@ class MpcStrategy(SdpStrategy):
         sdp = self.terminal(self.bin_of(float(v[0]), float(a[0]))) if self.trust < 1.0 else None
         q, off, scale = self._window.cost_to_go_1(h, v, a, state, self.gamma, J_term, self.theta_band,
                                                   self.trust, sdp)
-        return self.choose(state, v, a, q, off, scale, h + 1 < self.lock)
+        if self.stop_guard_mode == "window":
+            return self.choose(state, v, a, q, off, scale, h + 1 < self.lock)
+        if self.stop_guard_mode == "present":
+            return self.choose(state, v, a, q, off, scale, True)
+        # "chain": unless the preview has lately been right at the lock's length ahead (then the
+        # window's own check of the lock on it decides), an engine stop must pass the SDP's guard
+        # too: the present demand held and the SDP's cost-to-go of the present bin. A wrong
+        # forecast never makes a stop allowed that the causal SDP refuses; it costs fuel where
+        # the forecast was right (docs/PREDICTIVE.md sec. 3)
+        if self.preview_trust.trusted():
+            return self.choose(state, v, a, q, off, scale, h + 1 < self.lock)
+        return self.choose(state, v, a, q, off, scale, True, self.bin_of(float(v[0]), float(a[0])))
 
 
 def make(params: Any, *, policy: StrategyFile | str | os.PathLike | None = None, **options: Any) -> MpcStrategy:
     """``policy``: an sdp strategy file (or its path, required). Options: ``horizon_steps``
     (default 15), ``theta_band`` (default 3), ``trust`` (default 1), ``window_kernel``
-    ("cached", the default, or "reference": the same decisions, slower) and the SDP's
-    ``reserve_power_w``, ``drive_efficiency``, ``accel_margin_m_s2``."""
+    ("cached", the default, or "reference": the same decisions, slower), ``stop_guard``
+    (``STOP_GUARDS``, default "window") and the SDP's ``reserve_power_w``,
+    ``drive_efficiency``, ``accel_margin_m_s2``."""
     strategy = make_causal(MpcStrategy, "sdp", params, policy, options,
-                           ("horizon_steps", "theta_band", "trust", "window_kernel", "drive_efficiency",
-                            "reserve_power_w", "accel_margin_m_s2"))
+                           ("horizon_steps", "theta_band", "trust", "window_kernel", "stop_guard",
+                            "drive_efficiency", "reserve_power_w", "accel_margin_m_s2"))
     if strategy.hybrid:  # the window kernel loaded now (from numba's cache), not in a real-time loop
         x = (0.5 * params.flywheel.energy_max_j, 2, params.thermal.temp_ambient_c)
         for v in (0.0, 10.0):

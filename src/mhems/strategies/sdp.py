@@ -2,7 +2,8 @@
 
 Runs a strategy file of ``mhems train --strategy sdp`` (``mhems_offline.sdp``) on any cycle.
 Per step, from the state x = (E_r, phi_pre, theta_p) and the CURRENT step's demand (v, a)
-only (the step index is not used, nothing of the cycle ahead is read):
+only (the step index only orders the demands for the stop guard's record of the driver,
+off by default; nothing of the cycle ahead is read):
 
 1. the bin of (v, a) in the file's Markov chain (a cell the training never saw borrows the
    nearest occupied bin, precomputed in ``cell_bin``);
@@ -10,8 +11,8 @@ only (the step index is not used, nothing of the cycle ahead is read):
    with the plant's own ``step_one`` at the actual (v, a)) on that bin's stored gamma * Jexp_i,
    the discounted expected cost-to-go of the next step. ``best_control`` is handed a cycle
    of one step (this one), so its look along the cycle's engine-off lock sees nothing ahead:
-   the lock is handled causally instead (``mhems.strategies.causal.StopReserve``, and the
-   +inf of Jexp where the chain can reach a dead end);
+   the lock is handled causally instead (``mhems.strategies.stop_guard.StopGuard``: the
+   present demand held, and the +inf of Jexp where the chain can reach a dead end);
 3. without theta (the warm model's policy) the stage cost is the warm model's and
    feasibility the real plant's, as for the DP's no-theta policy.
 """
@@ -28,6 +29,7 @@ from mhems.model.comfort import mode_of
 from mhems.model.lookahead import best_control
 from mhems.strategies import Command
 from mhems.strategies.causal import FileStrategy, fallback, make_causal
+from mhems.strategies.stop_guard import StopGuard
 from mhems.strategy_file import StrategyFile
 
 
@@ -70,6 +72,8 @@ class SdpStrategy(FileStrategy):
         self._theta_fixed = None if sf.with_theta else float(self._T[0])
         self._v1 = np.zeros(1)
         self._a1 = np.zeros(1)
+        #: the engine-stop guard (``mhems.strategies.stop_guard``); its chain check reads this file
+        self.stop_guard = StopGuard(self.reserve, self)
 
     def bin_of(self, speed_m_s: float, accel_m_s2: float) -> int:
         """The Markov-chain bin of the demand (v, a)."""
@@ -78,25 +82,27 @@ class SdpStrategy(FileStrategy):
         return int(self._cell[iv, ia])
 
     def command(self, k: int, state: Any, speed_m_s: float, accel_m_s2: float) -> Command:
-        # k is deliberately unused: the decision depends on the state and this step's demand only
         v, a = float(speed_m_s), float(accel_m_s2)
+        self.stop_guard.observe(k, v, a)  # the driver's variability (the step index only orders the demands)
         b = self.bin_of(v, a)
         self._v1[0] = v
         self._a1[0] = a
         return self.choose(state, self._v1, self._a1, self._q[b], self._off[b], self._scale[b], True)
 
     def choose(self, state: Any, speed_m_s: np.ndarray, accel_m_s2: np.ndarray, cost_q: np.ndarray, offset_g: float,
-               scale_g: float, guard: bool) -> Command:
+               scale_g: float, guard: bool, chain_bin: int | None = None) -> Command:
         """The one-step lookahead from ``state`` at the demand ``speed_m_s[0]``, ``accel_m_s2[0]`` on
         the quantised cost-to-go of the next step (``cost_q``, ``offset_g``, ``scale_g``; the file's
         layout). The lookahead's check of the engine-off lock follows the demand arrays (the
-        runtime hands it this step only); ``guard`` adds the causal stop reserve."""
+        runtime hands it this step only); ``guard`` adds the causal stop guard
+        (``StopGuard.allows_stop``), ``chain_bin`` its check on the SDP's own cost-to-go of that
+        bin (for a cost-to-go that is not the SDP's: the predictive EMS's window)."""
         if not self.hybrid:
             return Command(3, 0.0, True)
         e, pre, th = float(state[0]), int(state[1]), float(state[2])
         v, a = float(speed_m_s[0]), float(accel_m_s2[0])
         cm, cs, idx = self._full
-        if guard and mode_of(pre) != 1 and not self.reserve.holds((e, pre, th), v, a):
+        if guard and mode_of(pre) != 1 and not self.stop_guard.allows_stop((e, pre, th), v, a, chain_bin):
             cm, cs, idx = self._no_stop
         j, _cost = best_control(e, float(pre), th, th if self._theta_fixed is None else self._theta_fixed, 0,
                                 speed_m_s, accel_m_s2, cm, cs, cost_q, offset_g, scale_g, self._cls,

@@ -19,7 +19,8 @@ def test_the_reserve_holds_the_present_speed_through_the_lock(plant, reserve):
     holds the present speed at 80 % (a deceleration may end), whether the car brakes or cruises."""
     P = packed(plant).scalars
     hold_w = float(wheel_power_w(10.0, 0.0, P))
-    want = reserve.e_min + 2 * hold_w * 1.0 / 0.8
+    # kept: the restart energy, or what drives the car at 10 m/s (2.67 kJ > 1.82 kJ)
+    want = max(reserve.e_min, reserve.k_ratio * 10.0 ** 2) + 2 * hold_w * 1.0 / 0.8
     assert reserve.n_rest == 2 and hold_w > 0
     assert reserve.reserve_j(10.0, -1.0) == pytest.approx(want, rel=1e-12)
     assert reserve.reserve_j(10.0, 0.0) == pytest.approx(want, rel=1e-12)
@@ -42,10 +43,14 @@ def test_the_margin_raises_the_acceleration_of_the_reserve(plant):
     holding the speed plus m, over the 2 steps left of the lock at 80 %."""
     P = packed(plant).scalars
     r = StopReserve(plant, 0.0, 0.8, accel_margin_m_s2=0.1)
-    hold = r.e_min + 2 * float(wheel_power_w(10.0, 0.1, P)) / 0.8
-    assert r.reserve_j(10.0, -1.0) == pytest.approx(hold, rel=1e-12)
-    assert r.reserve_j(10.0, 0.0) == pytest.approx(hold, rel=1e-12)
-    assert r.reserve_j(10.0, 0.5) == pytest.approx(r.e_min + 2 * float(wheel_power_w(10.0, 0.6, P)) / 0.8, rel=1e-12)
+    # kept: what drives the car at the lock's last speed, 10 m/s + the lock's acceleration x 2 s
+    def keep(a_x):
+        return max(r.e_min, r.k_ratio * (10.0 + 2 * max(a_x, 0.0)) ** 2)
+
+    hold = 2 * float(wheel_power_w(10.0, 0.1, P)) / 0.8
+    assert r.reserve_j(10.0, -1.0) == pytest.approx(keep(-1.0) + hold, rel=1e-12)
+    assert r.reserve_j(10.0, 0.0) == pytest.approx(keep(0.1) + hold, rel=1e-12)
+    assert r.reserve_j(10.0, 0.5) == pytest.approx(keep(0.6) + 2 * float(wheel_power_w(10.0, 0.6, P)) / 0.8, rel=1e-12)
     assert r.reserve_j(10.0, 0.0) > StopReserve(plant, 0.0, 0.8).reserve_j(10.0, 0.0)
 
 
