@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import statistics
 import re
 import struct
 import subprocess
@@ -275,10 +276,10 @@ def test_bad_clients_change_nothing(cycle, tmp_path, ros_domain_id):
 def test_bench_lockstep_rtf_with_a_reading_client(tmp_path, ros_domain_id):
     from emulation_helpers import run_emulate
 
-    runs = int(os.environ.get("MHEMS_BENCH_RUNS", "3"))
+    runs = int(os.environ.get("MHEMS_BENCH_RUNS", "5"))
     base = ["--cycle", "nedc", "--setting", "hybrid-cold", "--strategy", "rule-based", "--clock", "lockstep",
             "--no-record"]
-    without, with_client = [], []
+    without, with_client, late = [], [], []
     for _ in range(runs):
         code, s, log = run_emulate(base, ros_domain_id, timeout_s=300)
         assert code == 0, log
@@ -287,13 +288,19 @@ def test_bench_lockstep_rtf_with_a_reading_client(tmp_path, ros_domain_id):
         got = asyncio.run(_watch_states(run.wait_port(), 10_000, []))
         code, s, log = run.finish(timeout_s=300)
         assert code == 0, log
-        with_client.append(s["rtf"])
+        # a lockstep NEDC takes about 0.6 s: a client whose subscription came after most of the
+        # loop read nothing, and that run says nothing about a reading client's cost
+        (with_client if len(got["payloads"]) >= 0.9 * s["steps"] else late).append(s["rtf"])
         print(f"   client: {len(got['channels'])} channels advertised, {len(got['payloads'])} states received "
               f"({got['end']})")
+    assert with_client, "no run had its client reading the states"
+    med = statistics.median
     print(f"\n== lockstep NEDC rtf, {runs} runs (load average {os.getloadavg()[0]:.2f}):\n"
-          f"   without the bridge: {', '.join(f'{r:.0f}' for r in without)}  (best {max(without):.0f})\n"
-          f"   bridge + 1 reading client: {', '.join(f'{r:.0f}' for r in with_client)}  (best {max(with_client):.0f})\n"
-          f"   ratio of the bests: {max(with_client) / max(without):.2f} (goal >= 0.8)")
+          f"   without the bridge: {', '.join(f'{r:.0f}' for r in without)}  (median {med(without):.0f})\n"
+          f"   bridge + 1 client reading >= 90 % of the states: {', '.join(f'{r:.0f}' for r in with_client)}  "
+          f"(median {med(with_client):.0f})\n"
+          f"   runs whose client subscribed too late to read (not counted): {', '.join(f'{r:.0f}' for r in late) or '-'}\n"
+          f"   ratio of the medians: {med(with_client) / med(without):.2f} (goal >= 0.8)")
 
 
 # --- the pure parts ---------------------------------------------------------------------------
