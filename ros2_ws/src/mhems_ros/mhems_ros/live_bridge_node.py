@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 from typing import Any
 
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, ParameterType
@@ -46,6 +47,10 @@ NODE_NAME = NODE_LIVE
 MESSAGE_ENCODING = "cdr"
 #: how long the main loop waits on the subscriptions before it checks for a stop [s]
 WAIT_S = 0.05
+#: after a take, how long the main loop lets messages gather before the next wait [s]: a
+#: viewer draws at about 60 Hz, and 2 ms at 2000x real time is 4 steps, well within the
+#: readers' ``dds_depth`` (64)
+COALESCE_S = 0.002
 
 
 class LiveBridgeNode(Node):
@@ -141,7 +146,11 @@ class LiveBridgeNode(Node):
             ws = _rclpy.WaitSet(len(self.routes), 0, 0, 0, 0, 0, self.context.handle)
         try:
             while self.context.ok():
-                self.take(ws, WAIT_S)
+                if self.take(ws, WAIT_S):
+                    # let the next messages gather: one wake-up and one pass over the readers
+                    # for several steps' messages instead of one per message (at 2000x real
+                    # time a wake per message cost the loop's processes a quarter of the cores)
+                    time.sleep(COALESCE_S)
         except _rclpy.RCLError:  # the context shut down under the wait
             if self.context.ok():
                 raise
