@@ -273,7 +273,7 @@ def test_thermal_drops_and_reports(tmp_path, params):
 
 def test_synth_refuses_negative_noise(tmp_path, capsys):
     assert main(["synth", "--out", str(tmp_path), "--noise", "-0.1"]) == 2
-    assert "--noise: must be finite and >= 0" in capsys.readouterr().err
+    assert "argument --noise: -0.1 is below the lower limit 0 (allowed 0 .. 1)" in capsys.readouterr().err
 
 
 def test_synth_refuses_a_row_count_beyond_its_bound_before_any_work(tmp_path, capsys):
@@ -283,7 +283,8 @@ def test_synth_refuses_a_row_count_beyond_its_bound_before_any_work(tmp_path, ca
     t0 = time.monotonic()
     for flag in ("--engine-points", "--transmission-points"):
         assert main(["synth", "--out", str(tmp_path / "o"), flag, "1000000000"]) == 2
-        assert f"{flag}: at most 1000000 rows, got 1000000000" in capsys.readouterr().err
+        assert (f"argument {flag}: 1000000000 is above the limit 1000000 "
+                "(mhems_offline.identify.synth.MAX_SYNTH_POINTS)") in capsys.readouterr().err
     out = tmp_path / "o"
     assert time.monotonic() - t0 < 10 and not (out.exists() and any(out.iterdir()))  # nothing written
 

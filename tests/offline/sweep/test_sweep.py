@@ -122,7 +122,7 @@ def test_bad_spec_refused_before_anything_runs(spec_dir, capsys, change, match):
 def test_bad_layout_and_scheduler(spec_dir, capsys):
     spec = _spec(spec_dir)
     assert sweep_main([str(spec), "--out", str(spec_dir / "o"), "--workers", "0"]) == 2
-    assert "--workers: must be a positive integer" in capsys.readouterr().err
+    assert "argument --workers: 0 is below the lower limit 1 (allowed 1 .. 64)" in capsys.readouterr().err
     assert sweep_main([str(spec), "--out", str(spec_dir / "o"), "--scheduler", "nowhere", "--workers", "2"]) == 2
     assert "with --scheduler" in capsys.readouterr().err
     assert sweep_main([str(spec), "--out", str(spec_dir / "o"), "--scheduler", "not an address"]) == 2
