@@ -39,22 +39,25 @@ peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # KiB on Linux; t
 print(json.dumps({"rc": p.returncode, "out": p.stdout, "err": p.stderr, "peak_kib": peak}))
 """
 
-_LOAD = r"""
+_LOADER = r"""
 import sys
-from mhems.errors import PolicyError
-from mhems.policy import load_policy
+from mhems.errors import {error}
+from {module} import {func}
 try:
-    load_policy(sys.argv[1])
-except PolicyError as exc:
+    {func}(sys.argv[1])
+except {error} as exc:
     print(exc)
     sys.exit(2)
 print("loaded")
 """
+_LOAD = _LOADER.format(error="PolicyError", module="mhems.policy", func="load_policy")
+_LOAD_STRATEGY = _LOADER.format(error="StrategyFileError", module="mhems.strategy_file", func="load_strategy_file")
 
 
-def _peak_rss(path: Path) -> tuple[int, str, float]:
-    """(exit code, stdout, peak RSS [MiB]) of a fresh process that loads the policy ``path``."""
-    p = subprocess.run([sys.executable, "-c", _WRAPPER, _LOAD, str(path)], capture_output=True, text=True,
+def _peak_rss(path: Path, loader: str = _LOAD) -> tuple[int, str, float]:
+    """(exit code, stdout, peak RSS [MiB]) of a fresh process that loads ``path`` with
+    ``loader`` (a policy: ``_LOAD``; a strategy file: ``_LOAD_STRATEGY``)."""
+    p = subprocess.run([sys.executable, "-c", _WRAPPER, loader, str(path)], capture_output=True, text=True,
                        timeout=120)
     got = json.loads(p.stdout)
     assert "Traceback" not in got["err"], got["err"]
@@ -217,19 +220,6 @@ def test_a_legal_policy_still_loads(tmp_path: Path) -> None:
     assert pol.n_steps == 9
 
 
-_LOAD_STRATEGY = r"""
-import sys
-from mhems.errors import StrategyFileError
-from mhems.strategy_file import load_strategy_file
-try:
-    load_strategy_file(sys.argv[1])
-except StrategyFileError as exc:
-    print(exc)
-    sys.exit(2)
-print("loaded")
-"""
-
-
 @pytest.mark.slow
 def test_a_strategy_file_whose_metadata_lies_about_its_size_is_cut_off(tmp_path: Path) -> None:
     """The strategy file's metadata member declares its real size and inflates to 512 MiB
@@ -242,21 +232,14 @@ def test_a_strategy_file_whose_metadata_lies_about_its_size_is_cut_off(tmp_path:
     plant = get_setting("hybrid-cold").plant(load_plant_params())
     legal = ecms_file(plant).save(tmp_path / "legal.npz")
 
-    def peak(path: Path) -> tuple[int, str, float]:
-        p = subprocess.run([sys.executable, "-c", _WRAPPER, _LOAD_STRATEGY, str(path)], capture_output=True,
-                           text=True, timeout=120)
-        got = json.loads(p.stdout)
-        assert "Traceback" not in got["err"], got["err"]
-        return got["rc"], got["out"].strip(), got["peak_kib"] / 1024.0
-
-    rc, out, peak0 = peak(legal)
+    rc, out, peak0 = _peak_rss(legal, _LOAD_STRATEGY)
     assert (rc, out) == (0, "loaded")
     with zipfile.ZipFile(legal) as zf:
         honest = zf.read("metadata.npy")
     data, crc = _inflating(honest, 512 * MiB)
     bomb = _forge(legal, tmp_path / "liar.npz", {"metadata.npy": (data, crc, len(honest))})
     assert bomb.stat().st_size < 8 * MiB
-    rc, out, got = peak(bomb)
+    rc, out, got = _peak_rss(bomb, _LOAD_STRATEGY)
     assert rc == 2 and "corrupt" in out, out
     assert got <= peak0 + RSS_MARGIN_MIB, (got, peak0)
 
