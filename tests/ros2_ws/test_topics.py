@@ -76,9 +76,11 @@ def test_emulate_option_errors_exit_2(tmp_path, capsys):
     assert main(["emulate", "--cycle", "nedc", "--setting", "hybrid-cold", "--policy", "x.npz",
                  "--clock", "lockstep", "--rtf", "10"]) == 2
     assert "--rtf applies to --clock realtime only" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["emulate", "--setting", "hybrid-cold", "--policy", "x.npz", "--clock", "lockstep",
-              "--set", "nowhere.x=1"])
+    # a usage error: exit 2 and one line (mhems.limits.document), no SystemExit out of main
+    assert main(["emulate", "--setting", "hybrid-cold", "--policy", "x.npz", "--clock", "lockstep",
+                 "--set", "nowhere.x=1"]) == 2
+    err = capsys.readouterr().err
+    assert "argument --set: expected NODE.NAME=VALUE" in err and err.count("\n") == 1, err
 
 
 def test_default_record_path(monkeypatch, tmp_path):
