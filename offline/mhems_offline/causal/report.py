@@ -304,6 +304,13 @@ def plot_gaps(path: Path, rows, cycles, settings, unseen=()) -> Path:
                      + ("; right of the dotted line: unseen cycles, trained on all" if unseen else ""))
         ax.grid(axis="y", alpha=0.3)
     axes[0, 0].legend(ncol=3, fontsize=8)
+    return _save_png(fig, path)
+
+
+def _save_png(fig: Any, path: Path) -> Path:
+    """Write ``fig`` to ``path`` as PNG (atomically) and close it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     try:
         with atomic_path(path, fsync=False) as tmp:  # the temporary name does not end in .png
@@ -335,10 +342,4 @@ def plot_traces(path: Path, traces: dict[str, Any]) -> Path:
     axes[0].set_title("NEDC hybrid-cold: DP optimum vs causal strategies trained without NEDC")
     for ax in axes:
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    try:
-        with atomic_path(path, fsync=False) as tmp:  # the temporary name does not end in .png
-            fig.savefig(tmp, dpi=110, format="png")
-    finally:
-        plt.close(fig)
-    return path
+    return _save_png(fig, path)
