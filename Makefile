@@ -83,10 +83,12 @@ $(STAMPS)/project: $(STAMPS)/venv pyproject.toml $(PKG_INITS)
 	$(PIP) install -q --no-deps --no-build-isolation -e . 2>&1 | $(PIP_FILTER)
 	@touch $@
 
-# 3. ros2_ws with colcon, installed into the venv prefix (merge install).
+# 3. ros2_ws with colcon, installed into the venv prefix (merge install), mhems_ros afresh.
 #    -DCMAKE_PROJECT_INCLUDE fixes the wheels' broken CMake exports at configure time.
 $(STAMPS)/ros2_ws: $(STAMPS)/venv $(WS_SOURCES) $(CMAKE_FIX) Makefile
 	@echo "== colcon build ros2_ws -> $(VENV)"
+	@# the ROS package is copied, not linked: a module moved or removed must not stay behind
+	rm -rf "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/mhems_ros" $(WS)/build/mhems_ros
 	cd $(WS) && env -u MAKEFLAGS -u MFLAGS -u MAKELEVEL $(VENV)/bin/colcon --log-base log \
 	  build --base-paths src --build-base build --install-base $(VENV) --merge-install \
 	  --event-handlers desktop_notification- status- \

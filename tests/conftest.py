@@ -255,7 +255,7 @@ def spawn_peer(ros_domain_id):
 
 
 # --- Fast DDS shared memory hygiene (pitfall: SIGKILLed peers leave segments) --------
-# One cleaner for the launcher and the tests: mhems_ros.shm (installed with the workspace;
+# One cleaner for the launcher and the tests: mhems_ros.transport.shm (installed with the workspace;
 # without it no ROS test runs, so there is nothing to clean).
 SHM_DIR = Path("/dev/shm")
 _SHM_MIN_AGE_S = 5.0  # never touch files younger than this (owner may be starting up)
@@ -263,9 +263,9 @@ _SHM_MIN_AGE_S = 5.0  # never touch files younger than this (owner may be starti
 
 def clean_stale_fastdds_shm(shm_dir: Path = SHM_DIR, min_age_s: float = _SHM_MIN_AGE_S) -> list[str]:
     """Remove Fast DDS segments/ports in shm_dir whose lock files no process holds
-    (``mhems_ros.shm.clean_stale``); files younger than min_age_s are left alone."""
+    (``mhems_ros.transport.shm.clean_stale``); files younger than min_age_s are left alone."""
     try:
-        from mhems_ros.shm import clean_stale
+        from mhems_ros.transport.shm import clean_stale
     except ImportError:
         return []
     return clean_stale(None, shm_dir, min_age_s)

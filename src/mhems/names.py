@@ -2,7 +2,7 @@
 topics, services, node names, and the type of every topic of a run.
 
 The nodes use these canonical names; a run lives under ``/mhems/<run_id>``
-(``mhems_ros.run_id`` remaps them).
+(``mhems_ros.transport.run_id`` remaps them).
 """
 
 from __future__ import annotations

@@ -234,7 +234,7 @@ def test_emulate_log_dir_that_is_a_file_is_refused(cycle, tmp_path, capsys) -> N
 
 def test_known_node_parameters_are_what_the_nodes_declare() -> None:
     """--set may name what a node declares (read from its source), and nothing else."""
-    from mhems_ros.run_config import ROLES, node_parameters
+    from mhems_ros.launch.run_config import ROLES, node_parameters
 
     for role in ROLES:
         assert "use_sim_time" in node_parameters(role) and len(node_parameters(role)) > 3, role
@@ -248,7 +248,7 @@ def test_a_node_that_dies_at_start_ends_the_run_at_once(tmp_path) -> None:
     """Before the plant's first step, a node's exit (here: a parameter it cannot parse) ends
     the watch within a second, naming the node and its last message; the launcher does not
     wait for the 60 s start timeout."""
-    from mhems_ros.supervisor import Child, Supervisor
+    from mhems_ros.launch.supervisor import Child, Supervisor
 
     log = tmp_path / "ems.log"
     with open(log, "wb") as f:

@@ -105,7 +105,7 @@ def descendants(pid: int) -> set[int]:
 
 def hung_diagnosis(proc: subprocess.Popen, timeout_s: float) -> str:
     """For a run that did not end: every Python stack of the launcher and of its node
-    processes (``kill -USR1``, ``mhems_ros.process.dump_stacks_on_sigusr1``), the tails of the
+    processes (``kill -USR1``, ``mhems_ros.transport.process.dump_stacks_on_sigusr1``), the tails of the
     nodes' logs, then everything killed, so that a hang neither leaks processes into the
     next test nor fails without saying where it hung."""
     import signal
@@ -165,8 +165,8 @@ class StatsWatcher:
 
         from mhems_interfaces.msg import EmulationStats
         from mhems.names import TOPIC_STATS
-        from mhems_ros.qos import latched_qos
-        from mhems_ros.run_id import run_name
+        from mhems_ros.transport.qos import latched_qos
+        from mhems_ros.transport.run_id import run_name
 
         self.last: Any = None
         self.node = node
@@ -184,8 +184,9 @@ class StatsWatcher:
             if self.last is not None and predicate(self.last):
                 return self.last
             if proc is not None and proc.poll() is not None:
-                raise AssertionError(f"emulation ended early (exit {proc.returncode}): "
-                                     f"{proc.stderr.read() if proc.stderr else ''}")
+                err = proc.stderr.read() if proc.stderr else ""
+                out = proc.stdout.read() if proc.stdout else ""  # the run's JSON: its `problems`
+                raise AssertionError(f"emulation ended early (exit {proc.returncode}): {err}\n{out}")
         raise AssertionError(f"timed out after {timeout_s} s; last stats: {self.last}")
 
 
@@ -201,7 +202,7 @@ def set_ems_delay(watch: StatsWatcher, run_id: str | None, delay_ms: float, proc
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
 
-    from mhems_ros.run_id import run_namespace
+    from mhems_ros.transport.run_id import run_namespace
 
     client = AsyncParameterClient(watch.node, f"{run_namespace(run_id)}/mhems_ems" if run_id else "/mhems_ems")
     deadline = time.monotonic() + timeout_s

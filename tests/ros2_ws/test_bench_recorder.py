@@ -16,7 +16,7 @@ import pytest
 
 from mhems.bag import BagWriter, available_compressions, read_summary
 from mhems.bag.reader import iter_messages
-from mhems_ros.commands import recorder_command
+from mhems_ros.launch.commands import recorder_command
 
 pytestmark = [pytest.mark.bench, pytest.mark.ros]
 

@@ -222,11 +222,11 @@ def _run_nodes(commands: list[list[str]], domain_id: int, timeout_s: float = 60.
 
 def test_ems_refuses_a_policy_of_another_cycle_or_parameter_set(work, ros_domain_id):
     cycle, params, powertrain = _run_nodes([
-        _node_args("mhems_ros.ems_node", [f"policy_path:={work['other_cycle']}", f"cycle:={work['cycle']}",
+        _node_args("mhems_ros.nodes.ems", [f"policy_path:={work['other_cycle']}", f"cycle:={work['cycle']}",
                                           "setting:=hybrid-cold"]),
-        _node_args("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", f"params_file:={work['other_params']}",
+        _node_args("mhems_ros.nodes.ems", [f"policy_path:={work['hc_theta']}", f"params_file:={work['other_params']}",
                                           "setting:=hybrid-cold"]),
-        _node_args("mhems_ros.ems_node", [f"policy_path:={work['hc_theta']}", "setting:=conventional-cold"])],
+        _node_args("mhems_ros.nodes.ems", [f"policy_path:={work['hc_theta']}", "setting:=conventional-cold"])],
         ros_domain_id)
     p = cycle
     assert p.returncode == 2, p.stderr
@@ -255,7 +255,7 @@ def test_replay_of_a_bag_without_reference_is_refused(work, ros_domain_id, tmp_p
     with BagWriter(bag) as w:
         ch = w.add_topic("/clock", "rosgraph_msgs/msg/Clock")
         w.write(ch, serialize_message(Clock()), 1, 1)
-    p = _run_node("mhems_ros.cycle_player_node", [f"replay_bag:={bag}"], ros_domain_id)
+    p = _run_node("mhems_ros.nodes.cycle_player", [f"replay_bag:={bag}"], ros_domain_id)
     assert p.returncode == 2
     assert "/mhems/reference" in p.stderr and "not in the bag" in p.stderr, p.stderr
     code, s, log = run_emulate(["--replay", str(bag), "--setting", "hybrid-cold", "--policy",
@@ -267,10 +267,10 @@ def test_plant_refuses_bad_parameters_at_start(ros_domain_id):
     script = Path(sys.prefix) / "lib" / "mhems_ros" / "plant_node"  # the console script (colcon layout)
     assert script.exists(), f"console script {script} not installed"
     clock, fallback, rtf, setting = _run_nodes([
-        _node_args("mhems_ros.plant_node", ["clock_mode:=sometimes"]),
+        _node_args("mhems_ros.nodes.plant", ["clock_mode:=sometimes"]),
         [str(script), "--ros-args", "-p", "fallback:=pray"],
-        _node_args("mhems_ros.plant_node", ["rtf:=-1.0"]),
-        _node_args("mhems_ros.plant_node", ["setting:=hybrid-lukewarm"])], ros_domain_id)
+        _node_args("mhems_ros.nodes.plant", ["rtf:=-1.0"]),
+        _node_args("mhems_ros.nodes.plant", ["setting:=hybrid-lukewarm"])], ros_domain_id)
     p = clock
     assert p.returncode == 2 and "clock_mode" in p.stderr and "sometimes" in p.stderr, p.stderr
     p = fallback
@@ -292,7 +292,7 @@ def test_policy_swap_mid_run(work, ros_domain_id, ros_node, tmp_path):
     from rclpy.parameter_client import AsyncParameterClient
 
     from mhems.policy import load_policy
-    from mhems_ros.policy_client import request_policy_load
+    from mhems_ros.launch.policy_client import request_policy_load
 
     old, new = load_policy(work["hc_theta"]), load_policy(work["hc_notheta"])
     bag = tmp_path / "swap.mcap"
@@ -435,14 +435,14 @@ def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ro
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                           str(work["hc_theta"]), "--clock", "lockstep", "--no-record", "--set", "ems.delay_ms=15",
                           "--max-misses", "200"], ros_domain_id, run_id="killtest")
-    from mhems_ros.shm import shm_names as _shm_names
+    from mhems_ros.transport.shm import shm_names as _shm_names
 
     kids = []
     shm_before = _shm_names()
     try:
         watch_node = ros_node("kill_test")
         watch = StatsWatcher(watch_node, "killtest")
-        ems = _wait_for_child(proc, "mhems_ros.ems_node")
+        ems = _wait_for_child(proc, "mhems_ros.nodes.ems")
         watch.wait_for(lambda m: m.steps >= 10, 90.0, proc)
         kids = _children(proc)
         ems.kill()  # SIGKILL: no goodbye to DDS
@@ -461,7 +461,7 @@ def test_killed_ems_plant_falls_back_launcher_reports_it(work, ros_domain_id, ro
     # process maps is held: the launcher's end-of-run clean had to keep those. The watcher goes
     # first (a participant lives until its context is destroyed), then the next start's clean,
     # with the launcher's own rule and age guard, must find every one of the run's files stale.
-    from mhems_ros.shm import DEFAULT_MIN_AGE_S, clean_stale
+    from mhems_ros.transport.shm import DEFAULT_MIN_AGE_S, clean_stale
 
     import rclpy
 
@@ -485,8 +485,8 @@ def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domai
 
     from mhems_interfaces.msg import EmsCommand, PlantState
     from mhems.names import TOPIC_COMMAND, TOPIC_STATE
-    from mhems_ros.node_config import load_node_config
-    from mhems_ros.qos import command_qos, state_qos
+    from mhems_ros.core.node_config import load_node_config
+    from mhems_ros.transport.qos import command_qos, state_qos
 
     cfg = load_node_config()
     node = ros_node("test_ems")
@@ -505,9 +505,9 @@ def test_plant_refuses_invalid_commands_and_applies_the_fallback(work, ros_domai
     ex.add_node(node)
     env = child_env(ros_domain_id)
     common = ["-p", "exit_when_done:=true", "-p", "start_timeout_s:=30.0"]
-    spawn_peer([sys.executable, "-m", "mhems_ros.cycle_player_node", "--ros-args", "-p", f"cycle:={work['cycle']}",
+    spawn_peer([sys.executable, "-m", "mhems_ros.nodes.cycle_player", "--ros-args", "-p", f"cycle:={work['cycle']}",
                 *common], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    plant = spawn_peer([sys.executable, "-m", "mhems_ros.plant_node", "--ros-args", "-p", "setting:=hybrid-cold",
+    plant = spawn_peer([sys.executable, "-m", "mhems_ros.nodes.plant", "--ros-args", "-p", "setting:=hybrid-cold",
                         "-p", "clock_mode:=lockstep", *common], env=env, stdout=subprocess.PIPE,
                        stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 90.0
@@ -547,7 +547,7 @@ def test_sigkill_of_the_launcher_leaves_no_node_running(work, ros_domain_id, ros
 
 # No rerun: once in 846 tests the plant exited 1 on SIGINT, its rclpy `take` raising
 # "RuntimeError: Unable to convert call argument '0'" as the signal arrived mid-call (pybind11
-# turns the pending KeyboardInterrupt into that error); mhems_ros.process now takes such an
+# turns the pending KeyboardInterrupt into that error); mhems_ros.transport.process now takes such an
 # error during a stop signal as the stop (`run_node`).
 def test_sigint_to_the_launcher_stops_everything(work, ros_domain_id, ros_node):
     proc = start_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",

@@ -1,4 +1,4 @@
-"""Watching a run live (``mhems emulate --live``, ``mhems_ros.live_bridge_node``): a real
+"""Watching a run live (``mhems emulate --live``, ``mhems_ros.nodes.live_bridge``): a real
 WebSocket client (``websockets``, subprotocol ``foxglove.sdk.v1``) against the bridge of a
 lockstep run; the advertised schemas against the bag's, the forwarded states against the
 recorded ones, and bad or stalled clients against the run's fuel, recording and misses.
@@ -148,7 +148,7 @@ def test_live_states_equal_the_bag(cycle, tmp_path, ros_domain_id):
     from mhems.bag.schema import schema_text
     from mhems.names import RUN_TOPICS, TOPIC_STATE
     from mhems_interfaces.msg import PlantState
-    from mhems_ros.cdr import FlatCodec
+    from mhems_ros.transport.cdr import FlatCodec
 
     bag = tmp_path / "run.mcap"
     run = LiveRun(_args(cycle, bag), ros_domain_id)
@@ -306,7 +306,7 @@ def test_bench_lockstep_rtf_with_a_reading_client(tmp_path, ros_domain_id):
 # --- the pure parts ---------------------------------------------------------------------------
 def test_live_address():
     from mhems_ros.errors import LaunchError
-    from mhems_ros.live import is_loopback, parse_live_address, resolve_port
+    from mhems_ros.transport.live import is_loopback, parse_live_address, resolve_port
 
     assert parse_live_address("8765") == ("127.0.0.1", 8765)
     assert parse_live_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
@@ -319,7 +319,7 @@ def test_live_address():
 
 
 def test_latest_queue_keeps_the_latest_and_counts_drops():
-    from mhems_ros.live import LatestQueue
+    from mhems_ros.transport.live import LatestQueue
 
     q = LatestQueue(3)
     for i in range(5):
@@ -340,7 +340,7 @@ def test_mhems_live_attaches_to_a_running_run(tmp_path, ros_domain_id, ros_node)
 
     from mhems.names import TOPIC_STATE
     from mhems_interfaces.msg import PlantState
-    from mhems_ros.cdr import FlatCodec
+    from mhems_ros.transport.cdr import FlatCodec
 
     from emulation_helpers import StatsWatcher, finish, start_emulate
 

@@ -23,8 +23,8 @@ from emulation_helpers import REPO, child_env, descendants, finish, start_emulat
 pytestmark = pytest.mark.ros
 
 #: the modules of a run's node processes, as they appear in their command lines
-NODE_MODULES = ("mhems_ros.recorder_node", "mhems_ros.ems_node", "mhems_ros.cycle_player_node",
-                "mhems_ros.plant_node")
+NODE_MODULES = ("mhems_ros.nodes.recorder", "mhems_ros.nodes.ems", "mhems_ros.nodes.cycle_player",
+                "mhems_ros.nodes.plant")
 
 
 def local_address(field: str) -> str:
@@ -77,7 +77,7 @@ def test_parse_ss_and_loopback():
 
 
 def test_dds_env_binds_loopback_unless_any(monkeypatch):
-    from mhems_ros import network
+    from mhems_ros.transport import network
 
     base = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_LOCALHOST_ONLY": "1", "X": "y"}
     env = network.dds_env(base)
@@ -99,7 +99,7 @@ def test_dds_env_binds_loopback_unless_any(monkeypatch):
 
 
 def test_node_process_keeps_the_launchers_profile_and_takes_the_default_otherwise():
-    from mhems_ros import network
+    from mhems_ros.transport import network
 
     rt = network.dds_env({}, shared_memory=False)
     env = dict(rt)
@@ -114,7 +114,7 @@ def test_node_process_keeps_the_launchers_profile_and_takes_the_default_otherwis
 
 
 def test_loopback_environ_is_restored(monkeypatch):
-    from mhems_ros import network
+    from mhems_ros.transport import network
 
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.delenv("FASTRTPS_DEFAULT_PROFILES_FILE", raising=False)

@@ -182,7 +182,7 @@ def test_without_a_recording_the_ems_figures_come_from_its_statistics(work, ros_
 ])
 def test_a_bad_preview_request_is_refused_before_any_node_starts(work, extra, message):
     from mhems.errors import MhemsError
-    from mhems_ros.run_config import EmulationRequest, RunConfig
+    from mhems_ros.launch.run_config import EmulationRequest, RunConfig
 
     o = {"--preview": "preview", "--horizon": "horizon_s", "--preview-seed": "preview_seed"}
     kw = {o[extra[i]]: (float(extra[i + 1]) if extra[i] == "--horizon" else int(extra[i + 1])
@@ -194,7 +194,7 @@ def test_a_bad_preview_request_is_refused_before_any_node_starts(work, extra, me
 
 def test_a_replay_takes_no_provider_and_mpc_needs_recorded_previews(work, recorded, tmp_path, ros_domain_id):
     from mhems.errors import MhemsError
-    from mhems_ros.run_config import EmulationRequest, RunConfig
+    from mhems_ros.launch.run_config import EmulationRequest, RunConfig
 
     base = dict(setting="hybrid-cold", strategy="mpc", policy=str(work["sdp"]), no_record=True)
     with pytest.raises(MhemsError, match="a replay plays the previews recorded"):
@@ -215,7 +215,7 @@ def test_preview_codec_matches_rclpy():
     from rclpy.serialization import deserialize_message, serialize_message
 
     from mhems_interfaces.msg import RoutePreview
-    from mhems_ros.cdr import PreviewCodec
+    from mhems_ros.transport.cdr import PreviewCodec
 
     c = PreviewCodec()
     assert c.verify() is None

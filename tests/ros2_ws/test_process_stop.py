@@ -1,4 +1,4 @@
-"""A node's stop is bounded (mhems_ros.process): a teardown that hangs leaves on its own,
+"""A node's stop is bounded (mhems_ros.transport.process): a teardown that hangs leaves on its own,
 with its stacks in the log, before the launcher's SIGKILL."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ pytestmark = pytest.mark.ros
 
 HANGS_IN_TEARDOWN = """
 import time
-from mhems_ros.process import arm_teardown_watchdog
+from mhems_ros.transport.process import arm_teardown_watchdog
 arm_teardown_watchdog(1.0)
 print("armed", flush=True)
 while True:
@@ -26,7 +26,7 @@ while True:
 SIGNAL_THE_HANDLER_CANNOT_ACT_ON = """
 import os, signal, time
 os.environ["MHEMS_STOP_GRACE_S"] = "1.0"
-from mhems_ros import process
+from mhems_ros.transport import process
 process._watch_stop_signals()
 signal.signal(signal.SIGINT, lambda *_: None)
 print("ready", flush=True)

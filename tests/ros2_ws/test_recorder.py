@@ -14,7 +14,7 @@ import pytest
 
 from mhems.bag import read_messages, read_metadata, read_summary, recover
 from mhems.bag.errors import BagError
-from mhems_ros.commands import recorder_command
+from mhems_ros.launch.commands import recorder_command
 
 pytestmark = pytest.mark.ros
 
@@ -239,7 +239,7 @@ def test_unwritable_output_fails_at_start(spawn_peer, tmp_path: Path, ros_domain
         pytest.skip("no /dev/full here")
     target = output if output.startswith("/") or not output else str(tmp_path / output)
     proc = spawn_peer(
-        recorder_command(target) if output else [sys.executable, "-m", "mhems_ros.recorder_node"],
+        recorder_command(target) if output else [sys.executable, "-m", "mhems_ros.nodes.recorder"],
         env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     _stdout, stderr = proc.communicate(timeout=30)
@@ -272,7 +272,7 @@ def test_player_replays_a_bag(ros_node, ros_context, spawn_peer, tmp_path: Path)
     """
     from mhems_interfaces.msg import PlantState
     from mhems_interfaces.srv import SetPaused
-    from mhems_ros.bag_player_node import SET_PAUSED_SERVICE
+    from mhems_ros.nodes.bag_player import SET_PAUSED_SERVICE
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
@@ -360,7 +360,7 @@ def test_plant_metadata_carries_the_overrides_and_the_trace_miss():
     from rclpy.serialization import serialize_message
 
     from mhems_interfaces.msg import EmulationStats
-    from mhems_ros.recorder_node import plant_metadata
+    from mhems_ros.nodes.recorder import plant_metadata
 
     s = EmulationStats()
     s.steps, s.n_steps, s.finished, s.fuel_g, s.infeasible_steps = 38, 38, True, 65.5, 9

@@ -1,4 +1,4 @@
-"""Recordings that never lose a step (mhems_ros.recording).
+"""Recordings that never lose a step (mhems_ros.transport.recording).
 
 * a lockstep NEDC run recorded while the machine is loaded by this test (two busy loops and
   a process holding 3 GiB, each bounded in time) has every step of every topic;
@@ -26,7 +26,7 @@ STRESS_S = 150  # every stress process ends by itself after this
 
 
 def test_gap_counter_counts_sequence_gaps_per_topic():
-    from mhems_ros.recording import GapCounter
+    from mhems_ros.transport.recording import GapCounter
 
     g = GapCounter()
     for seq in (1, 2, 3, 7, 8):  # 4, 5, 6 lost
@@ -49,9 +49,9 @@ def test_paused_recorder_counts_what_it_lost(ros_node, spawn_peer, tmp_path):
     smaller burst through): the samples it never got are counted per topic, written to the bag."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from mhems_ros.commands import recorder_command
+    from mhems_ros.launch.commands import recorder_command
     from mhems_interfaces.msg import PlantState
-    from mhems_ros.recording import read_recording
+    from mhems_ros.transport.recording import read_recording
 
     out = tmp_path / "paused.mcap"
     node = ros_node("gap_source")
@@ -144,7 +144,7 @@ def test_a_run_whose_recorder_died_says_its_recording_is_incomplete(ros_domain_i
                          ros_domain_id, run_id="cut")
     try:
         StatsWatcher(ros_node("cut_watch"), "cut").wait_for(lambda m: m.steps >= 20, 90.0, proc)
-        rec = [c for c in psutil.Process(proc.pid).children() if "recorder_node" in " ".join(c.cmdline())]
+        rec = [c for c in psutil.Process(proc.pid).children() if "mhems_ros.nodes.recorder" in " ".join(c.cmdline())]
         assert rec, "no recorder child"
         rec[0].kill()
     finally:
@@ -173,7 +173,7 @@ def test_a_killed_plant_s_steps_are_the_bag_s(ros_domain_id, ros_node, tmp_path)
                          ros_domain_id, run_id="plantcut")
     try:
         StatsWatcher(ros_node("plantcut_watch"), "plantcut").wait_for(lambda m: m.steps >= 20, 90.0, proc)
-        plant = [c for c in psutil.Process(proc.pid).children() if "plant_node" in " ".join(c.cmdline())]
+        plant = [c for c in psutil.Process(proc.pid).children() if "mhems_ros.nodes.plant" in " ".join(c.cmdline())]
         assert plant, "no plant child"
         plant[0].kill()
     finally:
@@ -188,7 +188,7 @@ def test_a_killed_plant_s_steps_are_the_bag_s(ros_domain_id, ros_node, tmp_path)
 def test_the_summary_takes_a_dead_plant_s_steps_from_the_recording_when_it_holds_more():
     from types import SimpleNamespace
 
-    from mhems_ros.report import _steps
+    from mhems_ros.launch.report import _steps
 
     rec = {"received": {"/mhems/state": 1017}}  # state 0, then one per step: 1016 steps
     assert _steps(SimpleNamespace(steps=935), False, rec) == {"steps": 1016, "steps_source": "recording"}

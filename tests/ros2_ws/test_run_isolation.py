@@ -1,4 +1,4 @@
-"""Runs that never mix: every run lives under /mhems/<run_id> (mhems_ros.run_id).
+"""Runs that never mix: every run lives under /mhems/<run_id> (mhems_ros.transport.run_id).
 
 Two lockstep runs with different policies started together in one ROS domain each give
 their solo fuel exactly and each bag holds only its own run; a chosen run id that is live
@@ -43,7 +43,7 @@ def _coarse_sigma_policy(cyc, out):
 
 
 def test_run_id_names_and_rules():
-    from mhems_ros.run_id import RunIdError, check_run_id, new_run_id, remap_args, run_name
+    from mhems_ros.transport.run_id import RunIdError, check_run_id, new_run_id, remap_args, run_name
 
     rid = new_run_id()
     assert check_run_id(rid) == rid and rid != new_run_id()

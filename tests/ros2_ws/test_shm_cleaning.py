@@ -1,5 +1,5 @@
 """Fast DDS shared memory: the launcher removes stale segments at start and at stop, never
-one a live process holds (mhems_ros.shm)."""
+one a live process holds (mhems_ros.transport.shm)."""
 from __future__ import annotations
 
 import fcntl
@@ -55,7 +55,7 @@ def test_cleaner_rule_on_fake_files():
     """The rule itself, on files no Fast DDS owns: a port whose lock files are gone (its
     listener closed it while a killed writer kept a reference) is stale once nothing maps it;
     a locked, a mapped, an open or a young one is left."""
-    from mhems_ros.shm import clean_stale, stale_segments
+    from mhems_ros.transport.shm import clean_stale, stale_segments
 
     lockless = _fake_port(("", "sem"))  # what the old cleaner, which went by lock files, never saw
     locked_free = _fake_port(("", "_el", "sem"))
@@ -158,7 +158,7 @@ def test_a_sigkilled_run_leaves_no_segment_after_the_next_start(kill, short_run,
     left = {n for n in files if (SHM / n).exists()}
     assert left, "the killed run left nothing in /dev/shm: the test would prove nothing"
     # every file past the start-up clean's minimum age, from its own date (not a fixed sleep)
-    from mhems_ros.shm import DEFAULT_MIN_AGE_S
+    from mhems_ros.transport.shm import DEFAULT_MIN_AGE_S
 
     newest = max(((SHM / n).stat().st_mtime for n in left if (SHM / n).exists()), default=0.0)
     time.sleep(max(0.0, newest + DEFAULT_MIN_AGE_S + 0.5 - time.time()))

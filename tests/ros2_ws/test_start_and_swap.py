@@ -1,5 +1,5 @@
 """The EMS's start (no InvalidHandle race), a runtime policy swap that costs the real-time
-loop nothing (mhems_ros.policy_prep), and DDS participants and other runs joining a real-time
+loop nothing (mhems_ros.transport.policy_prep), and DDS participants and other runs joining a real-time
 run."""
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
 
 
 # Not serial: it checks only the /dev/shm files of its own policy worker (named by the worker's
-# pid, mhems_ros.policy_prep), which no other test's run can add to.
+# pid, mhems_ros.transport.policy_prep), which no other test's run can add to.
 def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
     """The child-prepared, mapped policy gives the same decisions as load_policy's, leaves
     nothing in /dev/shm, and needs no numba compilation; a bad file is refused with the reason."""
@@ -63,7 +63,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
     from mhems.model.lookahead import best_control
     from mhems.params import load_plant_params
     from mhems.policy import load_policy
-    from mhems_ros.policy_prep import WORKER, PrepareRequest, prepare_decider
+    from mhems_ros.transport.policy_prep import WORKER, PrepareRequest, prepare_decider
 
     cyc = write_cycle_window(tmp_path, "nedc", 120, stem="nedc120")
     path = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
@@ -91,7 +91,7 @@ def test_prepared_policy_decides_as_the_loaded_one_without_compiling(tmp_path):
 
 
 # Not serial: it checks only the /dev/shm files of its own workers (named by the worker's pid,
-# mhems_ros.policy_prep), which no other test's run can add to.
+# mhems_ros.transport.policy_prep), which no other test's run can add to.
 def test_policy_worker_answers_again_and_survives_its_failures(tmp_path):
     """The standing policy worker: the same process answers every request; one killed between
     swaps is replaced by the next request; one that times out is killed, what it left in
@@ -101,7 +101,7 @@ def test_policy_worker_answers_again_and_survives_its_failures(tmp_path):
 
     from mhems.errors import PolicyError
     from mhems.policy import load_policy
-    from mhems_ros.policy_prep import PrepareRequest, PrepWorker
+    from mhems_ros.transport.policy_prep import PrepareRequest, PrepWorker
 
     cyc = write_cycle_window(tmp_path, "nedc", 120, stem="nedc120")
     path = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
@@ -141,7 +141,7 @@ def _cmdline(pid: str) -> str:
 
 
 def _node_pid(module: str, run_id: str) -> str:
-    """The pid of the node process ``module`` (e.g. mhems_ros.ems_node) of run ``run_id``."""
+    """The pid of the node process ``module`` (e.g. mhems_ros.nodes.ems) of run ``run_id``."""
     import glob
 
     pids = [p.split("/")[2] for p in glob.glob("/proc/[0-9]*/cmdline")
@@ -154,7 +154,7 @@ def _ems_children(run_id: str) -> set[tuple[int, str]]:
     """(pid, command line) of each child of the EMS process of run ``run_id`` (from /proc)."""
     import glob
 
-    ems = _node_pid("mhems_ros.ems_node", run_id)
+    ems = _node_pid("mhems_ros.nodes.ems", run_id)
     kids = set()
     for f in glob.glob(f"/proc/{ems}/task/*/children"):
         kids |= {(int(k), _cmdline(k)) for k in Path(f).read_text().split()}
@@ -177,7 +177,7 @@ def test_participants_joining_mid_run_cost_no_miss(ros_domain_id, ros_node, tmp_
                           "--clock", "realtime", "--rtf", "20", "--no-record"], ros_domain_id, run_id="rtjoin")
     try:
         StatsWatcher(ros_node("rtjoin_watch"), "rtjoin").wait_for(lambda m: m.steps >= 30, 90.0, proc)
-        for module in ("mhems_ros.plant_node", "mhems_ros.ems_node", "mhems_ros.cycle_player_node"):
+        for module in ("mhems_ros.nodes.plant", "mhems_ros.nodes.ems", "mhems_ros.nodes.cycle_player"):
             maps = Path(f"/proc/{_node_pid(module, 'rtjoin')}/maps").read_text()
             assert "/dev/shm/fastrtps_" not in maps, f"{module} maps a Fast DDS shared-memory segment"
         for i in range(3):
@@ -207,7 +207,7 @@ def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path
     from mhems.cycles import load_cycle
     from mhems.params import load_plant_params
     from mhems.settings import get_setting
-    from mhems_ros.policy_client import request_policy_load
+    from mhems_ros.launch.policy_client import request_policy_load
 
     cyc = write_cycle_window(tmp_path, "nedc", 200)
     paths = {}
@@ -272,7 +272,7 @@ def test_runs_starting_beside_a_real_time_run_cost_it_no_miss(ros_domain_id, ros
     others = []
     try:
         StatsWatcher(ros_node("rtbeside_watch"), "rtbeside").wait_for(lambda m: m.steps >= 30, 90.0, proc)
-        for module in ("mhems_ros.plant_node", "mhems_ros.ems_node"):
+        for module in ("mhems_ros.nodes.plant", "mhems_ros.nodes.ems"):
             threads = _policies(_node_pid(module, "rtbeside"))
             assert len(threads) > 3 and set(threads.values()) == {os.SCHED_FIFO}, (module, threads)
         ((worker, _),) = _ems_children("rtbeside")
@@ -297,7 +297,7 @@ def test_a_scheduling_request_applies_to_every_thread_or_is_refused_whole():
     and after it; a malformed one is refused with its value named, leaving normal scheduling."""
     code = (
         "import os, threading\n"
-        "from mhems_ros import sched\n"
+        "from mhems_ros.transport import sched\n"
         "os.environ[sched.ENV] = __import__('sys').argv[1]\n"
         "req = sched.take_request()\n"
         "assert sched.ENV not in os.environ\n"
@@ -323,7 +323,7 @@ def test_the_policy_worker_of_a_real_time_ems_runs_under_normal_scheduling():
     code = (
         "import os\n"
         "os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))\n"
-        "from mhems_ros.policy_prep import PrepWorker\n"
+        "from mhems_ros.transport.policy_prep import PrepWorker\n"
         "w = PrepWorker().start()\n"
         "print(os.sched_getscheduler(0), os.sched_getscheduler(w.pid))\n"
         "w.close()\n"

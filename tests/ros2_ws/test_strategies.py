@@ -99,7 +99,7 @@ def test_strategies_swap_with_each_other_mid_run(work, ros_domain_id, ros_node, 
     of each, and the run equals the offline simulation of the switched controller."""
     from mhems.policy import load_policy
     from mhems.strategies import file_sha256, make_strategy
-    from mhems_ros.policy_client import request_policy_load
+    from mhems_ros.launch.policy_client import request_policy_load
 
     first, last = load_policy(work["hc_theta"]), load_policy(work["hc_notheta"])
     rule = make_strategy("rule-based", _plant())
@@ -209,7 +209,7 @@ def test_causal_strategies_in_the_loop_equal_evaluate_and_swap_with_each_other(w
     ecms file swaps in at the step the reply named."""
     from mhems.cycles import load_cycle
     from mhems.strategies import make_strategy
-    from mhems_ros.policy_client import request_policy_load
+    from mhems_ros.launch.policy_client import request_policy_load
 
     sdp, ecms = (make_strategy(k, _plant(), policy=causal_files[k]) for k in ("sdp", "ecms"))
     bag = tmp_path / "causal.mcap"

@@ -87,10 +87,10 @@ def test_the_stall_probe_sees_a_stall_and_only_one(tmp_path):
 
 _HANGS = r"""
 import subprocess, sys, time
-from mhems_ros.process import dump_stacks_on_sigusr1
+from mhems_ros.transport.process import dump_stacks_on_sigusr1
 dump_stacks_on_sigusr1()
 log = open(sys.argv[1], "wb")
-child = "from mhems_ros.process import dump_stacks_on_sigusr1 as d; d(); print('node up', flush=True)\n" \
+child = "from mhems_ros.transport.process import dump_stacks_on_sigusr1 as d; d(); print('node up', flush=True)\n" \
         "import time\ndef stuck_in_the_node():\n    time.sleep(600)\nstuck_in_the_node()"
 subprocess.Popen([sys.executable, "-c", child], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 def stuck_in_the_launcher():

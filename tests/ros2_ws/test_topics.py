@@ -1,4 +1,4 @@
-"""mhems_ros.node_config (params/nodes.yaml), .cdr (the fast CDR codec), .timing; launcher options."""
+"""mhems_ros.core.node_config (params/nodes.yaml), .cdr (the fast CDR codec), .timing; launcher options."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,7 +11,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def test_default_node_config_loads():
-    from mhems_ros.node_config import DEFAULT_NODES_FILE, FallbackRule, load_node_config
+    from mhems_ros.core.node_config import DEFAULT_NODES_FILE, FallbackRule, load_node_config
 
     cfg = load_node_config()
     assert cfg.source == str(DEFAULT_NODES_FILE)
@@ -33,7 +33,7 @@ def test_default_node_config_loads():
 ])
 def test_bad_node_config_names_file_and_key(tmp_path, edit, message):
     from mhems.errors import ParameterError
-    from mhems_ros.node_config import load_node_config
+    from mhems_ros.core.node_config import load_node_config
 
     text = (REPO / "params" / "nodes.yaml").read_text()
     assert edit[0] in text
@@ -46,7 +46,7 @@ def test_bad_node_config_names_file_and_key(tmp_path, edit, message):
 
 def test_missing_node_config_file(tmp_path):
     from mhems.errors import ParameterError
-    from mhems_ros.node_config import load_node_config
+    from mhems_ros.core.node_config import load_node_config
 
     with pytest.raises(ParameterError, match="cannot read"):
         load_node_config(tmp_path / "absent.yaml")
@@ -55,7 +55,7 @@ def test_missing_node_config_file(tmp_path):
 def test_percentile_and_stamp():
     from builtin_interfaces.msg import Time
 
-    from mhems_ros.timing import percentile, stamp
+    from mhems_ros.core.timing import percentile, stamp
 
     v = sorted(float(i) for i in range(1, 101))
     assert percentile(v, 50) == 50.0 and percentile(v, 99) == 99.0 and percentile(v, 100) == 100.0
@@ -84,7 +84,7 @@ def test_emulate_option_errors_exit_2(tmp_path, capsys):
 
 
 def test_default_record_path(monkeypatch, tmp_path):
-    from mhems_ros.launcher import default_record_path
+    from mhems_ros.launch.launcher import default_record_path
 
     monkeypatch.setenv("MHEMS_BAGS_DIR", str(tmp_path))
     p = default_record_path("nedc[0:200]", "hybrid-cold")
@@ -96,7 +96,7 @@ def test_flat_codec_matches_rclpy_serialization(type_name):
     import mhems_interfaces.msg as msgs
     from rclpy.serialization import deserialize_message, serialize_message
 
-    from mhems_ros.cdr import FlatCodec
+    from mhems_ros.transport.cdr import FlatCodec
 
     cls = getattr(msgs, type_name)
     codec = FlatCodec(cls)
@@ -116,7 +116,7 @@ def test_flat_codec_declines_what_it_does_not_cover():
     from rclpy.serialization import serialize_message
 
     from mhems_interfaces.msg import DriveReference, PlantState
-    from mhems_ros.cdr import FlatCodec
+    from mhems_ros.transport.cdr import FlatCodec
 
     with pytest.raises(TypeError, match="cycle_name: type string is not flat"):
         FlatCodec(DriveReference)

@@ -36,7 +36,7 @@ def _load_dp(path: Path):
 
 
 def _load_nodes(path: Path):
-    from mhems_ros.node_config import load_node_config
+    from mhems_ros.core.node_config import load_node_config
 
     return load_node_config(path)
 
@@ -176,7 +176,7 @@ def test_settings_temperature_must_be_finite(tmp_path: Path) -> None:
 # the ROS-node work (ros2_ws is not changed here): listed so that a new one is noticed.
 _OTHER_YAML_READS = {
     "ros2_ws/src/mhems_ros/mhems_ros/cli.py": "a --param value typed on the command line, not a file",
-    "ros2_ws/src/mhems_ros/mhems_ros/bag_player_node.py": "the QoS YAML of a bag channel",
+    "ros2_ws/src/mhems_ros/mhems_ros/nodes/bag_player.py": "the QoS YAML of a bag channel",
 }
 
 
@@ -194,7 +194,7 @@ def test_every_yaml_read_goes_through_the_strict_loader() -> None:
     # and the loaders of the project's files use read_yaml (which is load_strict)
     users = {str(p.relative_to(REPO)) for root in ("src", "offline", "ros2_ws/src")
              for p in (REPO / root).rglob("*.py") if "read_yaml(" in p.read_text(encoding="utf-8")}
-    assert users >= {"offline/mhems_offline/dp/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/node_config.py",
+    assert users >= {"offline/mhems_offline/dp/problem.py", "ros2_ws/src/mhems_ros/mhems_ros/core/node_config.py",
                      "src/mhems/params.py", "src/mhems/settings.py"}
 
 

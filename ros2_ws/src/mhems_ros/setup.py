@@ -18,13 +18,14 @@ setup(
     license="Apache-2.0",
     entry_points={
         # one executable per node (ros2 run mhems_ros <name>); the launcher runs them with
-        # python -m mhems_ros.<module>
+        # python -m mhems_ros.nodes.<module>
         "console_scripts": [
-            "recorder_node = mhems_ros.recorder_node:main",
-            "bag_player_node = mhems_ros.bag_player_node:main",
-            "cycle_player_node = mhems_ros.cycle_player_node:main",
-            "plant_node = mhems_ros.plant_node:main",
-            "ems_node = mhems_ros.ems_node:main",
+            "recorder_node = mhems_ros.nodes.recorder:main",
+            "bag_player_node = mhems_ros.nodes.bag_player:main",
+            "cycle_player_node = mhems_ros.nodes.cycle_player:main",
+            "plant_node = mhems_ros.nodes.plant:main",
+            "ems_node = mhems_ros.nodes.ems:main",
+            "live_bridge_node = mhems_ros.nodes.live_bridge:main",
         ],
     },
 )

@@ -166,7 +166,7 @@ class Policy:
         self.metadata = dict(metadata)
         self._sha256 = sha256
         self.cost_to_go = cost_to_go
-        if not prevalidated:  # arrays a child process checked on the same bytes (mhems_ros.policy_prep)
+        if not prevalidated:  # arrays a child process checked on the same bytes (mhems_ros.transport.policy_prep)
             fmt.validate(self, where)
         self.control_map.flags.writeable = False
         m = self.control_map

@@ -118,7 +118,7 @@ class DpPolicyStrategy:
         self.cycle_sha256 = policy.cycle_sha256
         if decide is not None:
             # prepared elsewhere on this policy and these parameters (the EMS's policy worker
-            # checks the file in a child process and maps the arrays: mhems_ros.policy_prep)
+            # checks the file in a child process and maps the arrays: mhems_ros.transport.policy_prep)
             self._decide = decide
         elif lookup == "nearest":
             self._decide = nearest_decider(policy)

@@ -290,7 +290,7 @@ def test_lockstep_cores_reproduce_the_offline_simulation_of_a_policy(solved):
     must give."""
     from mhems.simulate import simulate
     from mhems_ros.core.plant_loop import PlantLoop, Reference
-    from mhems_ros.node_config import FallbackRule
+    from mhems_ros.core.node_config import FallbackRule
 
     cycle, res = solved
     plant, pol, x0 = res.problem.plant, res.policy, res.problem.initial_state

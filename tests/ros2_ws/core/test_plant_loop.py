@@ -23,7 +23,7 @@ from mhems.strategies import make_strategy
 from mhems_ros.core.plant_loop import (
     PlantLoop, PlantStats, RealtimeSchedule, Reference, miss_worth_logging, valid_command,
 )
-from mhems_ros.node_config import ENGINE_COMMAND, FallbackRule
+from mhems_ros.core.node_config import ENGINE_COMMAND, FallbackRule
 
 REPO = Path(__file__).resolve().parents[3]
 MSG_DIR = REPO / "ros2_ws" / "src" / "mhems_interfaces" / "msg"

@@ -102,7 +102,7 @@ def test_every_read_path_checks_chunk_crcs(tmp_path: Path, capsys: pytest.Captur
 
 @pytest.mark.ros
 def test_replay_series_from_bag_refuses_a_flipped_chunk(tmp_path: Path) -> None:
-    from mhems_ros.references import series_from_bag
+    from mhems_ros.core.references import series_from_bag
 
     bad, offset = _flip_chunk(_bag(tmp_path), 2)
     with pytest.raises(BagError, match=f"chunk 2 at offset {offset}"):
@@ -293,7 +293,7 @@ def test_our_type_name_with_other_fields_is_an_error(tmp_path: Path) -> None:
 
 @pytest.mark.ros
 def test_replay_of_a_foreign_schema_is_an_error(tmp_path: Path) -> None:
-    from mhems_ros.references import series_from_bag
+    from mhems_ros.core.references import series_from_bag
 
     with pytest.raises(BagError, match="/mhems/reference has type std_msgs/msg/String"):
         series_from_bag(_foreign(tmp_path / "foreign.mcap"))
@@ -317,7 +317,7 @@ def test_info_reports_the_verification(tmp_path: Path) -> None:
 def test_replay_refuses_a_flipped_byte_in_a_metadata_record_as_bag_info_does(tmp_path: Path) -> None:
     """Regression (issue 26, item 7): the replay read only the messages (chunk CRCs), so a
     flipped byte in the run's metadata record went through; `bag info` caught it."""
-    from mhems_ros.references import series_from_bag
+    from mhems_ros.core.references import series_from_bag
 
     good = _bag(tmp_path)
     with good.open("rb") as f:

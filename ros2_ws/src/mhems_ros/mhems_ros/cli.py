@@ -12,7 +12,7 @@ The application (``mhems_app.cli``, ``mhems_app.bag_cli``) calls ``main(argv)`` 
     mhems policy load [--strategy NAME] [--policy FILE] [--domain-id N] [--run-id ID] [--timeout S]
     mhems bag pause|resume [--domain-id N] [--timeout S]   (here: bag pause|resume)
     mhems live --run-id ID [--port PORT] [--host HOST] [--domain-id N]
-    (mhems emulate ... --live [HOST:]PORT serves the run to Foxglove, see mhems_ros.live)
+    (mhems emulate ... --live [HOST:]PORT serves the run to Foxglove, see mhems_ros.transport.live)
 
 Exit codes: 0 ok, 1 a node failed or the run did not finish (``emulate``) / the policy was
 refused (``policy load``), 2 bad input (one line on stderr naming it), 130 interrupted.
@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--timeout", type=bounded_float("MAX_TIMEOUT_S", 0.0, L.MAX_TIMEOUT_S, lo_open=True), default=10.0, help="wait this long for the EMS [s]")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=_cmd_policy_load)
-    from mhems_ros.live import add_live_arguments
+    from mhems_ros.transport.live import add_live_arguments
 
     lv = sub.add_parser("live", help="serve a running emulation to Foxglove over WebSocket",
                         description="Attach the live bridge (Foxglove WebSocket, foxglove.sdk.v1) to a run "
@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
-    from mhems_ros.launcher import EmulationRequest, Launcher, format_summary
+    from mhems_ros.launch.launcher import EmulationRequest, Launcher, format_summary
 
     node_params: dict[str, dict[str, Any]] = {}
     for node, name, value in args.node_params:
@@ -170,9 +170,9 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 
 def _cmd_live(args: argparse.Namespace) -> int:
     """``mhems live``: the bridge in the foreground, attached to a run already going, until Ctrl-C."""
-    from mhems_ros import network
+    from mhems_ros.transport import network
     from mhems_ros.errors import LaunchError
-    from mhems_ros.live import bridge_ros_args, parse_live_address, resolve_port
+    from mhems_ros.transport.live import bridge_ros_args, parse_live_address, resolve_port
 
     host, port = parse_live_address(f"{args.host}:{args.port}", option="--host:--port")
     port = resolve_port(host, port, option="--host:--port")  # 0: a free one, printed below
@@ -182,7 +182,7 @@ def _cmd_live(args: argparse.Namespace) -> int:
         if not 0 <= args.domain_id <= 232:
             raise LaunchError(f"--domain-id: must be in 0..232, got {args.domain_id}")
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
-    from mhems_ros.live_bridge_node import main as bridge_main
+    from mhems_ros.nodes.live_bridge import main as bridge_main
 
     print(f"mhems live: run {args.run_id} on ws://{host}:{port} "
           f"(Foxglove: Open connection > Foxglove WebSocket)", file=sys.stderr, flush=True)
@@ -190,7 +190,7 @@ def _cmd_live(args: argparse.Namespace) -> int:
 
 
 def _cmd_policy_load(args: argparse.Namespace) -> int:
-    from mhems_ros.policy_client import request_policy_load
+    from mhems_ros.launch.policy_client import request_policy_load
 
     if not args.policy and not args.strategy:
         raise MhemsError("policy load: give --policy FILE, --strategy NAME or both")
@@ -212,8 +212,8 @@ def _cmd_policy_load(args: argparse.Namespace) -> int:
 
 def _cmd_bag_set_paused(args: argparse.Namespace) -> int:
     from mhems_interfaces.srv import SetPaused
-    from mhems_ros.bag_player_node import SET_PAUSED_SERVICE
-    from mhems_ros.service_client import call_service
+    from mhems_ros.nodes.bag_player import SET_PAUSED_SERVICE
+    from mhems_ros.transport.service_client import call_service
 
     r = call_service(SetPaused, SET_PAUSED_SERVICE, SetPaused.Request(paused=args.action == "pause"),
                      node_name="mhems_bag_client", server="bag player (mhems bag play)",
@@ -223,7 +223,7 @@ def _cmd_bag_set_paused(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from mhems_ros.process import dump_stacks_on_sigusr1
+    from mhems_ros.transport.process import dump_stacks_on_sigusr1
 
     dump_stacks_on_sigusr1()  # a hung run: ``kill -USR1`` it for its stacks
     argv = list(sys.argv[1:] if argv is None else argv)

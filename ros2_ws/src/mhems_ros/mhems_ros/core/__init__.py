@@ -6,6 +6,6 @@
   ``mhems.strategies.make_strategy``), swaps at a step boundary, the preview hand-over and
   the decision-time statistics.
 
-The nodes (``plant_node``, ``ems_node``) are adapters: parameters, topics and messages in,
+The nodes (``mhems_ros.nodes.plant``, ``mhems_ros.nodes.ems``) are adapters: parameters, topics and messages in,
 calls of these cores, messages out. A contract in ``pyproject.toml`` keeps rclpy out.
 """

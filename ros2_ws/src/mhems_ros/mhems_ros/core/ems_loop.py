@@ -22,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-from mhems_ros.timing import percentile
+from mhems_ros.core.timing import percentile
 
 #: previews kept at most (the player publishes ~64 steps ahead; older ones are dropped as
 #: the loop passes them)

@@ -25,8 +25,8 @@ from typing import Any, NamedTuple
 from mhems.drivability import DrivabilityCounter
 from mhems.model import SIGNALS
 from mhems.model.override import GuardedPlant, GuardedStep, Override
-from mhems_ros.node_config import ENGINE_COMMAND, FallbackRule
-from mhems_ros.timing import percentile
+from mhems_ros.core.node_config import ENGINE_COMMAND, FallbackRule
+from mhems_ros.core.timing import percentile
 
 _FUEL_SLOT = SIGNALS.index("fuel_g")
 #: published-time entries kept behind the current step (a late command's latency needs its own)

@@ -106,7 +106,7 @@ def ros_init(args: list[str] | None = None):
 
     SIGINT and SIGTERM raise KeyboardInterrupt in the main thread instead of going to
     rclpy's handler, which shuts the context down at once: a node must still be able to
-    flush its writers (``mhems_ros.recording.flush``) before it leaves, or the recorder
+    flush its writers (``mhems_ros.transport.recording.flush``) before it leaves, or the recorder
     loses what it had not acknowledged yet.
     """
     from rclpy.signals import SignalHandlerOptions
@@ -195,13 +195,13 @@ def freeze_gc() -> None:
 
 
 def use_network(name: str) -> bool:
-    """Take the network of ``mhems_ros.network`` (the loopback only, unless
+    """Take the network of ``mhems_ros.transport.network`` (the loopback only, unless
     ``MHEMS_NETWORK=any``) for this node process; call it before ``rclpy.init``: Fast DDS
     reads its profile once, at the process's first participant. Returns False, with the
     reason on stderr, for a bad ``MHEMS_NETWORK`` (the node then exits ``EXIT_CONFIG``)."""
     import sys
 
-    from mhems_ros import network
+    from mhems_ros.transport import network
 
     try:
         network.use_in_this_process()
@@ -217,11 +217,11 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
     (a configuration it refuses -- any ``MhemsError`` or ``ParameterException`` -- is logged
     and gives ``EXIT_CONFIG``), applies
     the scheduling to all its threads (after the construction, not before: see
-    ``mhems_ros.sched``), runs it, and at the end flushes its writers (the recorder must have
+    ``mhems_ros.transport.sched``), runs it, and at the end flushes its writers (the recorder must have
     everything before the node leaves DDS) and destroys it. SIGINT / SIGTERM end it with the
     code so far (0); the teardown is bounded (:func:`arm_teardown_watchdog`)."""
-    from mhems_ros.recording import FLUSH_TIMEOUT_S, flush
-    from mhems_ros import sched
+    from mhems_ros.transport.recording import FLUSH_TIMEOUT_S, flush
+    from mhems_ros.transport import sched
 
     if not use_network(name):
         return EXIT_CONFIG

@@ -29,7 +29,7 @@ from typing import Iterator, Mapping, MutableMapping
 
 from mhems.paths import PARAMS_DIR
 from mhems_ros.errors import LaunchError
-from mhems_ros.node_config import UDP_LOOPBACK_PROFILE
+from mhems_ros.core.node_config import UDP_LOOPBACK_PROFILE
 
 #: environment variable that chooses the network (``NETWORKS``); unset: ``loopback``
 NETWORK_ENV = "MHEMS_NETWORK"

@@ -30,7 +30,7 @@ The per-step logic (fallback rule, deadline accounting, the guarded step, the co
 ``EmulationStats``) is :class:`mhems_ros.core.plant_loop.PlantLoop`, without rclpy; this node
 declares the parameters, wires the topics, waits, and converts messages.
 
-Run on its own: ``python -m mhems_ros.plant_node --ros-args -p setting:=hybrid-cold
+Run on its own: ``python -m mhems_ros.nodes.plant --ros-args -p setting:=hybrid-cold
 -p clock_mode:=lockstep`` (or ``ros2 run mhems_ros plant_node ...``, the console script
 ``plant_node`` of ``setup.py``).
 """
@@ -57,16 +57,16 @@ from mhems.names import (
 from mhems.params import load_plant_params
 from mhems.settings import get_setting
 from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent
-from mhems_ros.cdr import FlatCodec
+from mhems_ros.transport.cdr import FlatCodec
 from mhems_ros.core.plant_loop import PlantLoop, PlantStats, RealtimeSchedule, Reference, StepTaken, miss_worth_logging
-from mhems_ros.node_config import FALLBACK_RULES, FallbackRule, load_node_config
-from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_INT, P_STR, accept, check_choice, descriptor, reject
-from mhems_ros.peers import missing_subscribers, node_list
-from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
-from mhems_ros.process import EXIT_PEERS, freeze_gc, run_node
-from mhems_ros.qos import clock_qos, command_qos, latched_qos, reference_qos, state_qos
-from mhems_ros.timing import stamp
-from mhems_ros.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
+from mhems_ros.core.node_config import FALLBACK_RULES, FallbackRule, load_node_config
+from mhems_ros.transport.parameters import P_BOOL, P_DOUBLE, P_INT, P_STR, accept, check_choice, descriptor, reject
+from mhems_ros.transport.peers import missing_subscribers, node_list
+from mhems_ros.transport.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
+from mhems_ros.transport.process import EXIT_PEERS, freeze_gc, run_node
+from mhems_ros.transport.qos import clock_qos, command_qos, latched_qos, reference_qos, state_qos
+from mhems_ros.core.timing import stamp
+from mhems_ros.transport.recording import FLUSH_TIMEOUT_S, flush, keep_all, publish_or_wait
 
 #: Model signals published under the same name in PlantState (fuel_g -> fuel_step_g;
 #: penalty_g is a DP cost, not a physical flow, and is not published).
@@ -131,7 +131,7 @@ class PlantNode(Node):
             f"clock {self.clock_mode}, params sha256 {self.params.sha256[:12]}")
 
     def _make_endpoints(self, cfg: Any) -> None:
-        # KEEP_ALL: no sample is overwritten before the recorder has it (mhems_ros.recording);
+        # KEEP_ALL: no sample is overwritten before the recorder has it (mhems_ros.transport.recording);
         # the statistics, latched, keep their last qos.event_depth for late joiners
         self._pub_state = self.create_publisher(PlantState, TOPIC_STATE, keep_all(state_qos(cfg)))
         self._pub_clock = self.create_publisher(Clock, TOPIC_CLOCK, keep_all(clock_qos()))
@@ -523,7 +523,7 @@ class PlantNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of the console script ``plant_node`` and of ``python -m mhems_ros.plant_node``."""
+    """Entry point of the console script ``plant_node`` and of ``python -m mhems_ros.nodes.plant``."""
     return run_node(PlantNode, NODE_PLANT, args)
 
 

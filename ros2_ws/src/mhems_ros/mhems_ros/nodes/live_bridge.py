@@ -13,7 +13,7 @@ The loop never waits for a viewer:
   never hold a sample for the bridge (it never acknowledges), and a bridge starved of CPU
   loses samples in its own reader history;
 * the main thread takes the raw messages (one wait set, ``take_message(raw=True)``, as the
-  recorder does) into a :class:`mhems_ros.live.LatestQueue` per channel, which keeps the
+  recorder does) into a :class:`mhems_ros.transport.live.LatestQueue` per channel, which keeps the
   latest ``queue_depth`` and counts the dropped; a sender thread drains the queues into the
   SDK, whose server keeps at most ``message_backlog_size`` messages per client and drops the
   oldest for a slow one. Garbage frames, unknown channels and broken connections are the
@@ -21,7 +21,7 @@ The loop never waits for a viewer:
 
 Run (the launcher does it for ``mhems emulate --live``; ``mhems live --run-id ID``)::
 
-    python -m mhems_ros.live_bridge_node --ros-args -p host:=127.0.0.1 -p port:=8765
+    python -m mhems_ros.nodes.live_bridge --ros-args -p host:=127.0.0.1 -p port:=8765
 """
 
 from __future__ import annotations
@@ -39,9 +39,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from mhems.bag.schema import SCHEMA_ENCODING, schema_text
 from mhems.names import RUN_TOPICS
 from mhems_ros.errors import LaunchError
-from mhems_ros.live import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_QUEUE_DEPTH, NODE_LIVE, LatestQueue, is_loopback
-from mhems_ros.polling import PolledGroup, message_class, polled_subscription
-from mhems_ros.process import run_node
+from mhems_ros.transport.live import DEFAULT_HOST, DEFAULT_PORT, DEFAULT_QUEUE_DEPTH, NODE_LIVE, LatestQueue, is_loopback
+from mhems_ros.transport.polling import PolledGroup, message_class, polled_subscription
+from mhems_ros.transport.process import run_node
 
 NODE_NAME = NODE_LIVE
 MESSAGE_ENCODING = "cdr"
@@ -77,7 +77,7 @@ class LiveBridgeNode(Node):
         for topic, type_name in RUN_TOPICS.items():
             schema = foxglove.Schema(name=type_name, encoding=SCHEMA_ENCODING, data=schema_text(type_name).encode())
             channel = foxglove.Channel(topic, schema=schema, message_encoding=MESSAGE_ENCODING, context=self._foxglove)
-            # the canonical name; the run's remapping rules (mhems_ros.run_id) put it in the run
+            # the canonical name; the run's remapping rules (mhems_ros.transport.run_id) put it in the run
             sub = polled_subscription(self, message_class(type_name), topic, qos, group, raw=True)
             self.routes.append((sub, channel, LatestQueue(self.queue_depth), topic))
         self._wake = threading.Event()
@@ -181,7 +181,7 @@ class LiveBridgeNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``mhems_live`` / ``python -m mhems_ros.live_bridge_node``."""
+    """Entry point of the console script ``live_bridge_node`` and of ``python -m mhems_ros.nodes.live_bridge``."""
     return run_node(LiveBridgeNode, NODE_NAME, args)
 
 

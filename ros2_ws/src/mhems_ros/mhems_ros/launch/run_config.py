@@ -4,7 +4,7 @@ and turned into every node's ROS parameters and the recording's metadata (``RunC
 Pure: no process is started and rclpy is not imported, so a bad option, a policy or strategy
 that does not fit the run, or an unwritable recording path is an error (``LaunchError``,
 ``PolicyError``, ... all ``MhemsError``: exit 2) before anything runs. The supervisor
-(``mhems_ros.supervisor``) runs what this describes; ``mhems_ros.report`` summarises it.
+(``mhems_ros.launch.supervisor``) runs what this describes; ``mhems_ros.launch.report`` summarises it.
 """
 
 from __future__ import annotations
@@ -23,19 +23,19 @@ from typing import Any
 from mhems.errors import MhemsError
 from mhems.paths import REPO_ROOT
 from mhems_ros.errors import LaunchError
-from mhems_ros.previews import (DEFAULT_HORIZON_S, PREVIEW_STRATEGIES, PreviewedController, preview_strategy_options,
+from mhems_ros.core.previews import (DEFAULT_HORIZON_S, PREVIEW_STRATEGIES, PreviewedController, preview_strategy_options,
                                 previews_from_bag, provider_options)
 from mhems.names import CLOCK_MODES, NODE_RECORDER, RUN_TOPICS, TOPIC_PREVIEW
-from mhems_ros.live import NODE_LIVE
+from mhems_ros.transport.live import NODE_LIVE
 
 #: start order of the nodes (the plant last: it waits for the others)
 ROLES = ("recorder", "live", "ems", "player", "plant")
 MODULES = {
-    "recorder": "mhems_ros.recorder_node",
-    "live": "mhems_ros.live_bridge_node",
-    "ems": "mhems_ros.ems_node",
-    "player": "mhems_ros.cycle_player_node",
-    "plant": "mhems_ros.plant_node",
+    "recorder": "mhems_ros.nodes.recorder",
+    "live": "mhems_ros.nodes.live_bridge",
+    "ems": "mhems_ros.nodes.ems",
+    "player": "mhems_ros.nodes.cycle_player",
+    "plant": "mhems_ros.nodes.plant",
 }
 
 @functools.lru_cache(maxsize=None)
@@ -155,7 +155,7 @@ class EmulationRequest:
     preview_seed: int | None = None
     preview_sigma_kmh: float | None = None
     route_file: str | None = None
-    #: ``--live [HOST:]PORT``: serve the run to Foxglove (``mhems_ros.live``); None: no bridge
+    #: ``--live [HOST:]PORT``: serve the run to Foxglove (``mhems_ros.transport.live``); None: no bridge
     live: str | None = None
 
 
@@ -212,9 +212,9 @@ class RunConfig:
         from mhems.params import load_plant_params
         from mhems.settings import get_setting
         from mhems.strategies import check_name, make_strategy
-        from mhems_ros.node_config import load_node_config
-        from mhems_ros.references import series_from_bag, series_from_cycle
-        from mhems_ros.run_id import check_run_id, new_run_id
+        from mhems_ros.core.node_config import load_node_config
+        from mhems_ros.core.references import series_from_bag, series_from_cycle
+        from mhems_ros.transport.run_id import check_run_id, new_run_id
 
         self.req = req
         if req.clock not in CLOCK_MODES:
@@ -276,7 +276,7 @@ class RunConfig:
         self.live_host: str | None = None
         self.live_port: int | None = None
         if req.live is not None:
-            from mhems_ros.live import parse_live_address, resolve_port
+            from mhems_ros.transport.live import parse_live_address, resolve_port
 
             self.live_host, port = parse_live_address(req.live)
             self.live_port = resolve_port(self.live_host, port)  # 0: a free port, known before the start
@@ -300,7 +300,7 @@ class RunConfig:
             import importlib.util
 
             if importlib.util.find_spec(MODULES["recorder"]) is None:
-                raise LaunchError("the MCAP recorder (mhems_ros.recorder_node) is not installed; "
+                raise LaunchError("the MCAP recorder (mhems_ros.nodes.recorder) is not installed; "
                                   "use --no-record")
             # checked by _check_outputs; not resolved: a link at --record is replaced, never followed
             self.record_path = Path(os.path.abspath(Path(req.record).expanduser())) if req.record else \

@@ -5,7 +5,7 @@ Each node runs in its own session with ``MHEMS_PARENT_PID`` (a node gets SIGINT 
 launcher dies, even by SIGKILL). The supervisor waits for the plant's final
 ``EmulationStats``, then stops the nodes (SIGINT, then SIGTERM and SIGKILL after a grace
 period; the recorder last, with a longer grace, so that it closes its file) and removes the
-Fast DDS shared-memory segments its killed children left (``mhems_ros.shm``; stale segments
+Fast DDS shared-memory segments its killed children left (``mhems_ros.transport.shm``; stale segments
 of earlier runs are removed at start as well).
 
 Start order and gating: the plant does not take step 0 before the EMS and player are
@@ -30,15 +30,15 @@ from typing import Any
 import yaml
 
 from mhems.names import NODES, TOPIC_EMS_STATS, TOPIC_POLICY_EVENTS, TOPIC_REFERENCE, TOPIC_STATE, TOPIC_STATS
-from mhems_ros import network
+from mhems_ros.transport import network
 from mhems_ros.errors import LaunchError
-from mhems_ros.live import NODE_LIVE
-from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS, STOP_GRACE_ENV
-from mhems_ros.qos import latched_qos
-from mhems_ros.run_config import MODULES, ROLES, RunConfig
-from mhems_ros.run_id import remap_args, run_name, run_namespace
-from mhems_ros.sched import ENV as SCHED_ENV
-from mhems_ros.shm import DEFAULT_MIN_AGE_S, clean_stale, shm_names
+from mhems_ros.transport.live import NODE_LIVE
+from mhems_ros.transport.process import EXIT_CONFIG, EXIT_PEERS, STOP_GRACE_ENV
+from mhems_ros.transport.qos import latched_qos
+from mhems_ros.launch.run_config import MODULES, ROLES, RunConfig
+from mhems_ros.transport.run_id import remap_args, run_name, run_namespace
+from mhems_ros.transport.sched import ENV as SCHED_ENV
+from mhems_ros.transport.shm import DEFAULT_MIN_AGE_S, clean_stale, shm_names
 
 
 @dataclass
@@ -123,7 +123,7 @@ class Supervisor:
     def _env(self) -> dict[str, str]:
         env = os.environ.copy()
         env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        # every node binds to the loopback only (mhems_ros.network; MHEMS_NETWORK=any: as is)
+        # every node binds to the loopback only (mhems_ros.transport.network; MHEMS_NETWORK=any: as is)
         env = network.dds_env(env, shared_memory=self._shared_memory())
         if self.config.req.domain_id is not None:
             env["ROS_DOMAIN_ID"] = str(self.config.req.domain_id)
@@ -270,7 +270,7 @@ class Supervisor:
         if self.config.record_path is None:
             return None
         from mhems.bag.errors import BagError
-        from mhems_ros.recording import read_recording
+        from mhems_ros.transport.recording import read_recording
 
         out: dict[str, Any] = {"received": {}, "lost": {}, "complete": False, "problem": None}
         rec = self.children.get("recorder")
@@ -302,7 +302,7 @@ class Supervisor:
         """LaunchError if nodes of another run with this id are live in the domain (looked for
         during ``discovery_s``: DDS discovery of local participants takes about 1 s on an idle
         machine, several on a loaded one; only a chosen ``--run-id`` pays this wait)."""
-        from mhems_ros.run_id import live_nodes
+        from mhems_ros.transport.run_id import live_nodes
 
         deadline = time.monotonic() + discovery_s
         while time.monotonic() < deadline:

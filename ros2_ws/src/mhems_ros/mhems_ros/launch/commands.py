@@ -1,7 +1,7 @@
 """Command lines of the recorder and bag player nodes, for launchers (no rclpy import).
 
-``recorder_command`` starts ``mhems_ros.recorder_node``, ``player_command``
-``mhems_ros.bag_player_node``.
+``recorder_command`` starts ``mhems_ros.nodes.recorder``, ``player_command``
+``mhems_ros.nodes.bag_player``.
 
 Builds the ``--ros-args`` correctly: rcl parses each ``-p name:=value`` as YAML, so a JSON
 object must be passed as a single-quoted YAML string (a bare ``{...}`` is a YAML mapping
@@ -36,7 +36,7 @@ def recorder_command(
     flush_period_s: float | None = None,
     python: str = sys.executable,
 ) -> list[str]:
-    """``[python, -m, mhems_ros.recorder_node, --ros-args, -p ..., ...]``.
+    """``[python, -m, mhems_ros.nodes.recorder, --ros-args, -p ..., ...]``.
 
     Parameters
     ----------
@@ -65,7 +65,7 @@ def recorder_command(
         params.append(f"flush_period_s:={float(flush_period_s)!r}")
     if metadata is not None:
         params.append(f"metadata_json:={yaml_string(json.dumps(dict(metadata)))}")
-    cmd = [python, "-m", "mhems_ros.recorder_node", "--ros-args"]
+    cmd = [python, "-m", "mhems_ros.nodes.recorder", "--ros-args"]
     for p in params:
         cmd += ["-p", p]
     return cmd
@@ -76,7 +76,7 @@ def player_command(file: str | os.PathLike[str], rate: float, loop: bool, topics
     """Command line of the bag player node for these options."""
     flag = lambda b: "true" if b else "false"  # noqa: E731
     cmd = [
-        python or sys.executable, "-m", "mhems_ros.bag_player_node", "--ros-args",
+        python or sys.executable, "-m", "mhems_ros.nodes.bag_player", "--ros-args",
         "-p", f"bag:={file}",
         "-p", f"rate:={float(rate)!r}",
         "-p", f"loop:={flag(loop)}",

@@ -10,9 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from mhems_ros.run_config import RunConfig
-from mhems_ros.timing import percentile
-from mhems_ros.supervisor import RunResult, describe_exit
+from mhems_ros.launch.run_config import RunConfig
+from mhems_ros.core.timing import percentile
+from mhems_ros.launch.supervisor import RunResult, describe_exit
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 

@@ -2,7 +2,7 @@
 and the options of ``mhems live --run-id ID``, which attaches the bridge to a run already
 going (``mhems_ros.cli``).
 
-The bridge itself (``mhems_ros.live_bridge_node``) serves the Foxglove WebSocket protocol
+The bridge itself (``mhems_ros.nodes.live_bridge``) serves the Foxglove WebSocket protocol
 (Foxglove SDK, subprotocol ``foxglove.sdk.v1``) and forwards every topic of a run with the
 ros2msg schemas of the bags. This module holds what needs no rclpy: the address rules
 (loopback unless another host is spelled out), :class:`LatestQueue` (the per-channel queue
@@ -148,9 +148,9 @@ def bridge_ros_args(run_id: str, host: str, port: int) -> list[str]:
     Raises
     ------
     RunIdError
-        For a run id that is not one (``mhems_ros.run_id.check_run_id``).
+        For a run id that is not one (``mhems_ros.transport.run_id.check_run_id``).
     """
-    from mhems_ros.run_id import check_run_id, remap_args
+    from mhems_ros.transport.run_id import check_run_id, remap_args
 
     return ["--ros-args", "-r", f"__node:={NODE_LIVE}", *remap_args(check_run_id(run_id)),
             "-p", f"host:={host}", "-p", f"port:={int(port)}"]

@@ -29,8 +29,8 @@ bag are played instead (the same bytes' values, so a replay reproduces the decis
 provider is then refused (the bag's are the run's). ``preview_drop_every`` N (test hook)
 leaves out the preview of every N-th step (k = N-1, 2N-1, ...).
 
-Run on its own: ``python -m mhems_ros.cycle_player_node --ros-args -p cycle:=nedc`` (or the
-console script ``mhems_cycle_player``).
+Run on its own: ``python -m mhems_ros.nodes.cycle_player --ros-args -p cycle:=nedc`` (or ``ros2 run
+mhems_ros cycle_player_node``, the console script of ``setup.py``).
 """
 
 from __future__ import annotations
@@ -51,16 +51,16 @@ from mhems.errors import CycleError, StrategyError
 from mhems.names import NODE_PLAYER, TOPIC_CLOCK, TOPIC_PREVIEW, TOPIC_REFERENCE
 from mhems.preview import MAX_HORIZON_STEPS, horizon_steps_of, make_provider
 from mhems_interfaces.msg import DriveReference, RoutePreview
-from mhems_ros.cdr import PreviewCodec
-from mhems_ros.node_config import load_node_config
-from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_INT, P_STR, descriptor
-from mhems_ros.peers import missing_subscribers, node_list, wait_until
-from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
-from mhems_ros.process import EXIT_PEERS, freeze_gc, run_node
-from mhems_ros.qos import reference_qos
-from mhems_ros.timing import stamp
-from mhems_ros.previews import previews_from_bag, provider_options
-from mhems_ros.references import series_from_bag, series_from_cycle
+from mhems_ros.transport.cdr import PreviewCodec
+from mhems_ros.core.node_config import load_node_config
+from mhems_ros.transport.parameters import P_BOOL, P_DOUBLE, P_INT, P_STR, descriptor
+from mhems_ros.transport.peers import missing_subscribers, node_list, wait_until
+from mhems_ros.transport.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
+from mhems_ros.transport.process import EXIT_PEERS, freeze_gc, run_node
+from mhems_ros.transport.qos import reference_qos
+from mhems_ros.core.timing import stamp
+from mhems_ros.core.previews import previews_from_bag, provider_options
+from mhems_ros.core.references import series_from_bag, series_from_cycle
 
 
 class CyclePlayerNode(Node):
@@ -152,7 +152,7 @@ class CyclePlayerNode(Node):
         self.wait_for_nodes = node_list(g("wait_for_nodes").value)
         self.exit_when_done = bool(g("exit_when_done").value)
         # the whole cycle stays in the writer (transient local): no reference is overwritten
-        # before every reader, the recorder included, has it (mhems_ros.recording)
+        # before every reader, the recorder included, has it (mhems_ros.transport.recording)
         self._pub = self.create_publisher(DriveReference, TOPIC_REFERENCE,
                                           reference_qos(cfg, depth=self.series.n_steps))
         self._sub_clock = polled_subscription(
@@ -270,7 +270,7 @@ class CyclePlayerNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``mhems_cycle_player`` / ``python -m mhems_ros.cycle_player_node``."""
+    """Entry point of the console script ``cycle_player_node`` and of ``python -m mhems_ros.nodes.cycle_player``."""
     return run_node(CyclePlayerNode, NODE_PLAYER, args)
 
 

@@ -6,7 +6,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from mhems_ros.service_client import ServiceClientError, call_service
+from mhems_ros.transport.service_client import ServiceClientError, call_service
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ def request_policy_load(path: str | os.PathLike, *, domain_id: int | None = None
         If no EMS service answers within ``timeout_s``.
     """
     from mhems_interfaces.srv import LoadPolicy
-    from mhems_ros.run_id import run_name
+    from mhems_ros.transport.run_id import run_name
     from mhems.names import SERVICE_LOAD_POLICY
 
     abs_path = str(Path(path).expanduser().resolve()) if str(path) else ""
@@ -52,7 +52,7 @@ def running_ems_services(node) -> set[str]:
     """The load_policy services of the EMSs ``node`` sees: by service name, and by EMS node
     (``mhems_ems`` in ``/mhems/<run_id>``, or in ``/`` when started by hand), since node names
     are discovered well before a loaded machine has announced every service endpoint."""
-    from mhems_ros.run_id import LOAD_POLICY_SERVICE_RE, run_name
+    from mhems_ros.transport.run_id import LOAD_POLICY_SERVICE_RE, run_name
     from mhems.names import NODE_EMS, SERVICE_LOAD_POLICY
 
     found = {n for n, _types in node.get_service_names_and_types() if LOAD_POLICY_SERVICE_RE.match(n)}

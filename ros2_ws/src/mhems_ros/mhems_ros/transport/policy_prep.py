@@ -7,7 +7,7 @@ was loaded and checked in the service thread, not in the loop: ``load_policy`` a
 the loop thread of the same process could not run (gaps of 70-155 ms were measured with a
 worker thread and any switch interval). Now:
 
-1. the EMS's policy worker (``python -m mhems_ros.policy_prep``, a child process started
+1. the EMS's policy worker (``python -m mhems_ros.transport.policy_prep``, a child process started
    with the EMS, before the loop, under normal scheduling: the EMS itself may be SCHED_FIFO;
    :class:`PrepWorker`) runs the library's whole check --
    ``load_policy`` with the run's cycle and parameter hashes and powertrain, and
@@ -119,13 +119,13 @@ def prepare(req: PrepareRequest, directory: Path = _SHM) -> dict[str, Any]:
 
 
 def serve() -> int:
-    """``python -m mhems_ros.policy_prep``: the EMS's policy worker.
+    """``python -m mhems_ros.transport.policy_prep``: the EMS's policy worker.
 
     One :class:`PrepareRequest` (JSON) per line on stdin, one manifest (JSON) per line back,
     until stdin closes (the EMS has gone). The library is imported once, before the first
     request, so a swap pays only for its own file.
     """
-    from mhems_ros.process import die_with_parent
+    from mhems_ros.transport.process import die_with_parent
 
     die_with_parent()
     reply = os.fdopen(os.dup(1), "w")
@@ -195,12 +195,12 @@ class PrepWorker:
 
     def _spawn(self) -> None:
         # no real-time request to inherit: the EMS took it from its environment at its start
-        # (mhems_ros.sched.take_request); the spawn itself sets SCHED_OTHER
+        # (mhems_ros.transport.sched.take_request); the spawn itself sets SCHED_OTHER
         env = dict(os.environ, MHEMS_PARENT_PID=str(os.getpid()))
         req_r, req_w = os.pipe()
         rep_r, rep_w = os.pipe()
         try:
-            pid = os.posix_spawn(sys.executable, [sys.executable, "-m", "mhems_ros.policy_prep"], env,
+            pid = os.posix_spawn(sys.executable, [sys.executable, "-m", "mhems_ros.transport.policy_prep"], env,
                                  file_actions=[(os.POSIX_SPAWN_DUP2, req_r, 0), (os.POSIX_SPAWN_DUP2, rep_w, 1)],
                                  scheduler=(os.SCHED_OTHER, os.sched_param(0)))
         except BaseException:

@@ -2,13 +2,13 @@
 
 The work is split by concern:
 
-* ``mhems_ros.run_config``: the request checked and turned into node parameters (pure);
-* ``mhems_ros.supervisor``: the node processes started, watched and stopped;
-* ``mhems_ros.report``: the summary and its table.
+* ``mhems_ros.launch.run_config``: the request checked and turned into node parameters (pure);
+* ``mhems_ros.launch.supervisor``: the node processes started, watched and stopped;
+* ``mhems_ros.launch.report``: the summary and its table.
 
 The offline forward simulation (``mhems.simulate.simulate``) of the same strategy on the
 same reference runs here first, for ``offline_fuel_g``. Every run has an id and its nodes
-live under ``/mhems/<run_id>`` (``mhems_ros.run_id``), so runs in one ROS domain never mix.
+live under ``/mhems/<run_id>`` (``mhems_ros.transport.run_id``), so runs in one ROS domain never mix.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ from __future__ import annotations
 import shutil
 from typing import Any
 
-from mhems_ros import network
+from mhems_ros.transport import network
 from mhems_ros.errors import LaunchError
-from mhems_ros.report import EXIT_OK, format_summary, summarize
-from mhems_ros.run_config import EmulationRequest, RunConfig, default_record_path
-from mhems_ros.supervisor import Supervisor
+from mhems_ros.launch.report import EXIT_OK, format_summary, summarize
+from mhems_ros.launch.run_config import EmulationRequest, RunConfig, default_record_path
+from mhems_ros.launch.supervisor import Supervisor
 
 
 class Launcher:

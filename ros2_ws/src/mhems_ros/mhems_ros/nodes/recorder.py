@@ -18,7 +18,7 @@ shutdown close the file cleanly (last chunk, indexes, summary).
 
 Run::
 
-    python -m mhems_ros.recorder_node --ros-args -p output:=bags/run.mcap \\
+    python -m mhems_ros.nodes.recorder --ros-args -p output:=bags/run.mcap \\
         -p metadata_json:='{"cycle": "nedc"}'
 """
 
@@ -50,10 +50,10 @@ from rclpy.qos import (
 )
 
 from mhems.bag.errors import BagError
-from mhems_ros.recording import RECORDING_METADATA_NAME, GapCounter
+from mhems_ros.transport.recording import RECORDING_METADATA_NAME, GapCounter
 from mhems.names import NODE_RECORDER, RUN_TOPICS, TOPIC_EMS_STATS, TOPIC_STATS
-from mhems_ros.polling import PolledGroup, message_class
-from mhems_ros.process import die_with_parent, use_network
+from mhems_ros.transport.polling import PolledGroup, message_class
+from mhems_ros.transport.process import die_with_parent, use_network
 from mhems.bag.writer import (
     DEFAULT_CHUNK_SIZE_BYTES,
     DEFAULT_TOPICS,
@@ -70,7 +70,7 @@ COMPRESSIONS = ("zstd", "lz4", "none")
 # The recording subscriptions are KEEP_ALL: a reader never overwrites a sample it has not
 # taken (a KEEP_LAST 1000 reader lost samples while the recorder was starved of CPU); when
 # its history is full it stops acknowledging and the reliable writers (KEEP_ALL, see
-# mhems_ros.recording) keep them and send them again.
+# mhems_ros.transport.recording) keep them and send them again.
 SUBSCRIPTION_DEPTH = 1000  # nominal only (KEEP_ALL ignores it); kept in the QoS dicts
 # never start with less free space than this (or than 4 chunks)
 MIN_FREE_BYTES = 16 * 1024 * 1024
@@ -159,7 +159,7 @@ class RecorderNode(Node):
         self.topics: list[str] = p["topics"]
         self.record_all = "*" in self.topics
         # The launcher puts a run under its own namespace with remapping rules
-        # (mhems_ros.run_id): the topics are given by their canonical names, subscribed to
+        # (mhems_ros.transport.run_id): the topics are given by their canonical names, subscribed to
         # under the run's names, and stored under the canonical ones, which the bag tools
         # and --replay read.
         self._canonical = {} if self.record_all else {self.resolve_topic_name(t): t for t in self.topics}
@@ -485,7 +485,7 @@ def main(args: list[str] | None = None) -> int:
     node: RecorderNode | None = None
     code = 0
     stop = _StopFlag()
-    if not use_network(NODE_NAME):  # before rclpy.init: the loopback profile (mhems_ros.network)
+    if not use_network(NODE_NAME):  # before rclpy.init: the loopback profile (mhems_ros.transport.network)
         return 2
     try:
         # Jazzy's rclpy.init() is not a context manager

@@ -5,7 +5,7 @@ from __future__ import annotations
 from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
-from mhems_ros.node_config import NodeConfig
+from mhems_ros.core.node_config import NodeConfig
 
 
 def reference_qos(cfg: NodeConfig, depth: int = 0) -> QoSProfile:

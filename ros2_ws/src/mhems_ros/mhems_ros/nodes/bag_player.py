@@ -17,7 +17,7 @@ sent before its side matched. The consumer knows when it has matched; the player
 
 Run::
 
-    python -m mhems_ros.bag_player_node --ros-args -p bag:=bags/run.mcap -p rate:=2.0
+    python -m mhems_ros.nodes.bag_player --ros-args -p bag:=bags/run.mcap -p rate:=2.0
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ from mhems.bag.reader import iter_messages, read_summary
 from mhems_interfaces.srv import SetPaused
 from mhems.names import TOPIC_CLOCK
 from mhems_ros.errors import PlayerConfigError
-from mhems_ros.polling import message_class
-from mhems_ros.process import use_network
+from mhems_ros.transport.polling import message_class
+from mhems_ros.transport.process import use_network
 
 NODE_NAME = "mhems_bag_player"
 CLOCK_TOPIC = TOPIC_CLOCK
@@ -259,7 +259,7 @@ def main(args: list[str] | None = None) -> int:
     (0 done, 2 bad parameter or unreadable bag)."""
     node: BagPlayerNode | None = None
     code = 0
-    if not use_network(NODE_NAME):  # before rclpy.init: the loopback profile (mhems_ros.network)
+    if not use_network(NODE_NAME):  # before rclpy.init: the loopback profile (mhems_ros.transport.network)
         return 2
     try:
         rclpy.init(args=args)  # Jazzy's rclpy.init() is not a context manager

@@ -18,7 +18,7 @@ run already going, at the same priority, behind them: a second run starting cost
 one a deadline miss at rtf 20 (1 miss, latency max 54-123 ms, in each of 3 runs).
 
 A process the node starts (the EMS's policy worker) must not inherit it: it is spawned with
-SCHED_OTHER (``mhems_ros.policy_prep.PrepWorker``), and the environment no longer asks.
+SCHED_OTHER (``mhems_ros.transport.policy_prep.PrepWorker``), and the environment no longer asks.
 """
 
 from __future__ import annotations

@@ -75,7 +75,7 @@ def flush(node: Any, timeout_s: float) -> list[str]:
     A topic that was late once is not waited for again (``_UNACKED``): the plant flushes at
     the end of its cycle and again in its teardown, and a dead reader would otherwise cost
     both waits -- more than the launcher's grace (the wait holds the interpreter, so the
-    teardown watchdog of ``mhems_ros.process`` cannot cut it short)."""
+    teardown watchdog of ``mhems_ros.transport.process`` cannot cut it short)."""
     deadline = time.monotonic() + timeout_s
     late = []
     for pub in list(node.publishers):

@@ -27,7 +27,7 @@ Runtime swap. Service ``/mhems/ems/load_policy`` (``mhems_interfaces/srv/LoadPol
 ``policy_path`` parameter (same strategy): the file is validated against the run (same
 cycle and parameter hashes, readable, right format version, same powertrain). A policy file
 is prepared by the policy worker (a child process started with the EMS) and mapped here
-(``mhems_ros.policy_prep``: loading in this process held the GIL the loop needs for up to
+(``mhems_ros.transport.policy_prep``: loading in this process held the GIL the loop needs for up to
 0.7 s) and its decision function handed to the ``dp-policy`` strategy; another strategy is
 built in the service thread. The service / parameter thread
 waits for it. Strategies swap with each other as policies do. A good one replaces the running policy at the next step
@@ -57,7 +57,7 @@ The decision path (active strategy, swaps at a step boundary, preview hand-over,
 times) is :class:`mhems_ros.core.ems_loop.EmsLoop`, without rclpy; this node declares the
 parameters, validates the files against the run, wires the topics and converts messages.
 
-Run on its own: ``python -m mhems_ros.ems_node --ros-args -p policy_path:=FILE
+Run on its own: ``python -m mhems_ros.nodes.ems --ros-args -p policy_path:=FILE
 -p setting:=hybrid-cold [-p strategy:=NAME]`` (or ``ros2 run mhems_ros ems_node ...``, the
 console script ``ems_node`` of ``setup.py``).
 """
@@ -87,16 +87,16 @@ from mhems.settings import get_setting
 from mhems.strategies import check_name, make_strategy
 from mhems_interfaces.msg import DriveReference, EmsCommand, EmulationStats, PlantState, PolicyEvent, RoutePreview
 from mhems_interfaces.srv import LoadPolicy
-from mhems_ros.cdr import FlatCodec, PreviewCodec
+from mhems_ros.transport.cdr import FlatCodec, PreviewCodec
 from mhems_ros.core.ems_loop import ActiveStrategy, EmsLoop, Waiting, warm_up
-from mhems_ros.node_config import load_node_config
-from mhems_ros.parameters import P_BOOL, P_DOUBLE, P_STR, accept, descriptor, reject
-from mhems_ros.peers import missing_subscribers, node_list, wait_until
-from mhems_ros.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
-from mhems_ros.previews import preview_strategy_options
-from mhems_ros.process import EXIT_CONFIG, EXIT_PEERS, freeze_gc, run_node
-from mhems_ros.qos import command_qos, latched_qos, reference_qos, state_qos
-from mhems_ros.recording import keep_all, publish_or_wait
+from mhems_ros.core.node_config import load_node_config
+from mhems_ros.transport.parameters import P_BOOL, P_DOUBLE, P_STR, accept, descriptor, reject
+from mhems_ros.transport.peers import missing_subscribers, node_list, wait_until
+from mhems_ros.transport.polling import BackgroundSpinner, PolledGroup, Poller, polled_subscription
+from mhems_ros.core.previews import preview_strategy_options
+from mhems_ros.transport.process import EXIT_CONFIG, EXIT_PEERS, freeze_gc, run_node
+from mhems_ros.transport.qos import command_qos, latched_qos, reference_qos, state_qos
+from mhems_ros.transport.recording import keep_all, publish_or_wait
 
 _LOOKUPS = ("lookahead", "nearest")
 
@@ -130,8 +130,8 @@ class EmsNode(Node):
         self._param_policy: ActiveStrategy | None = None
         self._stamp = PolicyEvent().header.stamp  # sim time of the last state answered
         # the policy worker a swap uses: started now, not by the first swap in real time
-        # (its start held the loop's GIL until the child's exec: mhems_ros.policy_prep)
-        from mhems_ros.policy_prep import WORKER
+        # (its start held the loop's GIL until the child's exec: mhems_ros.transport.policy_prep)
+        from mhems_ros.transport.policy_prep import WORKER
 
         WORKER.start()
         self._ready = True
@@ -285,11 +285,11 @@ class EmsNode(Node):
     def _prepare_swap(self, name: str, path: str) -> ActiveStrategy:
         """What the start does, for a swap while the loop runs. A policy file is loaded and
         checked by the policy worker (a child process) and mapped here
-        (``mhems_ros.policy_prep``), since loading it in this process held the GIL the loop
+        (``mhems_ros.transport.policy_prep``), since loading it in this process held the GIL the loop
         needs for up to 0.7 s; its prepared decision function goes to the strategy."""
         if name != "dp-policy":
             return self._make(name, path)
-        from mhems_ros.policy_prep import PrepareRequest, prepare_decider
+        from mhems_ros.transport.policy_prep import PrepareRequest, prepare_decider
 
         if not path:
             raise PolicyError("dp-policy: empty path")
@@ -415,7 +415,7 @@ class EmsNode(Node):
             if time.monotonic() - t0 > 10.0:
                 t0 = time.monotonic()
                 log.info(f"waiting for a plant on {TOPIC_STATE}")
-        # KEEP_ALL: no command is overwritten before the recorder has it (mhems_ros.recording)
+        # KEEP_ALL: no command is overwritten before the recorder has it (mhems_ros.transport.recording)
         self._pub_cmd = self.create_publisher(EmsCommand, TOPIC_COMMAND, keep_all(command_qos(self.cfg)))
         if not wait_until(lambda: self._pub_cmd.get_subscription_count() >= 1, timeout, context=self.context):
             log.fatal(f"the plant never subscribed to {TOPIC_COMMAND}")
@@ -574,7 +574,7 @@ def _file_sha(path: str) -> str:
 
 
 def main(args: list[str] | None = None) -> int:
-    """Entry point of the console script ``ems_node`` and of ``python -m mhems_ros.ems_node``."""
+    """Entry point of the console script ``ems_node`` and of ``python -m mhems_ros.nodes.ems``."""
     return run_node(EmsNode, NODE_EMS, args)
 
 

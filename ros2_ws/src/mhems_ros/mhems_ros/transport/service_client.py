@@ -8,7 +8,7 @@ import time
 from typing import Any, Callable
 
 from mhems_ros.errors import ServiceClientError
-from mhems_ros.network import loopback_environ
+from mhems_ros.transport.network import loopback_environ
 
 
 def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: Any, *, node_name: str,
@@ -35,7 +35,7 @@ def call_service(srv_type: Any, name: str | Callable[[Any], set[str]], request: 
     if domain_id is None:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
     ctx = rclpy.Context()
-    # the client's participant binds to the loopback only (mhems_ros.network): the profile is
+    # the client's participant binds to the loopback only (mhems_ros.transport.network): the profile is
     # read over the init and the first node
     with loopback_environ():
         rclpy.init(context=ctx, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
