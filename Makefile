@@ -99,17 +99,22 @@ $(STAMPS)/ros2_ws: $(STAMPS)/venv $(WS_SOURCES) $(CMAKE_FIX) Makefile
 	@touch $@
 
 # The tiers (markers in pyproject.toml): `slow` (a test over ~10 s), `ros` (rclpy and the
-# nodes), `serial` (needs the machine to itself: a ROS run on the wall clock, or a check of
-# machine-wide state such as /dev/shm), `bench` (benchmarks). `make check` is the edit-test
-# loop: lint, the layer contract and every test that is neither slow nor ros nor bench, on
-# $(JOBS) workers. `make test` is everything but bench: first all but the serial tests on
-# $(JOBS) workers (lockstep runs are exact whatever the load), then the serial ones alone;
-# both parts always run, and the slowest tests of each are listed (--durations). Before
-# them, every compiled kernel is built once into numba's cache (scripts/warm_jit.py): a fresh
-# clone would otherwise compile the same kernels in every worker and pool process at once.
+# nodes), `realtime` (a run on the wall clock), `serial` (needs the machine to itself: counts
+# or removes files in /dev/shm, machine-wide), `bench` (benchmarks). `make check` is the
+# edit-test loop: lint, the layer contract and every test that is neither slow nor ros nor
+# bench, on $(JOBS) workers. `make test` is everything but bench, in three parts: the parallel
+# tier on $(JOBS) workers (lockstep runs are exact whatever the load) and, at the same time,
+# the real-time lane, its tests one at a time (the plant and the EMS of a real-time run take
+# SCHED_FIFO, so the tier's load costs them no deadline: measured, docs/EMULATION.md); then
+# the serial tests alone. The two concurrent sessions get domain ids of their own
+# ($$MHEMS_TEST_DOMAINS); the lane's output is printed after the tier's. Every part always
+# runs, and the slowest tests of each are listed (--durations). Before them, every compiled
+# kernel is built once into numba's cache (scripts/warm_jit.py): a fresh clone would
+# otherwise compile the same kernels in every worker and pool process at once.
 JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 1 ] && echo $$n || echo 0)
 DURATIONS ?= 25
 RUFF_PATHS := src offline app ros2_ws/src tests scripts
+LANE_LOG := .cache/test-realtime-lane.log
 
 lint: setup
 	$(VENV)/bin/ruff check $(RUFF_PATHS)
@@ -120,9 +125,13 @@ check: lint
 
 test: setup
 	$(PY) scripts/warm_jit.py
-	@rc=0; \
-	$(PY) -m pytest -m "not serial and not bench" -n $(JOBS) --dist loadfile --timeout=$(PYTEST_TIMEOUT) \
-	  --durations=$(DURATIONS) $(PYTEST_ARGS) tests || rc=$$?; \
+	@mkdir -p $(dir $(LANE_LOG)); rc=0; \
+	MHEMS_TEST_DOMAINS=80-101 $(PY) -m pytest -p no:cacheprovider -m "realtime and not serial and not bench" \
+	  --timeout=$(PYTEST_TIMEOUT) --durations=$(DURATIONS) $(PYTEST_ARGS) tests > $(LANE_LOG) 2>&1 & lane=$$!; \
+	MHEMS_TEST_DOMAINS=0-79 $(PY) -m pytest -m "not realtime and not serial and not bench" -n $(JOBS) --dist loadfile \
+	  --timeout=$(PYTEST_TIMEOUT) --durations=$(DURATIONS) $(PYTEST_ARGS) tests || rc=$$?; \
+	wait $$lane || rc=$$((rc ? rc : $$?)); \
+	echo "== the real-time lane (ran beside the tests above; $(LANE_LOG))"; cat $(LANE_LOG); \
 	$(PY) -m pytest -m "serial and not bench" --timeout=$(PYTEST_TIMEOUT) --durations=$(DURATIONS) \
 	  $(PYTEST_ARGS) tests || rc=$$((rc ? rc : $$?)); \
 	exit $$rc

@@ -126,16 +126,36 @@ def pytest_report_header(config: pytest.Config) -> list[str]:
 
 
 # --- domain ids ---------------------------------------------------------------------
+#: ``LO-HI``: the domain ids this session may use (``make test`` gives its two concurrent
+#: sessions, the parallel tier and the real-time lane, ranges of their own); default all.
+DOMAINS_ENV = "MHEMS_TEST_DOMAINS"
+
+
+def _domain_range() -> tuple[int, int]:
+    text = os.environ.get(DOMAINS_ENV, "")
+    if not text:
+        return 0, ROS_DOMAIN_ID_MAX
+    try:
+        lo, hi = (int(x) for x in text.split("-"))
+    except ValueError:
+        raise pytest.UsageError(f"${DOMAINS_ENV}={text!r}: expected LO-HI, e.g. 0-79") from None
+    if not 0 <= lo <= hi <= ROS_DOMAIN_ID_MAX:
+        raise pytest.UsageError(f"${DOMAINS_ENV}={text!r}: need 0 <= LO <= HI <= {ROS_DOMAIN_ID_MAX}")
+    return lo, hi
+
+
 def _domain_block() -> tuple[int, int]:
-    """(first id, size) of this process's block of domain ids."""
+    """(first id, size) of this process's block of domain ids: the session's range, split
+    between the xdist workers."""
+    lo, hi = _domain_range()
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     try:
         n_workers = max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
         index = int(worker[2:]) if worker.startswith("gw") else 0
     except ValueError:
         n_workers, index = 1, 0
-    size = max(1, (ROS_DOMAIN_ID_MAX + 1) // n_workers)
-    return (index % n_workers) * size, size
+    size = max(1, (hi - lo + 1) // n_workers)
+    return lo + (index % n_workers) * size, size
 
 
 _BLOCK_START, _BLOCK_SIZE = _domain_block()

@@ -153,6 +153,8 @@ def finish(proc: subprocess.Popen, timeout_s: float = 120.0) -> tuple[int, dict 
         summary = json.loads(out) if out.strip() else None
     except json.JSONDecodeError:
         summary = None
+    if proc.returncode == 0 and summary is None:  # `--json` promises one JSON document on stdout
+        raise AssertionError(f"exit 0 without a JSON summary on stdout: {out[-4000:]!r}\nstderr: {err[-4000:]}")
     return proc.returncode, summary, err + out
 
 

@@ -396,7 +396,7 @@ def simulate_with(cycle: Path, plant, controller):
 
 
 # --- real time ----------------------------------------------------------------------------------
-@pytest.mark.serial
+@pytest.mark.realtime
 def test_realtime_at_high_rtf_reports_statistics(work, ros_domain_id):
     code, s, log = run_emulate(["--cycle", str(work["cycle"]), "--setting", "hybrid-cold", "--policy",
                                 str(work["hc_theta"]), "--clock", "realtime", "--rtf", "50", "--no-record",
@@ -410,7 +410,7 @@ def test_realtime_at_high_rtf_reports_statistics(work, ros_domain_id):
           f"{s['latency_ms_p99']:.2f} ms, deadline misses {s['deadline_misses']}")
 
 
-@pytest.mark.serial
+@pytest.mark.realtime
 def test_realtime_slow_ems_misses_deadlines_without_hanging(work, ros_domain_id):
     """A 45 ms EMS at a 20 ms period: the run finishes on the fallback, reports the misses and
     the achieved rtf, and fails (exit 1) because the misses exceed --max-misses (default 0)."""

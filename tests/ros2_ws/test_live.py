@@ -199,7 +199,7 @@ async def _stalled_client(port: int, stop: threading.Event) -> int:
     return len(channels)
 
 
-@pytest.mark.serial
+@pytest.mark.realtime
 @pytest.mark.ros
 def test_a_client_that_reads_nothing_costs_no_deadline(tmp_path, ros_domain_id):
     cycle = write_cycle_window(tmp_path, "nedc", 300)
@@ -329,7 +329,7 @@ def test_latest_queue_keeps_the_latest_and_counts_drops():
     assert q.pop_all() == [9] and q.dropped == 2
 
 
-@pytest.mark.serial
+@pytest.mark.realtime
 @pytest.mark.ros
 def test_mhems_live_attaches_to_a_running_run(tmp_path, ros_domain_id, ros_node):
     """``mhems live --run-id ID --port 0`` on a real-time run already going (rtf 20: 12 s of

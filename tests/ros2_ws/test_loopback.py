@@ -224,7 +224,7 @@ def test_lockstep_run_binds_loopback_only(cycle, tmp_path, ros_domain_id):
     _check(watch, proc.pid)
 
 
-@pytest.mark.serial
+@pytest.mark.realtime
 def test_realtime_run_and_policy_client_bind_loopback_only(cycle, tmp_path, ros_domain_id):
     # rtf 20: a loop of 10 s; a `mhems policy load` started with the run waits for its EMS and
     # swaps the strategy (its client's sockets are watched too)

@@ -26,7 +26,7 @@ QUICK_RUNS = 16
 # (no output in 120 s; seen before, rarely; unexplained). A hang now fails with the stacks of the
 # launcher and its nodes (emulation_helpers.hung_diagnosis), which tests/conftest.py prints
 # even when the rerun passes: the next one says where it hung.
-@pytest.mark.serial
+@pytest.mark.realtime
 @pytest.mark.flaky(reruns=1)
 def test_many_quick_starts_never_lose_the_ems(ros_domain_id, tmp_path):
     """16 short real-time runs, two at a time in one domain (run ids keep them apart): the EMS
@@ -161,7 +161,7 @@ def _ems_children(run_id: str) -> set[tuple[int, str]]:
     return kids
 
 
-@pytest.mark.serial
+@pytest.mark.realtime
 def test_participants_joining_mid_run_cost_no_miss(ros_domain_id, ros_node, tmp_path):
     """Three DDS participants join and leave the domain during a real-time run at rtf 20 (as a
     `mhems policy load` or a `ros2 topic echo` does). With Fast DDS's shared memory each join
@@ -197,7 +197,7 @@ def test_participants_joining_mid_run_cost_no_miss(ros_domain_id, ros_node, tmp_
           f"{s['latency_ms_max']:.2f} ms")
 
 
-@pytest.mark.serial
+@pytest.mark.realtime
 def test_swap_at_rtf_20_costs_no_deadline_miss(ros_domain_id, ros_node, tmp_path):
     """A swap of a full-grid policy (the map is 5.6 MB: loading it in the EMS's process held the
     GIL for 50-130 ms, more than the 50 ms period) during a real-time run at rtf 20. A
@@ -255,7 +255,7 @@ def _policies(pid: str) -> dict[int, int]:
     return out
 
 
-@pytest.mark.serial
+@pytest.mark.realtime
 def test_runs_starting_beside_a_real_time_run_cost_it_no_miss(ros_domain_id, ros_node, tmp_path):
     """Two short runs start, one after the other, beside a real-time run at rtf 20. Their
     plant and EMS construct themselves (0.5-0.7 s of CPU each) under normal scheduling and
