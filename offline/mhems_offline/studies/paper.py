@@ -198,7 +198,7 @@ def _first_engine_off_s(tr) -> float | None:
 def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_path: str | None = None,
               grids=None, cycles: tuple[str, ...] = PAPER_CYCLES, store_cache: bool = True,
               progress: Callable[[int, int], None] | None = None, error_levels: int = 0,
-              client=None, rule_toggle: bool = True) -> PaperResult:
+              client=None, rule_toggle: bool = True, free_runs: bool = True) -> PaperResult:
     """Run the reproduction and write results.csv, results.md, fig6.png, fig7.png into ``out_dir``.
 
     Parameters
@@ -226,6 +226,9 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
         Also solve the hybrid runs with the Fig. 7 rule (``modes.flywheel_engage_min_j``)
         toggled (:func:`rule_toggle_value`): results.md then reports the paper's figures and
         the Fig. 7 start with the rule on and off.
+    free_runs
+        Also solve the hybrid runs without the comfort constraints (results.md's "free"
+        columns: what the constraints cost); only when the parameters have constraints.
 
     Raises
     ------
@@ -242,7 +245,7 @@ def run_paper(out_dir: str | os.PathLike, *, jobs: int | None = None, params_pat
         cy = load_cycle(c)
         for s in SETTINGS:
             DPProblem(cy, get_setting(s), params, grids, True)
-    free = has_comfort(params)  # the free runs differ from the table's only when there are constraints
+    free = free_runs and has_comfort(params)  # they differ from the table's only when there are constraints
     toggle = rule_toggle_value(params) if rule_toggle else None
     tasks = _tasks(tuple(cycles), grids, error_levels, free=free, rule_toggle=toggle)
     cores = os.cpu_count() or 1

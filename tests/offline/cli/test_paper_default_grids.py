@@ -7,14 +7,15 @@ import pytest
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)  # 30 solves at the default grids: 3-5 min idle, longer beside other work
+@pytest.mark.timeout(1200)  # 15 solves at the default grids: about 1 min idle, longer beside other work
 def test_every_paper_run_is_feasible_and_closes_its_energy_balance(tmp_path):
     """The paper's table at the default grids (15 solves): no infeasible step in any run, and
     each run's energy balance (engine work = wheel work + every loss + change of rotor
     energy) closes to 1e-6 of its fuel energy."""
     from mhems_offline.studies.paper import run_paper
 
-    res = run_paper(tmp_path, jobs=2, store_cache=False, rule_toggle=False)  # the Fig. 7 toggle: studies/test_paper
+    # the Fig. 7 toggle: studies/test_paper.py; the free (unconstrained) runs: test_cli.py::test_paper_coarse
+    res = run_paper(tmp_path, jobs=2, store_cache=False, rule_toggle=False, free_runs=False)
     print(f"{len(res.runs)} runs")
     assert len(res.runs) >= 25
     for r in res.runs:

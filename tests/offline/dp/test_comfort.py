@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from mhems.model.comfort import dwell_steps, lock_of, mode_of
+from mhems.policy import load_policy
 from mhems.simulate import simulate
 from mhems.settings import get_setting
+from mhems.strategies import make_strategy
 from mhems.strategies.dp_policy import lookahead_decider
 from mhems.strategies.rule_based import RuleBased
 from mhems_offline.dp.problem import DPProblem
@@ -57,16 +59,41 @@ def violations(tr, plant) -> list[tuple[int, str]]:
 
 
 @pytest.mark.slow
-def test_default_constraints_hold_along_nedc(params, nedc, default_grids):
-    """The DP policy at the default grids on hybrid-cold NEDC: no violation, no infeasible step,
-    at most 25 engine starts (13 stops)."""
-    res = solve(DPProblem(nedc, get_setting("hybrid-cold"), params, default_grids, True))
-    tr = res.trajectory
-    assert res.feasible and tr.infeasible_steps == []
-    assert violations(tr, res.problem.plant) == []
+def test_reference_problem_default_grids(params, nedc, default_grids, tmp_path):
+    """Hybrid NEDC at the default grids (the benchmark problem), solved once for all of it: the
+    default constraints hold along the DP policy's run (no violation, no infeasible step, at
+    most 25 engine starts: 13 stops); the gap, the directions between the settings, and the
+    saved file. (It was two tests, here and in test_solver.py, each solving the same problem.)"""
+    cold = solve(DPProblem(nedc, get_setting("hybrid-cold"), params, default_grids, True))
+    tr = cold.trajectory
+    assert cold.feasible and tr.infeasible_steps == []
+    assert violations(tr, cold.problem.plant) == []
     d = tr.drivability()
     assert d["engine_starts"] <= 25, d
-    print(f"\nNEDC hybrid-cold, default constraints: {res.fuel_g:.2f} g, {d}")
+    print(f"\nNEDC hybrid-cold, default constraints: {cold.fuel_g:.2f} g, {d}")
+    warm = cold.for_setting(get_setting("hybrid-warm"))
+    conv_cold = solve(DPProblem(nedc, get_setting("conventional-cold"), params, default_grids, True))
+    conv_warm = conv_cold.for_setting(get_setting("conventional-warm"))
+    for r in (cold, warm, conv_cold, conv_warm):
+        gap = (r.forward_cost_g - r.dp_fuel_g) / r.dp_fuel_g
+        print(f"{r.problem.setting.name}: DP {r.dp_fuel_g:.3f} g, forward {r.fuel_g:.3f} g ({100 * gap:+.3f} %), "
+              f"solve {r.solve_s:.2f} s, infeasible steps {r.infeasible_steps}")
+        assert abs(gap) < 0.01
+    assert cold.fuel_g >= warm.fuel_g and conv_cold.fuel_g >= conv_warm.fuel_g
+    assert cold.fuel_g <= conv_cold.fuel_g and warm.fuel_g <= conv_warm.fuel_g
+    assert cold.dead_states_per_stage.sum() == 0
+    # the saved file: compact, and its lookup controller reproduces the in-memory run
+    path = cold.policy.save(tmp_path / "nedc-hybrid-cold.npz")
+    size = path.stat().st_size
+    print(f"policy file {size} bytes for a map of {cold.policy.control_map.nbytes} bytes")
+    assert size < 5e6 * len(cold.problem.mode_prev_classes)  # 4.2 MB per phi_pre class at the default grids
+    pol = load_policy(path, nedc.sha256, cold.problem.plant.sha256, cycle_name="nedc")
+    assert pol.metadata["dp_fuel_g"] == pytest.approx(cold.dp_fuel_g)
+    assert pol.metadata["summary"]["fuel_g"] == pytest.approx(cold.fuel_g, abs=1e-4)
+    run = make_strategy("dp-policy", cold.problem.plant, policy=pol)
+    tr = simulate(nedc, cold.problem.plant, cold.problem.initial_state, run.controller())
+    assert tr.fuel_g == cold.fuel_g
+    assert tr.infeasible_steps == []
 
 
 @pytest.mark.slow
