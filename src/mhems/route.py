@@ -212,12 +212,7 @@ class Route:
         if data.get("format_version") != FORMAT_VERSION:
             raise FileFormatError(f"{where}: route format version {short_repr(data.get('format_version'))}; "
                                   f"this mhems reads version {FORMAT_VERSION}")
-        missing = sorted(_TOP_KEYS - set(data))
-        if missing:
-            raise FileFormatError(f"{where}: key {missing[0]!r} missing")
-        extra = sorted(set(data) - _TOP_KEYS - _OPTIONAL_KEYS, key=str)
-        if extra:
-            raise FileFormatError(f"{where}: unknown key {short_repr(extra[0])}")
+        _keys(data, _TOP_KEYS, where, optional=_OPTIONAL_KEYS)
         name = data["name"]
         if not isinstance(name, str):
             raise FileFormatError(f"{where}: name must be a string, got {short_repr(name)}")
@@ -292,6 +287,8 @@ class Route:
 
 
 def _keys(obj: Any, keys: set[str], where: str, optional: set[str] = frozenset()) -> None:
+    """``obj`` is an object with every key of ``keys``, perhaps some of ``optional`` and no
+    other; else FileFormatError naming ``where`` and the first missing or unknown key."""
     if not isinstance(obj, dict):
         raise FileFormatError(f"{where}: must be an object with keys {', '.join(sorted(keys))}, "
                               f"got {short_repr(obj)}")

@@ -25,6 +25,8 @@ from mhems_interfaces.srv import LoadPolicy
 
 
 def fields_of(msg) -> dict:
+    """Field name -> value, the header as a plain dict (JSON-able); test_interfaces.py
+    compares its own messages by this same function."""
     out = {}
     for name in msg.get_fields_and_field_types():
         value = getattr(msg, name)

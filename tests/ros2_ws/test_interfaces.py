@@ -63,13 +63,10 @@ def _plant_state():
 
 
 def _fields(msg) -> dict:
-    out = {}
-    for name in msg.get_fields_and_field_types():
-        value = getattr(msg, name)
-        if name == "header":
-            value = {"frame_id": value.frame_id, "sec": value.stamp.sec, "nanosec": value.stamp.nanosec}
-        out[name] = value
-    return out
+    """The message as the peer prints it (its own ``fields_of``, so both sides decode alike)."""
+    from echo_peer import fields_of  # imported here: the peer module imports rclpy
+
+    return fields_of(msg)
 
 
 def _spin_until(executor, predicate, timeout_s: float, what: str) -> None:

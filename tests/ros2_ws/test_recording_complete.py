@@ -134,21 +134,28 @@ def test_lockstep_recording_under_cpu_and_memory_stress_has_every_step(ros_domai
           f"load {os.getloadavg()[0]:.1f}")
 
 
-def test_a_run_whose_recorder_died_says_its_recording_is_incomplete(ros_domain_id, ros_node, tmp_path):
-    cyc = write_cycle_window(tmp_path, "nedc", 200)
-    policy = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
+def _kill_a_node_mid_run(tmp_path, ros_domain_id, ros_node, run_id: str, bag, node: str):
+    """A recorded lockstep NEDC window (the EMS slowed to 15 ms a step) whose ``node``
+    (``mhems_ros.nodes.<node>``) is killed after step 20; returns ``finish``'s (code, summary, log)."""
     import psutil
 
+    cyc = write_cycle_window(tmp_path, "nedc", 200)
+    policy = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
     proc = start_emulate(["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(policy),
-                          "--clock", "lockstep", "--record", str(tmp_path / "cut.mcap"), "--set", "ems.delay_ms=15"],
-                         ros_domain_id, run_id="cut")
+                          "--clock", "lockstep", "--record", str(bag), "--set", "ems.delay_ms=15"],
+                         ros_domain_id, run_id=run_id)
     try:
-        StatsWatcher(ros_node("cut_watch"), "cut").wait_for(lambda m: m.steps >= 20, 90.0, proc)
-        rec = [c for c in psutil.Process(proc.pid).children() if "mhems_ros.nodes.recorder" in " ".join(c.cmdline())]
-        assert rec, "no recorder child"
-        rec[0].kill()
+        StatsWatcher(ros_node(f"{run_id}_watch"), run_id).wait_for(lambda m: m.steps >= 20, 90.0, proc)
+        child = [c for c in psutil.Process(proc.pid).children() if f"mhems_ros.nodes.{node}" in " ".join(c.cmdline())]
+        assert child, f"no {node} child"
+        child[0].kill()
     finally:
-        code, s, log = finish(proc)
+        result = finish(proc)
+    return result
+
+
+def test_a_run_whose_recorder_died_says_its_recording_is_incomplete(ros_domain_id, ros_node, tmp_path):
+    code, s, log = _kill_a_node_mid_run(tmp_path, ros_domain_id, ros_node, "cut", tmp_path / "cut.mcap", "recorder")
     assert code == 1, log
     assert s["finished"] and s["record_complete"] is False
     assert "no account of the recording" in s["record_problem"], s["record_problem"]
@@ -163,21 +170,8 @@ def test_a_killed_plant_s_steps_are_the_bag_s(ros_domain_id, ros_node, tmp_path)
     statistics and lagged the bag (935 against 1016); now they are the recording's states."""
     from mhems.bag.reader import read_messages
 
-    cyc = write_cycle_window(tmp_path, "nedc", 200)
-    policy = solve_policy(cyc, "hybrid-cold", True, tmp_path / "p.npz")
-    import psutil
-
     bag = tmp_path / "plantcut.mcap"
-    proc = start_emulate(["--cycle", str(cyc), "--setting", "hybrid-cold", "--policy", str(policy),
-                          "--clock", "lockstep", "--record", str(bag), "--set", "ems.delay_ms=15"],
-                         ros_domain_id, run_id="plantcut")
-    try:
-        StatsWatcher(ros_node("plantcut_watch"), "plantcut").wait_for(lambda m: m.steps >= 20, 90.0, proc)
-        plant = [c for c in psutil.Process(proc.pid).children() if "mhems_ros.nodes.plant" in " ".join(c.cmdline())]
-        assert plant, "no plant child"
-        plant[0].kill()
-    finally:
-        code, s, log = finish(proc)
+    code, s, log = _kill_a_node_mid_run(tmp_path, ros_domain_id, ros_node, "plantcut", bag, "plant")
     assert code == 1 and not s["finished"] and "mhems_plant" in s["failed_nodes"], log
     states = [m.step for _l, _p, m in read_messages(bag, "/mhems/state")]
     # never behind the bag; equal to it when the plant's last statistics lagged (the usual case)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import os
 import re
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +90,19 @@ def _warmup(r: dict | None) -> str:
     return f"{w:.0f} s" if w is not None else ("not reached" if _ok(r) else "-")
 
 
+def _cold_vs_warm(get: dict[str, dict | None], cold_h: list[str], warm_h: list[str], key: str, *,
+                  warm_minus_cold: bool = False) -> Iterator[tuple[str, str, Any, Any]]:
+    """``(cold, warm, difference, difference in % of the warm value)`` of ``key`` for every
+    pair of a cold and a warm setting: cold - warm (the fuel penalty), or warm - cold with
+    ``warm_minus_cold`` (the saving lost). None where a run is missing or failed, and the
+    percentage None where the warm value is 0."""
+    for c in cold_h:
+        for w in warm_h:
+            vc, vw = _get(get[c], key), _get(get[w], key)
+            diff = None if vc is None or vw is None else (vw - vc if warm_minus_cold else vc - vw)
+            yield c, w, diff, None if diff is None or not vw else 100.0 * diff / vw
+
+
 def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], source: str = "",
                     window_s: float = 300.0) -> str:
     """The sweep's report: per cycle, fuel and savings, then warm-up and buffer use, then trends.
@@ -153,21 +167,13 @@ def report_markdown(rows: list[dict[str, Any]], *, name: str, keys: list[str], s
                     continue
                 cells = [param_value(k, v) for k, v in zip(keys, combo)]
                 cells += [_f(_get(get[s], "fuel_g")) for s in hyb]
-                for c in cold_h:
-                    for w in warm_h:
-                        fc, fw = _get(get[c], "fuel_g"), _get(get[w], "fuel_g")
-                        pen = None if fc is None or fw is None else fc - fw
-                        pct = None if pen is None or not fw else 100.0 * pen / fw
-                        cells.append(f"{_f(pen)} / {_f(pct)}")
-                        series.setdefault(f"cold-start penalty {c} vs {w}", []).append((combo, (pen, pct)))
+                for c, w, pen, pct in _cold_vs_warm(get, cold_h, warm_h, "fuel_g"):
+                    cells.append(f"{_f(pen)} / {_f(pct)}")
+                    series.setdefault(f"cold-start penalty {c} vs {w}", []).append((combo, (pen, pct)))
                 cells += [_f(_get(get[s], "saving_pct")) for s in hyb]
-                for c in cold_h:
-                    for w in warm_h:
-                        sc, sw = _get(get[c], "saving_pct"), _get(get[w], "saving_pct")
-                        lost = None if sc is None or sw is None else sw - sc
-                        share = None if lost is None or not sw else 100.0 * lost / sw
-                        cells.append(f"{_f(lost)} / {_f(share, 0)}")
-                        series.setdefault(f"share of the saving lost, {c} vs {w} [%]", []).append((combo, share))
+                for c, w, lost, share in _cold_vs_warm(get, cold_h, warm_h, "saving_pct", warm_minus_cold=True):
+                    cells.append(f"{_f(lost)} / {_f(share, 0)}")
+                    series.setdefault(f"share of the saving lost, {c} vs {w} [%]", []).append((combo, share))
                 L.append("| " + " | ".join(cells) + " |")
             L.append("")
             head2 = [param_header(k) for k in keys]

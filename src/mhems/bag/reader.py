@@ -115,6 +115,17 @@ def open_bag(path: str | os.PathLike[str], *, decode: bool = True) -> Iterator[S
         yield reader
 
 
+@contextlib.contextmanager
+def _reading(path: Path, what: str) -> Iterator[SeekingReader]:
+    """:func:`open_bag` without decoders, where a corrupt record met in the ``with`` body is
+    a BagError ``"<path>: <what> (<cause>)"`` (the mcap library raises built-in errors)."""
+    with open_bag(path, decode=False) as reader:
+        try:
+            yield reader
+        except _CORRUPT as exc:
+            raise BagError(f"{path}: {what} ({exc})") from None
+
+
 def chunk_offsets(reader: SeekingReader) -> list[int] | None:
     """File offsets of the chunk records listed in the summary, in file order (chunk
     ``i`` of every message is the ``i``-th of these); None without a summary or index."""
@@ -342,14 +353,10 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
     Raises
     ------
     BagError
-        If the file cannot be read.
+        If the file cannot be read or a metadata record is corrupt.
     """
-    path = Path(path)
-    with open_bag(path, decode=False) as reader:
-        try:
-            return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        except _CORRUPT as exc:
-            raise BagError(f"{path}: corrupt metadata ({exc})") from None
+    with _reading(Path(path), "corrupt metadata") as reader:
+        return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
 
 
 @dataclass
@@ -377,17 +384,14 @@ def read_summary(path: str | os.PathLike[str]) -> BagSummary:
     Raises
     ------
     BagError
-        If the file cannot be read.
+        If the file cannot be read or its header or summary is corrupt.
     """
     path = Path(path)
-    with open_bag(path, decode=False) as reader:
-        try:
-            header = reader.get_header()
-            summary = _summary(reader, path)
-            stats = summary.statistics
-            offsets = chunk_offsets(reader)
-        except _CORRUPT as exc:
-            raise BagError(f"{path}: corrupt MCAP file ({exc})") from None
+    with _reading(path, "corrupt MCAP file") as reader:
+        header = reader.get_header()
+        summary = _summary(reader, path)
+        stats = summary.statistics
+        offsets = chunk_offsets(reader)
     if stats is None:
         counts: dict[int, int] = {}
         start, end = None, 0

@@ -21,6 +21,7 @@ import functools
 import os
 import re
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from mhems.bag.errors import SchemaNotFoundError
@@ -56,6 +57,23 @@ PRIMITIVE_TYPES = frozenset(
     }
 )
 
+
+def _sec_nanosec(what: str) -> str:
+    """The fields and comments that ``builtin_interfaces/Time`` and ``Duration`` share, for
+    ``what`` = "time" or "duration" (the only word of them that differs)."""
+    return (
+        "# The seconds component, valid over all int32 values.\n"
+        "int32 sec\n"
+        "\n"
+        "# The nanoseconds component, valid in the range [0, 1e9), to be added to the "
+        "seconds component. \n"
+        "# e.g.\n"
+        f"# The {what} -1.7 seconds is represented as {{sec: -2, nanosec: 3e8}}\n"
+        f"# The {what} 1.7 seconds is represented as {{sec: 1, nanosec: 7e8}}\n"
+        "uint32 nanosec\n"
+    )
+
+
 # Verbatim copies of the ROS 2 Jazzy definitions (only used when no installed or source
 # copy is found; the comments do not affect decoding).
 _BUILTIN_DEFINITIONS: dict[str, str] = {
@@ -73,31 +91,13 @@ _BUILTIN_DEFINITIONS: dict[str, str] = {
     "builtin_interfaces/Time": (
         "# This message communicates ROS Time defined here:\n"
         "# https://design.ros2.org/articles/clock_and_time.html\n"
-        "\n"
-        "# The seconds component, valid over all int32 values.\n"
-        "int32 sec\n"
-        "\n"
-        "# The nanoseconds component, valid in the range [0, 1e9), to be added to the "
-        "seconds component. \n"
-        "# e.g.\n"
-        "# The time -1.7 seconds is represented as {sec: -2, nanosec: 3e8}\n"
-        "# The time 1.7 seconds is represented as {sec: 1, nanosec: 7e8}\n"
-        "uint32 nanosec\n"
+        "\n" + _sec_nanosec("time")
     ),
     "builtin_interfaces/Duration": (
         "# Duration defines a period between two time points.\n"
         "# Messages of this datatype are of ROS Time following this design:\n"
         "# https://design.ros2.org/articles/clock_and_time.html\n"
-        "\n"
-        "# The seconds component, valid over all int32 values.\n"
-        "int32 sec\n"
-        "\n"
-        "# The nanoseconds component, valid in the range [0, 1e9), to be added to the "
-        "seconds component. \n"
-        "# e.g.\n"
-        "# The duration -1.7 seconds is represented as {sec: -2, nanosec: 3e8}\n"
-        "# The duration 1.7 seconds is represented as {sec: 1, nanosec: 7e8}\n"
-        "uint32 nanosec\n"
+        "\n" + _sec_nanosec("duration")
     ),
     "rosgraph_msgs/Clock": (
         "# This message communicates the current time.\n"
@@ -177,16 +177,20 @@ def _definition(type_name: str) -> str:
     return "\n".join(lines) + ("\n" if text.endswith("\n") else "")
 
 
+def _field_lines(text: str) -> Iterator[re.Match[str]]:
+    """The ``_FIELD_RE`` match of every field and constant line of a ``.msg`` text, its
+    comment cut off (blank, comment-only and unparsable lines are left out)."""
+    for line in text.splitlines():
+        code = line.split("#", 1)[0].strip()
+        match = _FIELD_RE.match(code) if code else None
+        if match:
+            yield match
+
+
 def _field_types(text: str) -> list[str]:
     """Non-primitive field types (``pkg/Type``) used in a ``.msg`` text."""
     types = []
-    for line in text.splitlines():
-        code = line.split("#", 1)[0].strip()
-        if not code:
-            continue
-        match = _FIELD_RE.match(code)
-        if not match:
-            continue
+    for match in _field_lines(text):
         ftype = match.group(2)
         if ftype in PRIMITIVE_TYPES:
             continue
@@ -241,13 +245,7 @@ def field_names(text: str) -> list[str]:
     """Names of the top-level fields of a ``.msg`` or ``ros2msg`` schema text (the part
     before the first ``MSG:`` separator; constants left out)."""
     names = []
-    for line in text.split(SEPARATOR, 1)[0].splitlines():
-        code = line.split("#", 1)[0].strip()
-        if not code:
-            continue
-        match = _FIELD_RE.match(code)
-        if not match:
-            continue
+    for match in _field_lines(text.split(SEPARATOR, 1)[0]):
         rest = match.group(4).split()
         if not rest or "=" in rest[0] or (len(rest) > 1 and rest[1].startswith("=")):
             continue  # a constant: NAME=VALUE or NAME = VALUE

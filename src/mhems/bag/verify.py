@@ -443,31 +443,28 @@ def _scan(path: Path, buf: Any, size: int, state: ScanState, strict: bool):
             pos = nxt
             continue
         record = buf[pos:end]
+        bad: BadRecord | None = None
         if opcode == OP_CHUNK:
             try:
                 _chunk, records = check_chunk_record(record)
             except _Bad as exc:
                 bad = BadRecord("chunk", pos, str(exc), 9 + length, index=chunk_no)
-                chunk_no += 1
-                nxt = skip(bad, end)
-                if nxt is None:
-                    state.reason = f"corrupt chunk at offset {bad.offset} and no good chunk after it"
-                    return
-                pos = nxt
-                continue
+            else:
+                state.chunks += 1
             chunk_no += 1
-            state.chunks += 1
         else:
             try:
                 records = _records_of(record)
             except _PARSE_ERRORS as exc:
                 bad = BadRecord(kind, pos, f"does not parse ({type(exc).__name__}: {exc})", 9 + length)
-                nxt = skip(bad, end)
-                if nxt is None:
-                    state.reason = f"corrupt {kind} record at offset {bad.offset} and no good chunk after it"
-                    return
-                pos = nxt
-                continue
+        if bad is not None:  # a chunk or another record that does not parse: one way on for both
+            nxt = skip(bad, end)
+            if nxt is None:
+                what = "chunk" if opcode == OP_CHUNK else f"{kind} record"
+                state.reason = f"corrupt {what} at offset {bad.offset} and no good chunk after it"
+                return
+            pos = nxt
+            continue
         pos = end
         state.valid_bytes = pos
         for rec in records:
@@ -504,6 +501,20 @@ def _footer(stream: IO[bytes], size: int) -> tuple[int, int, int, int] | None:
     return pos, start, offset_start, crc
 
 
+def _crc32_of(stream: IO[bytes], offset: int, length: int) -> int | None:
+    """CRC-32 of ``length`` bytes of ``stream`` from ``offset``, or None if the file ends
+    before them. Read in 1 MiB blocks: a section may be as large as the file."""
+    stream.seek(offset)
+    crc = 0
+    while length > 0:
+        block = stream.read(min(length, 1 << 20))
+        if not block:
+            return None
+        crc = zlib.crc32(block, crc)
+        length -= len(block)
+    return crc
+
+
 def summary_crc_problem(stream: IO[bytes], size: int) -> str | None:
     """Why the summary section fails its CRC (stored in the footer), or None if it passes
     (or carries no CRC). The summary holds the chunk indexes, schemas and channels that
@@ -517,15 +528,9 @@ def summary_crc_problem(stream: IO[bytes], size: int) -> str | None:
     begin = start or pos
     if not len(MAGIC) <= begin <= pos:
         return f"summary start {start} is outside the file"
-    stream.seek(begin)
-    crc = 0
-    left = pos + 1 + 8 + 8 + 8 - begin  # up to and including summary_offset_start
-    while left > 0:
-        block = stream.read(min(left, 1 << 20))
-        if not block:
-            return "summary section cut off"
-        crc = zlib.crc32(block, crc)
-        left -= len(block)
+    crc = _crc32_of(stream, begin, pos + 1 + 8 + 8 + 8 - begin)  # up to and including summary_offset_start
+    if crc is None:
+        return "summary section cut off"
     if crc != stored:
         return f"summary section CRC mismatch (stored 0x{stored:08x}, computed 0x{crc:08x})"
     return None
@@ -548,14 +553,9 @@ def data_crc_problem(stream: IO[bytes], size: int) -> str | None:
     (stored,) = struct.unpack_from("<I", raw, 9)
     if stored == 0:
         return None
-    stream.seek(0)
-    crc, left = 0, end_pos
-    while left > 0:
-        block = stream.read(min(left, 1 << 20))
-        if not block:
-            return "data section cut off"
-        crc = zlib.crc32(block, crc)
-        left -= len(block)
+    crc = _crc32_of(stream, 0, end_pos)
+    if crc is None:
+        return "data section cut off"
     if crc != stored:
         return (f"data section CRC mismatch (stored 0x{stored:08x}, computed 0x{crc:08x}): a record "
                 f"outside the chunks (metadata, schema, channel) is corrupt")

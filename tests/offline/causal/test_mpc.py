@@ -11,17 +11,8 @@ from mhems.preview import make_provider
 from mhems.settings import get_setting
 from mhems.simulate import simulate
 from mhems.strategies import make_strategy
-from mhems_offline.causal.train import train_sdp
 from mhems_offline.dp.problem import DPGrids, DPProblem
 from mhems_offline.causal.sdp import StageKernel, quantise
-
-COARSE = {"energy_step_j": 10000.0, "temp_step_k": 20.0, "sigma_step": 0.5, "max_iter": 60, "gamma": 0.95}
-
-
-@pytest.fixture(scope="module")
-def sdp(nedc, tmp_path_factory):
-    sf, _ = train_sdp([nedc.window(0, 200), nedc.window(200, 400)], "hybrid-cold", options=COARSE)
-    return sf.save(tmp_path_factory.mktemp("mpc") / "sdp.npz")
 
 
 @pytest.fixture(scope="module")

@@ -6,16 +6,7 @@ from __future__ import annotations
 import pytest
 
 from mhems.errors import ParameterError
-from mhems_offline.causal.train import train_sdp
 from mhems_offline.causal.preview import evaluate_preview, plot_noise
-
-COARSE = {"energy_step_j": 10000.0, "temp_step_k": 20.0, "sigma_step": 0.5, "max_iter": 60, "gamma": 0.95}
-
-
-@pytest.fixture(scope="module")
-def sdp(nedc, tmp_path_factory):
-    sf, _ = train_sdp([nedc.window(0, 200), nedc.window(200, 400)], "hybrid-cold", options=COARSE)
-    return sf.save(tmp_path_factory.mktemp("preview") / "sdp.npz")
 
 
 @pytest.fixture(scope="module")
