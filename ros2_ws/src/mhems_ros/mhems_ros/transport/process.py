@@ -30,6 +30,12 @@ DEFAULT_STOP_GRACE_S = 5.0
 TEARDOWN_SHARE = 0.8
 #: The teardown's flush after a stop signal [s] (``run_node``; else ``FLUSH_TIMEOUT_S``).
 STOP_FLUSH_TIMEOUT_S = 1.0
+#: Set by the launcher to "0" for a run without a recorder or live bridge: nothing then reads
+#: a stopping node's last samples (the launcher has its final statistics before it stops a
+#: node), and the peers stopping at the same moment never acknowledge them, so the flush
+#: after a stop would only wait out ``STOP_FLUSH_TIMEOUT_S`` (measured: 1.0 s of every run's
+#: stop, in the plant and the EMS). Unset: flush.
+STOP_FLUSH_ENV = "MHEMS_STOP_FLUSH"
 
 
 class _Stop:
@@ -248,12 +254,15 @@ def run_node(node_class: Callable[[], Any], name: str, args: list[str] | None = 
                 # asked to stop, the flush is short: the recorder, stopped last, acknowledges at
                 # once; a reader that is gone (a killed recorder) must not hold the teardown,
                 # and the wait holds the interpreter, so the watchdog cannot cut it
-                flush(node, FLUSH_TIMEOUT_S if _Stop.requested is None else STOP_FLUSH_TIMEOUT_S)
+                if _Stop.requested is None:
+                    flush(node, FLUSH_TIMEOUT_S)
+                elif os.environ.get(STOP_FLUSH_ENV, "1") != "0":
+                    flush(node, STOP_FLUSH_TIMEOUT_S)
                 node.destroy_node()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     return code
 
 
-__all__ = ["EXIT_CONFIG", "EXIT_PEERS", "STOP_GRACE_ENV", "arm_teardown_watchdog", "die_with_parent", "dump_stacks_on_sigusr1", "freeze_gc", "ros_init",
+__all__ = ["EXIT_CONFIG", "EXIT_PEERS", "STOP_FLUSH_ENV", "STOP_GRACE_ENV", "arm_teardown_watchdog", "die_with_parent", "dump_stacks_on_sigusr1", "freeze_gc", "ros_init",
            "run_node", "stop_grace_s", "use_network"]
