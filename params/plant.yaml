@@ -94,7 +94,8 @@ modes:
   # (a minimum rotor speed for Cf and the CVT to take the car: 30 kJ is 8 940 rpm of 20 000);
   # below it the rotor is charged by braking only. Source: assumed, to match the paper's Fig. 7
   # (the cold hybrid on NEDC "restricted to engine driving for the first 160 s"); [24] is not
-  # public. 0: no rule (docs/DP.md sec. 5 has the figures with it on and off).
-  flywheel_engage_min_j: 0.0
+  # public. On by default: the defaults reproduce the paper's start (0: no rule; docs/DP.md
+  # sec. 5 has the figures with it on and off).
+  flywheel_engage_min_j: 30000.0
 simulation:
   time_step_s: 1.0                  # paper eq. (5): forward Euler, dt = 1 s

@@ -127,7 +127,7 @@ def test_no_override_on_a_feasible_run_and_every_figure_as_the_bare_model():
     cyc, plant, st, tr = _run("nedc", "hybrid-cold")
     fuel, states, bad_at = _bare_loop(cyc, plant, st.initial_state(plant), make_strategy("rule-based", plant).controller())
     assert bad_at == [] and not tr.infeasible.any() and not tr.override.any()
-    assert np.sum(tr.signals["fuel_g"]) == pytest.approx(fuel, rel=1e-15)
+    assert np.sum(tr.signals["fuel_g"]) == pytest.approx(fuel, rel=1e-13)  # two summation orders
     assert [tuple(s) for s in zip(tr.rotor_energy_j, tr.mode_prev, tr.temp_powertrain_c)] == states  # bit for bit
     assert tr.speed_actual_m_s == pytest.approx(cyc.speed_m_s, abs=1e-12)
     d = tr.summary()

@@ -12,6 +12,12 @@ COARSE = {"energy_step_j": 10000.0, "temp_step_k": 20.0, "sigma_step": 0.5, "max
 
 
 @pytest.fixture(scope="session")
+def coarse_sdp_options():
+    """The training options of :func:`sdp` (a copy), for a test that trains its own."""
+    return dict(COARSE)
+
+
+@pytest.fixture(scope="session")
 def sdp(nedc, tmp_path_factory):
     """The path of an SDP strategy file (``hybrid-cold``) trained on the NEDC's first two
     200 s windows; read-only, so one training serves every module."""

@@ -59,7 +59,10 @@ def test_one_bin_undiscounted_equals_the_stationary_dp(params):
     res = solve_sdp(estimate_chain([cyc]), st, params, grids, with_theta=True, gamma=1.0, tol_g=0.0, max_iter=n)
     dp = solve(DPProblem(cyc, st, params, grids, True), simulate_forward=False)
     assert res.iterations == n
-    np.testing.assert_array_equal(res.J[0], dp.cost_to_go_0)
+    # equal to round-off (with the Fig. 7 rule the two sum some classes in another order: 3 of
+    # 576 entries differ in the last bit), and infinite at the same states
+    np.testing.assert_array_equal(np.isfinite(res.J[0]), np.isfinite(dp.cost_to_go_0))
+    np.testing.assert_allclose(res.J[0], dp.cost_to_go_0, rtol=1e-13, atol=0.0)
 
 
 def test_stage_backup_of_the_fast_kernel_equals_the_reference_bit_for_bit(params, nedc):
@@ -91,7 +94,9 @@ def test_stage_backup_of_the_fast_kernel_equals_the_reference_bit_for_bit(params
 def test_value_iteration_converges_and_the_file_runs(params, nedc, tmp_path):
     train = [nedc.window(0, 200), nedc.window(200, 400)]
     sf, s = train_sdp(train, "hybrid-cold", options=dict(COARSE_SDP, gamma=0.95, tol_g=1e-3, max_iter=400))
-    assert s["converged"] and s["iterations"] < 400 and s["span_g"] < 1e-3
+    # converged: by the span (below tol_g) or by a policy that no longer changes
+    assert s["converged"] and s["iterations"] < 400
+    assert s["span_g"] < 1e-3 if s["converged_by"] == "span" else s["converged_by"] == "policy"
     assert s["states"] == s["bins"] * s["states_per_bin"]
     p = sf.save(tmp_path / "sdp.npz")
     back = load_strategy_file(p, kind="sdp", powertrain="hybrid")

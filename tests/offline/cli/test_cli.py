@@ -36,8 +36,10 @@ def test_solve_json(short_csv, tmp_path, capsys):
                 "warmup_s", "dp_fuel_g", "policy_file", "policy_bytes", "engine_starts", "engine_starts_per_km",
                 "mode_switches", "min_engine_on_s", "min_engine_off_s", "comfort"):
         assert key in d, key
-    # phi_pre codes: modes 1..3 and, with the default 3 s dwell times, locks 1 and 2 of each
-    assert d["states_per_stage"] == 16 * 9 * 7 and d["controls"] == 5 and d["phi_pre_classes"] == 6
+    # phi_pre codes: modes 1..3 and, with the default 3 s dwell times, locks 1 and 2 of each; the
+    # Fig. 7 rule (30 kJ by default) tells modes 2 and 3 apart (only mode 3 is held below it), so
+    # no two codes share a class
+    assert d["states_per_stage"] == 16 * 9 * 7 and d["controls"] == 5 and d["phi_pre_classes"] == 9
     assert d["min_engine_on_s"] is None or d["min_engine_on_s"] >= 3.0
     assert d["policy_bytes"] == out.stat().st_size
     # the names: fuel without penalties (0.5 g per engine start by default), the objective their
@@ -133,7 +135,7 @@ def test_paper_coarse(tmp_path, capsys, monkeypatch):
     # the 6 hybrid runs with the Fig. 7 rule toggled, the EHV row
     assert len(rows_csv) == 12 + 4 + 6 + 1
     assert sorted(r["comfort"] for r in rows_csv if r["comfort"]) == ["default"] * 18 + ["none"] * 4
-    assert sorted(r["engage_min_j"] for r in rows_csv if r["engage_min_j"]) == ["0.0"] * 16 + ["30000.0"] * 6
+    assert sorted(r["engage_min_j"] for r in rows_csv if r["engage_min_j"]) == ["0.0"] * 6 + ["30000.0"] * 16
     for r in rows.values():  # like with like, and the saving lost split into two parts that add up
         assert r["saving_lost_rotor_points"] + r["saving_lost_temperature_points"] == pytest.approx(
             r["saving_lost_points"])

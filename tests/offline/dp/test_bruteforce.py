@@ -32,7 +32,7 @@ from mhems.model import step
 from mhems.settings import Setting, get_setting
 from mhems_offline.dp.problem import NO_CONTROL, DPGrids, DPProblem
 from mhems_offline.dp.solver import solve
-from mhems_offline.dp.comfort import without_comfort
+from mhems_offline.dp.comfort import with_engage_min, without_comfort
 
 SIGMA = np.array([0.0, 0.5, 1.0])  # 5 hybrid controls: (1,0) (2,0) (2,.5) (2,1) (3,0)
 
@@ -125,8 +125,11 @@ COMFORT_CASES = [
 
 @pytest.fixture(scope="module")
 def free(params):
-    """The plant parameters without any comfort constraint."""
-    return without_comfort(params)
+    """The plant parameters without any comfort constraint and without the Fig. 7 rule: the
+    cases start with little rotor energy, which the rule (30 kJ by default) would keep in
+    engine driving for the whole window (one feasible sequence); the rule's own exactness:
+    tests/offline/dp/test_kernel.py and test_solver.py."""
+    return with_engage_min(without_comfort(params), 0.0)
 
 
 @pytest.mark.parametrize("name,setting,window,with_theta", CASES, ids=[c[0] for c in CASES])

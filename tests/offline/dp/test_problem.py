@@ -59,6 +59,14 @@ def test_with_steps(default_grids):
         default_grids.with_steps(7000.0)
 
 
+@pytest.fixture
+def params(params):
+    """The default parameters without the Fig. 7 rule (``modes.flywheel_engage_min_j`` 0): the
+    layouts below are the rule-free model's; the classes the rule adds are
+    tests/src/model/test_engage_rule.py's."""
+    return dataclasses.replace(params, modes=dataclasses.replace(params.modes, flywheel_engage_min_j=0.0))
+
+
 def no_dwell(params):
     return dataclasses.replace(params, modes=dataclasses.replace(params.modes, engine_on_min_s=0.0,
                                                                  engine_off_min_s=0.0))

@@ -53,7 +53,9 @@ def test_no_random_feasible_sequence_beats_the_dp(params, nedc, default_grids):
     print(f"DP forward {res.forward_cost_g:.3f} g (J0 {res.dp_fuel_g:.3f} g); random sequences: "
           f"best {costs.min():.3f} g, median {np.median(costs):.3f} g")
     assert costs.min() >= res.forward_cost_g
-    assert costs.min() >= res.dp_fuel_g
+    # not against J_0 (res.dp_fuel_g): it interpolates the cost-to-go between grid points and
+    # may lie above an actual sequence's cost (with the default Fig. 7 rule it does here: J_0
+    # 45.378 g, the DP's forward run and the best random sequence both 45.307 g)
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from mhems.params import DEFAULT_PLANT_FILE
 from mhems_offline.cli.dp import tradeoff_main
 from mhems_offline.dp.comfort import with_start_penalty, without_comfort
 from mhems_offline.studies.tradeoff import pareto_front
@@ -41,7 +42,12 @@ def test_start_penalty_and_free_params(params):
 
 def test_tradeoff_cli_on_a_short_cycle(short_csv, tmp_path, capsys):
     png = tmp_path / "out" / "tradeoff.png"
+    # without the Fig. 7 rule (an overlay): with it, the cold car drives these 160 s on its engine
+    # alone (the rotor fills to 30 kJ only at about 160 s) and there is no engine start to trade
+    overlay = tmp_path / "no_fig7_rule.yaml"
+    overlay.write_text("modes:\n  flywheel_engage_min_j: 0.0\n")
     rc = tradeoff_main(["--cycle", str(short_csv), "--setting", "hybrid-cold", "--grid", COARSE,
+                        "--params", str(DEFAULT_PLANT_FILE), "--params", str(overlay),
                         "--penalties", "0,0.5,3", "--off-dwells", "0,5", "--json", "--plot", str(png)])
     assert rc == 0
     d = json.loads(capsys.readouterr().out)

@@ -1,5 +1,6 @@
-"""The Fig. 7 rule ``modes.flywheel_engage_min_j``: no switch from engine driving (mode 3) to
-mode 1 or 2 while the rotor holds less; off (0) it changes nothing, not even the hash."""
+"""The Fig. 7 rule ``modes.flywheel_engage_min_j`` (30 kJ by default, params/plant.yaml): no
+switch from engine driving (mode 3) to mode 1 or 2 while the rotor holds less; off (0) it
+changes nothing, not even the hash of files made before the key existed."""
 
 from __future__ import annotations
 
@@ -20,7 +21,9 @@ def _with(params, reserve_j: float):
 
 
 def test_engage_rule_forbids_leaving_mode_3_below_the_energy(params):
+    assert params.modes.flywheel_engage_min_j == 30_000.0  # the default: assumed, to match Fig. 7
     p = _with(params.with_powertrain("hybrid"), 30_000.0)
+    params = _with(params, 0.0)  # the rule off, to compare with
     w = (10.0, 0.0)  # 36 km/h cruise
     for mode in (1, 2):
         # from engine driving below 30 kJ: infeasible; at or above: as without the rule
@@ -40,7 +43,7 @@ def test_engage_rule_forbids_leaving_mode_3_below_the_energy(params):
 
 def test_engage_rule_off_changes_no_step(params):
     """With the rule at 0 every step is what it was: same next state, cost, feasibility."""
-    p = params.with_powertrain("hybrid")
+    p = _with(params, 0.0).with_powertrain("hybrid")
     rng = np.random.default_rng(3)
     n = 4000
     E = rng.uniform(0, 150e3, n)
@@ -62,7 +65,7 @@ def test_engage_rule_off_changes_no_step(params):
 
 def test_engage_rule_splits_the_engine_on_classes(params):
     """Without the rule phi_pre 2 and 3 step alike (one evaluation group); with it they do not."""
-    p = params.with_powertrain("hybrid")
+    p = _with(params, 0.0).with_powertrain("hybrid")
     p = dataclasses.replace(p, modes=dataclasses.replace(p.modes, engine_on_min_s=0.0, engine_off_min_s=0.0))
     ctl = [(1, 0.0), (2, 0.5), (3, 0.0)]
     codes = (1, 2, 3)
@@ -71,24 +74,25 @@ def test_engage_rule_splits_the_engine_on_classes(params):
 
 
 def test_parameter_hash_is_unchanged_while_the_rule_is_off(params):
-    """Policy, strategy and cache files made before the rule existed carry today's hash: the
-    key is left out of the hash at its neutral value, and only there."""
-    d = dataclasses.asdict(params)
+    """Files made before the rule existed (with the rule off) carry the hash of the rule-free
+    parameters: the key is left out of the hash at its neutral value, and only there; with the
+    default rule the hash differs, so such a file is refused for today's default plant."""
+    off = _with(params, 0.0)
+    d = dataclasses.asdict(off)
     for k in ("source", "powertrain"):
         d.pop(k)
-    assert params.modes.flywheel_engage_min_j == 0.0  # today's default (the lead flips it)
     del d["modes"]["flywheel_engage_min_j"]  # the dict as it was hashed before the key existed
     before = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
-    assert load_plant_params().sha256 == before == params.sha256
-    on = _with(params, 30_000.0)
-    assert on.sha256 != params.sha256 and _with(params, 0.0).sha256 == params.sha256
+    assert off.sha256 == before
+    assert load_plant_params().sha256 == params.sha256 != before  # the default: the rule on
 
 
 def test_the_key_is_validated(tmp_path, plant_yaml_text):
     from mhems.errors import ParameterError
 
     f = tmp_path / "plant.yaml"
-    f.write_text(plant_yaml_text.replace("flywheel_engage_min_j: 0.0", "flywheel_engage_min_j: -1.0"))
+    assert "flywheel_engage_min_j: 30000.0" in plant_yaml_text
+    f.write_text(plant_yaml_text.replace("flywheel_engage_min_j: 30000.0", "flywheel_engage_min_j: -1.0"))
     with pytest.raises(ParameterError, match="modes.flywheel_engage_min_j"):
         load_plant_params(f)
 

@@ -65,6 +65,14 @@ def with_starter(params):
     return dataclasses.replace(params, engine=dataclasses.replace(params.engine, restart_source="starter"))
 
 
+def without_engage_rule(params):
+    """``params`` without the Fig. 7 rule (``modes.flywheel_engage_min_j`` 0): a test of another
+    rule that leaves engine driving with little rotor energy, which the rule itself forbids."""
+    import dataclasses
+
+    return dataclasses.replace(params, modes=dataclasses.replace(params.modes, flywheel_engage_min_j=0.0))
+
+
 def test_stationary_flywheel_charged_by_braking_through_slipping_clutch(params):
     J = params.flywheel.inertia_kg_m2 * params.flywheel.gear_ratio ** 2  # seen on the primary
     # mode 1 from an empty rotor needs a starter motor (an empty rotor cannot restart the engine)
@@ -123,7 +131,8 @@ def test_engine_off_needs_the_restart_energy(params, v_a):
     assert step((below, 3, 80.0), (1, 0.0), v_a, params)[2]
     assert step((below, 1, 80.0), (1, 0.0), v_a, params)[2]
     if v_a == (0.0, 0.0):
-        assert not step((below, 3, 80.0), (1, 0.0), v_a, with_starter(params))[2]
+        assert not step((below, 3, 80.0), (1, 0.0), v_a, with_starter(without_engage_rule(params)))[2]
+        assert step((below, 3, 80.0), (1, 0.0), v_a, with_starter(params))[2]  # the Fig. 7 rule (default)
         assert not step((50e3, 3, 80.0), (1, 0.0), v_a, params)[2]
     # a step that would end below the restart energy is refused too
     (e1, _, _), _, bad, _ = step((e_min + 1.0, 3, 80.0), (1, 0.0), (0.0, 0.0), params)
