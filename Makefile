@@ -151,7 +151,7 @@ demo: setup
 # and is written by the command that measures it (--report-into), headed by the commit, the
 # solver version and the date (tests/offline/studies/test_docs_report.py refuses a stale solver version).
 # The runs' own outputs go to $(DOCS_OUT). Not part of `make test`.
-DOCS_OUT ?= $(CURDIR)/.cache/docs
+DOCS_OUT ?= .cache/docs
 docs: setup
 	$(VENV)/bin/mhems paper --out $(DOCS_OUT)/paper --force --report-into docs/DP.md --report-into README.md
 	$(VENV)/bin/mhems converge --cycle nedc --setting hybrid-cold --levels 3 --report-into docs/DP.md

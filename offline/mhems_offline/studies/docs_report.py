@@ -132,13 +132,25 @@ def splice_all(doc: str | os.PathLike, blocks_text: dict[str, str], command: str
 
 
 def command_line(name: str, argv) -> str:
-    """``mhems NAME ARGS...`` as run (for a block's header)."""
+    """``mhems NAME ARGS...`` as run (for a block's header); an argument that is a path inside
+    the repository is given relative to it (the header goes into a tracked doc, where the
+    checkout's own location means nothing)."""
     import shlex
 
     args = list(argv)
     if args[:1] == [name]:
         args = args[1:]
-    return " ".join(["mhems", name, *(shlex.quote(a) for a in args)])
+    return " ".join(["mhems", name, *(shlex.quote(_in_repo(a)) for a in args)])
+
+
+def _in_repo(arg: str) -> str:
+    """``arg`` relative to the repository root when it is an absolute path inside it."""
+    if not os.path.isabs(arg):
+        return arg
+    try:
+        return Path(arg).resolve().relative_to(REPO_ROOT.resolve()).as_posix() or "."
+    except (ValueError, OSError):
+        return arg
 
 
 def without_title(markdown: str) -> str:

@@ -76,3 +76,13 @@ def test_every_generated_table_names_todays_solver_version(doc: str) -> None:
     """A kernel change that moves figures bumps SOLVER_VERSION; the docs must then be
     regenerated (``make docs``), not left behind silently."""
     assert _problems(REPO / doc, DOCS[doc]) == []
+
+
+def test_command_line_gives_paths_inside_the_repository_relative_to_it(tmp_path: Path) -> None:
+    """A header goes into a tracked doc: no checkout's absolute path in it."""
+    from mhems.paths import REPO_ROOT
+
+    inside = str(REPO_ROOT / ".cache" / "docs" / "paper")
+    line = dr.command_line("paper", ["paper", "--out", inside, "--report-into", "docs/DP.md", "--out", str(tmp_path)])
+    assert line == f"mhems paper --out .cache/docs/paper --report-into docs/DP.md --out {tmp_path}"
+    assert str(REPO_ROOT) not in line
