@@ -48,7 +48,7 @@ def build_parser(prog: str = "mhems bag") -> argparse.ArgumentParser:
 
 def _play(args: argparse.Namespace) -> int:
     from mhems.bag.reader import topics_and_types
-    from mhems.bag.reader import verify_bag
+    from mhems.bag.check import verify_bag
     from mhems_ros.launch.commands import player_command
 
     if args.rate <= 0:

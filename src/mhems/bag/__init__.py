@@ -25,7 +25,7 @@ from mhems.bag.reader import (
     read_summary,
 )
 from mhems.bag.recover import RecoveryReport, recover
-from mhems.bag.reader import VerifyReport, verify_bag
+from mhems.bag.check import VerifyReport, verify_bag
 from mhems.bag.verify import BadRecord, CorruptChunkError
 from mhems.bag.schema import schema_text
 from mhems.bag.writer import BagWriter, available_compressions, qos_profile_dict

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from mhems.bag.reader import iter_messages, read_metadata, read_summary
-from mhems.bag.reader import verify_bag
+from mhems.bag.check import verify_bag
 from mhems.names import TOPIC_POLICY_EVENTS
 
 __all__ = ["POLICY_EVENTS_TOPIC", "bag_info", "format_info"]

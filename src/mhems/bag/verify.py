@@ -9,7 +9,7 @@ the bag player) goes through :func:`read_chunk` instead.
 A chunk is named by its number in file order (0-based; with a summary, its position
 among the summary's chunk indexes sorted by offset) and by the file offset of its record.
 
->>> from mhems.bag.reader import verify_bag       # the whole-file check, built on these
+>>> from mhems.bag.check import verify_bag        # the whole-file check, built on these
 >>> report = verify_bag("bags/run.mcap")          # doctest: +SKIP
 >>> report.ok, report.chunks, report.problems
 (True, 42, [])

@@ -56,7 +56,8 @@ def series_from_bag(path: str | Path) -> ReferenceSeries:
         covers the metadata records), has no reference topic or messages, mixes cycles, or
         misses steps.
     """
-    from mhems.bag.reader import read_messages, verify_bag
+    from mhems.bag.check import verify_bag
+    from mhems.bag.reader import read_messages
 
     path = Path(path)
     try:  # every CRC, the data section's too (it covers the metadata records), as `bag info` does
