@@ -113,7 +113,6 @@ class Supervisor:
         self.ems_stats: Any = None
         self.events: list[Any] = []
         self._stop_signal = 0
-        self._flush_at_stop = True
 
     def _shared_memory(self) -> bool:
         """Whether the run's participants keep Fast DDS's shared memory: all but those of a
@@ -143,7 +142,9 @@ class Supervisor:
         launcher = self.config.cfg.launcher
         # the node bounds its own teardown within the grace it gets here (process.arm_teardown_watchdog)
         env = {**env, STOP_GRACE_ENV: str(launcher.recorder_grace_s if role == "recorder" else launcher.grace_s),
-               STOP_FLUSH_ENV: "1" if self._flush_at_stop else "0"}
+               # a stopping node's last samples matter only to a recorder or a live viewer
+               STOP_FLUSH_ENV: "1" if self.config.record_path is not None or self.config.live_port is not None
+               else "0"}
         if self.config.req.clock == "realtime":
             if role in ("plant", "ems") and rt.sched_priority > 0:
                 env = {**env, SCHED_ENV: str(rt.sched_priority)}
@@ -237,8 +238,6 @@ class Supervisor:
             if "live" in params:  # before the nodes start: a viewer can connect at once
                 print(f"mhems emulate: live on ws://{self.config.live_host}:{self.config.live_port} "
                       f"(run {run_id}; Foxglove: Open connection > Foxglove WebSocket)", file=sys.stderr, flush=True)
-            # a stopping node's last samples matter only to a recorder or a live viewer
-            self._flush_at_stop = self.config.record_path is not None or "live" in params
             for role in ROLES:
                 if role in params:
                     self._start(role, params[role], run_dir, env)
